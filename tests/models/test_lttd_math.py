@@ -49,10 +49,15 @@ def test_decomposed_logits_equal_contraction_with_reconstructed_tensor():
     frames, steering, tokens, _ = make_inputs()
     embedded = fusion.embed_modalities(frames, steering, tokens)
     E1, E2, E3 = (embedded[m] for m in ("frames", "steering", "image"))
-    for glimpse in range(fusion.config.glimpses):
-        W = [projection_factors(fusion, m, glimpse) for m in ("frames", "steering", "image")]
-        factors = [torch.einsum("bnh,hrp->bnrp", E, w) for E, w in zip((E1, E2, E3), W)]
-        decomposed = decomposed_logits(factors, fusion.cores[glimpse])
+    glimpses = range(fusion.config.glimpses)
+    W_all = [[projection_factors(fusion, m, glimpse) for m in ("frames", "steering", "image")] for glimpse in glimpses]
+    factors = [torch.stack([torch.einsum("bnh,hrp->bnrp", E, W_all[glimpse][l]) for glimpse in glimpses], dim=1)
+               for l, E in enumerate((E1, E2, E3))]  # (batch, glimpses, n_l, R, p)
+    all_glimpses = decomposed_logits(factors, fusion.cores)
+    assert all_glimpses.shape == (2, fusion.config.glimpses, HISTORY, HISTORY, N_TOKENS)
+    for glimpse in glimpses:
+        W = W_all[glimpse]
+        decomposed = all_glimpses[:, glimpse]
         T_M = reconstruct_interaction(fusion.cores[glimpse], W)  # (h, h, h)
         assert T_M.shape == (8, 8, 8)
         explicit = torch.zeros_like(decomposed)
@@ -149,6 +154,16 @@ def test_masked_softmax_matches_softmax_when_nothing_is_masked():
     logits = torch.randn(2, 3, 4, 5, dtype=torch.float64)
     expected = torch.softmax(logits.flatten(1), 1).view_as(logits)
     torch.testing.assert_close(masked_triplet_softmax(logits, [None, None, None]), expected)
+
+
+def test_masked_softmax_normalises_each_glimpse_separately():
+    logits = torch.randn(2, 3, 4, 5, dtype=torch.float64)  # (batch, glimpses, n1, n2)
+    mask = torch.tensor([[True, True, False, True], [True, False, False, False]])
+    weights = masked_triplet_softmax(logits, [mask, None])
+    torch.testing.assert_close(weights.sum(dim=(2, 3)), torch.ones(2, 3, dtype=torch.float64))
+    assert (weights[0, :, 2] == 0).all() and (weights[1, :, 1:] == 0).all()
+    for glimpse in range(3):  # the same as masking each glimpse on its own
+        torch.testing.assert_close(weights[:, glimpse], masked_triplet_softmax(logits[:, glimpse], [mask, None]))
 
 
 def test_gradients_reach_every_parameter():

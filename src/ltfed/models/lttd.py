@@ -47,28 +47,30 @@ INPUT_SETS = {
 
 
 def decomposed_logits(factors: list[Tensor], cores: Tensor) -> Tensor:
-    """Attention logits of `eq:tri_attmap_decomp` for any number L of modalities.
+    """Attention logits of `eq:tri_attmap_decomp` for any number L of modalities, every glimpse at once.
 
-    factors: L tensors (batch, n_l, R, p_l) — the slices E_l W_lr of each modality.
-    cores:   (R, p_1, ..., p_L) — one Tucker core G_r per slice.
-    returns: (batch, n_1, ..., n_L), summed over slices r.
+    factors: L tensors (batch, glimpses, n_l, R, p_l) — the slices E_l W_lr of each modality.
+    cores:   (glimpses, R, p_1, ..., p_L) — one Tucker core G_r per slice and glimpse.
+    returns: (batch, glimpses, n_1, ..., n_L), summed over slices r.
 
     Contracts one modality at a time into the cores, so the largest intermediate is
-    (batch, n_1, ..., n_{L-1}, R, p_L): never the (n_1 ... n_L, R, p_1 ... p_L) product.
+    (batch, glimpses, n_1, ..., n_{L-1}, R, p_L): never the (n_1 ... n_L, R, p_1 ... p_L) product.
+    The glimpses stay one tensor axis: slicing them apart makes every backward pass allocate and
+    fill a zero gradient of the whole factor per glimpse.
     """
-    letters = string.ascii_lowercase.replace("b", "").replace("r", "")
+    letters = string.ascii_lowercase.replace("b", "").replace("g", "").replace("r", "")
     token_axes, rank_axes = letters[: len(factors)], letters[len(factors): 2 * len(factors)]
-    # partial: (batch, n_1..n_l, R, p_{l+1}..p_L); start by folding the first modality into the cores
-    partial = torch.einsum(f"b{token_axes[0]}r{rank_axes[0]},r{rank_axes}->b{token_axes[0]}r{rank_axes[1:]}",
+    # partial: (batch, glimpses, n_1..n_l, R, p_{l+1}..p_L); start by folding the first modality into the cores
+    partial = torch.einsum(f"bg{token_axes[0]}r{rank_axes[0]},gr{rank_axes}->bg{token_axes[0]}r{rank_axes[1:]}",
                            factors[0], cores)
     last = len(factors) - 1
     for l in range(1, len(factors)):
         kept, rest = token_axes[:l], rank_axes[l + 1:]
         n, p = token_axes[l], rank_axes[l]
         # the last step also sums the slices r: one (n_1..n_{L-1}, R p_L) x (R p_L, n_L) matmul per sample
-        # rather than batch * R tiny ones
-        out = f"b{kept}{n}" if l == last else f"b{kept}{n}r{rest}"
-        partial = torch.einsum(f"b{kept}r{p}{rest},b{n}r{p}->{out}", partial, factors[l])
+        # and glimpse rather than batch * R tiny ones
+        out = f"bg{kept}{n}" if l == last else f"bg{kept}{n}r{rest}"
+        partial = torch.einsum(f"bg{kept}r{p}{rest},bg{n}r{p}->{out}", partial, factors[l])
     return partial
 
 
@@ -86,22 +88,25 @@ def reconstruct_interaction(cores: Tensor, projections: list[Tensor]) -> Tensor:
 
 
 def masked_triplet_softmax(logits: Tensor, masks: list[Tensor | None]) -> Tensor:
-    """Softmax over all triplets (axes 1..L) with invalid slots set to weight exactly 0.
+    """Softmax over all triplets (the last L axes) with invalid slots set to weight exactly 0.
 
-    logits: (batch, n_1, ..., n_L); masks: per modality a bool (batch, n_l) (True = valid) or None.
+    logits: (batch, ..., n_1, ..., n_L) — any axes between batch and the L token axes (glimpses)
+    get their own softmax; masks: per modality a bool (batch, n_l) (True = valid) or None.
     A sample whose every triplet is masked (no history at all) gets an all-zero map.
     """
-    valid = torch.ones_like(logits, dtype=torch.bool)
-    n_axes = logits.dim() - 1
+    n_axes = len(masks)
+    lead = logits.dim() - 1 - n_axes  # axes between batch and the token axes
+    valid = torch.ones((logits.shape[0],) + (1,) * lead + logits.shape[1 + lead:], dtype=torch.bool,
+                       device=logits.device)
     for axis, mask in enumerate(masks):
         if mask is not None:
-            shape = [mask.shape[0]] + [1] * n_axes
-            shape[axis + 1] = mask.shape[1]
+            shape = [mask.shape[0]] + [1] * (lead + n_axes)
+            shape[1 + lead + axis] = mask.shape[1]
             valid = valid & mask.reshape(shape)
     filled = logits.masked_fill(~valid, torch.finfo(logits.dtype).min)
-    weights = torch.softmax(filled.flatten(1), dim=1).view_as(logits)
-    any_valid = valid.flatten(1).any(dim=1).to(logits.dtype)
-    return weights * valid.to(logits.dtype) * any_valid.view([-1] + [1] * n_axes)
+    weights = torch.softmax(filled.flatten(1 + lead), dim=-1).view_as(logits)
+    any_valid = valid.flatten(1 + lead).any(dim=-1).to(logits.dtype)
+    return weights * valid.to(logits.dtype) * any_valid.view(any_valid.shape + (1,) * n_axes)
 
 
 def joint_representation(attention: Tensor, values: list[Tensor]) -> Tensor:
@@ -222,15 +227,11 @@ class LTTDFusion(nn.Module):
         """Attention maps (batch, glimpses, n_1, ..., n_L) over the present modalities."""
         g, r = self.config.glimpses, self.config.slices
         masks = [None if m == "image" else history_mask for m in self.modalities]
-        slices = []  # per modality (batch, n_l, glimpses, R, p)
+        factors = []  # per modality (batch, glimpses, n_l, R, p)
         for m in self.modalities:
             projected = self.attention_proj[m](embedded[m])
-            slices.append(projected.view(*projected.shape[:2], g, r, -1))
-        maps = [
-            masked_triplet_softmax(decomposed_logits([s[:, :, glimpse] for s in slices], self.cores[glimpse]), masks)
-            for glimpse in range(g)
-        ]
-        return torch.stack(maps, dim=1)
+            factors.append(projected.view(*projected.shape[:2], g, r, -1).transpose(1, 2))
+        return masked_triplet_softmax(decomposed_logits(factors, self.cores), masks)
 
     def forward(self, frames: Tensor, steering: Tensor, tokens: Tensor, history_mask: Tensor | None = None) -> Tensor:
         """frames (batch, history_len, d1), steering (batch, history_len), tokens (batch, n_tokens, d3),
@@ -246,10 +247,15 @@ class LTTDFusion(nn.Module):
         return joint_representation(maps.sum(dim=1), values)
 
 
+def vectorised_sizes(*, frame_dim: int, token_dim: int, n_tokens: int, history_len: int) -> dict[str, int]:
+    """dM_l = n_l·d_l, the length of each modality flattened to one vector."""
+    return {"frames": history_len * frame_dim, "steering": history_len * 1, "image": n_tokens * token_dim}
+
+
 def full_interaction_parameters(*, frame_dim: int, token_dim: int, n_tokens: int, history_len: int,
                                 joint_dim: int, inputs: str = "all") -> int:
     """Parameters of the fully parameterised T ∈ R^{dM1 × dM2 × dM3 × d_z} (`eq:hypothesis`), dMl = n_l·d_l."""
-    sizes = {"frames": history_len * frame_dim, "steering": history_len * 1, "image": n_tokens * token_dim}
+    sizes = vectorised_sizes(frame_dim=frame_dim, token_dim=token_dim, n_tokens=n_tokens, history_len=history_len)
     count = joint_dim
     for m in INPUT_SETS[inputs]:
         count *= sizes[m]
