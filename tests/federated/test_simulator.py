@@ -140,9 +140,9 @@ FROZEN = ModelConfig(
 )
 
 
-@pytest.mark.parametrize("optimizer", ["rmsprop", "adam"])
+@pytest.mark.parametrize("optimizer, momentum", [("rmsprop", 0.0), ("adam", 0.0), ("sgd", 0.9), ("rmsprop", 0.5)])
 @pytest.mark.parametrize("scenario, algorithm", [("dfl", "fedavg"), ("sfl", "fedavg"), ("sfl", "fedprox")])
-def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer):
+def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer, momentum):
     """All silos in one vmapped pass with stacked optimisers = one module and torch.optim per silo."""
     from dataclasses import replace
 
@@ -153,7 +153,8 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
     template = build(FROZEN)
     features = [encode_recording(template, s) for s in silos]
     ring = torch.tensor([[0.5, 0, 0, 0.5], [0.5, 0.5, 0, 0], [0, 0.5, 0.5, 0], [0, 0, 0.5, 0.5]])
-    train = replace(TRAIN, optimizer=optimizer, grad_clip=0.05)  # small: clipping is exercised
+    lr = 0.05 if optimizer == "sgd" else TRAIN.lr
+    train = replace(TRAIN, optimizer=optimizer, momentum=momentum, lr=lr, grad_clip=0.05)  # small: clipping is exercised
     finals = {}
     for engine in ("loop", "batched"):
         fed = FederationConfig(scenario=scenario, algorithm=algorithm, fedprox_mu=0.5, rounds=3, local_steps=2,

@@ -33,8 +33,8 @@ from tqdm.auto import tqdm
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch
 from ltfed.errors import CheckpointError, ConfigError
-from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedState, consensus_distance, fedavg,
-                                        fedavg_round, fedprox_penalty, mix, stack_states, unstack_state)
+from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, consensus_distance,
+                                        fedavg, fedavg_round, fedprox_penalty, mix, stack_states, unstack_state)
 from ltfed.federated.partition import PARTITION_SCHEMES
 from ltfed.io import atomic_path
 from ltfed.models.steering import SteeringModel
@@ -291,8 +291,12 @@ class BatchedEngine:
 
 
 def _stacked_optimizer(train: TrainConfig):
-    if train.optimizer == "rmsprop":  # the same hyper-parameters as make_optimizer's torch.optim.RMSprop
-        return StackedRMSprop(lr=train.lr, alpha=0.99, eps=1e-8, weight_decay=train.weight_decay)
+    # the same hyper-parameters as make_optimizer's torch.optim optimisers
+    if train.optimizer == "rmsprop":
+        return StackedRMSprop(lr=train.lr, alpha=0.99, eps=1e-8, momentum=train.momentum,
+                              weight_decay=train.weight_decay)
+    if train.optimizer == "sgd":
+        return StackedSGD(lr=train.lr, momentum=train.momentum, weight_decay=train.weight_decay)
     return StackedAdam(lr=train.lr, weight_decay=train.weight_decay)
 
 

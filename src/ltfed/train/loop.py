@@ -23,7 +23,7 @@ from ltfed.errors import ConfigError
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
 
-OPTIMIZERS = ("rmsprop", "adam")
+OPTIMIZERS = ("rmsprop", "adam", "sgd")
 SCHEDULES = ("constant", "cosine", "step")
 
 
@@ -33,6 +33,7 @@ class TrainConfig:
 
     optimizer: str = "rmsprop"
     lr: float = 1e-3
+    momentum: float = 0.0  # rmsprop and sgd (heavy ball, as torch.optim); adam has its own betas
     weight_decay: float = 0.0
     schedule: str = "cosine"  # per-step learning rate: constant | cosine (to 0 at the last epoch) | step (x0.1 at 2/3)
     warmup_steps: int = 50
@@ -55,11 +56,16 @@ class TrainConfig:
                 raise ConfigError(f"train.{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ConfigError(f"train.lr must be > 0, got {self.lr}")
+        if not 0 <= self.momentum < 1:
+            raise ConfigError(f"train.momentum must be in [0, 1), got {self.momentum}")
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
     if config.optimizer == "rmsprop":
-        return torch.optim.RMSprop(parameters, lr=config.lr, alpha=0.99, eps=1e-8, weight_decay=config.weight_decay)
+        return torch.optim.RMSprop(parameters, lr=config.lr, alpha=0.99, eps=1e-8, momentum=config.momentum,
+                                   weight_decay=config.weight_decay)
+    if config.optimizer == "sgd":
+        return torch.optim.SGD(parameters, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
     return torch.optim.Adam(parameters, lr=config.lr, weight_decay=config.weight_decay)
 
 
