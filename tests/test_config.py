@@ -76,7 +76,9 @@ def test_a_wrong_type_in_a_file_names_the_dotted_field(tmp_path):
 
 def test_out_of_range_values_are_rejected_by_the_section():
     with pytest.raises(ConfigError, match="train.optimizer"):
-        load_config(RunConfig, overrides=["train.optimizer=sgd"])
+        load_config(RunConfig, overrides=["train.optimizer=lbfgs"])
+    with pytest.raises(ConfigError, match="train.momentum"):
+        load_config(RunConfig, overrides=["train.momentum=1.0"])
 
 
 # ------------------------------------------------------------------------------ layering
