@@ -22,6 +22,7 @@ import torch
 from ltfed.data.recording import DrivingRecording
 from ltfed.models import ModelConfig, SteeringModel, build
 from ltfed.models.backbones import BackboneConfig
+from ltfed.models.baselines import FullFusionConfig, SteeringAutoregression
 from ltfed.models.lttd import LTTDConfig
 
 HEIGHT, WIDTH = 16, 32
@@ -68,9 +69,11 @@ def tiny_model_config() -> ModelConfig:
     return ModelConfig(
         name="lttd",
         history_len=HISTORY_LEN,
-        backbone=BackboneConfig(image_height=HEIGHT, image_width=WIDTH, embed_dim=16, cnn_channels=(8, 8, 16, 16)),
+        backbone=BackboneConfig(image_height=HEIGHT, image_width=WIDTH, embed_dim=16, cnn_channels=(8, 8, 16, 16),
+                                resnet_channels=(8, 8, 16), mobilenet_width_mult=0.25),
         fusion=LTTDConfig(hidden_dim=32, slices=4, joint_dim=32),
         head_hidden_dim=16,
+        full_fusion=FullFusionConfig(frames_dim=4, steering_dim=3, image_dim=6, joint_dim=16),
     )
 
 
@@ -81,7 +84,7 @@ def make_model(config: ModelConfig, name: str | None = None, *, seed: int = 0) -
     torch.manual_seed(seed)
     model = build(config)
     model.set_steering_statistics(0.03, 0.2)
-    if hasattr(model, "fit"):  # the AR baseline starts at zero weights: give it some
+    if isinstance(model, SteeringAutoregression):  # the AR baseline starts at zero weights: give it some
         with torch.no_grad():
             model.weights.copy_(torch.linspace(-0.3, 0.6, config.history_len))
             model.bias.fill_(0.1)

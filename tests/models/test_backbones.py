@@ -26,6 +26,8 @@ GRIDS = {
     "compact_cnn": {(48, 96): (3, 6), (64, 128): (4, 8)},
     "vit": {(48, 96): (6, 12), (64, 128): (8, 16)},
     "mobilenet_v2": {(48, 96): (2, 3), (64, 128): (2, 4)},
+    "resnet8": {(48, 96): (2, 3), (64, 128): (2, 4)},
+    "fadnet": {(48, 96): (1, 3), (64, 128): (1, 3)},  # one token per residual block, not spatial cells
 }
 
 
@@ -66,7 +68,7 @@ def test_default_embed_dim_and_knobs(name: str) -> None:
     if name != "mobilenet_v2":  # the full-width MobileNetV2 is covered elsewhere
         backbone = build_backbone(config)
         tokens, _ = backbone(images())
-        assert tokens.shape == (2, {"compact_cnn": 19, "vit": 73}[name], 64)
+        assert tokens.shape == (2, {"compact_cnn": 19, "vit": 73, "resnet8": 7, "fadnet": 4}[name], 64)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -139,7 +141,8 @@ def test_weights_round_trip(name: str, suffix: str, tmp_path: Path) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_mismatched_weights_name_the_missing_keys(name: str, tmp_path: Path) -> None:
     state = make(name).state_dict()
-    dropped = sorted(k for k in state if k.startswith("features."))[:2]
+    # num_batches_tracked may be absent from a weights file by design: drop real tensors
+    dropped = sorted(k for k in state if k.startswith("features.") and not k.endswith(".num_batches_tracked"))[:2]
     for key in dropped:
         del state[key]
     state["features.not_a_layer.weight"] = torch.zeros(1)

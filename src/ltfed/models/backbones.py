@@ -17,6 +17,15 @@ Backbones (`BACKBONES`, built with `build_backbone`):
 * `vit`: a small pre-norm Vision Transformer (the paper's choice); pooled = class token.
 * `mobilenet_v2`: MobileNetV2 (Sandler et al. 2018) with torchvision's `features.*` key layout,
   meant to be used frozen with a user's ImageNet weights.
+* `resnet8`: DroNet's ResNet-8 (Loquercio et al. 2018): conv5x5/2 + max-pool, then three strided
+  pre-activation residual blocks of 32/64/128 channels (`resnet_channels`).
+* `fadnet`: FADNet's network (Nguyen et al. 2022): an input layer normalisation, the ResNet-8 trunk,
+  and one token per residual block (its global average pool) beside the final-map token; the
+  `fadnet` steering model adds its accumulation/aggregation head (`ltfed.models.baselines`).
+
+Single-frame baselines are steering models over these backbones (`ltfed.models`: `dronet` =
+`resnet8` + the single-frame head, `mobilenet` = `mobilenet_v2` + it, `fadnet`), so every temporal
+model can also run on DroNet's or FADNet's trunk.
 """
 
 from __future__ import annotations
@@ -31,15 +40,19 @@ import torch
 from torch import Tensor, nn
 
 from ltfed.errors import CheckpointError, ConfigError
-from ltfed.models.layers import NORMS, ConvBNAct, GridTokenHead, TransformerBlock, conv_out_size
+from ltfed.models.layers import (NORMS, ConvBNAct, GridTokenHead, PreActResidualBlock, TransformerBlock,
+                                 conv_out_size)
 
 __all__ = [
     "BACKBONES",
     "Backbone",
     "BackboneConfig",
     "CompactCNNBackbone",
+    "FADNetBackbone",
     "InvertedResidual",
     "MobileNetV2Backbone",
+    "ResNet8Backbone",
+    "ResNetTrunk",
     "ViTBackbone",
     "ViTEncoder",
     "build_backbone",
@@ -145,7 +158,7 @@ class ViTEncoder(nn.Module):
 class BackboneConfig:
     """Which backbone to build and how.
 
-    name:             "compact_cnn" | "vit" | "mobilenet_v2" (any key of `BACKBONES`).
+    name:             "compact_cnn" | "vit" | "mobilenet_v2" | "resnet8" | "fadnet" (any key of `BACKBONES`).
     embed_dim:        output token width d; a final linear projection maps the native width to it.
     frozen:           freeze the native network (`backbone.features`): requires_grad False and kept
                       in eval mode (BN statistics frozen) even when a parent calls `.train()`.
@@ -159,8 +172,10 @@ class BackboneConfig:
                       loaded at build time with `load_backbone_weights` (see its rules).
     image_height/width: input frame size; fixes the token grid and the positional embeddings.
     cnn_channels:     compact_cnn: output channels of each conv3x3/stride-2 block.
-    cnn_norm:         compact_cnn: "batch" (BatchNorm) or "group" (GroupNorm: nothing silo-specific
-                      to average, the better choice for federated training on non-IID silos).
+    cnn_norm:         compact_cnn, resnet8, fadnet: "batch" (BatchNorm) or "group" (GroupNorm: nothing
+                      silo-specific to average, the better choice for federated training on non-IID silos).
+    resnet_channels:  resnet8, fadnet: channels of each strided residual block; the stem has the first
+                      entry's. (32, 64, 128) is DroNet's ResNet-8.
     vit_*:            vit: patch size (must divide the image size), depth, heads, width, MLP ratio.
     mobilenet_width_mult: mobilenet_v2: width multiplier (1.0 = the ImageNet model).
     """
@@ -174,6 +189,7 @@ class BackboneConfig:
     image_width: int = 96
     cnn_channels: tuple[int, ...] = (24, 32, 48, 64)
     cnn_norm: str = "batch"
+    resnet_channels: tuple[int, ...] = (32, 64, 128)
     vit_patch_size: int = 8
     vit_depth: int = 4
     vit_heads: int = 4
@@ -200,14 +216,15 @@ class BackboneConfig:
             raise ConfigError(f"backbone.weights must be a file path or None, got {self.weights!r}")
         if self.cnn_norm not in NORMS:
             raise ConfigError(f"backbone.cnn_norm: unknown {self.cnn_norm!r}; valid: {list(NORMS)}")
-        if isinstance(self.cnn_channels, list):
-            object.__setattr__(self, "cnn_channels", tuple(self.cnn_channels))
-        if not isinstance(self.cnn_channels, tuple) or not self.cnn_channels:
-            raise ConfigError(
-                f"backbone.cnn_channels must be a non-empty list of positive ints, got {self.cnn_channels!r}"
-            )
-        for value in self.cnn_channels:
-            _require_positive_int("cnn_channels", value)
+        for name in ("cnn_channels", "resnet_channels"):
+            channels = getattr(self, name)
+            if isinstance(channels, list):
+                channels = tuple(channels)
+                object.__setattr__(self, name, channels)
+            if not isinstance(channels, tuple) or not channels:
+                raise ConfigError(f"backbone.{name} must be a non-empty list of positive ints, got {channels!r}")
+            for value in channels:
+                _require_positive_int(name, value)
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -408,6 +425,121 @@ class MobileNetV2Backbone(Backbone):
         self._finalise()
 
 
+class ResNetTrunk(nn.Module):
+    """DroNet's ResNet-8 trunk: conv5x5/2 -> max-pool 3x3/2 -> one strided `PreActResidualBlock` per
+    `channels` entry -> ReLU.
+
+    (N, 3, H, W) -> the final map (N, C_last, h, w), after the final ReLU; with `every_block`, the output
+    of every residual block, a tuple of (N, C_b, h_b, w_b), the last one that map. At DroNet's 200x200 input: 100 -> 49 -> 25 -> 13 -> 7, so the final map is
+    128 x 7 x 7 = 6272 values. (DroNet reads grayscale; here the stem takes RGB: 1,600 more parameters.)
+    """
+
+    def __init__(self, *, channels: tuple[int, ...], norm: str = "batch", every_block: bool = False) -> None:
+        super().__init__()
+        self.every_block = every_block
+        self.stem = nn.Conv2d(3, channels[0], 5, 2, 2)
+        self.pool = nn.MaxPool2d(3, 2)
+        widths = (channels[0], *channels)
+        self.blocks = nn.ModuleList(
+            PreActResidualBlock(in_channels=a, out_channels=b, stride=2, norm=norm) for a, b in zip(widths, widths[1:])
+        )
+        self.channels = channels
+
+    @staticmethod
+    def output_sizes(size: int, n_blocks: int) -> list[int]:
+        """Spatial size along one axis after each residual block."""
+        size = conv_out_size(size, kernel_size=5, stride=2, padding=2)
+        size = conv_out_size(size, kernel_size=3, stride=2, padding=0)
+        sizes = []
+        for _ in range(n_blocks):
+            size = conv_out_size(size, kernel_size=3, stride=2, padding=1)
+            sizes.append(size)
+        return sizes
+
+    def forward(self, x: Tensor) -> Tensor | tuple[Tensor, ...]:
+        x = self.pool(self.stem(x))
+        outputs = []
+        for block in self.blocks:
+            x = block(x)
+            outputs.append(x)
+        outputs[-1] = torch.relu(outputs[-1])
+        return tuple(outputs) if self.every_block else outputs[-1]
+
+
+def _resnet_grid(config: BackboneConfig) -> tuple[int, int]:
+    """(rows, cols) of the trunk's final map; ConfigError for images too small for the stem and pool."""
+    if min(config.image_height, config.image_width) < 5:  # the max-pool needs a 3x3 stem output
+        raise ConfigError(f"backbone {config.name!r} needs images of at least 5x5 pixels, got "
+                          f"{config.image_height}x{config.image_width}")
+    n = len(config.resnet_channels)
+    return (ResNetTrunk.output_sizes(config.image_height, n)[-1], ResNetTrunk.output_sizes(config.image_width, n)[-1])
+
+
+class ResNet8Backbone(Backbone):
+    """DroNet's ResNet-8 trunk + grid token head (global token = linear(flattened final map), as
+    DroNet's fully connected layer reads it). At 48x96: final map 2x3 -> 6 cell tokens + 1 global."""
+
+    def __init__(self, *, config: BackboneConfig) -> None:
+        super().__init__(config=config)
+        self.grid = _resnet_grid(config)
+        self.features = ResNetTrunk(channels=config.resnet_channels, norm=config.cnn_norm)
+        self.head = GridTokenHead(channels=config.resnet_channels[-1], grid=self.grid, embed_dim=config.embed_dim,
+                                  global_pool="flatten")
+        self._finalise()
+
+
+class FADNetFeatures(nn.Module):
+    """FADNet's feature extractor: input layer normalisation, then the ResNet-8 trunk.
+
+    (N, 3, H, W) -> every residual block's output. The normalisation standardises each image over
+    (C, H, W) (GroupNorm with one group: a per-channel affine, 6 parameters), so silos whose
+    cameras differ in exposure feed the trunk alike: FADNet's answer to per-silo input shift.
+    """
+
+    def __init__(self, *, channels: tuple[int, ...], norm: str) -> None:
+        super().__init__()
+        self.input_norm = nn.GroupNorm(1, 3)
+        self.trunk = ResNetTrunk(channels=channels, norm=norm, every_block=True)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, ...]:
+        # frames arrive channels-last (`frames_to_tensor`); torch's CPU GroupNorm backward crashes on such
+        # an input when it needs no gradient itself (seen with torch 2.13), so hand it a contiguous copy
+        return self.trunk(self.input_norm(x.contiguous()))
+
+
+class FADNetTokenHead(nn.Module):
+    """Block outputs -> tokens (N, 1 + n_blocks, D): [ResBlock feature f_s, support features f_1..f_n].
+
+    f_s = linear(flattened final map) (FADNet's FC layer after the residual blocks); f_h = linear(GAP of
+    block h), the global average pool of each residual block brought to the common width D.
+    """
+
+    def __init__(self, *, channels: tuple[int, ...], final_grid: tuple[int, int], embed_dim: int) -> None:
+        super().__init__()
+        self.resblock_proj = nn.Linear(channels[-1] * final_grid[0] * final_grid[1], embed_dim)
+        self.support_proj = nn.ModuleList(nn.Linear(c, embed_dim) for c in channels)
+
+    def forward(self, maps: tuple[Tensor, ...]) -> Tensor:
+        support = [proj(m.mean(dim=(2, 3))) for proj, m in zip(self.support_proj, maps)]
+        return torch.stack([self.resblock_proj(maps[-1].flatten(1)), *support], dim=1)
+
+
+class FADNetBackbone(Backbone):
+    """FADNet (Nguyen et al. 2022): tokens = [f_s, f_1, ..., f_n] (`FADNetTokenHead`); pooled = f_s.
+
+    The tokens are not spatial cells: `grid` is (1, n_blocks), one token per residual block.
+    """
+
+    def __init__(self, *, config: BackboneConfig) -> None:
+        super().__init__(config=config)
+        final_grid = _resnet_grid(config)
+        self.grid = (1, len(config.resnet_channels))
+        self.features = FADNetFeatures(channels=config.resnet_channels, norm=config.cnn_norm)
+        self.head = FADNetTokenHead(channels=config.resnet_channels, final_grid=final_grid,
+                                    embed_dim=config.embed_dim)
+        self._finalise()
+
+
 # ----------------------------------------------------------------------------------------------
 # Registry, factory, weights
 # ----------------------------------------------------------------------------------------------
@@ -427,10 +559,20 @@ def _build_mobilenet_v2(config: BackboneConfig) -> Backbone:
     return MobileNetV2Backbone(config=config)
 
 
+def _build_resnet8(config: BackboneConfig) -> Backbone:
+    return ResNet8Backbone(config=config)
+
+
+def _build_fadnet(config: BackboneConfig) -> Backbone:
+    return FADNetBackbone(config=config)
+
+
 BACKBONES: dict[str, BackboneBuilder] = {
     "compact_cnn": _build_compact_cnn,
     "vit": _build_vit,
     "mobilenet_v2": _build_mobilenet_v2,
+    "resnet8": _build_resnet8,
+    "fadnet": _build_fadnet,
 }
 
 

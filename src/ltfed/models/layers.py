@@ -1,10 +1,14 @@
-"""Small reusable layers: conv-BN-activation, grid-to-token head, pre-norm transformer block.
+"""Small reusable layers: conv-BN-activation, pre-activation residual block, grid-to-token head,
+pre-norm transformer block, and the baselines' fusion layers (FADNet's accumulation, the fully
+parameterised multilinear interaction, a GRU over masked history).
 
 Shapes use N = batch, C = channels, H/W = spatial size, L = sequence length, D = width.
 """
 
 from __future__ import annotations
 
+import math
+import string
 from typing import Literal
 
 import torch
@@ -130,3 +134,91 @@ class TransformerBlock(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         x = x + self.attn(self.norm1(x))
         return x + self.mlp(self.norm2(x))
+
+
+class PreActResidualBlock(nn.Module):
+    """DroNet's residual block (Loquercio et al. 2018): norm-ReLU-conv3x3/stride, norm-ReLU-conv3x3,
+    plus a conv1x1/stride shortcut. (N, C_in, H, W) -> (N, C_out, ceil(H / stride), ceil(W / stride)).
+
+    Convolutions keep their bias, as in DroNet, so the parameter count matches the original.
+    """
+
+    def __init__(self, *, in_channels: int, out_channels: int, stride: int = 2, norm: str = "batch") -> None:
+        super().__init__()
+        self.residual = nn.Sequential(
+            make_norm(norm, in_channels), nn.ReLU(),
+            nn.Conv2d(in_channels, out_channels, 3, stride, 1),
+            make_norm(norm, out_channels), nn.ReLU(),
+            nn.Conv2d(out_channels, out_channels, 3, 1, 1),
+        )
+        self.shortcut = nn.Conv2d(in_channels, out_channels, 1, stride)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.shortcut(x) + self.residual(x)
+
+
+class Accumulation(nn.Module):
+    """FADNet's accumulation layer: a learnt weighted sum of n features, one scalar weight per input.
+
+    (N, n, D) -> (N, D): f_c = sum_h w_h f_h. Unlike a fully connected layer it weighs whole
+    features, not their entries, so it has only n parameters (initialised to 1 / n, the mean).
+    """
+
+    def __init__(self, n_inputs: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.full((n_inputs,), 1.0 / n_inputs))
+
+    def forward(self, features: Tensor) -> Tensor:
+        return torch.einsum("nhd,h->nd", features, self.weight)
+
+
+class FullInteraction(nn.Module):
+    """A fully parameterised multilinear map of L vectors (Tensor-Fusion style, `eq:hypothesis`).
+
+    vectors: L tensors (N, p_l) -> z (N, d_z), z_d = sum_{i..} T_{i..d} u1_i u2_j ..., where
+    u_l = [v_l, 1]: the appended 1 makes z also hold every lower-order (bi-, uni-linear, bias) term.
+    T has prod_l (p_l + 1) * d_z parameters, `parameter_count(in_dims, out_dim)`.
+    """
+
+    def __init__(self, in_dims: tuple[int, ...], out_dim: int) -> None:
+        super().__init__()
+        if not 1 <= len(in_dims) <= 10:
+            raise ValueError(f"FullInteraction takes 1 to 10 inputs, got {len(in_dims)}")
+        sizes = [d + 1 for d in in_dims]
+        fan_in = math.prod(sizes)
+        self.tensor = nn.Parameter(torch.randn(*sizes, out_dim) / math.sqrt(fan_in))
+
+    @staticmethod
+    def parameter_count(in_dims: tuple[int, ...], out_dim: int) -> int:
+        return math.prod(d + 1 for d in in_dims) * out_dim
+
+    def forward(self, vectors: list[Tensor]) -> Tensor:
+        axes = string.ascii_lowercase[:len(vectors)]  # one letter per input; "z" is the output axis
+        augmented = [torch.cat([v, v.new_ones(v.shape[0], 1)], dim=1) for v in vectors]
+        # contract the last input first: the largest intermediate is (N, p_1 .. p_{L-1}, d_z), never N x |T|
+        out = torch.einsum(f"N{axes[-1]},{axes}z->N{axes[:-1]}z", augmented[-1], self.tensor)
+        for position in range(len(vectors) - 2, -1, -1):
+            kept = axes[:position + 1]
+            out = torch.einsum(f"N{kept}z,N{axes[position]}->N{kept[:-1]}z", out, augmented[position])
+        return out
+
+
+class MaskedGRU(nn.Module):
+    """A GRU over a sequence whose padded steps are skipped: (N, L, D_in), mask (N, L) -> (N, hidden).
+
+    A padded step leaves the hidden state untouched, so padded inputs (and how many there are)
+    never change the output; a sequence with no valid step returns the initial state (zeros).
+    A GRUCell loop rather than nn.GRU + packing: L is a handful of history slots, and the loop
+    also runs under torch.func.vmap (the batched federated engine).
+    """
+
+    def __init__(self, *, input_dim: int, hidden_dim: int) -> None:
+        super().__init__()
+        self.hidden_dim = hidden_dim
+        self.cell = nn.GRUCell(input_dim, hidden_dim)
+
+    def forward(self, sequence: Tensor, mask: Tensor) -> Tensor:
+        hidden = sequence.new_zeros(sequence.shape[0], self.hidden_dim)
+        for t in range(sequence.shape[1]):
+            hidden = torch.where(mask[:, t, None], self.cell(sequence[:, t], hidden), hidden)
+        return hidden

@@ -27,6 +27,8 @@ class SteeringModel(nn.Module):
     uses_images: bool = True  # needs the current frame
     uses_history_frames: bool = False  # needs the previous frames' features
     uses_history_steering: bool = False  # reads previous steering (so closed-loop evaluation differs)
+    # no gradient training: `ltfed.train.loop` calls `fit(steering_history, target)` (standardised) once
+    fitted_in_closed_form: bool = False
 
     def __init__(self, *, history_len: int) -> None:
         super().__init__()

@@ -128,7 +128,8 @@ class TrainResult:
 
 
 def fit_closed_form(model: SteeringModel, train: DrivingRecording) -> None:
-    """Least-squares fit of a model that has `fit` (the steering autoregression)."""
+    """The one-call fit of a `fitted_in_closed_form` model (steering_ar's least squares; constant and
+    previous_steering have nothing to solve): `model.fit(steering history, target)`, standardised."""
     runs = tile_runs(train, targets_per_run=256)
     batch = load_runs(train, runs, history_len=model.history_len, targets_per_run=256, with_images=False)
     steering = model.standardise(batch.steering_rad) * batch.valid
