@@ -30,6 +30,8 @@ def _run_config(args, base=None):
         value = getattr(args, key, None)
         if value is not None:
             overrides.append(f"federation.{key}={json.dumps(value)}")
+    if getattr(args, "data", None):
+        overrides.append(f"data.source={json.dumps(args.data)}")
     if getattr(args, "name", None):
         overrides.append(f"name={json.dumps(args.name)}")
     if getattr(args, "out", None):
@@ -106,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay", help="dfl overlay: ring | mst | mbst | matcha | complete | star")
     p.add_argument("--rounds", type=int, help="communication rounds")
     p.add_argument("--local-steps", dest="local_steps", type=int, help="local steps u between aggregations")
+    p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world: ltfed-split | "
+                   "udacity | dronet | folder, e.g. folder:my_drives (sets data.source)")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("eval", help="re-evaluate a run's checkpoints on its test episodes")
     p.add_argument("run_dir")
@@ -116,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ltfed.federated.topology_cli import register as register_topology
 
     register_topology(sub)
+    from ltfed.data.cli import register as register_data
+
+    register_data(sub)
     p = sub.add_parser("params", help="trainable parameters versus the fully parameterised interaction")
     common(p, run_options=False)
     p.set_defaults(func=cmd_params)

@@ -16,6 +16,12 @@ Schemes (`PARTITION_SCHEMES`):
   episodes goes to silo i with probability p_c,i. Large alpha ≈ a uniform random assignment; small
   alpha puts each condition in few silos. An empty silo is then filled deterministically (below).
 
+- `given`: the silos the data defines: episode e goes to silo `conditions[e]["silo"]` (the
+  official LTTD split's `train/<k>.npz` files). Not a config choice: chosen automatically in place of `condition`
+  (the default) when every episode has an integer "silo" label; `iid` and `dirichlet` still
+  re-partition such data. The labels must be 0..K-1 with K equal to `n_silos` (the topology's
+  node count), else a ConfigError naming both numbers.
+
 Sizes are balanced in episodes, not frames: episodes are the unit of assignment.
 """
 
@@ -30,6 +36,7 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, DataError
 
 PARTITION_SCHEMES = ("condition", "iid", "dirichlet")
+GIVEN = "given"  # not in PARTITION_SCHEMES: chosen from the data's labels (or passed explicitly here)
 UNKNOWN_CONDITION = "unknown"
 
 
@@ -43,6 +50,18 @@ def episode_condition(recording: DrivingRecording, episode_id: int) -> str:
     return UNKNOWN_CONDITION
 
 
+def given_silos(recording: DrivingRecording) -> np.ndarray | None:
+    """(n_episodes,) the "silo" label of every episode in storage order, or None unless all have one."""
+    labels = []
+    for e in recording.episode_ids().tolist():
+        info = recording.conditions[e] if 0 <= e < len(recording.conditions) else {}
+        label = info.get("silo")
+        if isinstance(label, bool) or not isinstance(label, (int, np.integer)):
+            return None
+        labels.append(int(label))
+    return np.asarray(labels, dtype=np.int64) if labels else None
+
+
 def partition_episodes(recording: DrivingRecording, n_silos: int, *, scheme: str = "condition",
                        alpha: float = 0.5, seed: int = 0) -> list[np.ndarray]:
     """Episode ids per silo: a list of `n_silos` int64 arrays, each non-empty, in storage order.
@@ -50,8 +69,11 @@ def partition_episodes(recording: DrivingRecording, n_silos: int, *, scheme: str
     Every episode of `recording` is in exactly one silo. Raises `ConfigError` for an unknown
     scheme, a non-positive `alpha`, or an `n_silos` outside 1..n_episodes.
     """
-    if scheme not in PARTITION_SCHEMES:
+    if scheme not in PARTITION_SCHEMES and scheme != GIVEN:
         raise ConfigError(f"unknown partition scheme {scheme!r}; valid schemes: {', '.join(PARTITION_SCHEMES)}")
+    given = given_silos(recording)
+    if scheme == GIVEN or (scheme == "condition" and given is not None):
+        return _given(recording, given, n_silos)
     episodes = recording.episode_ids()
     if not isinstance(n_silos, (int, np.integer)) or not 1 <= n_silos <= len(episodes):
         raise ConfigError(f"n_silos must be an integer between 1 and the number of episodes "
@@ -67,6 +89,21 @@ def partition_episodes(recording: DrivingRecording, n_silos: int, *, scheme: str
         silo_of = _iid(len(episodes), int(n_silos), np.random.default_rng(seed))
     else:
         silo_of = _dirichlet(labels, int(n_silos), alpha, np.random.default_rng(seed))
+    return [episodes[silo_of == s] for s in range(n_silos)]
+
+
+def _given(recording: DrivingRecording, silo_of: np.ndarray | None, n_silos: int) -> list[np.ndarray]:
+    if silo_of is None:
+        raise ConfigError(f"partition 'given': not every episode of {recording.name!r} has a \"silo\" label; "
+                          f"use partition condition, iid or dirichlet")
+    found = sorted(set(silo_of.tolist()))
+    if found != list(range(len(found))):
+        raise DataError(f"{recording.name!r}: silo labels must be 0..K-1 without gaps, got {found}")
+    if len(found) != n_silos:
+        raise ConfigError(f"the data defines {len(found)} silos but the topology has {n_silos} nodes; pick a "
+                          f"topology with {len(found)} nodes (e.g. synthetic:{len(found)}) or re-partition with "
+                          f"federation.partition=iid or dirichlet")
+    episodes = recording.episode_ids()
     return [episodes[silo_of == s] for s in range(n_silos)]
 
 

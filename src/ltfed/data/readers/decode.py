@@ -1,0 +1,194 @@
+"""Decode, crop and resize image files once, into a memory-mapped uint8 cache.
+
+`decode_cached(files, height, width, crop, cache_dir)` returns (n, height, width, 3) uint8 frames
+(a read-only memmap) and per-frame facts: the source size, the source mode, and the decode error
+(None when the frame decoded). The cache folder `cache_dir/frames-<key>/` is keyed by the file
+list, each file's size and mtime, the target size, the crop and `DECODE_VERSION`: an edited file
+gives a new key, so a second run with unchanged files decodes nothing.
+
+Building is chunked (`CHUNK_FRAMES` frames): each chunk is decoded by a thread pool (PIL
+releases the GIL while decoding and resizing), written into `frames.npy.partial`, flushed, and
+then recorded by an atomically written `chunks/<i>.json`. An interrupted build resumes at the
+first unrecorded chunk. When every chunk is done the partial file is renamed to `frames.npy` and
+`meta.json` is written last (atomically): only a folder with `meta.json` is a complete cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from PIL import Image
+
+from ltfed.errors import DataError
+from ltfed.io import write_json
+
+DECODE_VERSION = 1  # bump when decoding changes its output (invalidates caches)
+CHUNK_FRAMES = 256
+
+
+@dataclass
+class DecodeInfo:
+    """Per-frame facts of a decode. sizes: (n, 2) int32 source (width, height), 0 where unreadable;
+    modes: source PIL modes ("RGB", "L", "RGBA", ...); errors: index -> message of frames that failed."""
+
+    sizes: np.ndarray
+    modes: list[str]
+    errors: dict[int, str]
+    decoded: int  # frames decoded by this call (0: everything came from the cache)
+    path: Path
+
+
+def decode_frame(path: str, height: int, width: int, crop: tuple[int, int, int, int]) -> tuple[np.ndarray, tuple[int, int], str]:
+    """One image file -> ((height, width, 3) uint8 RGB, source (width, height), source mode).
+
+    crop (top, bottom, left, right) is cut in source pixels before the bilinear resize. JPEGs are
+    decoded at the smallest power-of-two reduction still at least the target size (`draft`).
+    Raises OSError/ValueError for an unreadable, truncated or too-small image.
+    """
+    top, bottom, left, right = crop
+    with Image.open(path) as image:
+        src_w, src_h = image.size
+        mode = image.mode
+        box_w, box_h = src_w - left - right, src_h - top - bottom
+        if box_w < 1 or box_h < 1:
+            raise ValueError(f"crop {crop} leaves nothing of the {src_w}x{src_h} image")
+        if image.format == "JPEG":
+            image.draft("RGB", (-(-width * src_w // box_w), -(-height * src_h // box_h)))
+        scale_x, scale_y = image.size[0] / src_w, image.size[1] / src_h
+        if image.mode != "RGB":
+            image = image.convert("RGB")
+        box = (round(left * scale_x), round(top * scale_y), round((src_w - right) * scale_x),
+               round((src_h - bottom) * scale_y))
+        if box != (0, 0, *image.size):
+            image = image.crop(box)  # before resizing: the filter must not reach into the cut-off part
+        resized = image.resize((width, height), Image.BILINEAR)
+        return np.asarray(resized, dtype=np.uint8), (src_w, src_h), mode
+
+
+def file_stats(files: list[str]) -> list[tuple[int, int] | None]:
+    """(size in bytes, mtime in ns) of each file, None where it does not exist."""
+    stats = []
+    for name in files:
+        try:
+            st = os.stat(name)
+            stats.append((int(st.st_size), int(st.st_mtime_ns)))
+        except OSError:
+            stats.append(None)
+    return stats
+
+
+def cache_key(files: list[str], stats: list, height: int, width: int, crop: tuple[int, ...]) -> str:
+    """16 hex digits of sha256 over the decode version, size, crop, and every file name and stat."""
+    digest = hashlib.sha256(json.dumps([DECODE_VERSION, height, width, list(crop)]).encode())
+    for name, stat in zip(files, stats):
+        digest.update(f"{name}\0{stat}\n".encode())
+    return digest.hexdigest()[:16]
+
+
+def _decode_one(args: tuple[str, int, int, tuple]) -> tuple[np.ndarray | None, tuple[int, int], str, str | None]:
+    path, height, width, crop = args
+    try:
+        frame, size, mode = decode_frame(path, height, width, crop)  # looked up at call time (tests patch it)
+        return frame, size, mode, None
+    except Exception as exc:  # noqa: BLE001 - any decoder failure is a bad frame, reported by name
+        return None, (0, 0), "", f"{type(exc).__name__}: {exc}"
+
+
+def decode_cached(files: list[str], height: int, width: int, crop: tuple[int, int, int, int],
+                  cache_dir: str | Path, *, workers: int = 1, stop_at_error: bool = False,
+                  progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, DecodeInfo]:
+    """Frames (n, height, width, 3) uint8 (read-only memmap) for `files`, decoded at most once.
+
+    stop_at_error: return as soon as a chunk holds a failed frame (what is done is kept for the
+    next run); the frames array is then None. progress(done, total) is called after each chunk.
+    """
+    stats = file_stats(files)
+    key = cache_key(files, stats, height, width, crop)
+    folder = Path(cache_dir) / f"frames-{key}"
+    if (folder / "meta.json").is_file():
+        return _open_complete(folder, len(files), height, width)
+    folder.mkdir(parents=True, exist_ok=True)
+    chunks_dir = folder / "chunks"
+    chunks_dir.mkdir(exist_ok=True)
+    n = len(files)
+    partial = folder / "frames.npy.partial"
+    shape = (n, height, width, 3)
+    frames = _open_partial(partial, shape, chunks_dir)
+    n_chunks = -(-n // CHUNK_FRAMES)
+    decoded = 0
+    errors: dict[int, str] = {}
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        for c in range(n_chunks):
+            record = chunks_dir / f"{c}.json"
+            if record.is_file():
+                done = json.loads(record.read_text())
+                errors.update({int(k): v for k, v in done["errors"].items()})
+                continue
+            a, b = c * CHUNK_FRAMES, min(n, (c + 1) * CHUNK_FRAMES)
+            results = list(pool.map(_decode_one, [(files[i], height, width, crop) for i in range(a, b)]))
+            chunk_errors = {}
+            for offset, (frame, _, _, error) in enumerate(results):
+                if error is None:
+                    frames[a + offset] = frame
+                else:
+                    frames[a + offset] = 0
+                    chunk_errors[a + offset] = error
+            frames.flush()  # the frames are on disk before the record says the chunk is done
+            decoded += b - a
+            write_json(record, {"sizes": [list(r[1]) for r in results], "modes": [r[2] for r in results],
+                                "errors": {str(k): v for k, v in chunk_errors.items()}})
+            errors.update(chunk_errors)
+            if progress:
+                progress(b, n)
+            if stop_at_error and chunk_errors:
+                del frames
+                return None, DecodeInfo(np.zeros((n, 2), np.int32), [""] * n, errors, decoded, folder)
+    sizes, modes = [], []
+    for c in range(n_chunks):
+        done = json.loads((chunks_dir / f"{c}.json").read_text())
+        sizes += done["sizes"]
+        modes += done["modes"]
+    del frames
+    os.replace(partial, folder / "frames.npy")
+    write_json(folder / "meta.json", {"key": key, "decode_version": DECODE_VERSION, "n_frames": n,
+                                      "height": height, "width": width, "crop": list(crop), "sizes": sizes,
+                                      "modes": modes, "errors": {str(k): v for k, v in sorted(errors.items())}})
+    shutil.rmtree(chunks_dir, ignore_errors=True)
+    out, info = _open_complete(folder, n, height, width)
+    info.decoded = decoded
+    return out, info
+
+
+def _open_partial(partial: Path, shape: tuple[int, ...], chunks_dir: Path) -> np.ndarray:
+    """The partial frames file of a build in progress, or a new one (then no chunk counts as done)."""
+    if partial.is_file():
+        try:
+            frames = np.lib.format.open_memmap(partial, mode="r+")
+            if frames.shape == shape and frames.dtype == np.uint8:
+                return frames
+        except (OSError, ValueError):
+            pass
+    for record in chunks_dir.glob("*.json"):
+        record.unlink()
+    return np.lib.format.open_memmap(partial, mode="w+", dtype=np.uint8, shape=shape)
+
+
+def _open_complete(folder: Path, n: int, height: int, width: int) -> tuple[np.ndarray, DecodeInfo]:
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+        frames = np.load(folder / "frames.npy", mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{folder}: unreadable frame cache ({exc}); delete the folder to rebuild it") from exc
+    if frames.shape != (n, height, width, 3) or len(meta.get("sizes", ())) != n:
+        raise DataError(f"{folder}: frame cache does not match its file list; delete the folder to rebuild it")
+    info = DecodeInfo(sizes=np.asarray(meta["sizes"], dtype=np.int32).reshape(n, 2), modes=list(meta["modes"]),
+                      errors={int(k): v for k, v in meta["errors"].items()}, decoded=0, path=folder)
+    return frames, info
