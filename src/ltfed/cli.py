@@ -32,6 +32,8 @@ def _run_config(args, base=None):
             overrides.append(f"federation.{key}={json.dumps(value)}")
     if getattr(args, "data", None):
         overrides.append(f"data.source={json.dumps(args.data)}")
+    if getattr(args, "windowing", None):
+        overrides.append(f"data.windowing={json.dumps(args.windowing)}")
     if getattr(args, "name", None):
         overrides.append(f"name={json.dumps(args.name)}")
     if getattr(args, "out", None):
@@ -110,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--local-steps", dest="local_steps", type=int, help="local steps u between aggregations")
     p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world: ltfed-split | "
                    "udacity | dronet | folder, e.g. folder:my_drives (sets data.source)")
+    p.add_argument("--windowing", choices=["sequence", "reference"],
+                   help="sequence: samples inside true sequences (default); reference: the paper's code, 100-frame "
+                   "chunks, training on every 5th frame, to compare with its numbers (sets data.windowing)")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("eval", help="re-evaluate a run's checkpoints on its test episodes")
     p.add_argument("run_dir")

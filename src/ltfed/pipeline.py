@@ -22,6 +22,8 @@ from ltfed.config import from_dict, to_dict
 from ltfed.data.groups import episode_groups, take_groups
 from ltfed.data.readers import READERS, ReaderConfig, parse_source, read_source
 from ltfed.data.recording import DrivingRecording
+from ltfed.data.reference import WINDOWINGS, ReferenceWindowing, apply_windowing
+from ltfed.data.windows import training_targets
 from ltfed.data.world import WorldConfig, load_or_generate_world
 from ltfed.deploy.streaming import StreamingPredictor
 from ltfed.errors import CheckpointError, ConfigError
@@ -41,6 +43,9 @@ class DataConfig:
 
     source: "embedded" (the procedural world, `world`) or "KIND:PATH" read with `reader`
     (`ltfed.data.readers`: ltfed-split, udacity, dronet, folder).
+    windowing: "sequence" (samples inside true sequences) or "reference" (the paper's reference
+    implementation: each split's file lists cut into `reference_windowing.chunk_len`-frame chunks,
+    training on every `train_stride`-th frame; `ltfed.data.reference`), to compare with its numbers.
     """
 
     source: str = "embedded"
@@ -50,10 +55,14 @@ class DataConfig:
     val_fraction: float = 0.1
     test_fraction: float = 0.2
     split_seed: int = 0
+    windowing: str = "sequence"
+    reference_windowing: ReferenceWindowing = field(default_factory=ReferenceWindowing)
 
     def __post_init__(self) -> None:
         if self.source != "embedded":
             parse_source(self.source)  # ConfigError listing the valid kinds
+        if self.windowing not in WINDOWINGS:
+            raise ConfigError(f"data.windowing: unknown {self.windowing!r}; valid: {list(WINDOWINGS)}")
         if not (0 <= self.val_fraction < 1 and 0 < self.test_fraction < 1 and self.val_fraction + self.test_fraction < 1):
             raise ConfigError("data.val_fraction and data.test_fraction must be in [0, 1) and sum below 1")
 
@@ -236,7 +245,8 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
     if not config_path.is_file():
         raise CheckpointError(f"{run_dir} is not a run directory (no config.json)")
     run = from_dict(RunConfig, json.loads(config_path.read_text()))
-    splits = split_episodes(load_recording(run.data, progress=progress), run.data)
+    splits = apply_windowing(split_episodes(load_recording(run.data, progress=progress), run.data),
+                             run.data.windowing, run.data.reference_windowing)
     rows = []
     stems = checkpoint_stems(run_dir)  # not the resumable federation states beside them
     if not stems:
@@ -282,7 +292,12 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, resume: b
     if not resume:
         (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     recording = load_recording(run.data, progress=progress)
-    splits = split_episodes(recording, run.data)
+    splits = apply_windowing(split_episodes(recording, run.data), run.data.windowing, run.data.reference_windowing)
+    if run.data.windowing == "reference":
+        ref, targets = run.data.reference_windowing, training_targets(splits.train)
+        print(f"data: reference windowing: train/val/test cut into {splits.train.n_episodes}/{splits.val.n_episodes}/"
+              f"{splits.test.n_episodes} chunks of up to {ref.chunk_len} frames; training targets one frame in "
+              f"{ref.train_stride} ({int(targets.sum())} of {splits.train.n_frames} train frames)")
     height, width = recording.image_size  # the backbone is built for the data's frame size
     run = replace(run, model=replace(run.model, backbone=replace(run.model.backbone, image_height=height,
                                                                    image_width=width)))
@@ -300,7 +315,7 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, resume: b
     predictions = {r["model"]: np.load(run_dir / f"{r['model']}.test_predictions.npy") for r in rows}
     plot_test_episode(splits.test, predictions, run_dir / "test_episode.png")
     extra = ""
-    lttd = next((r for r in rows if "parameter_report" in r), None)
+    lttd = next((r for r in rows if r.get("architecture") == "lttd" and "parameter_report" in r), None)
     if lttd:
         rep = lttd["parameter_report"]
         extra = (f"\nLTTD fusion: {rep['fusion']:,} parameters versus {rep['full_interaction']:,} for the fully "

@@ -6,6 +6,11 @@ frame is zero-padded and masked. Samples are grouped into *runs*: `history_len +
 consecutive frame positions of one episode, so a model encodes each frame once for up to
 `targets` samples. An epoch tiles every training episode into runs (a random phase per
 episode), so every frame is a target exactly once per epoch.
+
+A recording may restrict which frames are training targets with a per-frame bool
+`extras[TARGET_MASK]` (the reference windowing's every 5th frame, `ltfed.data.reference`):
+runs keep their layout (every frame still feeds the history), only the loss skips the other
+positions, and evaluation ignores the mask (it predicts every frame).
 """
 
 from __future__ import annotations
@@ -18,35 +23,53 @@ from torch import Tensor
 
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
+from ltfed.errors import DataError
+
+TARGET_MASK = "target_mask"  # extras key: (n_frames,) bool, the frames that are training targets
 
 
 @dataclass
 class RunBatch:
     """A batch of runs. images (runs, length, 3, H, W) float or None; steering_rad, valid (runs, length);
-    target_valid (runs, length - history_len): which target positions count."""
+    target_valid (runs, length - history_len): which target positions count (real frames, and
+    selected by `target_mask` when there is one)."""
 
     images: Tensor | None
     steering_rad: Tensor
     valid: Tensor
     history_len: int
     tokens: Tensor | None = None  # (runs, length, n_tokens, d) cached backbone features, instead of images
+    # (runs, length - history_len) bool: target positions that count in the loss; separate from `valid`,
+    # which also marks the real history frames an unselected position still provides
+    target_mask: Tensor | None = None
 
     @property
     def target_valid(self) -> Tensor:
-        return self.valid[:, self.history_len:]
+        real = self.valid[:, self.history_len:]
+        return real if self.target_mask is None else real & self.target_mask
 
     @property
     def targets(self) -> Tensor:
         return self.steering_rad[:, self.history_len:]
 
 
+def training_targets(recording: DrivingRecording) -> np.ndarray | None:
+    """The recording's `extras[TARGET_MASK]` (n_frames,) bool, or None when every frame is a target."""
+    mask = recording.extras.get(TARGET_MASK)
+    if mask is not None and (mask.dtype != np.bool_ or mask.ndim != 1):
+        raise DataError(f"{recording.name}: extras[{TARGET_MASK!r}] must be a 1-D bool array, "
+                        f"got {mask.dtype} of shape {mask.shape}")
+    return mask
+
+
 def tile_runs(recording: DrivingRecording, *, targets_per_run: int,
-              rng: np.random.Generator | None = None) -> np.ndarray:
+              rng: np.random.Generator | None = None, targets: np.ndarray | None = None) -> np.ndarray:
     """Runs covering every frame of every episode once as a target.
 
     returns (n_runs, 3) int64 rows `(first_target, episode_start, episode_stop)`. With `rng`,
     each episode's tiling starts at a random phase (its first run then has fewer real targets);
-    without, runs start at the episode's first frame.
+    without, runs start at the episode's first frame. `targets` (n_frames,) bool: drop the runs
+    holding no selected target (each selected frame is then still a target exactly once).
     """
     rows = []
     for a, b in recording.episode_bounds():
@@ -54,7 +77,12 @@ def tile_runs(recording: DrivingRecording, *, targets_per_run: int,
         first = a - (targets_per_run - phase) % targets_per_run
         starts = np.arange(first, b, targets_per_run)
         rows.append(np.stack([starts, np.full_like(starts, a), np.full_like(starts, b)], axis=1))
-    return np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 3), dtype=np.int64)
+    runs = np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 3), dtype=np.int64)
+    if targets is not None and len(runs):
+        index = runs[:, :1] + np.arange(targets_per_run)[None, :]
+        inside = (index >= runs[:, 1:2]) & (index < runs[:, 2:3])
+        runs = runs[(inside & targets[np.where(inside, index, 0)]).any(axis=1)]
+    return runs
 
 
 def run_indices(runs: np.ndarray, *, history_len: int, targets_per_run: int) -> tuple[np.ndarray, np.ndarray]:
@@ -68,13 +96,19 @@ def run_indices(runs: np.ndarray, *, history_len: int, targets_per_run: int) -> 
 
 def load_runs(recording: DrivingRecording, runs: np.ndarray, *, history_len: int, targets_per_run: int,
               with_images: bool = True, flip: np.ndarray | None = None, shift_px: np.ndarray | None = None,
-              features: np.ndarray | None = None) -> RunBatch:
+              features: np.ndarray | None = None, target_mask: np.ndarray | None = None) -> RunBatch:
     """Gather a RunBatch; `flip` (runs,) bool mirrors a run's frames and negates its steering,
     `shift_px` (runs, 2) int translates its frames by (dy, dx) pixels with zero fill.
     `features` (n_frames, n_tokens, d): gather cached tokens instead of frames (no image
-    augmentation then: a mirrored feature map is not the features of the mirrored frame)."""
+    augmentation then: a mirrored feature map is not the features of the mirrored frame).
+    `target_mask` (n_frames,) bool: only these frames count as targets (`RunBatch.target_mask`);
+    training passes `training_targets(recording)`, evaluation nothing."""
     index, valid = run_indices(runs, history_len=history_len, targets_per_run=targets_per_run)
     safe = np.where(valid, index, 0)
+    selected = None
+    if target_mask is not None:
+        selected = torch.from_numpy(np.asarray(target_mask, dtype=bool)[safe[:, history_len:]]
+                                    & valid[:, history_len:])
     steering = np.where(valid, recording.steering_rad[safe], 0.0).astype(np.float32)
     images = tokens = None
     if features is not None and with_images:
@@ -93,7 +127,7 @@ def load_runs(recording: DrivingRecording, runs: np.ndarray, *, history_len: int
     if shift_px is not None and images is not None:
         for run in np.flatnonzero(np.any(shift_px != 0, axis=1)):
             images[run] = _shift(images[run], int(shift_px[run, 0]), int(shift_px[run, 1]))
-    return RunBatch(images, torch.from_numpy(steering), torch.from_numpy(valid), history_len, tokens)
+    return RunBatch(images, torch.from_numpy(steering), torch.from_numpy(valid), history_len, tokens, selected)
 
 
 def _shift(images: Tensor, dy: int, dx: int) -> Tensor:

@@ -17,8 +17,9 @@ Schemes (`PARTITION_SCHEMES`):
   alpha puts each condition in few silos. An empty silo is then filled deterministically (below).
 
 - `given`: the silos the data defines: episode e goes to silo `conditions[e]["silo"]` (the
-  official LTTD split's `train/<k>.npz` files). Not a config choice: chosen automatically in place of `condition`
-  (the default) when every episode has an integer "silo" label; `iid` and `dirichlet` still
+  official LTTD split's `train/<k>.npz` files). Chosen automatically in place of `condition`
+  (the default) when every episode has an integer "silo" label, or asked for explicitly
+  (`federation.partition = "given"`, an error without the labels); `iid` and `dirichlet` still
   re-partition such data. The labels must be 0..K-1 with K equal to `n_silos` (the topology's
   node count), else a ConfigError naming both numbers.
 
@@ -36,7 +37,7 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, DataError
 
 PARTITION_SCHEMES = ("condition", "iid", "dirichlet")
-GIVEN = "given"  # not in PARTITION_SCHEMES: chosen from the data's labels (or passed explicitly here)
+GIVEN = "given"  # not in PARTITION_SCHEMES (the schemes for any data): it needs the data's silo labels
 UNKNOWN_CONDITION = "unknown"
 
 
@@ -62,6 +63,14 @@ def given_silos(recording: DrivingRecording) -> np.ndarray | None:
     return np.asarray(labels, dtype=np.int64) if labels else None
 
 
+def resolve_scheme(recording: DrivingRecording, scheme: str) -> str:
+    """The scheme `partition_episodes` applies: `given` in place of `condition` when every episode
+    has a "silo" label, else `scheme` itself."""
+    if scheme == "condition" and given_silos(recording) is not None:
+        return GIVEN
+    return scheme
+
+
 def partition_episodes(recording: DrivingRecording, n_silos: int, *, scheme: str = "condition",
                        alpha: float = 0.5, seed: int = 0) -> list[np.ndarray]:
     """Episode ids per silo: a list of `n_silos` int64 arrays, each non-empty, in storage order.
@@ -70,10 +79,9 @@ def partition_episodes(recording: DrivingRecording, n_silos: int, *, scheme: str
     scheme, a non-positive `alpha`, or an `n_silos` outside 1..n_episodes.
     """
     if scheme not in PARTITION_SCHEMES and scheme != GIVEN:
-        raise ConfigError(f"unknown partition scheme {scheme!r}; valid schemes: {', '.join(PARTITION_SCHEMES)}")
-    given = given_silos(recording)
-    if scheme == GIVEN or (scheme == "condition" and given is not None):
-        return _given(recording, given, n_silos)
+        raise ConfigError(f"unknown partition scheme {scheme!r}; valid schemes: {', '.join(PARTITION_SCHEMES + (GIVEN,))}")
+    if resolve_scheme(recording, scheme) == GIVEN:
+        return _given(recording, given_silos(recording), n_silos)
     episodes = recording.episode_ids()
     if not isinstance(n_silos, (int, np.integer)) or not 1 <= n_silos <= len(episodes):
         raise ConfigError(f"n_silos must be an integer between 1 and the number of episodes "

@@ -18,7 +18,8 @@ import torch
 from ltfed.data.features import load_or_encode
 from ltfed.federated.cycle_time import CycleTimeConfig, cycle_time_ms
 from ltfed.federated.overlays import build_overlay
-from ltfed.federated.partition import partition_episodes, partition_summary, silo_recordings
+from ltfed.federated.partition import (GIVEN, partition_episodes, partition_summary, resolve_scheme,
+                                       silo_recordings)
 from ltfed.federated.simulator import BatchStream, resolve_engine, run_federation
 from ltfed.federated.topology import load_topology
 from ltfed.models.steering import SteeringModel
@@ -56,7 +57,9 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
     parts = partition_episodes(splits.train, topology.n_nodes, scheme=fed.partition, alpha=fed.dirichlet_alpha,
                                seed=fed.seed)
     silos = silo_recordings(splits.train, parts)
-    print(f"{fed.scenario} on {topology.name}: {topology.n_nodes} silos, partition {fed.partition}")
+    scheme = resolve_scheme(splits.train, fed.partition)
+    used = f"{GIVEN} (from the data's silo files)" if scheme == GIVEN else scheme
+    print(f"{fed.scenario} on {topology.name}: {topology.n_nodes} silos, partition {used}")
     print(partition_summary(splits.train, parts))
     features = test_features = None
     if model.uses_images and not model.encodes_while_training:

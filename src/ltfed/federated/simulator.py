@@ -35,7 +35,7 @@ from ltfed.data.windows import RunBatch
 from ltfed.errors import CheckpointError, ConfigError
 from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, consensus_distance,
                                         fedavg, fedavg_round, fedprox_penalty, mix, stack_states, unstack_state)
-from ltfed.federated.partition import PARTITION_SCHEMES
+from ltfed.federated.partition import GIVEN, PARTITION_SCHEMES
 from ltfed.io import atomic_path
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
@@ -56,7 +56,7 @@ class FederationConfig:
     overlay: str = "ring"  # dfl: ring | mst | mbst | matcha | complete | star
     rounds: int = 20
     local_steps: int = 5  # u: optimiser steps per silo between aggregations
-    partition: str = "condition"  # condition (non-IID, the paper's) | iid | dirichlet
+    partition: str = "condition"  # condition (non-IID, the paper's) | iid | dirichlet | given (the data's silos)
     dirichlet_alpha: float = 0.5
     participation: float = 1.0  # sfl: fraction of silos with λ_i = 1 each round (at least one)
     fedprox_mu: float = 0.01
@@ -74,8 +74,9 @@ class FederationConfig:
             raise ConfigError(f"federation.scenario: unknown {self.scenario!r}; valid: {list(SCENARIOS)}")
         if self.algorithm not in SFL_ALGORITHMS:
             raise ConfigError(f"federation.algorithm: unknown {self.algorithm!r}; valid: {list(SFL_ALGORITHMS)}")
-        if self.partition not in PARTITION_SCHEMES:
-            raise ConfigError(f"federation.partition: unknown {self.partition!r}; valid: {list(PARTITION_SCHEMES)}")
+        if self.partition not in PARTITION_SCHEMES + (GIVEN,):
+            raise ConfigError(f"federation.partition: unknown {self.partition!r}; "
+                              f"valid: {list(PARTITION_SCHEMES + (GIVEN,))}")
         for name in ("rounds", "local_steps", "eval_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"federation.{name} must be >= 1, got {getattr(self, name)}")
@@ -88,7 +89,8 @@ class FederationConfig:
 class BatchStream:
     """Endless RunBatches of exactly `config.runs_per_batch` runs over a silo's recording.
 
-    Epoch after epoch (each epoch: every frame a target once, in random order); a batch may span
+    Epoch after epoch (each epoch: every training target once, in random order: every frame, or
+    those of the recording's target mask, `ltfed.data.windows.TARGET_MASK`); a batch may span
     two epochs, so every silo's batches have the same shape and can be stacked. Its whole state
     (the rng and the runs not yet served) can be saved and restored, so a resumed run draws
     exactly the batches an uninterrupted one would.
@@ -190,14 +192,14 @@ class LoopEngine:
 
 
 class _LossOnTokens(nn.Module):
-    """forward(tokens, steering, valid) -> the model's masked MSE: what vmap differentiates per silo."""
+    """forward(tokens, steering, valid, target_mask) -> the model's masked MSE: what vmap differentiates per silo."""
 
     def __init__(self, model: SteeringModel) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor) -> Tensor:
-        return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens))
+    def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor, target_mask: Tensor) -> Tensor:
+        return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens, target_mask))
 
 
 SILOS_PER_PASS = 64  # silos in one vmap pass (more only grows the working set beyond the caches)
@@ -228,9 +230,10 @@ class BatchedEngine:
         self.streams = streams
         self.grad_clip = train.grad_clip
         self.optimizer = _stacked_optimizer(train)
-        self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0), randomness="different")
+        self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0), randomness="different")
 
-    def _chunked_grad(self, tokens: Tensor, steering: Tensor, valid: Tensor) -> tuple[dict[str, Tensor], Tensor]:
+    def _chunked_grad(self, tokens: Tensor, steering: Tensor, valid: Tensor,
+                      targets: Tensor) -> tuple[dict[str, Tensor], Tensor]:
         """Per-silo gradients and losses, `SILOS_PER_PASS` silos per vmap pass: the working set stays
         bounded, so the cost of a round grows linearly with the number of silos."""
         n = steering.shape[0]
@@ -238,15 +241,15 @@ class BatchedEngine:
         for start in range(0, n, SILOS_PER_PASS):
             part = slice(start, start + SILOS_PER_PASS)
             g, loss = self._grad({k: v[part] for k, v in self.params.items()},
-                                 self.shared, tokens[part], steering[part], valid[part])
+                                 self.shared, tokens[part], steering[part], valid[part], targets[part])
             grads.append(g)
             losses.append(loss)
         if len(grads) == 1:
             return grads[0], losses[0]
         return {k: torch.cat([g[k] for g in grads]) for k in grads[0]}, torch.cat(losses)
 
-    def _loss(self, params, shared, tokens, steering, valid):
-        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid))
+    def _loss(self, params, shared, tokens, steering, valid, targets):
+        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets))
 
     def local_steps(self, steps: int, lr: float, prox: tuple[dict[str, Tensor], float] | None) -> list[float]:
         self.optimizer.lr = lr
@@ -256,9 +259,10 @@ class BatchedEngine:
             tokens = torch.stack([b.tokens for b in batches]) if batches[0].tokens is not None else None
             steering = torch.stack([b.steering_rad for b in batches])
             valid = torch.stack([b.valid for b in batches])
+            targets = torch.stack([b.target_valid for b in batches])  # honours each silo's target mask
             if tokens is None:  # a model that reads no frames: vmap needs a tensor, any will do
                 tokens = torch.zeros(len(batches), 1)
-            grads, loss = self._chunked_grad(tokens, steering, valid)
+            grads, loss = self._chunked_grad(tokens, steering, valid, targets)
             if prox is not None:
                 global_params, mu = prox
                 for k in grads:

@@ -18,8 +18,8 @@ from tqdm.auto import tqdm
 
 from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
-from ltfed.data.windows import RunBatch, load_runs, tile_runs
-from ltfed.errors import ConfigError
+from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
+from ltfed.errors import ConfigError, DataError
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
 
@@ -91,15 +91,20 @@ def gradient_step(optimizer: torch.optim.Optimizer, objective: torch.Tensor, par
 
 
 def masked_mse(model: SteeringModel, batch: RunBatch) -> torch.Tensor:
-    """MSE of standardised steering over the batch's real target positions."""
+    """MSE of standardised steering over the batch's target positions that count (`target_valid`:
+    real frames, and selected by the batch's `target_mask` when it has one)."""
     pred = model.forward_batch(batch)
     error = (model.standardise(pred) - model.standardise(batch.targets)) * batch.target_valid
     return error.pow(2).sum() / batch.target_valid.sum().clamp(min=1)
 
 
 def epoch_runs(recording: DrivingRecording, config: TrainConfig, rng: np.random.Generator) -> np.ndarray:
-    """One epoch's runs in random order: every training frame is a target once."""
-    runs = tile_runs(recording, targets_per_run=config.targets_per_run, rng=rng)
+    """One epoch's runs in random order: every training frame (every frame selected by the
+    recording's target mask, when it has one) is a target once."""
+    targets = training_targets(recording)
+    if targets is not None and recording.n_frames and not targets.any():
+        raise DataError(f"{recording.name}: its training target mask selects no frame")
+    runs = tile_runs(recording, targets_per_run=config.targets_per_run, rng=rng, targets=targets)
     return runs[rng.permutation(len(runs))]
 
 
@@ -107,8 +112,9 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
                    rng: np.random.Generator, with_images: bool, augment: bool = True,
                    features: np.ndarray | None = None):
     """RunBatches over `runs`, `config.runs_per_batch` at a time, with per-run augmentation
-    (none when training on cached `features`)."""
+    (none when training on cached `features`); the recording's target mask, if any, is honoured."""
     augment = augment and features is None
+    targets = training_targets(recording)
     for start in range(0, len(runs), config.runs_per_batch):
         chunk = runs[start:start + config.runs_per_batch]
         flip = shift = None
@@ -117,7 +123,7 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
         if augment and config.augment_shift_px > 0:
             shift = rng.integers(-config.augment_shift_px, config.augment_shift_px + 1, size=(len(chunk), 2))
         yield load_runs(recording, chunk, history_len=history_len, targets_per_run=config.targets_per_run,
-                        with_images=with_images, flip=flip, shift_px=shift, features=features)
+                        with_images=with_images, flip=flip, shift_px=shift, features=features, target_mask=targets)
 
 
 @dataclass
@@ -129,9 +135,12 @@ class TrainResult:
 
 def fit_closed_form(model: SteeringModel, train: DrivingRecording) -> None:
     """The one-call fit of a `fitted_in_closed_form` model (steering_ar's least squares; constant and
-    previous_steering have nothing to solve): `model.fit(steering history, target)`, standardised."""
-    runs = tile_runs(train, targets_per_run=256)
-    batch = load_runs(train, runs, history_len=model.history_len, targets_per_run=256, with_images=False)
+    previous_steering have nothing to solve): `model.fit(steering history, target)`, standardised,
+    over the training targets (the recording's target mask, when it has one)."""
+    targets = training_targets(train)
+    runs = tile_runs(train, targets_per_run=256, targets=targets)
+    batch = load_runs(train, runs, history_len=model.history_len, targets_per_run=256, with_images=False,
+                      target_mask=targets)
     steering = model.standardise(batch.steering_rad) * batch.valid
     windows = history_windows(steering, model.history_len)[batch.target_valid]
     model.fit(windows, model.standardise(batch.targets)[batch.target_valid])
