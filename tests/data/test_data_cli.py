@@ -124,18 +124,24 @@ def train(tmp_path, source: str, *extra: str) -> tuple[int, str]:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["cll", "sfl", "dfl"])
 @pytest.mark.parametrize("kind", ["folder", "udacity", "dronet"])
-def test_train_centrally_on_each_format(tmp_path, kind):
+def test_train_on_each_format_in_every_scenario(tmp_path, kind, scenario):
     build = {"folder": lambda p: rd.folder_dataset(p, episodes=6, frames=10),
              "udacity": lambda p: rd.interpolated_dataset(p, drives=6, frames=10),
              "dronet": lambda p: rd.dronet_dataset(p, experiments=6, frames=10)}[kind]
     root = build(tmp_path / "data")
-    code, out = train(tmp_path, f"{kind}:{root}")
+    federated = [] if scenario == "cll" else ["--topology", "synthetic:2", "--rounds", "1", "--local-steps", "1"]
+    code, out = train(tmp_path, f"{kind}:{root}", "--scenario", scenario, *federated)
     assert code == 0, out
     assert "lttd: test RMSE" in out and "data: read" in out
     config = json.loads((tmp_path / "runs" / "real" / "config.json").read_text())
     assert config["data"]["source"] == f"{kind}:{root}"
     assert config["model"]["backbone"]["image_height"] == 16
+    results = json.loads((tmp_path / "runs" / "real" / "results.json").read_text())[0]
+    assert results["scenario"] == scenario and np.isfinite(results["test_ground_truth"]["rmse"])
+    if scenario != "cll":
+        assert results["silos"] == 2
 
 
 @pytest.mark.slow
