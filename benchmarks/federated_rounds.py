@@ -6,6 +6,12 @@ per silo + the mixing. Silo counts 11 (Gaia), 22 (NWS), 79 (Exodus), then 200 an
 scaling (batched only, with peak RSS). Also times the mixing step alone: one `A @ Θ` matmul
 over the flattened buffer versus a per-parameter, per-neighbour Python loop (the reference
 implementation's way). Prints ratios measured in the same run; asserts nothing.
+
+"Know the limit": the script also counts the FLOPs of one silo step (forward + backward, by
+`torch.utils.flop_counter`), measures this CPU's fp32 matmul rate at the same thread count, and
+prints each engine's achieved GFLOP/s. Where the reference loop already runs near the matmul
+rate, no batching can make a round much faster than FLOPs / matmul rate; the batched engine's
+edge is the per-silo overhead it removes, which dominates for small heads (the small-head rows).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import print_table, write_json  # noqa: E402
@@ -28,7 +35,7 @@ from ltfed.federated.simulator import ENGINES, BatchStream, federation_steering_
 from ltfed.models import ModelConfig, build  # noqa: E402
 from ltfed.models.backbones import BackboneConfig  # noqa: E402
 from ltfed.models.lttd import LTTDConfig  # noqa: E402
-from ltfed.train.loop import TrainConfig  # noqa: E402
+from ltfed.train.loop import TrainConfig, masked_mse  # noqa: E402
 
 N_TOKENS, DIM, HISTORY = 19, 64, 5
 
@@ -77,6 +84,25 @@ def round_seconds(engine, A: torch.Tensor, args: argparse.Namespace, rounds: int
     return float(np.median(times))
 
 
+def silo_step_gflop(args: argparse.Namespace) -> float:
+    """GFLOP (matmul-like ops) of one silo's optimiser step: forward + backward of one batch."""
+    engine = make_engine("loop", 1, args)
+    with FlopCounterMode(display=False) as counter:
+        masked_mse(engine.models[0], next(engine.streams[0])).backward()
+    return counter.get_total_flops() / 1e9
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
+    """This CPU's fp32 matmul rate (GFLOP/s) at the current thread count: (2 size) x size x size."""
+    a, b = torch.randn(2 * size, size), torch.randn(size, size)
+    for _ in range(2):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -104,6 +130,8 @@ def main() -> None:
     p.add_argument("--hidden-dim", type=int, default=128)
     p.add_argument("--joint-dim", type=int, default=256)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--no-small-head", dest="small_head", action="store_false",
+                   help="skip the small-head rows (h=32, d_z=64)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rounds = 2 if args.quick else 4
@@ -118,6 +146,31 @@ def main() -> None:
         rows.append([n, loop * 1e3, batched * 1e3, loop / batched])
         results["engines"].append({"silos": n, "loop_s": loop, "batched_s": batched})
     print_table(["silos", "loop ms/round", "batched ms/round", "loop/batched"], rows)
+
+    # the limit: FLOPs of a round against this CPU's matmul rate
+    step_gflop, peak = silo_step_gflop(args), matmul_gflops()
+    rows = []
+    for entry in results["engines"]:
+        round_gflop = step_gflop * entry["silos"] * args.local_steps
+        rows.append([entry["silos"], round_gflop, round_gflop / entry["loop_s"], round_gflop / entry["batched_s"],
+                     entry["loop_s"] / (round_gflop / peak)])
+    results["limit"] = {"silo_step_gflop": step_gflop, "matmul_gflops": peak}
+    print(f"\nthe limit: {step_gflop:.3f} GFLOP per silo step (forward + backward); fp32 matmul on this CPU: "
+          f"{peak:.1f} GFLOP/s at {torch.get_num_threads()} threads")
+    print_table(["silos", "GFLOP/round", "loop GFLOP/s", "batched GFLOP/s", "max loop/any-engine at matmul rate"],
+                rows)
+
+    if args.small_head:  # where per-silo overhead, not FLOPs, dominates: a tiny head
+        small = argparse.Namespace(**{**vars(args), "hidden_dim": 32, "joint_dim": 64})
+        rows = []
+        for n in (11, 79):
+            A = ring_matrix(n)
+            loop = round_seconds(make_engine("loop", n, small), A, small, rounds)
+            batched = round_seconds(make_engine("batched", n, small), A, small, rounds)
+            rows.append([n, loop * 1e3, batched * 1e3, loop / batched])
+            results["small_head"] = results.get("small_head", []) + [{"silos": n, "loop_s": loop, "batched_s": batched}]
+        print("\nsmall head (h=32, d_z=64): per-silo overhead dominates")
+        print_table(["silos", "loop ms/round", "batched ms/round", "loop/batched"], rows)
 
     rows = []
     for n in ((11, 79, 200) if args.quick else (11, 22, 79, 200, 500)):

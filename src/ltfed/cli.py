@@ -20,7 +20,7 @@ DEMO_CONFIG = {
 }
 DEMO_MODELS = ("lttd", "single_frame", "steering_ar")
 # `ltfed train --<key>` is a shortcut for --set federation.<key>=...
-FEDERATION_FLAGS = ("scenario", "topology", "overlay", "rounds", "local_steps")
+FEDERATION_FLAGS = ("scenario", "topology", "overlay", "rounds", "local_steps", "transport")
 
 
 def _run_config(args, base=None):
@@ -59,6 +59,11 @@ def cmd_train(args) -> int:
             raise CheckpointError(f"cannot resume {args.resume}: it holds no config.json")
         base = json.loads(config_path.read_text())
     run = _run_config(args, base=base)
+    if run.federation.transport == "distributed":  # one torchrun rank per silo; rank 0 writes the run directory
+        from ltfed.federated.distributed import run_ranked
+
+        return run_ranked(run, command="ltfed " + " ".join(args.argv), progress=not args.no_progress,
+                          resume=bool(args.resume))
     run_models(run, command="ltfed " + " ".join(args.argv), progress=not args.no_progress, resume=bool(args.resume))
     return 0
 
@@ -108,8 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", choices=["cll", "sfl", "dfl"], help="centralised, server-based or decentralised")
     p.add_argument("--topology", help="gaia | nws | exodus | PATH.gml | synthetic:N (federated scenarios)")
     p.add_argument("--overlay", help="dfl overlay: ring | mst | mbst | matcha | complete | star")
-    p.add_argument("--rounds", type=int, help="communication rounds")
+    p.add_argument("--rounds", type=int, help="communication rounds (default 0: as many as train.epochs of data)")
     p.add_argument("--local-steps", dest="local_steps", type=int, help="local steps u between aggregations")
+    p.add_argument("--transport", choices=["simulator", "distributed"], help="dfl: simulate every silo in this "
+                   "process, or run one torchrun rank per silo (README 'Run a real federation')")
     p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world: ltfed-split | "
                    "udacity | dronet | folder, e.g. folder:my_drives (sets data.source)")
     p.add_argument("--windowing", choices=["sequence", "reference"],
@@ -128,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ltfed.data.cli import register as register_data
 
     register_data(sub)
+    from ltfed.experiments.cli import register as register_experiment
+
+    register_experiment(sub)
     p = sub.add_parser("params", help="trainable parameters versus the fully parameterised interaction")
     common(p, run_options=False)
     p.set_defaults(func=cmd_params)

@@ -19,3 +19,7 @@ class DataError(LtfedError):
 
 class CheckpointError(LtfedError):
     """A run directory or checkpoint that cannot be read back."""
+
+
+class TransportError(LtfedError):
+    """A federation peer that cannot be reached: a rank exited, hung past the timeout, or never joined."""

@@ -282,6 +282,16 @@ def write_report(run_dir: Path, rows: list[dict[str, Any]], *, command: str, ext
     return table
 
 
+def load_splits(run: RunConfig, *, progress: bool = True) -> tuple[RunConfig, DrivingRecording, Splits]:
+    """(`run` with the backbone sized to the data's frames, the recording, its windowed episode splits)."""
+    recording = load_recording(run.data, progress=progress)
+    splits = apply_windowing(split_episodes(recording, run.data), run.data.windowing, run.data.reference_windowing)
+    height, width = recording.image_size  # the backbone is built for the data's frame size
+    run = replace(run, model=replace(run.model, backbone=replace(run.model.backbone, image_height=height,
+                                                                   image_width=width)))
+    return run, recording, splits
+
+
 def run_models(run: RunConfig, *, command: str, progress: bool = True, resume: bool = False) -> list[dict[str, Any]]:
     """The whole job: data, split, every model of `run.models` trained and evaluated, plots and
     report under `<run.out_dir>/<run.name>/`; returns the summary rows (and prints the table)."""
@@ -291,16 +301,12 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, resume: b
     run_dir = prepare_run_dir(run)
     if not resume:
         (run_dir / "metrics.jsonl").unlink(missing_ok=True)
-    recording = load_recording(run.data, progress=progress)
-    splits = apply_windowing(split_episodes(recording, run.data), run.data.windowing, run.data.reference_windowing)
+    run, recording, splits = load_splits(run, progress=progress)
     if run.data.windowing == "reference":
         ref, targets = run.data.reference_windowing, training_targets(splits.train)
         print(f"data: reference windowing: train/val/test cut into {splits.train.n_episodes}/{splits.val.n_episodes}/"
               f"{splits.test.n_episodes} chunks of up to {ref.chunk_len} frames; training targets one frame in "
               f"{ref.train_stride} ({int(targets.sum())} of {splits.train.n_frames} train frames)")
-    height, width = recording.image_size  # the backbone is built for the data's frame size
-    run = replace(run, model=replace(run.model, backbone=replace(run.model.backbone, image_height=height,
-                                                                   image_width=width)))
     write_json(run_dir / "config.json", to_dict(run))
     print(f"data: {recording.n_frames} frames in {recording.n_episodes} episodes "
           f"(train {splits.train.n_episodes}, val {splits.val.n_episodes}, test {splits.test.n_episodes} episodes)")

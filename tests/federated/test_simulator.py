@@ -126,7 +126,7 @@ def test_shared_steering_statistics_are_those_of_the_union():
     assert mean == pytest.approx(union.mean()) and std == pytest.approx(union.std())
 
 
-@pytest.mark.parametrize("field, value", [("scenario", "gossip"), ("algorithm", "scaffold"), ("rounds", 0),
+@pytest.mark.parametrize("field, value", [("scenario", "gossip"), ("algorithm", "scaffold"), ("rounds", -1),
                                           ("participation", 0.0), ("partition", "random")])
 def test_bad_federation_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
@@ -249,3 +249,39 @@ def test_batched_engine_gives_the_same_result_whatever_its_pass_size(monkeypatch
                                                        features=features, progress=False)))
     for name in results[0]:
         torch.testing.assert_close(results[1][name], results[0][name], rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_silo_training_takes_a_share_of_the_batch_and_a_sqrt_scaled_lr_for_adaptive_optimisers():
+    from ltfed.federated.simulator import silo_train_config
+
+    train = TrainConfig(runs_per_batch=16, lr=1e-3)
+    silo = silo_train_config(train, FederationConfig(), n_silos=11)
+    assert silo.runs_per_batch == 2  # ceil(16 / 11): the silos' batches together ~ the centralised batch
+    assert silo.lr == pytest.approx(1e-3 * (16 / 2) ** 0.5)
+    assert silo.epochs == train.epochs and silo.optimizer == train.optimizer  # the rest of the recipe is kept
+    assert silo_train_config(train, FederationConfig(), n_silos=79).runs_per_batch == 1
+    explicit = silo_train_config(train, FederationConfig(silo_runs_per_batch=4, lr_scaling="none"), n_silos=11)
+    assert (explicit.runs_per_batch, explicit.lr) == (4, 1e-3)
+    sgd = silo_train_config(TrainConfig(runs_per_batch=16, optimizer="sgd", lr=0.1), FederationConfig(), n_silos=8)
+    assert (sgd.runs_per_batch, sgd.lr) == (2, 0.1)  # averaging already restores a linear optimiser's signal
+    with pytest.raises(ConfigError, match="federation.lr_scaling"):
+        FederationConfig(lr_scaling="linear")
+    with pytest.raises(ConfigError, match="federation.silo_runs_per_batch"):
+        FederationConfig(silo_runs_per_batch=-1)
+
+
+def test_rounds_for_epochs_give_the_silos_together_the_centralised_data_budget():
+    from ltfed.federated.simulator import rounds_for_epochs
+
+    def silo(episodes: int) -> DrivingRecording:
+        n = episodes * 40
+        return DrivingRecording(frames=np.zeros((n, 4, 4, 3), dtype=np.uint8), steering_rad=np.zeros(n, np.float32),
+                                episode=np.repeat(np.arange(episodes), 40))
+
+    silos = [silo(2), silo(4)]  # 6 episodes x 40 frames = 30 runs of 8 targets per epoch
+    train = TrainConfig(epochs=3, runs_per_batch=2, targets_per_run=8)
+    # 3 epochs x 30 runs / (2 silos x 2 runs per step) = 22.5 -> 23 steps per silo -> 12 rounds of 2 steps
+    assert rounds_for_epochs(train, silos, local_steps=2) == 12
+    assert rounds_for_epochs(train, silos, local_steps=1) == 23
+    with pytest.raises(ConfigError, match="federation.rounds"):
+        FederationConfig(rounds=-1)

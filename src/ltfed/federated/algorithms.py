@@ -250,6 +250,24 @@ def mix(stacked: StackedState, A: Tensor) -> StackedState:
     return unflatten(A.to(dtype=flat.dtype, device=flat.device) @ flat, spec)
 
 
+def mix_one(buffers: dict[int, Tensor], weights: Tensor) -> Tensor:
+    """One silo's gossip step alone, from the flat buffers it holds: Σ_j weights[j] x_j.
+
+    buffers: silo j -> its flat buffer `(P,)` (`flatten`'s row j), for every j with weights[j] ≠ 0
+             (the silo itself and its in-neighbours); weights: the silo's row of A, `(S,)`.
+    The weights are cast to the buffers' dtype, as `mix` does, so the result is `mix`'s row i up to
+    the summation order of the matmul. Returns `(P,)`.
+    """
+    needed = torch.nonzero(torch.as_tensor(weights) != 0).squeeze(1).tolist()
+    missing = sorted(set(needed) - set(buffers))
+    if missing:
+        raise ValueError(f"mix_one needs the buffers of silos {missing} (non-zero weights), got {sorted(buffers)}")
+    if not needed:
+        raise ValueError("mix_one: the consensus row is all-zero; a silo's row of A must sum to 1")
+    rows = torch.stack([buffers[j] for j in needed])  # (k, P)
+    return torch.as_tensor(weights)[needed].to(dtype=rows.dtype, device=rows.device) @ rows
+
+
 def dpasgd_should_mix(step: int, local_steps: int) -> bool:
     """Whether DPASGD's iteration `step` is a mixing step (`eq:skipbatch_DFL`).
 

@@ -8,6 +8,7 @@ with the model's real size and a measured local step time).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
@@ -20,26 +21,27 @@ from ltfed.federated.cycle_time import CycleTimeConfig, cycle_time_ms
 from ltfed.federated.overlays import build_overlay
 from ltfed.federated.partition import (GIVEN, partition_episodes, partition_summary, resolve_scheme,
                                        silo_recordings)
-from ltfed.federated.simulator import BatchStream, resolve_engine, run_federation
+from ltfed.federated.simulator import (BatchStream, resolve_engine, rounds_for_epochs, run_federation,
+                                       silo_train_config)
 from ltfed.federated.topology import load_topology
 from ltfed.models.steering import SteeringModel
-from ltfed.train.loop import gradient_step, make_optimizer, masked_mse
+from ltfed.train.loop import TrainConfig, gradient_step, make_optimizer, masked_mse
 
 if TYPE_CHECKING:
     from ltfed.pipeline import RunConfig, Splits
 
 
-def measure_step_ms(model: SteeringModel, run: "RunConfig", data, features=None, repeats: int = 3) -> float:
+def measure_step_ms(model: SteeringModel, train: TrainConfig, data, features=None, repeats: int = 3) -> float:
     """Wall-clock of one local optimiser step (forward, backward, update) on this machine (ms)."""
     probe = copy.deepcopy(model).train()  # a copy: the step must not touch the model about to be trained
     params = [p for p in probe.parameters() if p.requires_grad]
-    optimizer = make_optimizer(run.train, params)
-    batches = BatchStream(data, run.train, probe.history_len, np.random.default_rng(0), probe.uses_images, features)
+    optimizer = make_optimizer(train, params)
+    batches = BatchStream(data, train, probe.history_len, np.random.default_rng(0), probe.uses_images, features)
     times = []
     for i in range(repeats + 1):
         batch = next(batches)
         start = time.perf_counter()
-        gradient_step(optimizer, masked_mse(probe, batch), params, run.train.grad_clip)
+        gradient_step(optimizer, masked_mse(probe, batch), params, train.grad_clip)
         if i:  # the first step warms up
             times.append((time.perf_counter() - start) * 1e3)
     return float(np.median(times))
@@ -54,20 +56,33 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
     the silos train on them; state_path/resume: see `run_federation`."""
     fed = run.federation
     topology = load_topology(fed.topology)
+    train = silo_train_config(run.train, fed, topology.n_nodes)  # the silos' batch and lr
+    peer = None
+    if fed.transport == "distributed":  # join first: a wrong process count fails before any data work
+        from ltfed.federated.distributed import connect, run_dfl_rank
+
+        peer = connect(fed, topology.n_nodes)
     parts = partition_episodes(splits.train, topology.n_nodes, scheme=fed.partition, alpha=fed.dirichlet_alpha,
                                seed=fed.seed)
     silos = silo_recordings(splits.train, parts)
     scheme = resolve_scheme(splits.train, fed.partition)
     used = f"{GIVEN} (from the data's silo files)" if scheme == GIVEN else scheme
-    print(f"{fed.scenario} on {topology.name}: {topology.n_nodes} silos, partition {used}")
+    print(f"{fed.scenario} on {topology.name}: {topology.n_nodes} silos, partition {used}, silo batch "
+          f"{train.runs_per_batch} runs x {train.targets_per_run} targets, silo lr {train.lr:.3g}")
     print(partition_summary(splits.train, parts))
+    if fed.rounds == 0:  # the centralised recipe's data budget
+        fed = dataclasses.replace(fed, rounds=rounds_for_epochs(train, silos, fed.local_steps))
+        print(f"{fed.rounds} rounds of {fed.local_steps} local steps: the data budget of {train.epochs} epochs")
+    own = 0 if peer is None else peer.rank  # a rank encodes (and times a step on) its own silo only
     features = test_features = None
     if model.uses_images and not model.encodes_while_training:
-        features = [load_or_encode(model, silo, run.data.cache_dir, progress=progress) for silo in silos]
-        test_features = load_or_encode(model, splits.test, run.data.cache_dir, progress=progress)
+        features = [load_or_encode(model, silo, run.data.cache_dir, progress=progress) if peer is None or i == own
+                    else None for i, silo in enumerate(silos)]
+        if own == 0:
+            test_features = load_or_encode(model, splits.test, run.data.cache_dir, progress=progress)
     model_bits = fed.model_bits or 32 * sum(p.numel() for p in model.parameters() if p.requires_grad)
-    step_ms = fed.compute_ms if fed.compute_ms is not None else measure_step_ms(model, run, silos[0],
-                                                                                 features[0] if features else None)
+    step_ms = fed.compute_ms if fed.compute_ms is not None else measure_step_ms(model, train, silos[own],
+                                                                                 features[own] if features else None)
     timing = CycleTimeConfig(model_bits=model_bits, compute_ms=step_ms, local_steps=fed.local_steps)
     overlay = build_overlay("star" if fed.scenario == "sfl" else fed.overlay, topology, timing)
     cycle_ms = cycle_time_ms(topology, overlay, timing, seed=fed.seed)
@@ -83,14 +98,26 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
             return overlay.sample_matrix(round_index, rng)
 
     started = time.perf_counter()
-    global_model = run_federation(model, silos, splits.test, fed, run.train, consensus=torch.from_numpy(overlay.A),
-                                  consensus_sampler=sampler, features=features, test_features=test_features,
-                                  progress=progress, log=log_round,
-                                  state_path=state_path, resume=resume)
+    transport: dict[str, Any] = {}
+    if peer is not None:
+        lead = peer.rank == 0  # rank 0 evaluates and logs; state_path/resume: no resumable state yet
+        result = run_dfl_rank(model, silos[own], splits.test if lead else None, fed, train,
+                              consensus=torch.from_numpy(overlay.A), consensus_sampler=sampler,
+                              features=features[own] if features else None, test_features=test_features,
+                              progress=progress and lead, log=log_round if lead else None)
+        global_model = result.global_model
+        transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
+                     "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
+    else:
+        global_model = run_federation(model, silos, splits.test, fed, train,
+                                      consensus=torch.from_numpy(overlay.A), consensus_sampler=sampler,
+                                      features=features, test_features=test_features, progress=progress,
+                                      log=log_round, state_path=state_path, resume=resume)
     info = {
         "topology": topology.name, "silos": topology.n_nodes, "overlay": overlay.name, "rounds": fed.rounds,
-        "local_steps": fed.local_steps, "cycle_time_ms": cycle_ms, "model_bits": model_bits,
+        "local_steps": fed.local_steps, "silo_runs_per_batch": train.runs_per_batch, "silo_lr": train.lr,
+        "cycle_time_ms": cycle_ms, "model_bits": model_bits,
         "measured_step_ms": step_ms, "simulated_training_ms": cycle_ms * fed.rounds,
-        "simulator_seconds": time.perf_counter() - started, "engine": resolve_engine(fed, model),
+        "simulator_seconds": time.perf_counter() - started, "engine": resolve_engine(fed, model), **transport,
     }
     return global_model, info

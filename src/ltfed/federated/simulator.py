@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +32,7 @@ from torch.func import functional_call, grad_and_value, vmap
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.data.windows import RunBatch
+from ltfed.data.windows import RunBatch, tile_runs
 from ltfed.errors import CheckpointError, ConfigError
 from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, consensus_distance,
                                         fedavg, fedavg_round, fedprox_penalty, mix, stack_states, unstack_state)
@@ -43,6 +44,8 @@ from ltfed.train.loop import (TrainConfig, epoch_runs, gradient_step, learning_r
                               sample_batches)
 
 SCENARIOS = ("cll", "sfl", "dfl")
+LR_SCALINGS = ("auto", "none")
+TRANSPORTS = ("simulator", "distributed")
 SFL_ALGORITHMS = ("fedavg", "fedprox")
 
 
@@ -54,8 +57,12 @@ class FederationConfig:
     algorithm: str = "fedavg"  # sfl: fedavg | fedprox
     topology: str = "gaia"  # a name, a .gml path or synthetic:N (ltfed.federated.topology)
     overlay: str = "ring"  # dfl: ring | mst | mbst | matcha | complete | star
-    rounds: int = 20
+    rounds: int = 0  # communication rounds (0: the data budget of train.epochs, see `rounds_for_epochs`)
     local_steps: int = 5  # u: optimiser steps per silo between aggregations
+    # a silo's local batch, in runs (0: ceil(train.runs_per_batch / silos), so that all silos'
+    # batches together are about the centralised batch); see `silo_train_config`
+    silo_runs_per_batch: int = 0
+    lr_scaling: str = "auto"  # auto: silo lr = train.lr * sqrt(train batch / silo batch) for rmsprop/adam | none
     partition: str = "condition"  # condition (non-IID, the paper's) | iid | dirichlet | given (the data's silos)
     dirichlet_alpha: float = 0.5
     participation: float = 1.0  # sfl: fraction of silos with λ_i = 1 each round (at least one)
@@ -68,6 +75,11 @@ class FederationConfig:
     model_bits: float | None = None
     compute_ms: float | None = None
     seed: int = 0
+    # dfl: where the rounds run. simulator (this process) | distributed (one torchrun rank per silo,
+    # ltfed.federated.distributed); timeout_s bounds every exchange; backend: auto (gloo; nccl with a GPU per rank)
+    transport: str = "simulator"
+    timeout_s: float = 300.0
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -77,13 +89,61 @@ class FederationConfig:
         if self.partition not in PARTITION_SCHEMES + (GIVEN,):
             raise ConfigError(f"federation.partition: unknown {self.partition!r}; "
                               f"valid: {list(PARTITION_SCHEMES + (GIVEN,))}")
-        for name in ("rounds", "local_steps", "eval_every"):
+        if self.rounds < 0:
+            raise ConfigError(f"federation.rounds must be >= 1 (or 0: from train.epochs), got {self.rounds}")
+        for name in ("local_steps", "eval_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"federation.{name} must be >= 1, got {getattr(self, name)}")
+        if self.silo_runs_per_batch < 0:
+            raise ConfigError(f"federation.silo_runs_per_batch must be >= 0 (0: automatic), got {self.silo_runs_per_batch}")
+        if self.lr_scaling not in LR_SCALINGS:
+            raise ConfigError(f"federation.lr_scaling: unknown {self.lr_scaling!r}; valid: {list(LR_SCALINGS)}")
         if self.engine not in ("auto", "loop", "batched"):
             raise ConfigError(f"federation.engine: unknown {self.engine!r}; valid: ['auto', 'batched', 'loop']")
         if not 0 < self.participation <= 1:
             raise ConfigError(f"federation.participation must be in (0, 1], got {self.participation}")
+        if self.transport not in TRANSPORTS:
+            raise ConfigError(f"federation.transport: unknown {self.transport!r}; valid: {list(TRANSPORTS)}")
+        if self.transport == "distributed" and self.scenario != "dfl":
+            raise ConfigError(f"federation.transport = distributed runs DFL only, not {self.scenario!r}: set "
+                              "federation.scenario = dfl, or federation.transport = simulator")
+        if self.backend not in ("auto", "gloo", "nccl"):
+            raise ConfigError(f"federation.backend: unknown {self.backend!r}; valid: ['auto', 'gloo', 'nccl']")
+        if not self.timeout_s > 0:
+            raise ConfigError(f"federation.timeout_s must be > 0 seconds, got {self.timeout_s}")
+
+
+def silo_train_config(train: TrainConfig, fed: FederationConfig, n_silos: int) -> TrainConfig:
+    """The optimisation each silo runs: `train` (the centralised recipe) with the silo's batch and lr.
+
+    A silo holds about 1/n_silos of the data, so the centralised batch would leave it a handful
+    of steps per epoch: by default a silo's batch is ceil(train.runs_per_batch / n_silos) runs,
+    and the silos' batches of one step together are about the centralised batch.
+    Why the lr grows as the batch shrinks (`lr_scaling = "auto"`, RMSprop and Adam): an adaptive
+    optimiser divides each coordinate by the root mean square of its gradient, which for a small,
+    noisy batch is mostly noise, so the signal in a silo's normalised step shrinks like sqrt(batch).
+    Averaging the silos (FedAvg, or gossip once it has mixed) cancels their noise but keeps that
+    shrunken signal; scaling the lr by sqrt(train batch / silo batch) makes the silos' average move
+    like the centralised model. Measured on the demo world (Gaia, 11 silos, 2-run batches, complete
+    overlay, 4 epochs): lr 1e-3 gave test RMSE 0.0246, the scaled 3e-3 gave 0.0189 against CLL's
+    0.0181. Plain SGD's step is linear in the gradient, so averaging already restores the signal:
+    no scaling.
+    """
+    runs = fed.silo_runs_per_batch or math.ceil(train.runs_per_batch / n_silos)
+    lr = train.lr
+    if fed.lr_scaling == "auto" and train.optimizer in ("rmsprop", "adam"):
+        lr = train.lr * math.sqrt(train.runs_per_batch / runs)
+    return dataclasses.replace(train, runs_per_batch=runs, lr=lr)
+
+
+def rounds_for_epochs(train: TrainConfig, silos: list[DrivingRecording], local_steps: int) -> int:
+    """Rounds in which the silos together see their data `train.epochs` times: the same data
+    budget as `train.epochs` of centralised training. `train` is the silos' (`silo_train_config`);
+    every silo takes the same number of steps, so a small silo sees its own data more often.
+    """
+    runs_per_epoch = sum(len(tile_runs(silo, targets_per_run=train.targets_per_run)) for silo in silos)
+    steps = math.ceil(train.epochs * runs_per_epoch / (len(silos) * train.runs_per_batch))
+    return max(1, math.ceil(steps / local_steps))
 
 
 class BatchStream:
@@ -122,17 +182,39 @@ class BatchStream:
         self.pending = np.asarray(pending, dtype=np.int64).reshape(-1, 3)
 
 
+def steering_moments(silo: DrivingRecording) -> tuple[float, float, float]:
+    """(count, sum, sum of squares) of one silo's steering, float64: all a silo shares for the statistics."""
+    return (float(silo.n_frames), float(np.sum(silo.steering_rad, dtype=np.float64)),
+            float(np.sum(np.square(silo.steering_rad, dtype=np.float64))))
+
+
+def statistics_from_moments(count: float, total: float, squares: float) -> tuple[float, float]:
+    """Mean and std from the silos' summed `steering_moments`."""
+    mean = total / count
+    return mean, float(np.sqrt(max(squares / count - mean**2, 0.0)))
+
+
 def federation_steering_statistics(silos: list[DrivingRecording]) -> tuple[float, float]:
     """Mean and std of steering over all silos from each silo's count, sum and sum of squares.
 
     Every silo's model must standardise steering the same way or averaging them is meaningless;
     these three numbers per silo are all that is shared (no frames, no labels).
     """
-    count = sum(s.n_frames for s in silos)
-    total = sum(float(np.sum(s.steering_rad, dtype=np.float64)) for s in silos)
-    squares = sum(float(np.sum(np.square(s.steering_rad, dtype=np.float64))) for s in silos)
-    mean = total / count
-    return mean, float(np.sqrt(max(squares / count - mean**2, 0.0)))
+    moments = [steering_moments(s) for s in silos]
+    return statistics_from_moments(*(sum(m[k] for m in moments) for k in range(3)))
+
+
+def silo_stream(recording: DrivingRecording, train: TrainConfig, template: SteeringModel, seed: int, silo: int,
+                features: np.ndarray | None = None) -> BatchStream:
+    """Silo `silo`'s endless batches, drawn with its own rng `default_rng([seed, silo])`: the same
+    batches whichever transport (this simulator or one torch.distributed rank per silo) runs it."""
+    return BatchStream(recording, train, template.history_len, np.random.default_rng([seed, silo]),
+                       template.uses_images, features)
+
+
+def round_learning_rate(train: TrainConfig, fed: FederationConfig, round_index: int) -> float:
+    """The learning rate of round `round_index` (0-based): the schedule over rounds × local steps."""
+    return train.lr * learning_rate_factor(train, round_index * fed.local_steps, fed.rounds * fed.local_steps)
 
 
 class LoopEngine:
@@ -368,7 +450,8 @@ def _restore(path: Path, engine, rng: np.random.Generator, streams: list[BatchSt
     return int(meta["completed_rounds"])
 
 
-RESUMABLE_CHANGES = ("rounds", "checkpoint_every", "eval_every")  # a resumed run may extend its budget
+# a resumed run may extend its budget; the transport settings do not change the simulator's state
+RESUMABLE_CHANGES = ("rounds", "checkpoint_every", "eval_every", "transport", "timeout_s", "backend")
 
 
 
@@ -395,15 +478,16 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
         raise ConfigError(f"run_federation runs sfl or dfl, not {fed.scenario!r} (CLL: ltfed.train.loop.train_model)")
     if fed.scenario == "dfl" and consensus is None and consensus_sampler is None:
         raise ConfigError("federation: DFL needs a consensus matrix (an overlay)")
+    if fed.rounds < 1:
+        raise ConfigError("run_federation needs federation.rounds >= 1 (0 is resolved by ltfed.federated.run "
+                          "from train.epochs: rounds_for_epochs)")
     mean, std = federation_steering_statistics(silo_data)
     template.set_steering_statistics(mean, std)
-    streams = [BatchStream(data, train, template.history_len, np.random.default_rng([fed.seed, i]),
-                            template.uses_images, features[i] if features is not None else None)
+    streams = [silo_stream(data, train, template, fed.seed, i, features[i] if features is not None else None)
                for i, data in enumerate(silo_data)]
     engine = ENGINES[resolve_engine(fed, template)](template, streams, train)
     global_model = copy.deepcopy(template)
     weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
-    total_steps = fed.rounds * fed.local_steps
     start_round = 0
     if resume:
         if state_path is None or not Path(state_path).is_file():
@@ -414,7 +498,7 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     for round_index in tqdm(range(start_round, fed.rounds), desc=f"{fed.scenario} rounds", disable=not progress,
                             initial=start_round, total=fed.rounds):
         started = time.perf_counter()
-        lr = train.lr * learning_rate_factor(train, round_index * fed.local_steps, total_steps)
+        lr = round_learning_rate(train, fed, round_index)
         prox = None
         if fed.scenario == "sfl" and fed.algorithm == "fedprox":
             prox = ({k: v.detach().clone() for k, v in global_model.named_parameters()}, fed.fedprox_mu)

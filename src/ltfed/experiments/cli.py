@@ -1,0 +1,42 @@
+"""`ltfed experiment NAME [--budget small|full] [--seeds N] [--set KEY=VALUE] [--out DIR] [--data KIND:PATH]`.
+
+`register(subparsers)` adds the command to ltfed's parser; errors are `LtfedError`s, which the
+main CLI turns into one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from ltfed.experiments.presets import BUDGETS, EXPERIMENTS
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from ltfed.experiments.runner import run_experiment
+
+    argv = getattr(args, "argv", None) or ["experiment", args.name]
+    run_experiment(args.name, budget=args.budget, seeds=args.seeds, out=args.out, overrides=args.set or [],
+                   data=args.data, progress=not args.no_progress, command="ltfed " + " ".join(argv))
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "experiment", help="the paper's tables (table1, table2, table3, decomposition) with seeds, resumable",
+        description="Run one of the paper's tables: every cell x seed is a run directory under "
+                    "<out>/cells/ (a finished one is skipped on rerun, an interrupted one resumes); the table "
+                    "is written as <out>/<name>.md, .csv, .json and PNG plots.")
+    p.add_argument("name", choices=list(EXPERIMENTS),
+                   help="table1: methods x {CLL, SFL, DFL}; table2: LTTD vs full fusion per input set; "
+                        "table3: Gaia, NWS, Exodus; decomposition: LTTD's parameters vs the full tensor")
+    p.add_argument("--budget", default="small", choices=list(BUDGETS), metavar="small|full",
+                   help="small: minutes on a CPU (smoke run; frozen backbones); full: the paper-like defaults "
+                        "(default small)")
+    p.add_argument("--seeds", type=int, help="seeds per cell (default: 1 for small, 3 for full)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a config value in every cell, e.g. --set federation.topology=nws (repeatable)")
+    p.add_argument("--out", help="experiment folder (default runs/experiments/<name>/<budget>)")
+    p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world "
+                   "(ltfed-split | udacity | dronet | folder), for every cell")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_experiment)

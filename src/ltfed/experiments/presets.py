@@ -1,0 +1,295 @@
+"""Federated method presets, the paper's tables as data, and the compute budgets.
+
+A `Method` is a named combination of `federation.*` settings (scenario + algorithm + overlay);
+a `Cell` is one entry of a table: (row label, column label, model, method, extra overrides);
+a `Table` is its cells plus how to label and caption them. Every table also carries the trivial
+baselines (constant, previous steering, steering autoregression), so a reader sees how much of a
+score the steering history alone explains.
+
+Overrides are flat `{"section.key": value}` dicts (the `--set` keys), applied in this order:
+budget base -> budget per-table -> cell -> the user's `--set` -> `--data` -> the seed.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+from ltfed.errors import ConfigError
+
+# ----------------------------------------------------------------------------- federated methods
+
+
+@dataclass(frozen=True)
+class Method:
+    """How a cell is trained: `federation.*` overrides; `label` is what the table prints."""
+
+    name: str
+    label: str
+    overrides: dict[str, Any]
+    note: str = ""
+
+
+METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("cll", "centralised", {"federation.scenario": "cll"}),
+    Method("fedavg", "FedAvg", {"federation.scenario": "sfl", "federation.algorithm": "fedavg"}),
+    Method("fedprox", "FedProx", {"federation.scenario": "sfl", "federation.algorithm": "fedprox"}),
+    # A = 11^T/n on the star overlay: with full participation this is FedAvg's average; the paper's
+    # STAR (Sattler et al.) also compresses the updates, which ltfed does not implement.
+    Method("star", "DPASGD, star overlay", {"federation.scenario": "dfl", "federation.overlay": "star"},
+           note="STAR = DPASGD on the star overlay (A = 11ᵀ/n), i.e. FedAvg's average with full participation; "
+                "the update compression of Sattler et al. is not implemented"),
+    Method("matcha", "DPASGD, MATCHA", {"federation.scenario": "dfl", "federation.overlay": "matcha"}),
+    Method("mbst", "DPASGD, MBST overlay", {"federation.scenario": "dfl", "federation.overlay": "mbst"}),
+    Method("ring_dpasgd", "DPASGD, ring overlay", {"federation.scenario": "dfl", "federation.overlay": "ring"}),
+)}
+
+# ----------------------------------------------------------------------------- cells and tables
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One table entry: `model` trained with `method` (a METHODS key) plus `overrides`."""
+
+    row: str
+    column: str
+    model: str
+    method: str = "cll"
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"cell {self.row!r}: unknown method {self.method!r}; valid: {sorted(METHODS)}")
+
+    @property
+    def id(self) -> str:
+        """The cell's folder name: row and column, lower case, runs of other characters as '-'."""
+        return slug(f"{self.row}--{self.column}")
+
+    def config_overrides(self) -> dict[str, Any]:
+        """Flat `section.key` overrides of this cell (model, method, then its own)."""
+        return {"model.name": self.model, **METHODS[self.method].overrides, **self.overrides}
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9+]+", "-", text.lower()).strip("-").replace("+", "_")
+
+
+def cell(row: str, column: str, model: str, method: str = "cll", **overrides: Any) -> Cell:
+    """`Cell` with overrides as keyword arguments whose `__` stands for a dot: model__fusion__inputs=..."""
+    return Cell(row, column, model, method, {k.replace("__", "."): v for k, v in overrides.items()})
+
+
+def trivial_cells(column: str) -> tuple[Cell, ...]:
+    """The steering-only baselines (fitted in closed form: the same fit in every scenario)."""
+    return (
+        cell("Constant (training mean)", column, "constant"),
+        cell("Previous steering", column, "previous_steering"),
+        cell("Steering AR (previous angles)", column, "steering_ar"),
+    )
+
+
+@dataclass(frozen=True)
+class Table:
+    """A table preset. `metrics` are the columns printed after the labels (keys of `METRICS`)."""
+
+    name: str
+    title: str
+    row_header: str
+    column_header: str
+    cells: tuple[Cell, ...]
+    metrics: tuple[str, ...]
+    caption: str
+
+    def __post_init__(self) -> None:
+        ids = [c.id for c in self.cells]
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"table {self.name}: two cells share a folder name: {sorted(ids)}")
+
+
+# metric key -> (column title, where it sits in a `train_and_evaluate` summary, digits; 0 = integer)
+METRICS: dict[str, tuple[str, tuple[str, ...], int]] = {
+    "rmse_gt": ("RMSE (gt history)", ("test_ground_truth", "rmse"), 4),
+    "rmse_cl": ("RMSE (closed loop)", ("test_closed_loop", "rmse"), 4),
+    "mae_gt": ("MAE (gt history)", ("test_ground_truth", "mae"), 4),
+    "mae_cl": ("MAE (closed loop)", ("test_closed_loop", "mae"), 4),
+    "params": ("trainable params", ("trainable_parameters",), 0),
+    "latency_ms": ("inference ms/frame (p50)", ("latency", "p50_ms"), 2),
+    "cycle_time_ms": ("avg cycle time (ms, simulated)", ("cycle_time_ms",), 1),
+    "train_seconds": ("train wall-clock (s)", ("train_seconds",), 0),
+}
+CLOSED_LOOP_METRICS = {"rmse_cl": "rmse_gt", "mae_cl": "mae_gt"}
+
+HONESTY = ("Closed loop: the model's own previous predictions fill its steering history, as when it drives "
+           "by itself; `=` marks a model that reads no previous steering (closed loop equals ground-truth "
+           "history). The constant / previous-steering / steering-AR rows use no image at all: they show how "
+           "much of a score the steering history alone explains.")
+
+# ------------------------------------------------------------------------- Table I: methods x scenario
+
+TABLE1 = Table(
+    name="table1",
+    title="Table I: methods × learning scenario (CLL, SFL, DFL) on one topology",
+    row_header="method", column_header="scenario",
+    cells=(
+        # CLL: single-frame vision and temporal networks, trained centrally
+        cell("MobileNet-V2", "CLL", "mobilenet"),
+        cell("DroNet", "CLL", "dronet"),
+        cell("Full fusion (HPO-like)", "CLL", "full_fusion"),
+        cell("Concat-MLP (temporal)", "CLL", "concat_mlp"),
+        cell("GRU (temporal)", "CLL", "gru"),
+        # SFL: a server averages the silos (DroNet-sized vision model, as the paper's rows)
+        cell("FedAvg", "SFL", "dronet", "fedavg"),
+        cell("FedProx", "SFL", "dronet", "fedprox"),
+        cell("STAR", "SFL", "dronet", "star"),
+        # DFL: gossip over an overlay of the topology
+        cell("MATCHA", "DFL", "dronet", "matcha"),
+        cell("MBST", "DFL", "dronet", "mbst"),
+        cell("FADNet-like", "DFL", "fadnet", "ring_dpasgd"),
+        # ours, in all three scenarios
+        cell("LTTD (ours)", "CLL", "lttd"),
+        cell("LTTD (ours)", "SFL", "lttd", "fedavg"),
+        cell("LTTD (ours)", "DFL", "lttd", "ring_dpasgd"),
+        *trivial_cells("closed form"),
+    ),
+    metrics=("rmse_gt", "rmse_cl", "mae_gt", "mae_cl", "params", "cycle_time_ms", "train_seconds"),
+    caption=("Table I of the paper on one data set: every method trained and tested on the same episodes, "
+             "federated ones on `federation.topology` (Gaia unless overridden). The cycle time is Marfoq et "
+             "al.'s simulated time of one round on the topology (the model's size, a locally timed step), "
+             "not a measured wall-clock. " + METHODS["star"].note + "."),
+)
+
+# ------------------------------------------------------------------------- Table II: input ablation
+
+INPUTS = ("image+frames", "image+steering", "all")
+TABLE2 = Table(
+    name="table2",
+    title="Table II: LTTD versus a fully parameterised fusion under multi-modal inputs (DFL)",
+    row_header="method", column_header="inputs",
+    cells=(
+        *(cell("LTTD (ours)", inputs, "lttd", "ring_dpasgd", model__fusion__inputs=inputs) for inputs in INPUTS),
+        *(cell("Full fusion (HPO-like)", inputs, "full_fusion", "ring_dpasgd", model__full_fusion__inputs=inputs)
+          for inputs in INPUTS),
+        *trivial_cells("steering only"),
+    ),
+    metrics=("rmse_gt", "rmse_cl", "params", "latency_ms"),
+    caption=("Table II of the paper: inputs = current image + previous frames, current image + previous "
+             "steering, or all three (`all`), trained decentralised (DPASGD on the ring overlay of "
+             "`federation.topology`). Inference time is streaming prediction at batch 1 on this machine."),
+)
+
+# ------------------------------------------------------------------------- Table III: topologies
+
+TOPOLOGIES = (("gaia", "Gaia (11 silos)"), ("nws", "NWS (22 silos)"), ("exodus", "Exodus (79 silos)"))
+TABLE3 = Table(
+    name="table3",
+    title="Table III: robustness to the number of silos (DFL on Gaia, NWS, Exodus)",
+    row_header="topology", column_header="architecture",
+    cells=(
+        *(c for topology, label in TOPOLOGIES for c in (
+            cell(label, "FADNet-like", "fadnet", "ring_dpasgd", federation__topology=topology),
+            cell(label, "Single-frame CNN", "single_frame", "ring_dpasgd", federation__topology=topology),
+            cell(label, "LTTD (ours)", "lttd", "ring_dpasgd", federation__topology=topology),
+        )),
+        *trivial_cells("any topology (closed form)"),
+    ),
+    metrics=("rmse_gt", "rmse_cl", "mae_gt", "mae_cl", "cycle_time_ms"),
+    caption=("Table III of the paper: DPASGD on each topology's ring overlay, one silo per node (Exodus's "
+             "79 nodes are read from $LTFED_TOPOLOGY_DIR/exodus.gml). The paper's CDL row is not "
+             "implemented; a single-frame CNN on the same backbone stands in as the vision-only baseline."),
+)
+
+TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3)}
+
+# ------------------------------------------------------------------------- decomposition (no training)
+
+# (R, d_z, h): the paper's setting (R = 32, d_z = 1024, h = 256), then one factor at a time around it
+DECOMPOSITION_SWEEP: tuple[tuple[int, int, int], ...] = (
+    (32, 1024, 256),
+    (8, 1024, 256), (16, 1024, 256), (64, 1024, 256),
+    (32, 256, 256), (32, 512, 256), (32, 2048, 256),
+    (32, 1024, 64), (32, 1024, 128), (32, 1024, 512),
+)
+DECOMPOSITION_CAPTION = (
+    "Trainable parameters of LTTD (`LTTDModel.parameter_report()`, nothing is trained) for a slicing R, a "
+    "joint dimension d_z and an embedding size h, against the fully parameterised interaction tensor "
+    "T ∈ R^{dM1×dM2×dM3×d_z} (`eq:hypothesis`) for the same inputs; the rate is full / fusion. The paper "
+    "reports about 5.9 billion versus 5 million (≈1179×) at R = 32, d_z = 1024. The backbone is the "
+    "library default at the data's frame size; `--budget` and `--seeds` do not change these counts.")
+EXPERIMENTS = (*TABLES, "decomposition")
+
+# ----------------------------------------------------------------------------- budgets
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Config overrides that size every cell of a table; `per_table` adds to `base` for one table."""
+
+    name: str
+    seeds: int  # default number of seeds
+    base: dict[str, Any]
+    per_table: dict[str, dict[str, Any]] = field(default_factory=dict)
+    note: str = ""
+
+
+SMALL = Budget(
+    name="small", seeds=1,
+    base={
+        # 36 episodes x 120 frames at 32x64: 25 train episodes, enough for Gaia's 11 silos
+        "data.world.n_episodes": 36, "data.world.frames_per_episode": 120,
+        "data.world.height": 32, "data.world.width": 64,
+        # frozen (randomly initialised) backbones: federated runs use the batched engine on cached features
+        "model.backbone.frozen": True, "model.backbone.embed_dim": 32, "model.backbone.mobilenet_width_mult": 0.35,
+        "model.fusion.hidden_dim": 64, "model.fusion.slices": 8, "model.fusion.joint_dim": 128,
+        "train.epochs": 2, "train.runs_per_batch": 2,
+        "federation.rounds": 20, "federation.local_steps": 5, "federation.eval_every": 5,
+        "federation.checkpoint_every": 5,
+    },
+    per_table={
+        # Exodus needs >= 79 train episodes: 120 x 40 frames gives 84
+        "table3": {"data.world.n_episodes": 120, "data.world.frames_per_episode": 40,
+                   "federation.rounds": 10, "federation.local_steps": 3},
+    },
+    note=("`--budget small` (a smoke run that finishes in minutes on a CPU, not the paper's setting): a small "
+          "world, a small fusion (h = 64, R = 8, d_z = 128) and **frozen, randomly initialised backbones** in "
+          "every row (trainable parameters are the heads' only), 2 epochs (CLL) or a few rounds (federated)."),
+)
+FULL = Budget(
+    name="full", seeds=3,
+    base={
+        # the library defaults: the 100 x 500-frame world at 48x96, the paper's fusion (h = 256, R = 32,
+        # d_z = 1024), trainable backbones, 6 epochs
+        "federation.rounds": 100, "federation.local_steps": 5, "federation.eval_every": 5,
+    },
+    per_table={"table3": {"data.world.n_episodes": 120}},  # >= 79 train episodes for Exodus
+    note="`--budget full`: the library's paper-like defaults (h = 256, R = 32, d_z = 1024, trainable backbones).",
+)
+# tests only (not in --help): a tiny world on a 3-node synthetic topology; table2 and decomposition
+TINY = Budget(
+    name="tiny", seeds=1,
+    base={
+        "data.world.n_episodes": 12, "data.world.frames_per_episode": 40,
+        "data.world.height": 16, "data.world.width": 32,
+        "model.history_len": 3, "model.head_hidden_dim": 16,
+        "model.backbone.frozen": True, "model.backbone.embed_dim": 16, "model.backbone.cnn_channels": [8, 8, 16, 16],
+        "model.backbone.resnet_channels": [8, 8, 16], "model.backbone.mobilenet_width_mult": 0.25,
+        "model.fusion.hidden_dim": 32, "model.fusion.slices": 4, "model.fusion.joint_dim": 32,
+        "model.full_fusion.frames_dim": 4, "model.full_fusion.steering_dim": 3, "model.full_fusion.image_dim": 6,
+        "model.full_fusion.joint_dim": 16,
+        "train.epochs": 1, "train.runs_per_batch": 4, "train.targets_per_run": 8,
+        "federation.topology": "synthetic:3", "federation.rounds": 2, "federation.local_steps": 1,
+        "federation.eval_every": 2, "federation.checkpoint_every": 1,
+    },
+    note="`--budget tiny` (tests only): a 12 x 40-frame world on a 3-node synthetic topology.",
+)
+BUDGETS: dict[str, Budget] = {b.name: b for b in (SMALL, FULL, TINY)}
+PUBLIC_BUDGETS = ("small", "full")
+
+
+def budget_overrides(budget: str, table: str) -> dict[str, Any]:
+    """The flat overrides a budget applies to every cell of `table`."""
+    if budget not in BUDGETS:
+        raise ConfigError(f"--budget: unknown budget {budget!r}; valid: {list(PUBLIC_BUDGETS)}")
+    spec = BUDGETS[budget]
+    return {**spec.base, **spec.per_table.get(table, {})}

@@ -1,0 +1,314 @@
+"""Run a table's cells over seeds, resumably, and aggregate them (mean ± std over the seeds).
+
+Layout under the experiment folder `out` (default `runs/experiments/<name>/<budget>/`):
+
+    cells/<cell id>/seed<S>/   one `pipeline.run_models` run directory per cell and seed, plus
+                               `cell.json` (the cell and its resolved config)
+    <name>.md .csv .json .png  the table (`ltfed.experiments.report`)
+
+A run directory with `results.json` is finished and is read back, not re-run; one without is
+resumed by `run_models(resume=True)` (finished models are kept, federated ones continue from
+their last saved round). A run directory whose `cell.json` holds another config is an error,
+so a table never mixes settings.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ltfed.config import load_config, to_dict
+from ltfed.errors import ConfigError
+from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, EXPERIMENTS, METHODS, METRICS, TABLES, Cell,
+                                       Table, budget_overrides)
+from ltfed.io import write_json
+from ltfed.pipeline import DataConfig, RunConfig, run_models, split_episodes
+
+CELL_FILE = "cell.json"
+RESULTS_FILE = "results.json"  # written last by run_models: its presence means the run finished
+
+
+@dataclass
+class CellRun:
+    """One cell at one seed: the resolved config and its run directory."""
+
+    cell: Cell
+    seed: int
+    run: RunConfig
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.run.out_dir) / self.run.name
+
+
+@dataclass
+class ExperimentResult:
+    name: str
+    budget: str
+    out_dir: Path
+    rows: list[dict[str, Any]]
+    ran: list[Path] = field(default_factory=list)  # run directories trained (or resumed) by this call
+    reused: list[Path] = field(default_factory=list)  # finished ones read back
+    seconds: float = 0.0
+
+
+# ----------------------------------------------------------------------------- config resolution
+
+
+def nest(flat: dict[str, Any]) -> dict[str, Any]:
+    """{"a.b.c": v} -> {"a": {"b": {"c": v}}} (later keys win)."""
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        node = out
+        *parents, last = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[last] = value
+    return out
+
+
+def default_out_dir(name: str, budget: str) -> Path:
+    return Path("runs") / "experiments" / name / budget
+
+
+def resolve_cell(cell: Cell, *, table: str, budget: str, overrides: Sequence[str] = (),
+                 data: str | None = None) -> RunConfig:
+    """The cell's RunConfig before seeding: budget, then the cell, then `--set` and `--data`."""
+    base = nest({**budget_overrides(budget, table), **cell.config_overrides()})
+    extra = list(overrides) + ([f"data.source={json.dumps(data)}"] if data else [])
+    return load_config(RunConfig, None, extra, base=base)
+
+
+def plan(table: Table, *, budget: str, seeds: int, out: Path, overrides: Sequence[str] = (),
+         data: str | None = None) -> list[CellRun]:
+    """Every (cell, seed) of `table`, resolved and checked before anything is trained.
+
+    Seed k (0-based) sets train.seed and federation.seed to the resolved values + k, so
+    `--set train.seed=10 --seeds 3` runs seeds 10, 11, 12.
+    """
+    if seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    runs = []
+    for cell in table.cells:
+        run = resolve_cell(cell, table=table.name, budget=budget, overrides=overrides, data=data)
+        check_feasible(run, cell)
+        for k in range(seeds):
+            seeded = replace(run, name=f"seed{run.train.seed + k}", out_dir=str(out / "cells" / cell.id),
+                             train=replace(run.train, seed=run.train.seed + k),
+                             federation=replace(run.federation, seed=run.federation.seed + k))
+            runs.append(CellRun(cell, run.train.seed + k, seeded))
+    return runs
+
+
+def check_feasible(run: RunConfig, cell: Cell) -> None:
+    """Fail before training anything: the topology must load (Exodus needs $LTFED_TOPOLOGY_DIR) and, on
+    the embedded world, the split must leave at least one train episode per silo."""
+    if run.federation.scenario == "cll":
+        return
+    from ltfed.data.recording import DrivingRecording
+    from ltfed.federated.topology import load_topology
+
+    topology = load_topology(run.federation.topology)
+    if run.data.source != "embedded":
+        return  # the real recording's size is known only once it is read
+    n = run.data.world.n_episodes
+    # the same split as the run's, on a stand-in recording with one 1x1 frame per episode
+    stand_in = DrivingRecording(frames=np.zeros((n, 1, 1, 3), dtype=np.uint8), steering_rad=np.zeros(n, np.float32),
+                                episode=np.arange(n, dtype=np.int64), conditions=[{} for _ in range(n)])
+    n_train = split_episodes(stand_in, run.data).train.n_episodes
+    if n_train < topology.n_nodes:
+        raise ConfigError(f"data.world.n_episodes: {n} episodes leave {n_train} train episodes, fewer than the "
+                          f"{topology.n_nodes} silos of {topology.name} (cell {cell.row!r} / {cell.column!r})")
+
+
+# ----------------------------------------------------------------------------- resume bookkeeping
+
+
+def _comparable(run: RunConfig) -> dict[str, Any]:
+    """The config a finished run is matched on: everything but where it is written."""
+    values = to_dict(run)
+    values.pop("name")
+    values.pop("out_dir")
+    return values
+
+
+def first_difference(old: Any, new: Any, where: str = "") -> str | None:
+    """'key.sub: old -> new' for the first differing leaf of two JSON values, or None if equal."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in sorted(set(old) | set(new)):
+            found = first_difference(old.get(key), new.get(key), f"{where}.{key}" if where else key)
+            if found:
+                return found
+        return None
+    return None if old == new else f"{where}: {json.dumps(old)} -> {json.dumps(new)}"
+
+
+def finished_summary(cell_run: CellRun) -> dict[str, Any] | None:
+    """The summary of a finished run (None if it has not finished); ConfigError if its directory holds
+    a run of another config."""
+    run_dir = cell_run.run_dir
+    cell_path = run_dir / CELL_FILE
+    if cell_path.is_file():
+        stored = json.loads(cell_path.read_text())["config"]
+        diff = first_difference(stored, json.loads(json.dumps(_comparable(cell_run.run))))
+        if diff:
+            raise ConfigError(f"{run_dir} was run with another config ({diff}); pass --out to write the "
+                              f"experiment elsewhere, or delete that folder to re-run it")
+    results = run_dir / RESULTS_FILE
+    if not (cell_path.is_file() and results.is_file()):
+        return None
+    return json.loads(results.read_text())[0]
+
+
+def record_cell(cell_run: CellRun, experiment: str) -> None:
+    """Write `cell.json` (the cell and the config its run directory is matched on)."""
+    write_json(cell_run.run_dir / CELL_FILE, {"experiment": experiment, "row": cell_run.cell.row,
+                                              "column": cell_run.cell.column, "seed": cell_run.seed,
+                                              "config": _comparable(cell_run.run)})
+
+
+def _run_cell(cell_run: CellRun, *, experiment: str, command: str, progress: bool) -> dict[str, Any]:
+    cell_run.run_dir.mkdir(parents=True, exist_ok=True)
+    record_cell(cell_run, experiment)
+    return run_models(cell_run.run, command=command, progress=progress, resume=True)[0]
+
+
+# ----------------------------------------------------------------------------- aggregation
+
+
+def aggregate(values: Sequence[float | None]) -> dict[str, Any]:
+    """Mean and sample standard deviation (ddof = 1; None for one value) of the non-missing values."""
+    kept = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    if not kept:
+        return {"mean": None, "std": None, "n": 0, "values": []}
+    std = float(np.std(kept, ddof=1)) if len(kept) > 1 else None
+    return {"mean": float(np.mean(kept)), "std": std, "n": len(kept), "values": kept}
+
+
+def metric_value(summary: dict[str, Any], key: str) -> float | None:
+    node: Any = summary
+    for part in METRICS[key][1]:
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return float(node)
+
+
+def reads_steering(run: RunConfig) -> bool:
+    """Whether the cell's model reads previous steering (so closed-loop testing differs)."""
+    from ltfed.models import build
+
+    return bool(build(run.model).uses_history_steering)
+
+
+def table_row(cell: Cell, cell_runs: list[CellRun], summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    """One output row: the cell's labels and every metric aggregated over its seeds."""
+    first = summaries[0]
+    return {
+        "row": cell.row, "column": cell.column, "cell": cell.id,
+        "model": first.get("architecture", cell.model),
+        "federation": METHODS[cell.method].label if first.get("scenario") != "closed form" else "closed form",
+        "scenario": first.get("scenario"), "topology": first.get("topology"),
+        "reads_steering": reads_steering(cell_runs[0].run),
+        "seeds": [r.seed for r in cell_runs],
+        "run_dirs": [str(r.run_dir) for r in cell_runs],
+        **{key: aggregate([metric_value(s, key) for s in summaries]) for key in METRICS},
+    }
+
+
+# ----------------------------------------------------------------------------- the experiments
+
+
+def run_table(table: Table, *, budget: str = "small", seeds: int | None = None, out: str | Path | None = None,
+              overrides: Sequence[str] = (), data: str | None = None, progress: bool = True,
+              command: str = "") -> ExperimentResult:
+    """Train (or read back) every cell × seed of `table`; returns the aggregated rows."""
+    started = time.perf_counter()
+    seeds = BUDGETS[budget].seeds if seeds is None and budget in BUDGETS else seeds
+    out_dir = Path(out) if out else default_out_dir(table.name, budget)
+    cell_runs = plan(table, budget=budget, seeds=seeds or 1, out=out_dir, overrides=overrides, data=data)
+    result = ExperimentResult(table.name, budget, out_dir, rows=[])
+    summaries: dict[str, list[dict[str, Any]]] = {}
+    finished = [finished_summary(r) for r in cell_runs]  # a folder of another config fails before any training
+    for i, (cell_run, summary) in enumerate(zip(cell_runs, finished), 1):
+        cell = cell_run.cell
+        where = f"[{i}/{len(cell_runs)}] {table.name}: {cell.row} / {cell.column}, seed {cell_run.seed}"
+        if summary is None:
+            print(f"{where}: running in {cell_run.run_dir}", flush=True)
+            summary = _run_cell(cell_run, experiment=table.name, command=command, progress=progress)
+            result.ran.append(cell_run.run_dir)
+        else:
+            print(f"{where}: finished before, read from {cell_run.run_dir}", flush=True)
+            result.reused.append(cell_run.run_dir)
+        summaries.setdefault(cell_run.cell.id, []).append(summary)
+    for cell in table.cells:
+        runs = [r for r in cell_runs if r.cell.id == cell.id]
+        result.rows.append(table_row(cell, runs, summaries[cell.id]))
+    result.seconds = time.perf_counter() - started
+    return result
+
+
+def decomposition_rows(*, overrides: Sequence[str] = (), data: str | None = None,
+                       sweep: Sequence[tuple[int, int, int]] = DECOMPOSITION_SWEEP) -> list[dict[str, Any]]:
+    """LTTD's `parameter_report()` for each (R, d_z, h) of `sweep`; nothing is trained.
+
+    The backbone is built for the data's frame size: the world's, or `data.reader`'s for real data.
+    """
+    from ltfed.models import build
+
+    rows = []
+    for slices, joint_dim, hidden_dim in sweep:
+        sets = [*overrides, *([f"data.source={json.dumps(data)}"] if data else []), "model.name=lttd",
+                f"model.fusion.slices={slices}", f"model.fusion.joint_dim={joint_dim}",
+                f"model.fusion.hidden_dim={hidden_dim}"]
+        run = load_config(RunConfig, None, sets)
+        size = _frame_size(run.data)
+        model_config = replace(run.model, backbone=replace(run.model.backbone, image_height=size[0],
+                                                           image_width=size[1]))
+        report = build(model_config).parameter_report()
+        rows.append({"R": slices, "d_z": joint_dim, "h": hidden_dim,
+                     "paper_setting": (slices, joint_dim, hidden_dim) == DECOMPOSITION_SWEEP[0],
+                     "image_size": list(size), "embed_dim": run.model.backbone.embed_dim,
+                     "history_len": run.model.history_len, "inputs": run.model.fusion.inputs, **report})
+    return rows
+
+
+def _frame_size(data: DataConfig) -> tuple[int, int]:
+    if data.source == "embedded":
+        return data.world.height, data.world.width
+    return data.reader.image_height, data.reader.image_width
+
+
+def run_experiment(name: str, *, budget: str = "small", seeds: int | None = None, out: str | Path | None = None,
+                   overrides: Sequence[str] = (), data: str | None = None, progress: bool = True,
+                   command: str = "") -> ExperimentResult:
+    """`ltfed experiment NAME`: run (or resume) it and write its table, CSV, JSON and plots."""
+    from ltfed.experiments import report
+
+    if name not in EXPERIMENTS:
+        raise ConfigError(f"experiment: unknown {name!r}; valid: {list(EXPERIMENTS)}")
+    if budget not in BUDGETS:
+        budget_overrides(budget, name)  # raises, listing the budgets
+    if seeds is not None and seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    if name == "decomposition":
+        started = time.perf_counter()
+        out_dir = Path(out) if out else default_out_dir(name, budget)
+        rows = decomposition_rows(overrides=overrides, data=data)
+        result = ExperimentResult(name, budget, out_dir, rows, seconds=time.perf_counter() - started)
+        report.write_decomposition(result, command=command)
+        return result
+    result = run_table(TABLES[name], budget=budget, seeds=seeds, out=out, overrides=overrides, data=data,
+                       progress=progress, command=command)
+    report.write_table(TABLES[name], result, command=command)
+    return result
+
+
+__all__ = ["CellRun", "ExperimentResult", "aggregate", "decomposition_rows", "first_difference", "plan",
+           "run_experiment", "run_table", "table_row"]

@@ -1,0 +1,89 @@
+"""Aggregation over seeds, table rows and their formatting, resume bookkeeping, decomposition counts."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from ltfed.errors import ConfigError
+from ltfed.experiments.presets import TABLE2, Cell
+from ltfed.experiments.report import cell_text, format_stat, markdown_table
+from ltfed.experiments.runner import (CellRun, aggregate, decomposition_rows, finished_summary, first_difference,
+                                      plan, record_cell, table_row)
+from ltfed.models import ModelConfig, build
+from ltfed.models.lttd import LTTDConfig
+
+
+def summary(rmse_gt: float, rmse_cl: float, params: int = 100, **extra) -> dict:
+    return {"architecture": "lttd", "scenario": "dfl", "trainable_parameters": params,
+            "test_ground_truth": {"rmse": rmse_gt, "mae": rmse_gt / 2, "n_samples": 10},
+            "test_closed_loop": {"rmse": rmse_cl, "mae": rmse_cl / 2, "n_samples": 10},
+            "latency": {"p50_ms": 1.0, "p90_ms": 2.0}, "train_seconds": 3.0, **extra}
+
+
+def test_aggregate_is_the_mean_and_the_sample_std():
+    stat = aggregate([1.0, 2.0, 3.0, 4.0])
+
+    assert stat["mean"] == pytest.approx(2.5)
+    assert stat["std"] == pytest.approx(math.sqrt(5 / 3))  # ddof = 1
+    assert stat["n"] == 4 and stat["values"] == [1.0, 2.0, 3.0, 4.0]
+
+
+def test_aggregate_of_one_value_has_no_std_and_missing_values_are_dropped():
+    assert aggregate([0.5]) == {"mean": 0.5, "std": None, "n": 1, "values": [0.5]}
+    assert aggregate([None, 2.0, float("nan"), 4.0])["mean"] == pytest.approx(3.0)
+    assert aggregate([None])["mean"] is None
+
+
+def test_a_table_row_aggregates_every_metric_over_the_seeds(tmp_path):
+    cell = Cell("LTTD (ours)", "all", "lttd", "ring_dpasgd")
+    runs = [r for r in plan(TABLE2, budget="tiny", seeds=2, out=tmp_path) if r.cell.id == "lttd-ours-all"]
+    row = table_row(cell, runs, [summary(0.01, 0.03, cycle_time_ms=50.0), summary(0.02, 0.05, cycle_time_ms=70.0)])
+
+    assert row["seeds"] == [0, 1] and row["reads_steering"] is True
+    assert row["rmse_gt"]["mean"] == pytest.approx(0.015) and row["rmse_gt"]["std"] == pytest.approx(0.00707107)
+    assert row["rmse_cl"]["mean"] == pytest.approx(0.04)
+    assert row["cycle_time_ms"]["mean"] == pytest.approx(60.0)
+    assert row["params"] == {"mean": 100.0, "std": 0.0, "n": 2, "values": [100.0, 100.0]}
+    assert format_stat(row["rmse_gt"], 4) == "0.0150 ± 0.0071"
+    assert format_stat(row["params"], 0) == "100"  # an integer's ± only where seeds differ
+    assert "| LTTD (ours) | all | `lttd` | DPASGD, ring overlay | 0.0150 ± 0.0071 | 0.0400 ± 0.0141 |" in \
+        markdown_table(TABLE2, [row])
+
+
+def test_closed_loop_of_a_model_that_reads_no_steering_prints_as_equal(tmp_path):
+    runs = [r for r in plan(TABLE2, budget="tiny", seeds=1, out=tmp_path) if r.cell.id == "lttd-ours-image_frames"]
+    row = table_row(runs[0].cell, runs, [summary(0.01, 0.01)])
+
+    assert row["reads_steering"] is False
+    assert cell_text(row, "rmse_cl") == "=" and cell_text(row, "rmse_gt") == "0.0100"
+    assert format_stat(aggregate([]), 4) == "-"
+
+
+def test_first_difference_names_the_first_differing_field():
+    assert first_difference({"a": {"b": 1, "c": 2}}, {"a": {"b": 1, "c": 3}}) == "a.c: 2 -> 3"
+    assert first_difference({"a": [1, 2]}, {"a": [1, 2]}) is None
+
+
+def test_a_run_directory_of_another_config_is_refused_naming_the_field(tmp_path):
+    run = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path)[0]
+    other = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path, overrides=["federation.rounds=7"])[0]
+    run.run_dir.mkdir(parents=True)
+    record_cell(run, "table2")
+
+    assert finished_summary(run) is None  # same config, not finished
+    with pytest.raises(ConfigError, match="federation.rounds: 2 -> 7"):
+        finished_summary(CellRun(other.cell, other.seed, other.run))
+
+
+def test_decomposition_rows_are_lttds_parameter_report():
+    rows = decomposition_rows(sweep=[(32, 1024, 256), (8, 128, 64)])
+
+    for row in rows:
+        config = ModelConfig(fusion=LTTDConfig(slices=row["R"], joint_dim=row["d_z"], hidden_dim=row["h"]))
+        report = build(config).parameter_report()  # the library defaults: 48x96 frames, as the world's
+        for key in ("trainable", "fusion", "full_interaction", "decomposition_rate"):
+            assert row[key] == report[key], key
+    assert rows[0]["paper_setting"] and not rows[1]["paper_setting"]
+    assert rows[0]["decomposition_rate"] > 1

@@ -1,0 +1,76 @@
+"""One rank of the 4-process DFL equivalence test (and of the rank-failure test): run as a script.
+
+`python dist_worker.py OUT [--fail-rank R]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
+MASTER_PORT set): trains this rank's silo of `inputs(world)` and writes `OUT/rank<R>.safetensors`
+(its silo's final state), rank 0 also `OUT/global.safetensors` and `OUT/log.json`. The first thing
+it writes is `OUT/pid<R>`, so the test can kill every process it started, whatever happens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+ROUNDS, LOCAL_STEPS = 2, 2
+
+
+def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.0):
+    """(template, silos, fed, train, A): a tiny LTTD without dropout on a `world`-node ring."""
+    from test_simulator import TINY, TRAIN, brightness_world
+
+    from ltfed.federated.overlays import build_overlay
+    from ltfed.federated.simulator import FederationConfig
+    from ltfed.federated.topology import load_topology
+    from ltfed.models import build
+
+    torch.manual_seed(0)
+    template = build(TINY)  # TINY has dropout 0: the transports then agree exactly (see distributed.py)
+    silos = brightness_world(world)
+    fed = FederationConfig(scenario="dfl", rounds=ROUNDS, local_steps=LOCAL_STEPS, transport=transport,
+                           timeout_s=timeout_s, engine="loop", checkpoint_every=ROUNDS)
+    A = torch.from_numpy(build_overlay("ring", load_topology(f"synthetic:{world}")).A)
+    return template, silos, fed, replace(TRAIN, grad_clip=0.5), A
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--fail-rank", type=int, default=None, help="this rank hangs in round 2")
+    parser.add_argument("--timeout", type=float, default=30.0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    (args.out / f"pid{rank}").write_text(str(os.getpid()))
+    from safetensors.torch import save_file
+
+    from ltfed.federated.distributed import run_dfl_rank, shutdown
+
+    template, silos, fed, train, A = inputs(world, timeout_s=args.timeout)
+
+    def sampler(round_index, rng):  # the static ring through the time-varying path; a hang on demand
+        if rank == args.fail_rank and round_index == 1:
+            time.sleep(120)
+        return A.numpy()
+
+    log = []
+    result = run_dfl_rank(template, silos[rank], None, fed, train, consensus=None if args.fail_rank is not None else A,
+                          consensus_sampler=sampler if args.fail_rank is not None else None, progress=False,
+                          log=log.append)
+    save_file({k: v.contiguous() for k, v in result.silo_state.items()}, str(args.out / f"rank{rank}.safetensors"))
+    if rank == 0:
+        save_file({k: v.contiguous() for k, v in result.global_model.state_dict().items()},
+                  str(args.out / "global.safetensors"))
+        (args.out / "log.json").write_text(json.dumps(log))
+    shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""DFL on torch.distributed: the transport's plain functions, a 4-process run equal to the in-process
+simulator, and a hung rank that makes the others fail within the timeout instead of hanging."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from dist_worker import ROUNDS, inputs
+from safetensors.torch import load_file
+
+from ltfed.errors import ConfigError
+from ltfed.federated.algorithms import mix, mix_one, stack_states
+from ltfed.federated.distributed import connect, gossip_bytes, load_buffer, neighbours, silo_buffer
+from ltfed.federated.simulator import FederationConfig, read_federation_state, run_federation
+
+WORKER = Path(__file__).with_name("dist_worker.py")
+
+
+# --------------------------------------------------------------------------- plain functions
+
+
+def test_a_silo_buffer_round_trips_its_whole_state_dict(model_factory):
+    state = model_factory("lttd").state_dict()
+    flat, spec = silo_buffer(state)
+    floating = [v for v in state.values() if v.is_floating_point()]
+    assert flat.shape == (sum(v.numel() for v in floating),) and flat.dtype == torch.float32
+    back = load_buffer(flat, spec)
+    assert list(back) == list(state)
+    for name, value in state.items():
+        assert back[name].dtype == value.dtype and torch.equal(back[name], value), name
+    assert any(not v.is_floating_point() for v in state.values())  # BatchNorm counters: carried, not sent
+
+
+def test_neighbours_follow_the_sparsity_of_A():
+    ring = inputs(4, transport="simulator")[4]  # the overlay code's ring on synthetic:4
+    for silo in range(4):
+        sources, targets = neighbours(ring, silo)
+        assert len(sources) == len(targets) == 1 and silo not in sources + targets
+        assert ring[silo, sources[0]] == 0.5 and ring[targets[0], silo] == 0.5
+    A = torch.tensor([[0.5, 0.25, 0.25], [0.0, 1.0, 0.0], [0.5, 0.0, 0.5]])
+    assert neighbours(A, 0) == ([1, 2], [2]) and neighbours(A, 1) == ([], [0]) and neighbours(A, 2) == ([0], [0])
+    assert gossip_bytes(A, 1, numel=10) == 40 and gossip_bytes(A, 0, numel=10) == 40
+
+
+def test_mixing_from_received_buffers_equals_mix_on_the_stacked_state(model_factory):
+    states = [model_factory("lttd", seed=s).state_dict() for s in range(3)]
+    A = torch.tensor([[0.5, 0.25, 0.25], [0.0, 1.0, 0.0], [1 / 3, 1 / 3, 1 / 3]], dtype=torch.float64)
+    expected = mix(stack_states(states), A)
+    for i in range(3):
+        sources, _ = neighbours(A, i)
+        buffers = {j: silo_buffer(states[j])[0] for j in [i, *sources]}
+        spec = silo_buffer(states[i])[1]
+        mixed = load_buffer(mix_one(buffers, A[i]), spec)
+        for name, value in mixed.items():
+            torch.testing.assert_close(value, expected[name][i], rtol=1e-6, atol=1e-7, msg=name)
+    with pytest.raises(ValueError, match=r"\[1, 2\]"):
+        mix_one({0: silo_buffer(states[0])[0]}, A[0])
+
+
+def test_launching_without_torchrun_is_one_clear_error(monkeypatch):
+    for name in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(name, raising=False)
+    fed = FederationConfig(scenario="dfl", transport="distributed")
+    with pytest.raises(ConfigError, match="torchrun"):
+        connect(fed, 4)
+
+
+def test_a_process_count_unlike_the_topology_is_one_clear_error(monkeypatch):
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", "1")
+    with pytest.raises(ConfigError, match="3 processes .* 4 silos"):
+        connect(FederationConfig(scenario="dfl", transport="distributed"), 4)
+
+
+def test_ltfed_train_with_the_distributed_transport_outside_torchrun_says_how_to_launch(monkeypatch, capsys, tmp_path):
+    from ltfed.cli import main
+
+    for name in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(name, raising=False)
+    assert main(["train", "--scenario", "dfl", "--transport", "distributed", "--topology", "synthetic:4",
+                 "--out", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "torchrun" in err and len(err.strip().splitlines()) == 1
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_the_distributed_transport_runs_dfl_only():
+    with pytest.raises(ConfigError, match="transport"):
+        FederationConfig(scenario="sfl", transport="distributed")
+
+
+# --------------------------------------------------------------------------- real processes
+
+
+def _kill_all(out: Path, *procs: subprocess.Popen) -> None:
+    """SIGKILL every process this test started: the launchers and every rank that wrote its pid."""
+    pids = [p.pid for p in procs if p.poll() is None]
+    pids += [int(f.read_text()) for f in out.glob("pid*") if f.read_text().strip()]
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    for p in procs:
+        p.wait(timeout=10)
+
+
+def _env() -> dict[str, str]:
+    tests = str(Path(__file__).resolve().parents[1])
+    path = os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
+
+
+def test_four_torchrun_ranks_on_a_ring_end_with_the_simulators_silo_parameters(tmp_path):
+    out = tmp_path / "ranks"
+    out.mkdir()
+    launcher = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+                                 "4", str(WORKER), str(out)], env=_env(), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        output, _ = launcher.communicate(timeout=90)
+    finally:
+        _kill_all(out, launcher)
+    assert launcher.returncode == 0, output[-3000:]
+
+    template, silos, fed, train, A = inputs(4, transport="simulator")
+    state_path = tmp_path / "simulator.safetensors"
+    global_model = run_federation(template, silos, None, fed, train, consensus=A, progress=False,
+                                  state_path=state_path)
+    stacked = {k.removeprefix("model/"): v for k, v in read_federation_state(state_path)[1].items()
+               if k.startswith("model/")}
+    for rank in range(4):
+        mine = load_file(str(out / f"rank{rank}.safetensors"))
+        assert mine.keys() == stacked.keys()
+        for name, value in mine.items():
+            torch.testing.assert_close(value, stacked[name][rank], rtol=1e-6, atol=1e-7, msg=f"silo {rank}: {name}")
+    averaged = load_file(str(out / "global.safetensors"))
+    for name, value in global_model.state_dict().items():
+        torch.testing.assert_close(averaged[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    log = json.loads((out / "log.json").read_text())
+    assert [e["round"] for e in log] == list(range(1, ROUNDS + 1))
+    numel = silo_buffer(template.state_dict())[0].numel()
+    assert all(e["bytes_sent"] == 4 * numel for e in log)  # a ring: one float32 buffer per silo per round
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_hung_rank_makes_the_others_fail_within_the_timeout(tmp_path):
+    """Rank 1 of 3 hangs in round 2: ranks 0 and 2 exit non-zero with a TransportError naming the
+    timeout, a few seconds after it, instead of waiting for ever."""
+    out = tmp_path / "ranks"
+    out.mkdir()
+    world, timeout_s, port = 3, 4, _free_port()
+    procs = []
+    try:
+        for rank in range(world):
+            env = {**_env(), "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
+                   "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+            procs.append(subprocess.Popen([sys.executable, str(WORKER), str(out), "--fail-rank", "1",
+                                           "--timeout", str(timeout_s)], env=env, stdout=subprocess.PIPE,
+                                          stderr=subprocess.PIPE, text=True))
+        started = time.monotonic()
+        errors = {}
+        for rank in (0, 2):
+            _, errors[rank] = procs[rank].communicate(timeout=60)
+        elapsed = time.monotonic() - started
+        assert procs[1].poll() is None  # still hanging: the others did not wait for it
+    finally:
+        _kill_all(out, *procs)
+    for rank in (0, 2):
+        assert procs[rank].returncode != 0, errors[rank][-2000:]
+        assert "TransportError" in errors[rank] and "federation.timeout_s = 4 s" in errors[rank], errors[rank][-2000:]
+    assert elapsed < 45
