@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ltfed.data.recording import DrivingRecording
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BACKBONES, BackboneConfig
 from ltfed.models.steering import SteeringModel
@@ -60,6 +61,20 @@ def build_lttd(args: argparse.Namespace, device: torch.device, *, frozen: bool =
     # non-trivial statistics so that standardisation is exercised (and must agree between code paths)
     model.set_steering_statistics(0.01, 0.1)
     return model.to(device)
+
+
+def random_feature_silos(n: int, frames: int, seed: int, *, n_tokens: int = 19,
+                         dim: int = 64) -> tuple[list[DrivingRecording], list[np.ndarray]]:
+    """`n` silos of 2 episodes x frames/2 with seeded steering, and their cached "features"
+    (frames, n_tokens, dim) float32: random tokens with the compact CNN's shape (19 x 64)."""
+    rng = np.random.default_rng(seed)
+    recordings, features = [], []
+    for s in range(n):
+        recordings.append(DrivingRecording(frames=np.zeros((frames, 16, 32, 3), dtype=np.uint8),
+                                           steering_rad=(0.1 * rng.standard_normal(frames)).astype(np.float32),
+                                           episode=np.repeat(np.arange(2), frames // 2), name=f"silo{s}"))
+        features.append(rng.standard_normal((frames, n_tokens, dim)).astype(np.float32))
+    return recordings, features
 
 
 def random_frames(n: int, height: int, width: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -29,9 +29,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, write_json  # noqa: E402
+from _common import print_table, random_feature_silos, write_json  # noqa: E402
 
-from ltfed.data.recording import DrivingRecording  # noqa: E402
 from ltfed.federated.distributed import gossip_bytes, run_dfl_rank, shutdown, silo_buffer  # noqa: E402
 from ltfed.federated.overlays import build_overlay  # noqa: E402
 from ltfed.federated.simulator import FederationConfig, run_federation  # noqa: E402
@@ -46,13 +45,7 @@ SILOS, N_TOKENS, DIM, HISTORY, FRAMES = 4, 19, 64, 5, 80
 
 def inputs(args: argparse.Namespace, engine: str):
     """(template, silos, features, fed, train, A): identical in every process for the same args."""
-    rng = np.random.default_rng(args.seed)
-    silos, features = [], []
-    for s in range(SILOS):
-        silos.append(DrivingRecording(frames=np.zeros((FRAMES, 16, 32, 3), dtype=np.uint8),
-                                      steering_rad=(0.1 * rng.standard_normal(FRAMES)).astype(np.float32),
-                                      episode=np.repeat(np.arange(2), FRAMES // 2), name=f"silo{s}"))
-        features.append(rng.standard_normal((FRAMES, N_TOKENS, DIM)).astype(np.float32))
+    silos, features = random_feature_silos(SILOS, FRAMES, args.seed, n_tokens=N_TOKENS, dim=DIM)
     torch.manual_seed(args.seed)
     template = build(ModelConfig(name="lttd", history_len=HISTORY,
                                  backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=DIM, frozen=True),

@@ -27,9 +27,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, write_json  # noqa: E402
+from _common import print_table, random_feature_silos, write_json  # noqa: E402
 
-from ltfed.data.recording import DrivingRecording  # noqa: E402
 from ltfed.federated.algorithms import mix  # noqa: E402
 from ltfed.federated.simulator import ENGINES, BatchStream, federation_steering_statistics  # noqa: E402
 from ltfed.models import ModelConfig, build  # noqa: E402
@@ -46,17 +45,6 @@ def ring_matrix(n: int) -> torch.Tensor:
     return A
 
 
-def silo_data(n: int, frames: int, seed: int) -> tuple[list[DrivingRecording], list[np.ndarray]]:
-    rng = np.random.default_rng(seed)
-    recordings, features = [], []
-    for s in range(n):
-        recordings.append(DrivingRecording(frames=np.zeros((frames, 16, 32, 3), dtype=np.uint8),
-                                           steering_rad=(0.1 * rng.standard_normal(frames)).astype(np.float32),
-                                           episode=np.repeat(np.arange(2), frames // 2), name=f"silo{s}"))
-        features.append(rng.standard_normal((frames, N_TOKENS, DIM)).astype(np.float32))
-    return recordings, features
-
-
 def make_engine(name: str, n: int, args: argparse.Namespace):
     torch.manual_seed(0)
     config = ModelConfig(name="lttd", history_len=HISTORY,
@@ -65,7 +53,7 @@ def make_engine(name: str, n: int, args: argparse.Namespace):
     template = build(config)
     train = TrainConfig(runs_per_batch=args.runs_per_batch, targets_per_run=8, augment_flip=False,
                         augment_shift_px=0)
-    recordings, features = silo_data(n, 2 * 40, seed=n)
+    recordings, features = random_feature_silos(n, 2 * 40, seed=n, n_tokens=N_TOKENS, dim=DIM)
     template.set_steering_statistics(*federation_steering_statistics(recordings))
     streams = [BatchStream(r, train, HISTORY, np.random.default_rng([0, i]), True, f)
                for i, (r, f) in enumerate(zip(recordings, features))]

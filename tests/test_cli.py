@@ -164,3 +164,23 @@ def test_installed_ltfed_eval_rescores_each_checkpoint(trained_run):
         line = by_model[row["model"]]
         assert "closed_loop history" in line and "(40 frames" in line
         assert f"RMSE {row['test_closed_loop']['rmse']:.4f}" in line  # same checkpoint, same test split
+
+
+# ------------------------------------------------------------------------------ demo
+
+
+@pytest.mark.slow
+def test_demo_trains_decentralised_on_gaia_and_reports_every_model(tmp_path, capsys):
+    world = ["--set", "data.world.n_episodes=20", "--set", "data.world.frames_per_episode=20",
+             "--set", "data.world.height=16", "--set", "data.world.width=32"]
+    code = main(["demo", *TINY_MODEL, *world, "--set", "train.epochs=1", "--set", f"data.cache_dir={tmp_path}/cache",
+                 "--out", str(tmp_path / "runs"), "--no-progress"])
+    assert code == 0
+    rows = json.loads((tmp_path / "runs" / "demo" / "results.json").read_text())
+    assert [r["model"] for r in rows] == ["lttd", "single_frame", "steering_ar", "previous_steering", "constant"]
+    trained = {r["model"]: r for r in rows if r["scenario"] == "dfl"}
+    assert set(trained) == {"lttd", "single_frame"}
+    for row in trained.values():
+        assert row["topology"] == "gaia" and row["silos"] == 11 and row["overlay"] == "ring"
+        assert row["rounds"] >= 1 and row["cycle_time_ms"] > 0
+    assert "| lttd | dfl |" in capsys.readouterr().out

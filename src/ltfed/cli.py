@@ -17,8 +17,12 @@ DEMO_CONFIG = {
     # a CPU-sized fusion (the library default is the paper's h=256, d_z=1024)
     "model": {"fusion": {"hidden_dim": 128, "joint_dim": 256}},
     "train": {"epochs": 4},
+    # decentralised: DPASGD over a ring of the 11 Gaia regions, 1 local step per round, as many
+    # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.simulator.silo_train_config)
+    "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1, "eval_every": 10},
 }
-DEMO_MODELS = ("lttd", "single_frame", "steering_ar")
+# LTTD, a single-frame CNN on the same backbone, and the trivial baselines every table shows
+DEMO_MODELS = ("lttd", "single_frame", "steering_ar", "previous_steering", "constant")
 # `ltfed train --<key>` is a shortcut for --set federation.<key>=...
 FEDERATION_FLAGS = ("scenario", "topology", "overlay", "rounds", "local_steps", "transport")
 

@@ -58,7 +58,10 @@ class FederationConfig:
     topology: str = "gaia"  # a name, a .gml path or synthetic:N (ltfed.federated.topology)
     overlay: str = "ring"  # dfl: ring | mst | mbst | matcha | complete | star
     rounds: int = 0  # communication rounds (0: the data budget of train.epochs, see `rounds_for_epochs`)
-    local_steps: int = 5  # u: optimiser steps per silo between aggregations
+    # u: optimiser steps per silo between aggregations. Measured on the demo world (Gaia ring, 4 epochs
+    # of data, seed 0): u = 1, 2, 5 gave test RMSE 0.0217, 0.0231, 0.0335: fewer, staler mixes cost more
+    # accuracy than the extra communication rounds cost time
+    local_steps: int = 1
     # a silo's local batch, in runs (0: ceil(train.runs_per_batch / silos), so that all silos'
     # batches together are about the centralised batch); see `silo_train_config`
     silo_runs_per_batch: int = 0
@@ -124,10 +127,11 @@ def silo_train_config(train: TrainConfig, fed: FederationConfig, n_silos: int) -
     noisy batch is mostly noise, so the signal in a silo's normalised step shrinks like sqrt(batch).
     Averaging the silos (FedAvg, or gossip once it has mixed) cancels their noise but keeps that
     shrunken signal; scaling the lr by sqrt(train batch / silo batch) makes the silos' average move
-    like the centralised model. Measured on the demo world (Gaia, 11 silos, 2-run batches, complete
-    overlay, 4 epochs): lr 1e-3 gave test RMSE 0.0246, the scaled 3e-3 gave 0.0189 against CLL's
-    0.0181. Plain SGD's step is linear in the gradient, so averaging already restores the signal:
-    no scaling.
+    like the centralised model. Measured on the demo world (Gaia, 11 silos, ring, 2-run batches,
+    88 rounds of 2 steps): test RMSE 0.0246 at lr 1e-3, 0.0204 at the scaled 2.83e-3 (the default
+    50-step warmup keeps the silos from drifting apart early), 0.0203 on a complete overlay;
+    centralised, 4 epochs: 0.0181. Plain SGD's step is linear in the gradient, so averaging
+    already restores the signal: no scaling.
     """
     runs = fed.silo_runs_per_batch or math.ceil(train.runs_per_batch / n_silos)
     lr = train.lr
