@@ -145,16 +145,20 @@ def test_train_on_each_format_in_every_scenario(tmp_path, kind, scenario):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["sfl", "dfl"])
-def test_federated_training_on_the_official_split_uses_its_silos(tmp_path, scenario):
+@pytest.mark.parametrize("scenario", ["cll", "sfl", "dfl"])
+def test_training_on_the_official_split_uses_its_silos(tmp_path, scenario):
     net = rd.split_dataset(tmp_path / "root", silos=3, seqs_per_silo=2, test_seqs=1, frames=10)
     code, out = train(tmp_path, f"ltfed-split:{net}", "--scenario", scenario, "--topology", "synthetic:3",
                       "--rounds", "1", "--local-steps", "1")
     assert code == 0, out
     results = json.loads((tmp_path / "runs" / "real" / "results.json").read_text())[0]
-    assert results["silos"] == 3 and results["scenario"] == scenario
+    assert results["scenario"] == scenario and np.isfinite(results["test_ground_truth"]["rmse"])
     metrics = [json.loads(line) for line in (tmp_path / "runs" / "real" / "metrics.jsonl").read_text().splitlines()]
-    assert [m["round"] for m in metrics] == [1]
+    if scenario == "cll":
+        assert [m["epoch"] for m in metrics] == [1]
+    else:
+        assert results["silos"] == 3
+        assert [m["round"] for m in metrics] == [1]
 
 
 def test_federated_training_with_a_topology_of_another_size_names_both_numbers(tmp_path, capsys):
