@@ -139,7 +139,9 @@ def test_unknown_budget_and_bad_seed_count_are_config_errors(tmp_path):
         plan(TABLE2, budget="small", seeds=0, out=tmp_path)
 
 
-def test_the_small_budget_says_that_backbones_are_frozen():
-    assert budget_overrides("small", "table1")["model.backbone.frozen"] is True
-    assert "frozen" in BUDGETS["small"].note
+def test_the_small_budget_trains_end_to_end_with_the_data_budget_of_its_epochs():
+    small = budget_overrides("small", "table1")
+    assert "model.backbone.frozen" not in small  # backbones train, as in the paper
+    assert small["federation.rounds"] == 0 and small["train.epochs"] == 6  # federated: the epochs' data budget
+    assert "end to end" in BUDGETS["small"].note
     assert all(c.model in TRIVIAL_MODELS for c in trivial_cells("x"))

@@ -30,7 +30,7 @@ def register(subparsers) -> None:
                    help="table1: methods x {CLL, SFL, DFL}; table2: LTTD vs full fusion per input set; "
                         "table3: Gaia, NWS, Exodus; decomposition: LTTD's parameters vs the full tensor")
     p.add_argument("--budget", default="small", choices=list(BUDGETS), metavar="small|full",
-                   help="small: minutes on a CPU (smoke run; frozen backbones); full: the paper-like defaults "
+                   help="small: minutes on a CPU (smoke run; small world and networks); full: the paper-like defaults "
                         "(default small)")
     p.add_argument("--seeds", type=int, help="seeds per cell (default: 1 for small, 3 for full)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",

@@ -239,21 +239,22 @@ SMALL = Budget(
         # 36 episodes x 120 frames at 32x64: 25 train episodes, enough for Gaia's 11 silos
         "data.world.n_episodes": 36, "data.world.frames_per_episode": 120,
         "data.world.height": 32, "data.world.width": 64,
-        # frozen (randomly initialised) backbones: federated runs use the batched engine on cached features
-        "model.backbone.frozen": True, "model.backbone.embed_dim": 32, "model.backbone.mobilenet_width_mult": 0.35,
+        # small networks, trained end to end (backbones included)
+        "model.backbone.embed_dim": 32, "model.backbone.mobilenet_width_mult": 0.35,
         "model.fusion.hidden_dim": 64, "model.fusion.slices": 8, "model.fusion.joint_dim": 128,
-        "train.epochs": 2, "train.runs_per_batch": 2,
-        "federation.rounds": 20, "federation.local_steps": 5, "federation.eval_every": 5,
-        "federation.checkpoint_every": 5,
+        # 6 epochs of data in every scenario: federated runs take the rounds that match
+        # (federation.rounds = 0) with the federated recipe's silo batch and lr, 1 local step
+        "train.epochs": 6, "federation.rounds": 0, "federation.local_steps": 1, "federation.eval_every": 10,
+        "federation.checkpoint_every": 10,
     },
     per_table={
         # Exodus needs >= 79 train episodes: 120 x 40 frames gives 84
-        "table3": {"data.world.n_episodes": 120, "data.world.frames_per_episode": 40,
-                   "federation.rounds": 10, "federation.local_steps": 3},
+        "table3": {"data.world.n_episodes": 120, "data.world.frames_per_episode": 40},
     },
     note=("`--budget small` (a smoke run that finishes in minutes on a CPU, not the paper's setting): a small "
-          "world, a small fusion (h = 64, R = 8, d_z = 128) and **frozen, randomly initialised backbones** in "
-          "every row (trainable parameters are the heads' only), 2 epochs (CLL) or a few rounds (federated)."),
+          "world (36 x 120 frames at 32x64; 120 x 40 for table3), small networks (h = 64, R = 8, d_z = 128) "
+          "trained end to end, 6 epochs of data in every scenario (federated: the rounds that match, 1 local "
+          "step, the federated recipe's silo batch and lr)."),
 )
 FULL = Budget(
     name="full", seeds=3,
