@@ -142,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ltfed.experiments.cli import register as register_experiment
 
     register_experiment(sub)
+    from ltfed.federated.flower.cli import register as register_flower
+
+    register_flower(sub)
     p = sub.add_parser("params", help="trainable parameters versus the fully parameterised interaction")
     common(p, run_options=False)
     p.set_defaults(func=cmd_params)
