@@ -8,11 +8,8 @@ import csv
 import json
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -269,135 +266,54 @@ def test_the_apps_in_process_end_with_the_simulators_global_model(world, tmp_pat
 
 # --------------------------------------------------------------------------- a loopback deployment
 
-MARK = "LTFED_FLOWER_TEST"  # every process the deployment test starts (and their children) inherits it
-
-
-def _marked_pids(marker: str) -> list[int]:
-    """Every live process whose environment carries this test's marker: the SuperLink, SuperNodes and
-    the processes they started in their own sessions (flower-superexec, flwr-serverapp, flwr-clientapp)."""
-    needle = f"{MARK}={marker}".encode()
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            if needle in (entry / "environ").read_bytes().split(b"\0"):
-                pids.append(int(entry.name))
-        except OSError:
-            continue
-    return pids
-
-
-def _kill_marked(marker: str, procs: list[subprocess.Popen]) -> None:
-    for _ in range(3):  # a dying parent may still spawn: sweep until nothing is left
-        pids = set(_marked_pids(marker)) | {p.pid for p in procs if p.poll() is None}
-        if not pids:
-            break
-        for pid in pids:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        time.sleep(0.5)
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pass
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_for_port(port: int, proc: subprocess.Popen, log: Path, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            pytest.fail(f"the SuperLink exited ({proc.returncode}): {log.read_text()[-2000:]}")
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.3)
-    pytest.fail(f"the SuperLink did not listen on {port} within {timeout} s: {log.read_text()[-2000:]}")
-
 
 @pytest.mark.slow
 def test_a_loopback_deployment_with_tls_and_node_auth_ends_with_the_simulators_model(world):
     """SuperLink (TLS, SuperNode auth) + 2 registered SuperNodes run 2 SFL rounds and end with
     `run_federation`'s global model; a SuperNode with an unregistered key is refused."""
     import tempfile
-    import uuid
 
     from ltfed.checkpoint import load_model
-    from ltfed.federated.flower import QUIET_ENV
-    from ltfed.federated.flower.cli import make_certificates, make_node_key, write_app, write_connection
+    from ltfed.federated.flower.cli import write_app
+    from ltfed.federated.flower.deploy import LoopbackDeployment, have_tls_tools
 
-    if not (shutil.which("openssl") and shutil.which("ssh-keygen")):
+    if not have_tls_tools():
         pytest.skip("needs openssl and ssh-keygen")
     sources, cache = world
     base = Path(tempfile.mkdtemp(prefix="ltfl", dir="/tmp"))
-    marker = uuid.uuid4().hex
     tests = str(Path(__file__).resolve().parents[1])
-    env = {**os.environ, **QUIET_ENV, "FLWR_HOME": str(base / "home"), MARK: marker, "OMP_NUM_THREADS": "1",
-           "PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])}
-    bin_dir = Path(sys.executable).parent  # the SuperLink and SuperNodes start flower-superexec & co from PATH
-    env["PATH"] = os.pathsep.join([str(bin_dir), env.get("PATH", "")])
-    certs = make_certificates(base / "certs")
-    keys = [make_node_key(base / "keys" / f"node{i}") for i in range(3)]  # node2: never registered
-    port = _free_port()
-    write_connection(base / "home", "local", f"127.0.0.1:{port}", certs["ca"])
     run = flower_run(cache)
-    write_app(base / "app", to_dict(run), out=base / "out", silos=SILOS, wait_s=60)
-    procs: list[subprocess.Popen] = []
-    logs = {}
-
-    def start(name: str, args: list[str]) -> subprocess.Popen:
-        logs[name] = base / f"{name}.log"
-        with open(logs[name], "w") as handle:
-            procs.append(subprocess.Popen(args, env=env, stdout=handle, stderr=subprocess.STDOUT, cwd=base))
-        return procs[-1]
-
-    def supernode(name: str, key: Path, node_config: str) -> subprocess.Popen:
-        return start(name, [str(bin_dir / "flower-supernode"), "--root-certificates", str(certs["ca"]),
-                            "--superlink", f"127.0.0.1:{port}", "--port", str(_free_port()),
-                            "--auth-supernode-private-key", str(key.with_suffix("")), "--max-retries", "2",
-                            "--node-config", node_config])
-
+    deployment = LoopbackDeployment(base, tls=True, node_auth=True,
+                                    env={"PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])})
     try:
-        link = start("superlink", [str(bin_dir / "flower-superlink"), "--ssl-ca-certfile", str(certs["ca"]),
-                                   "--ssl-certfile", str(certs["cert"]), "--ssl-keyfile", str(certs["key"]),
-                                   "--enable-supernode-auth", "--host", "127.0.0.1", "--port", str(port),
-                                   "--database", str(base / "link.db")])
-        _wait_for_port(port, link, logs["superlink"], 30)
-        for key in keys[:SILOS]:
-            registered = subprocess.run([str(bin_dir / "flwr"), "supernode", "register", str(key), "local"], env=env,
-                                        capture_output=True, text=True, timeout=60)
-            assert registered.returncode == 0, registered.stdout + registered.stderr
-        for i in range(SILOS):
-            supernode(f"node{i}", keys[i], f'data="{sources[i]}" silo={i} cache="{cache}"')
-        intruder = supernode("intruder", keys[2], f'data="{sources[0]}" silo=0 cache="{cache}"')
-        result = subprocess.run([str(bin_dir / "flwr"), "run", str(base / "app"), "local", "--stream"], env=env,
-                                capture_output=True, text=True, timeout=180)
-        status = (base / "out" / "flower_result.json")
-        assert status.is_file(), (result.stdout + result.stderr)[-4000:]
-        assert json.loads(status.read_text())["status"] == "completed"
-        try:
-            intruder.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            pass
-        refused = logs["intruder"].read_text()
-        link_log = logs["superlink"].read_text()
-        model, _, extra = load_model(base / "out" / run.model.name)
+        with deployment:
+            keys = [deployment.make_node_key(f"node{i}") for i in range(3)]  # node2: never registered
+            write_app(base / "app", to_dict(run), out=base / "out", silos=SILOS, wait_s=60)
+            deployment.start_superlink()
+            for key in keys[:SILOS]:
+                deployment.register(key)
+            for i in range(SILOS):
+                deployment.start_supernode(f"node{i}", f'data="{sources[i]}" silo={i} cache="{cache}"', key=keys[i])
+            intruder = deployment.start_supernode("intruder", f'data="{sources[0]}" silo=0 cache="{cache}"',
+                                                  key=keys[2])
+            result = deployment.run_app(base / "app", timeout=180)
+            status = (base / "out" / "flower_result.json")
+            assert status.is_file(), (result.stdout + result.stderr)[-4000:]
+            assert json.loads(status.read_text())["status"] == "completed"
+            try:
+                intruder.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                pass
+            refused = deployment.logs["intruder"].read_text()
+            link_log = deployment.logs["superlink"].read_text()
+            model, _, extra = load_model(base / "out" / run.model.name)
+        output = deployment.log_tails()
     finally:
-        _kill_marked(marker, procs)
-        output = {name: path.read_text()[-1500:] for name, path in logs.items() if path.is_file()}
+        deployment.stop()
         shutil.rmtree(base, ignore_errors=True)
     assert extra["flower"]["silos"] == SILOS
     assert_same_state(model.state_dict(), simulator_model(run, sources).state_dict(), rtol=1e-6, atol=1e-7)
     assert intruder.returncode not in (None, 0), refused[-2000:]  # exit code 305: it could not activate
     assert "Failed to activate SuperNode" in refused, refused[-2000:]
     assert "No SuperNode found with the given public key" in link_log, link_log[-3000:]
-    assert not _marked_pids(marker), output
+    assert not deployment.alive(), output
