@@ -22,8 +22,8 @@ from test_simulator import TINY, TRAIN, brightness_world
 from ltfed.config import to_dict
 from ltfed.data.readers import ReaderConfig, read_source
 from ltfed.errors import ConfigError
-from ltfed.federated.algorithms import fedavg_round, stack_states
-from ltfed.federated.flower import (aggregate, draw_participation, optimizer_arrays, optimizer_from_arrays,
+from ltfed.federated.algorithms import draw_participation, fedavg_round, stack_states
+from ltfed.federated.flower import (aggregate, optimizer_arrays, optimizer_from_arrays,
                                     parse_node_config, pooled_rmse, require_flwr, silo_order, stream_state_config,
                                     stream_state_from_config)
 from ltfed.federated.simulator import FederationConfig, run_federation, silo_train_config

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -190,6 +191,15 @@ def fedavg(stacked: StackedState, weights: Tensor | None = None,
         else:
             out[name] = chosen.amax(dim=0)
     return out
+
+
+def draw_participation(rng: np.random.Generator, n_silos: int, fraction: float) -> Tensor:
+    """λ (n_silos,) bool for one SFL round: max(1, round(fraction · n_silos)) silos drawn from `rng`
+    without replacement (the simulator and the Flower server both draw it this way)."""
+    k = max(1, round(fraction * n_silos))
+    participation = torch.zeros(n_silos, dtype=torch.bool)
+    participation[torch.from_numpy(rng.choice(n_silos, size=k, replace=False))] = True
+    return participation
 
 
 def fedavg_round(stacked: StackedState, weights: Tensor | None = None,

@@ -35,7 +35,8 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, tile_runs
 from ltfed.errors import CheckpointError, ConfigError
 from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, consensus_distance,
-                                        fedavg, fedavg_round, fedprox_penalty, mix, stack_states, unstack_state)
+                                        draw_participation, fedavg, fedavg_round, fedprox_penalty, mix, stack_states,
+                                        unstack_state)
 from ltfed.federated.partition import GIVEN, PARTITION_SCHEMES
 from ltfed.io import atomic_path
 from ltfed.models.steering import SteeringModel
@@ -509,10 +510,7 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
         losses = engine.local_steps(fed.local_steps, lr, prox)
         stacked = engine.stacked_state()
         if fed.scenario == "sfl":
-            k = max(1, round(fed.participation * n))
-            participation = torch.zeros(n, dtype=torch.bool)
-            participation[torch.from_numpy(rng.choice(n, size=k, replace=False))] = True
-            stacked = fedavg_round(stacked, weights, participation)
+            stacked = fedavg_round(stacked, weights, draw_participation(rng, n, fed.participation))
         else:
             A = consensus if consensus_sampler is None else consensus_sampler(round_index, rng)
             stacked = mix(stacked, torch.as_tensor(A, dtype=torch.float64))

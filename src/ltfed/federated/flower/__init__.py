@@ -8,7 +8,7 @@ simulator's (`run_federation`, scenario sfl):
   the template (built with `torch.manual_seed(train.seed)`, as `train_and_evaluate` does), then
   runs `federation.rounds` rounds: every silo gets the global model and trains `local_steps`
   steps, the server draws the participation λ_i exactly as the simulator does
-  (`draw_participation`, one `default_rng(federation.seed)`) and aggregates with
+  (`ltfed.federated.algorithms.draw_participation`, one `default_rng(federation.seed)`) and aggregates with
   `fedavg_round` (optional data-size weights: `federation.weight_by_data`). Non-participating
   silos also train (their optimiser and batch stream advance), as in the simulator; they only
   have no influence on the aggregate. It evaluates the global model on a held-out set it holds
@@ -30,7 +30,6 @@ import math
 from typing import Any
 
 import numpy as np
-import torch
 from torch import Tensor
 
 from ltfed.errors import ConfigError
@@ -51,15 +50,6 @@ def require_flwr() -> Any:
         raise ConfigError("Flower is not installed: pip install 'ltfed[flower]' "
                           f"(flwr=={FLWR_VERSION})") from None
     return flwr
-
-
-def draw_participation(rng: np.random.Generator, n_silos: int, fraction: float) -> Tensor:
-    """λ (n_silos,) bool for one round, drawn exactly as `run_federation` draws it from its rng:
-    max(1, round(fraction · n)) silos chosen without replacement."""
-    k = max(1, round(fraction * n_silos))
-    participation = torch.zeros(n_silos, dtype=torch.bool)
-    participation[torch.from_numpy(rng.choice(n_silos, size=k, replace=False))] = True
-    return participation
 
 
 def aggregate(states: list[dict[str, Tensor]], weights: Tensor | None, participation: Tensor) -> dict[str, Tensor]:

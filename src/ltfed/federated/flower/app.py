@@ -34,8 +34,8 @@ from ltfed.data.features import load_or_encode
 from ltfed.data.readers import read_source
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, TransportError
-from ltfed.federated.algorithms import consensus_distance, stack_states
-from ltfed.federated.flower import (aggregate, draw_participation, optimizer_arrays, optimizer_from_arrays,
+from ltfed.federated.algorithms import consensus_distance, draw_participation, stack_states
+from ltfed.federated.flower import (aggregate, optimizer_arrays, optimizer_from_arrays,
                                     parse_node_config, payload_bytes, pooled_rmse, silo_order, stream_state_config,
                                     stream_state_from_config)
 from ltfed.federated.simulator import (LoopEngine, round_learning_rate, silo_stream, silo_train_config,
