@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -77,32 +78,28 @@ def split_dataset(root: Path, *, network: str = "carla", silos: int = 3, seqs_pe
                   test_seqs: int = 2, frames: int = 10) -> Path:
     """root/images/seq<k>/<j>.jpg and root/<network>_iros2025/{train/<s>.npz, train/train.npz, test/test.npz}."""
     net = root / f"{network}_iros2025"
-    k = 0
-    all_names, all_truths = [], []
+    sequence_ids = itertools.count()  # k, in order, over the silos then the test set
 
-    def sequence(k: int) -> tuple[list[str], list[float]]:
-        names = [f"images/seq{k}/{j:05d}.jpg" for j in range(frames)]
-        for j, name in enumerate(names):
-            write_image(root / name, k, j, size=SOURCE_SIZE)
-        return names, [angle(k, j) for j in range(frames)]
-
-    for s in range(silos):
+    def sequences(count: int) -> tuple[list[str], list[float]]:
+        """`count` new sequences of `frames` images: their file names and steering angles."""
         names, truths = [], []
-        for _ in range(seqs_per_silo):
-            n, t = sequence(k)
-            names += n
-            truths += t
-            k += 1
+        for _ in range(count):
+            k = next(sequence_ids)
+            seq = [f"images/seq{k}/{j:05d}.jpg" for j in range(frames)]
+            for j, name in enumerate(seq):
+                write_image(root / name, k, j, size=SOURCE_SIZE)
+            names += seq
+            truths += [angle(k, j) for j in range(frames)]
+        return names, truths
+
+    all_names, all_truths = [], []
+    for s in range(silos):
+        names, truths = sequences(seqs_per_silo)
         write_npz(net / "train" / f"{s}.npz", names[::-1], truths[::-1])  # the reader sorts by name
         all_names += names
         all_truths += truths
     write_npz(net / "train" / "train.npz", all_names, all_truths)
-    names, truths = [], []
-    for _ in range(test_seqs):
-        n, t = sequence(k)
-        names += n
-        truths += t
-        k += 1
+    names, truths = sequences(test_seqs)
     write_npz(net / "test" / "test.npz", names, truths)
     return net
 
