@@ -92,10 +92,7 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
         if log:
             log(entry)
 
-    sampler = None
-    if overlay.matchings:
-        def sampler(round_index: int, rng: np.random.Generator) -> np.ndarray:
-            return overlay.sample_matrix(round_index, rng)
+    sampler = overlay.sample_matrix if overlay.matchings else None  # MATCHA: A_t drawn every round
 
     started = time.perf_counter()
     transport: dict[str, Any] = {}
