@@ -16,8 +16,11 @@ from torch import Tensor
 
 def frames_to_tensor(frames: np.ndarray | Tensor) -> Tensor:
     """uint8 (..., height, width, 3) -> float32 (..., 3, height, width) in [0, 1]."""
-    tensor = torch.as_tensor(np.asarray(frames)) if not isinstance(frames, Tensor) else frames
-    return tensor.movedim(-1, -3).to(torch.float32).div_(255.0)
+    if isinstance(frames, Tensor):
+        return frames.movedim(-1, -3).to(torch.float32).div_(255.0)
+    # convert in numpy: the one copy a float conversion makes anyway, and a read-only source
+    # (a memory-mapped frame cache) never becomes a tensor that aliases it
+    return torch.from_numpy(np.asarray(frames).astype(np.float32)).movedim(-1, -3).div_(255.0)
 
 
 def history_windows(sequence: Tensor, history_len: int) -> Tensor:
