@@ -86,8 +86,8 @@ def make_model(config: ModelConfig, name: str | None = None, *, seed: int = 0) -
     model.set_steering_statistics(0.03, 0.2)
     if isinstance(model, SteeringAutoregression):  # the AR baseline starts at zero weights: give it some
         with torch.no_grad():
-            model.weights.copy_(torch.linspace(-0.3, 0.6, config.history_len))
-            model.bias.fill_(0.1)
+            model.highway.weights.copy_(torch.linspace(-0.3, 0.6, config.history_len))
+            model.highway.bias.fill_(0.1)
     return model.eval()
 
 

@@ -79,6 +79,22 @@ def test_workers_do_not_change_the_data(small_world):
 # Statistics
 
 
+def test_mirrored_episodes_are_the_same_drives_seen_in_a_mirror():
+    config = WorldConfig(seed=1, n_episodes=3, frames_per_episode=20)
+    plain = generate_world(config, workers=1)
+    mirrored = generate_world(WorldConfig(seed=1, n_episodes=3, frames_per_episode=20, mirrored_fraction=1.0),
+                              workers=1)
+
+    np.testing.assert_array_equal(mirrored.frames, plain.frames[:, :, ::-1])
+    np.testing.assert_array_equal(mirrored.steering_rad, -plain.steering_rad)
+    np.testing.assert_array_equal(mirrored.extras["curvature_ahead"], -plain.extras["curvature_ahead"])
+    np.testing.assert_array_equal(mirrored.extras["speed_mps"], plain.extras["speed_mps"])
+    for before, after in zip(plain.conditions, mirrored.conditions):
+        assert after["condition"] == before["condition"] + "_mirrored" and after["mirrored"] is True
+    half = generate_world(WorldConfig(seed=1, n_episodes=8, frames_per_episode=20, mirrored_fraction=0.5), workers=1)
+    assert 0 < sum(c.get("mirrored", False) for c in half.conditions) < 8
+
+
 def test_steering_statistics_and_staying_on_the_road(small_world):
     s = small_world.steering_rad
     assert 0.04 < s.std() < 0.3
@@ -226,7 +242,8 @@ def test_cache_key_is_stable_and_covers_every_field():
     ("field", "value"),
     [("height", 8), ("width", 4), ("n_episodes", 0), ("frames_per_episode", 1), ("fps", 0.0), ("fps", -2.0),
      ("seed", -1), ("n_episodes", 2.5), ("speed_mps", (10.0, 5.0)), ("times_of_day", ("noon",)),
-     ("weathers", ()), ("lookahead_m", float("nan")), ("curvature_distances_m", ())],
+     ("weathers", ()), ("lookahead_m", float("nan")), ("curvature_distances_m", ()), ("mirrored_fraction", 1.5),
+     ("mirrored_fraction", -0.1)],
 )
 def test_bad_config_raises_config_error_naming_the_field(field, value):
     with pytest.raises(ConfigError, match=field):

@@ -285,3 +285,81 @@ def test_rounds_for_epochs_give_the_silos_together_the_centralised_data_budget()
     assert rounds_for_epochs(train, silos, local_steps=1) == 23
     with pytest.raises(ConfigError, match="federation.rounds"):
         FederationConfig(rounds=-1)
+
+
+# --------------------------------------------------------------------------- model selection
+
+
+@pytest.mark.parametrize("selection", ["best_val", "last"])
+def test_the_global_model_is_the_best_validation_round_or_the_last(selection):
+    from ltfed.federated.simulator import BestRound
+    from ltfed.train.evaluate import evaluate
+
+    silos, validation = brightness_world(2), brightness_world(1, seed=5)[0]
+    torch.manual_seed(0)
+    fed = FederationConfig(scenario="sfl", rounds=6, local_steps=1, eval_every=2, model_selection=selection)
+    train = TrainConfig(optimizer="adam", lr=0.05, runs_per_batch=4, targets_per_run=8, augment_flip=False,
+                        augment_shift_px=0, warmup_steps=0, schedule="constant")  # a noisy, large lr
+    log, chosen = [], BestRound()
+
+    model = run_federation(build(TINY), silos, None, fed, train, progress=False, log=log.append, validation=validation,
+                           selection=chosen)
+
+    scored = [(e["round"], e["val_rmse"]) for e in log if "val_rmse" in e]
+    assert [r for r, _ in scored] == [2, 4, 6]  # every eval_every rounds and the last
+    final_rmse = evaluate(model, validation).rmse
+    if selection == "best_val":
+        best_round, best_rmse = min(scored, key=lambda item: item[1])
+        assert (chosen.round, chosen.val_rmse) == (best_round, pytest.approx(best_rmse))
+        assert final_rmse == pytest.approx(best_rmse, rel=1e-6)
+    else:
+        assert chosen.state is None and final_rmse == pytest.approx(scored[-1][1], rel=1e-6)
+
+
+def test_a_resumed_run_selects_the_same_round_as_an_uninterrupted_one(tmp_path):
+    from ltfed.federated.simulator import BestRound
+
+    silos, validation = brightness_world(2), brightness_world(1, seed=5)[0]
+    torch.manual_seed(0)
+    template = build(TINY)
+    fed = FederationConfig(scenario="sfl", rounds=5, checkpoint_every=2)
+    train = TrainConfig(optimizer="adam", lr=0.05, runs_per_batch=4, targets_per_run=8, augment_flip=False,
+                        augment_shift_px=0, warmup_steps=0, schedule="constant")
+
+    def run(path, log=None, resume=False):
+        chosen = BestRound()
+        model = run_federation(build_copy(template), silos, None, fed, train, progress=False, log=log,
+                               state_path=path, resume=resume, validation=validation, selection=chosen)
+        return final_parameters(model), chosen.round
+
+    uninterrupted, round_a = run(tmp_path / "a.safetensors")
+
+    def kill_after_round_3(entry):
+        if entry["round"] == 3:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run(tmp_path / "b.safetensors", log=kill_after_round_3)
+    resumed, round_b = run(tmp_path / "b.safetensors", resume=True)
+    assert round_a == round_b
+    for name in uninterrupted:
+        assert torch.equal(resumed[name], uninterrupted[name]), name
+
+
+def test_the_simulator_fits_the_highway_on_the_silos_summed_moments(recording_factory):
+    from dataclasses import replace
+
+    from ltfed.federated.simulator import federation_steering_statistics
+    from ltfed.train.loop import fit_closed_form
+
+    silos = brightness_world(3)
+    config = replace(TINY, fusion=replace(TINY.fusion, highway="ar_fixed"))
+    torch.manual_seed(0)
+    model = run_federation(build(config), silos, None, FederationConfig(scenario="sfl", rounds=2), TRAIN,
+                           progress=False)
+
+    reference = build(config)
+    reference.set_steering_statistics(*federation_steering_statistics(silos))
+    fit_closed_form(reference, silos)
+    torch.testing.assert_close(model.highway.weights, reference.highway.weights)
+    torch.testing.assert_close(model.highway.bias, reference.highway.bias)

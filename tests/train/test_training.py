@@ -139,8 +139,8 @@ def test_steering_autoregression_recovers_known_coefficients(recording_factory):
 
     train_model(model, recording, None, TrainConfig(), progress=False)
 
-    np.testing.assert_allclose(model.weights.numpy(), [0.0, 0.0, -0.2, 0.8], atol=0.04)
-    assert abs(model.bias.item()) < 0.02
+    np.testing.assert_allclose(model.highway.weights.numpy(), [0.0, 0.0, -0.2, 0.8], atol=0.04)
+    assert abs(model.highway.bias.item()) < 0.02
     assert evaluate(model, recording).rmse == pytest.approx(noise, rel=0.05)  # only the noise is left
 
 
@@ -268,7 +268,7 @@ def _constant_model(value: float) -> SteeringAutoregression:
     """A model that predicts `value` radians for every frame (AR with zero weights, bias = value)."""
     model = SteeringAutoregression(history_len=2)
     with torch.no_grad():
-        model.bias.fill_(value)
+        model.highway.bias.fill_(value)
     return model
 
 
@@ -328,3 +328,52 @@ def test_closed_loop_is_identical_for_the_single_frame_model(model_factory, tiny
 def test_predict_rejects_an_unknown_history_mode(model_factory, tiny_recording):
     with pytest.raises(ValueError, match="history_mode"):
         predict(model_factory("single_frame"), tiny_recording, history_mode="teacher")
+
+
+# ------------------------------------------------------------------------------ history noise
+
+
+def test_history_noise_shifts_the_history_of_a_fraction_of_runs_by_one_offset_and_never_the_targets(task):
+    from ltfed.data.windows import load_runs, tile_runs
+
+    config = TrainConfig(runs_per_batch=400, targets_per_run=8, history_noise=0.7, history_noise_fraction=0.25)
+    runs = tile_runs(task.train, targets_per_run=8)
+    rng = np.random.default_rng(0)
+
+    batch = next(loop.sample_batches(task.train, runs, config, 3, rng, with_images=False))
+
+    shift = batch.history_shift
+    assert shift.shape == batch.steering_rad.shape
+    assert torch.equal(shift, shift[:, :1].expand_as(shift))  # one offset per run
+    shifted = shift[:, 0] != 0
+    assert 0.1 < shifted.float().mean() < 0.4  # about history_noise_fraction of the runs
+    assert shift[shifted, 0].std() == pytest.approx(0.7, rel=0.3)
+    plain = load_runs(task.train, runs, history_len=3, targets_per_run=8, with_images=False)
+    assert torch.equal(batch.targets.abs(), plain.targets.abs())  # targets: the recorded steering (up to a flip)
+
+
+def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(model_factory, task):
+    from ltfed.data.windows import load_runs, tile_runs
+
+    model = model_factory("steering_ar")
+    batch = load_runs(task.train, tile_runs(task.train, targets_per_run=8)[:5], history_len=3, targets_per_run=8,
+                      with_images=False)
+    shifted = load_runs(task.train, tile_runs(task.train, targets_per_run=8)[:5], history_len=3, targets_per_run=8,
+                        with_images=False)
+    shifted.history_shift = torch.full_like(batch.steering_rad, 0.5)
+
+    moved = model.forward_batch(shifted) - model.forward_batch(batch)
+
+    # the AR is linear: shifting every real history slot by 0.5 std moves its output by 0.5 std x Σ weights
+    full = batch.valid[:, :3].all(dim=1)  # runs whose first target has a whole history
+    expected = 0.5 * model.steering_std * model.highway.weights.sum()
+    torch.testing.assert_close(moved[full, 0], expected.expand(int(full.sum())), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("field, value", [("history_noise", -0.1), ("history_noise", float("nan")),
+                                          ("history_noise_fraction", 1.5)])
+def test_bad_history_noise_is_refused_naming_the_field(field, value):
+    from ltfed.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=f"train.{field}"):
+        TrainConfig(**{field: value})

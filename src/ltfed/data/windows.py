@@ -42,6 +42,9 @@ class RunBatch:
     # (runs, length - history_len) bool: target positions that count in the loss; separate from `valid`,
     # which also marks the real history frames an unselected position still provides
     target_mask: Tensor | None = None
+    # (runs, length) float: added to the standardised steering a model reads as history (training's
+    # `history_noise`); the targets stay the recorded steering
+    history_shift: Tensor | None = None
 
     @property
     def target_valid(self) -> Tensor:

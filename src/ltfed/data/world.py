@@ -113,6 +113,11 @@ class WorldConfig:
     camera_jitter_deg: float = 0.6  # per-frame pitch/yaw/roll std is up to this
     sensor_noise_levels: float = 2.0  # std of the per-pixel noise, in 0-255 intensity levels
 
+    # Mirrored episodes: this fraction of the episodes is recorded left-right mirrored (frames flipped,
+    # steering and every signed extra negated: a country that drives on the left), and their condition
+    # gets a "_mirrored" suffix, so the condition partition puts them on silos of their own (0: none).
+    mirrored_fraction: float = 0.0
+
     # Ground-truth extras: distances ahead (m, from the rear axle) of `curvature_ahead`.
     curvature_distances_m: tuple[float, ...] = (0.0, 4.0, 8.0, 12.0, 16.0, 24.0, 32.0)
 
@@ -154,7 +159,7 @@ def validate_config(config: WorldConfig) -> None:
         "horizontal_fov_deg", "max_range_m",
     ]
     non_negative = ["driver_noise_rad", "initial_offset_m", "camera_forward_m", "camera_jitter_deg",
-                    "sensor_noise_levels", "camera_pitch_deg"]
+                    "sensor_noise_levels", "camera_pitch_deg", "mirrored_fraction"]
     for name in positive + non_negative:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -174,6 +179,8 @@ def validate_config(config: WorldConfig) -> None:
             _fail(name, f"must be a (low, high) pair of numbers, got {value!r}")
         if value[0] < low or value[1] < value[0]:
             _fail(name, f"needs {low} <= low <= high, got {value!r}")
+    if config.mirrored_fraction > 1:
+        _fail("mirrored_fraction", f"must be in [0, 1], got {config.mirrored_fraction}")
     if config.fps * config.sim_dt_s > 1.0:
         _fail("sim_dt_s", f"must not exceed the frame interval 1/fps = {1 / config.fps:.4g} s")
     if config.horizontal_fov_deg >= 170:
@@ -566,13 +573,23 @@ def render_episode(road: Road, drive: Drive, cond: dict[str, Any], config: World
 
 
 def _episode_rngs(config: WorldConfig, episode: int) -> list[np.random.Generator]:
+    """(road, driver, conditions, render, mirror) generators of one episode; adding a child keeps the others."""
     seq = np.random.SeedSequence(entropy=config.seed, spawn_key=(episode,))
-    return [np.random.default_rng(child) for child in seq.spawn(4)]
+    return [np.random.default_rng(child) for child in seq.spawn(5)]
+
+
+SIGNED_EXTRAS = ("curvature_ahead", "lateral_offset_m", "heading_error_rad", "driver_command_rad")
+
+
+def mirror_episode(frames: np.ndarray, steering: np.ndarray, extras: dict[str, np.ndarray]) -> tuple:
+    """The same drive seen in a mirror: columns reversed, every left-positive quantity negated."""
+    mirrored = {k: (-v if k in SIGNED_EXTRAS else v) for k, v in extras.items()}
+    return np.ascontiguousarray(frames[:, :, ::-1]), -steering, mirrored
 
 
 def generate_episode(config: WorldConfig, episode: int) -> dict[str, Any]:
     """Frames, steering, extras and conditions of one episode; depends only on (config, episode)."""
-    road_rng, driver_rng, cond_rng, render_rng = _episode_rngs(config, episode)
+    road_rng, driver_rng, cond_rng, render_rng, mirror_rng = _episode_rngs(config, episode)
     speed = float(driver_rng.uniform(*config.speed_mps))
     lag = float(driver_rng.uniform(*config.steering_lag_s))
     # Margin: on the inside of right curves the axle's arc-length rate exceeds the speed.
@@ -592,8 +609,11 @@ def generate_episode(config: WorldConfig, episode: int) -> dict[str, Any]:
         "speed_mps": np.full(n, speed, dtype=np.float32),
         "distance_m": drive.s.astype(np.float32),
     }
-    return {"episode": episode, "frames": frames, "steering": drive.steering.astype(np.float32),
-            "extras": extras, "conditions": cond}
+    steering = drive.steering.astype(np.float32)
+    if config.mirrored_fraction > 0 and mirror_rng.random() < config.mirrored_fraction:
+        frames, steering, extras = mirror_episode(frames, steering, extras)
+        cond.update(mirrored=True, condition=f"{cond['condition']}_mirrored")
+    return {"episode": episode, "frames": frames, "steering": steering, "extras": extras, "conditions": cond}
 
 
 def generate_world(config: WorldConfig, *, workers: int | None = None, progress: bool = False) -> DrivingRecording:

@@ -60,7 +60,7 @@ from ltfed.federated.simulator import (FederationConfig, LoopEngine, round_learn
                                        statistics_from_moments, steering_moments)
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
-from ltfed.train.loop import TrainConfig
+from ltfed.train.loop import TrainConfig, history_design_moments
 
 if TYPE_CHECKING:
     from ltfed.pipeline import RunConfig
@@ -278,6 +278,10 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     moments = all_reduce(peer, torch.tensor(steering_moments(silo), dtype=torch.float64), dist.ReduceOp.SUM,
                          "steering statistics")
     template.set_steering_statistics(*statistics_from_moments(*moments.tolist()))
+    if template.has_closed_form_part:  # the least-squares fit on all silos: sum their XᵀX and Xᵀy
+        gram, moment = history_design_moments(template, silo)
+        summed = all_reduce(peer, torch.cat([gram.flatten(), moment]), dist.ReduceOp.SUM, "least-squares moments")
+        template.fit(summed[:gram.numel()].view_as(gram), summed[gram.numel():])
     check_same_run(peer, fed, train, template)
     static = None
     if consensus is not None:

@@ -21,7 +21,7 @@ from ltfed.federated.cycle_time import CycleTimeConfig, cycle_time_ms
 from ltfed.federated.overlays import build_overlay
 from ltfed.federated.partition import (GIVEN, partition_episodes, partition_summary, resolve_scheme,
                                        silo_recordings)
-from ltfed.federated.simulator import (BatchStream, resolve_engine, rounds_for_epochs, run_federation,
+from ltfed.federated.simulator import (BatchStream, BestRound, resolve_engine, rounds_for_epochs, run_federation,
                                        silo_train_config)
 from ltfed.federated.topology import load_topology
 from ltfed.models.steering import SteeringModel
@@ -74,12 +74,15 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
         fed = dataclasses.replace(fed, rounds=rounds_for_epochs(train, silos, fed.local_steps))
         print(f"{fed.rounds} rounds of {fed.local_steps} local steps: the data budget of {train.epochs} epochs")
     own = 0 if peer is None else peer.rank  # a rank encodes (and times a step on) its own silo only
-    features = test_features = None
+    features = test_features = val_features = None
+    validation = splits.val if splits.val.n_frames else None
     if model.uses_images and not model.encodes_while_training:
         features = [load_or_encode(model, silo, run.data.cache_dir, progress=progress) if peer is None or i == own
                     else None for i, silo in enumerate(silos)]
         if own == 0:
             test_features = load_or_encode(model, splits.test, run.data.cache_dir, progress=progress)
+            if validation is not None and peer is None:
+                val_features = load_or_encode(model, validation, run.data.cache_dir, progress=progress)
     model_bits = fed.model_bits or 32 * sum(p.numel() for p in model.parameters() if p.requires_grad)
     step_ms = fed.compute_ms if fed.compute_ms is not None else measure_step_ms(model, train, silos[own],
                                                                                  features[own] if features else None)
@@ -96,6 +99,7 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
 
     started = time.perf_counter()
     transport: dict[str, Any] = {}
+    selected: dict[str, Any] = {"selected_round": fed.rounds}  # the last round, unless chosen on validation
     if peer is not None:
         lead = peer.rank == 0  # rank 0 evaluates and logs; state_path/resume: no resumable state yet
         result = run_dfl_rank(model, silos[own], splits.test if lead else None, fed, train,
@@ -106,15 +110,20 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
     else:
+        selection = BestRound()
         global_model = run_federation(model, silos, splits.test, fed, train,
                                       consensus=torch.from_numpy(overlay.A), consensus_sampler=sampler,
                                       features=features, test_features=test_features, progress=progress,
-                                      log=log_round, state_path=state_path, resume=resume)
+                                      log=log_round, state_path=state_path, resume=resume, validation=validation,
+                                      validation_features=val_features, selection=selection)
+        if selection.state is not None:
+            selected = {"selected_round": selection.round, "selected_val_rmse": selection.val_rmse}
     info = {
         "topology": topology.name, "silos": topology.n_nodes, "overlay": overlay.name, "rounds": fed.rounds,
         "local_steps": fed.local_steps, "silo_runs_per_batch": train.runs_per_batch, "silo_lr": train.lr,
         "cycle_time_ms": cycle_ms, "model_bits": model_bits,
         "measured_step_ms": step_ms, "simulated_training_ms": cycle_ms * fed.rounds,
         "simulator_seconds": time.perf_counter() - started, "engine": resolve_engine(fed, model), **transport,
+        "model_selection": fed.model_selection if "selected_val_rmse" in selected else "last", **selected,
     }
     return global_model, info

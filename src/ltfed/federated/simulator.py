@@ -41,13 +41,14 @@ from ltfed.federated.partition import GIVEN, PARTITION_SCHEMES
 from ltfed.io import atomic_path
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
-from ltfed.train.loop import (TrainConfig, epoch_runs, gradient_step, learning_rate_factor, make_optimizer, masked_mse,
-                              sample_batches)
+from ltfed.train.loop import (TrainConfig, epoch_runs, fit_closed_form, gradient_step, learning_rate_factor,
+                              make_optimizer, masked_mse, sample_batches)
 
 SCENARIOS = ("cll", "sfl", "dfl")
 LR_SCALINGS = ("auto", "none")
 TRANSPORTS = ("simulator", "distributed")
 SFL_ALGORITHMS = ("fedavg", "fedprox")
+MODEL_SELECTIONS = ("best_val", "last")
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,11 @@ class FederationConfig:
     participation: float = 1.0  # sfl: fraction of silos with λ_i = 1 each round (at least one)
     fedprox_mu: float = 0.01
     weight_by_data: bool = False  # sfl: weight silos by their number of frames (the paper: equal)
-    eval_every: int = 1  # rounds between test evaluations of the global model
+    eval_every: int = 1  # rounds between evaluations of the global model (validation and test)
+    # which global model a run returns: "best_val" (the evaluated round with the lowest validation RMSE,
+    # pooled over the validation episodes; in a real federation each silo scores its own and reports
+    # sums) | "last" (the final round's)
+    model_selection: str = "best_val"
     engine: str = "auto"  # loop (reference) | batched (vmap over silos; frozen backbone) | auto
     checkpoint_every: int = 5  # rounds between resumable states (0: none)
     # cycle-time inputs (Marfoq et al.): None = the model's real size / a step timed on this machine
@@ -102,6 +107,9 @@ class FederationConfig:
             raise ConfigError(f"federation.silo_runs_per_batch must be >= 0 (0: automatic), got {self.silo_runs_per_batch}")
         if self.lr_scaling not in LR_SCALINGS:
             raise ConfigError(f"federation.lr_scaling: unknown {self.lr_scaling!r}; valid: {list(LR_SCALINGS)}")
+        if self.model_selection not in MODEL_SELECTIONS:
+            raise ConfigError(f"federation.model_selection: unknown {self.model_selection!r}; "
+                              f"valid: {list(MODEL_SELECTIONS)}")
         if self.engine not in ("auto", "loop", "batched"):
             raise ConfigError(f"federation.engine: unknown {self.engine!r}; valid: ['auto', 'batched', 'loop']")
         if not 0 < self.participation <= 1:
@@ -279,14 +287,17 @@ class LoopEngine:
 
 
 class _LossOnTokens(nn.Module):
-    """forward(tokens, steering, valid, target_mask) -> the model's masked MSE: what vmap differentiates per silo."""
+    """forward(tokens, steering, valid, target_mask, history_shift) -> the model's masked MSE: what vmap
+    differentiates per silo."""
 
     def __init__(self, model: SteeringModel) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor, target_mask: Tensor) -> Tensor:
-        return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens, target_mask))
+    def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor, target_mask: Tensor,
+                history_shift: Tensor) -> Tensor:
+        return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens, target_mask,
+                                               history_shift))
 
 
 SILOS_PER_PASS = 64  # silos in one vmap pass (more only grows the working set beyond the caches)
@@ -317,10 +328,10 @@ class BatchedEngine:
         self.streams = streams
         self.grad_clip = train.grad_clip
         self.optimizer = _stacked_optimizer(train)
-        self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0), randomness="different")
+        self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0), randomness="different")
 
-    def _chunked_grad(self, tokens: Tensor, steering: Tensor, valid: Tensor,
-                      targets: Tensor) -> tuple[dict[str, Tensor], Tensor]:
+    def _chunked_grad(self, tokens: Tensor, steering: Tensor, valid: Tensor, targets: Tensor,
+                      shift: Tensor) -> tuple[dict[str, Tensor], Tensor]:
         """Per-silo gradients and losses, `SILOS_PER_PASS` silos per vmap pass: the working set stays
         bounded, so the cost of a round grows linearly with the number of silos."""
         n = steering.shape[0]
@@ -328,15 +339,15 @@ class BatchedEngine:
         for start in range(0, n, SILOS_PER_PASS):
             part = slice(start, start + SILOS_PER_PASS)
             g, loss = self._grad({k: v[part] for k, v in self.params.items()},
-                                 self.shared, tokens[part], steering[part], valid[part], targets[part])
+                                 self.shared, tokens[part], steering[part], valid[part], targets[part], shift[part])
             grads.append(g)
             losses.append(loss)
         if len(grads) == 1:
             return grads[0], losses[0]
         return {k: torch.cat([g[k] for g in grads]) for k in grads[0]}, torch.cat(losses)
 
-    def _loss(self, params, shared, tokens, steering, valid, targets):
-        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets))
+    def _loss(self, params, shared, tokens, steering, valid, targets, shift):
+        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, shift))
 
     def local_steps(self, steps: int, lr: float, prox: tuple[dict[str, Tensor], float] | None) -> list[float]:
         self.optimizer.lr = lr
@@ -347,9 +358,11 @@ class BatchedEngine:
             steering = torch.stack([b.steering_rad for b in batches])
             valid = torch.stack([b.valid for b in batches])
             targets = torch.stack([b.target_valid for b in batches])  # honours each silo's target mask
+            shift = torch.stack([b.history_shift if b.history_shift is not None else torch.zeros_like(b.steering_rad)
+                                 for b in batches])
             if tokens is None:  # a model that reads no frames: vmap needs a tensor, any will do
                 tokens = torch.zeros(len(batches), 1)
-            grads, loss = self._chunked_grad(tokens, steering, valid, targets)
+            grads, loss = self._chunked_grad(tokens, steering, valid, targets, shift)
             if prox is not None:
                 global_params, mu = prox
                 for k in grads:
@@ -409,14 +422,18 @@ STATE_VERSION = 1
 
 
 def save_federation_state(path: Path, *, completed_rounds: int, engine, rng: np.random.Generator,
-                          streams: list[BatchStream], fed: FederationConfig) -> None:
+                          streams: list[BatchStream], fed: FederationConfig, best: "BestRound | None" = None) -> None:
     """Everything a run needs to continue bit-identically, in ONE safetensors file (one atomic rename):
-    every silo's parameters and buffers, optimiser states, batch-stream and rng states, the round."""
+    every silo's parameters and buffers, optimiser states, batch-stream and rng states, the round,
+    and the best validation round's global model so far."""
     tensors = {f"model/{k}": v.contiguous() for k, v in engine.stacked_state().items()}
+    if best is not None and best.state is not None:
+        tensors.update({f"best/{k}": v.contiguous() for k, v in best.state.items()})
     tensors.update({f"optim/{k}": v.contiguous() for k, v in engine.optimizer_state().items()})
     tensors["rng/torch"] = torch.get_rng_state()
     meta = {"version": STATE_VERSION, "completed_rounds": completed_rounds, "rng": rng.bit_generator.state,
-            "streams": [], "federation": dataclasses.asdict(fed)}
+            "streams": [], "federation": dataclasses.asdict(fed),
+            "best": None if best is None else {"round": best.round, "val_rmse": best.val_rmse}}
     for i, stream in enumerate(streams):
         rng_state, pending = stream.state()
         meta["streams"].append(rng_state)
@@ -439,7 +456,7 @@ def read_federation_state(path: Path) -> tuple[dict, dict[str, Tensor]]:
 
 
 def _restore(path: Path, engine, rng: np.random.Generator, streams: list[BatchStream],
-             fed: FederationConfig) -> int:
+             fed: FederationConfig, best: "BestRound | None") -> int:
     meta, tensors = read_federation_state(path)
     saved = {k: v for k, v in meta["federation"].items() if k not in RESUMABLE_CHANGES}
     current = {k: v for k, v in dataclasses.asdict(fed).items() if k not in RESUMABLE_CHANGES}
@@ -452,11 +469,15 @@ def _restore(path: Path, engine, rng: np.random.Generator, streams: list[BatchSt
     rng.bit_generator.state = meta["rng"]
     for i, stream in enumerate(streams):
         stream.load_state(meta["streams"][i], tensors[f"stream/{i}"].numpy())
+    if best is not None and meta.get("best") and meta["best"]["round"]:
+        best.round, best.val_rmse = int(meta["best"]["round"]), float(meta["best"]["val_rmse"])
+        best.state = {k.removeprefix("best/"): v for k, v in tensors.items() if k.startswith("best/")}
     return int(meta["completed_rounds"])
 
 
 # a resumed run may extend its budget; the transport settings do not change the simulator's state
-RESUMABLE_CHANGES = ("rounds", "checkpoint_every", "eval_every", "transport", "timeout_s", "backend")
+RESUMABLE_CHANGES = ("rounds", "checkpoint_every", "eval_every", "transport", "timeout_s", "backend",
+                     "model_selection")
 
 
 
@@ -466,8 +487,12 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
                    features: list[np.ndarray] | None = None, test_features: np.ndarray | None = None,
                    progress: bool = True,
                    log: Callable[[dict], None] | None = None, state_path: Path | None = None,
-                   resume: bool = False) -> SteeringModel:
-    """Train `template`'s architecture across `silo_data`; returns the global model (the silos' average).
+                   resume: bool = False, validation: DrivingRecording | None = None,
+                   validation_features: np.ndarray | None = None,
+                   selection: "BestRound | None" = None) -> SteeringModel:
+    """Train `template`'s architecture across `silo_data`; returns the global model (the silos' average):
+    with `validation` and `fed.model_selection = "best_val"`, that of the evaluated round (every
+    `fed.eval_every` rounds and the last) with the lowest validation RMSE, else the last round's.
 
     consensus: A (S, S) for DFL; consensus_sampler(round, rng) -> A_t for time-varying overlays (MATCHA).
     features: per silo, cached backbone tokens (n_frames, n_tokens, d) to train on instead of frames;
@@ -475,6 +500,8 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     Every silo starts from `template`'s parameters (one initialisation, as in FedAvg/DPASGD).
     state_path: where to save the resumable state every `fed.checkpoint_every` rounds (and at the end);
     resume: continue from it, ending with exactly the parameters of an uninterrupted run.
+    validation_features: cached backbone tokens of `validation`, as `test_features`;
+    selection: a `BestRound` to fill (the selected round and its validation RMSE) under "best_val".
     """
     torch.manual_seed(fed.seed)
     rng = np.random.default_rng(fed.seed)
@@ -488,16 +515,20 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
                           "from train.epochs: rounds_for_epochs)")
     mean, std = federation_steering_statistics(silo_data)
     template.set_steering_statistics(mean, std)
+    fit_closed_form(template, silo_data)  # from the silos' summed least-squares moments
     streams = [silo_stream(data, train, template, fed.seed, i, features[i] if features is not None else None)
                for i, data in enumerate(silo_data)]
     engine = ENGINES[resolve_engine(fed, template)](template, streams, train)
     global_model = copy.deepcopy(template)
     weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
     start_round = 0
+    best = None
+    if validation is not None and fed.model_selection == "best_val":
+        best = selection if selection is not None else BestRound()
     if resume:
         if state_path is None or not Path(state_path).is_file():
             raise CheckpointError(f"cannot resume: no federation state at {state_path}")
-        start_round = _restore(Path(state_path), engine, rng, streams, fed)
+        start_round = _restore(Path(state_path), engine, rng, streams, fed, best)
         stacked = engine.stacked_state()
         global_model.load_state_dict(fedavg(stacked))
     for round_index in tqdm(range(start_round, fed.rounds), desc=f"{fed.scenario} rounds", disable=not progress,
@@ -518,17 +549,36 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
         global_model.load_state_dict(fedavg(stacked))
         entry = {"round": round_index + 1, "train_loss": float(np.mean(losses)), "lr": lr,
                  "consensus_distance": consensus_distance(stacked), "seconds": time.perf_counter() - started}
-        if test is not None and ((round_index + 1) % fed.eval_every == 0 or round_index + 1 == fed.rounds):
-            result = evaluate(global_model, test, features=test_features)
-            entry.update(test_rmse=result.rmse, test_mae=result.mae)
+        if (round_index + 1) % fed.eval_every == 0 or round_index + 1 == fed.rounds:
+            if validation is not None:
+                entry["val_rmse"] = evaluate(global_model, validation, features=validation_features).rmse
+                if best is not None:
+                    best.offer(round_index + 1, entry["val_rmse"], global_model)
+            if test is not None:
+                result = evaluate(global_model, test, features=test_features)
+                entry.update(test_rmse=result.rmse, test_mae=result.mae)
         if log:
             log(entry)
         done = round_index + 1
         if state_path is not None and fed.checkpoint_every > 0 and (done % fed.checkpoint_every == 0 or
                                                                      done == fed.rounds):
             save_federation_state(Path(state_path), completed_rounds=done, engine=engine, rng=rng, streams=streams,
-                                  fed=fed)
+                                  fed=fed, best=best)
+    if best is not None and best.state is not None:
+        global_model.load_state_dict(best.state)
     return global_model.eval()
+
+
+class BestRound:
+    """The global model of the evaluated round with the lowest validation RMSE so far (ties: the earlier)."""
+
+    def __init__(self) -> None:
+        self.round, self.val_rmse, self.state = 0, math.inf, None
+
+    def offer(self, round_number: int, val_rmse: float, model: nn.Module) -> None:
+        if val_rmse < self.val_rmse:  # a NaN never wins
+            self.round, self.val_rmse = round_number, float(val_rmse)
+            self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
 def resolve_engine(fed: FederationConfig, model: SteeringModel) -> str:

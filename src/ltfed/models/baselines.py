@@ -9,7 +9,7 @@ Temporal, fully parameterised:
 Temporal, simple:
     ConcatMLPModel      concatenation of current tokens, previous pooled frames, previous steering -> MLP
     HistoryGRUModel     a GRU over (previous pooled frame, previous steering), joined with the current frame
-Trivial (`fitted_in_closed_form`: no gradient training, one `fit` call):
+Trivial (`fitted_in_closed_form`: no gradient training; `steering_ar` is solved by one `fit` call):
     ConstantModel           the training mean
     PreviousSteeringModel   the previous steering angle
     SteeringAutoregression  linear autoregression on the previous steering angles
@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from ltfed.errors import ConfigError
 from ltfed.models.backbones import Backbone
-from ltfed.models.layers import Accumulation, FullInteraction, MaskedGRU
+from ltfed.models.layers import Accumulation, FullInteraction, MaskedGRU, SteeringHighway
 from ltfed.models.lttd import INPUT_SETS, full_interaction_parameters, vectorised_sizes
 from ltfed.models.steering import SteeringModel
 
@@ -217,9 +217,6 @@ class ConstantModel(SteeringModel):
     def head(self, tokens, history_pooled, steering_history, history_mask):
         return steering_history.new_zeros(steering_history.shape[0])
 
-    def fit(self, steering_history: Tensor, target: Tensor) -> None:
-        """Nothing to solve: the training mean is already the model's `steering_mean`."""
-
 
 class PreviousSteeringModel(SteeringModel):
     """The previous steering angle (the training mean at an episode's first frame): how far plain
@@ -232,35 +229,26 @@ class PreviousSteeringModel(SteeringModel):
     def head(self, tokens, history_pooled, steering_history, history_mask):
         return steering_history[:, -1] * history_mask[:, -1]
 
-    def fit(self, steering_history: Tensor, target: Tensor) -> None:
-        """Nothing to solve: the prediction is the input."""
-
 
 class SteeringAutoregression(SteeringModel):
     """Linear autoregression on the previous steering angles alone, fitted by least squares.
 
     s_t ≈ b + Σ_l a_l s_{t-l}; padded history enters as the training mean (0 once standardised).
     It reads no image: it measures how much of the target the steering history alone explains.
+    It is exactly the `SteeringHighway` that LTTD's `model.fusion.highway = "ar"` starts from.
     """
 
     uses_images = False
     uses_history_steering = True
     fitted_in_closed_form = True
+    has_closed_form_part = True
 
-    def __init__(self, *, history_len: int, ridge: float = 1e-6) -> None:
+    def __init__(self, *, history_len: int) -> None:
         super().__init__(history_len=history_len)
-        self.ridge = ridge
-        self.weights = nn.Parameter(torch.zeros(history_len), requires_grad=False)
-        self.bias = nn.Parameter(torch.zeros(()), requires_grad=False)
+        self.highway = SteeringHighway(history_len, trainable=False)
 
     def head(self, tokens, history_pooled, steering_history, history_mask):
-        return steering_history @ self.weights + self.bias
+        return self.highway(steering_history)
 
-    @torch.no_grad()
-    def fit(self, steering_history: Tensor, target: Tensor) -> None:
-        """steering_history (n, history_len) and target (n,), both standardised."""
-        design = torch.cat([steering_history, torch.ones_like(target)[:, None]], dim=1).double()
-        gram = design.T @ design + self.ridge * torch.eye(design.shape[1], dtype=torch.float64)
-        solution = torch.linalg.solve(gram, design.T @ target.double())
-        self.weights.copy_(solution[:-1].to(self.weights.dtype))
-        self.bias.copy_(solution[-1].to(self.bias.dtype))
+    def fit(self, gram: Tensor, moment: Tensor) -> None:
+        self.highway.fit(gram, moment)

@@ -222,3 +222,38 @@ class MaskedGRU(nn.Module):
         for t in range(sequence.shape[1]):
             hidden = torch.where(mask[:, t, None], self.cell(sequence[:, t], hidden), hidden)
         return hidden
+
+
+def least_squares(gram: Tensor, moment: Tensor, ridge: float = 1e-6) -> Tensor:
+    """Solution w of the ridge-regularised normal equations (XᵀX + ridge·I) w = Xᵀy, in float64.
+
+    gram (k, k) = XᵀX and moment (k,) = Xᵀy are sums over samples, so the silos of a federation can
+    each compute their own and the sum gives exactly the fit on all their data."""
+    gram = gram.double()
+    return torch.linalg.solve(gram + ridge * torch.eye(gram.shape[0], dtype=torch.float64), moment.double())
+
+
+class SteeringHighway(nn.Module):
+    """A linear autoregression on the standardised steering history: b + Σ_l a_l s_{t-l}.
+
+    steering_history (N, L) standardised, padded slots already zero -> (N,). Added to a fusion
+    head's output it is LSTNet's "highway": with `fit` at the closed-form least-squares solution
+    and the head's output layer starting at zero, the model starts exactly where the
+    autoregression ends and its network learns the residual the steering history cannot explain.
+    `trainable=False` keeps the fit fixed (buffers-like parameters that no optimiser touches).
+    """
+
+    def __init__(self, history_len: int, *, trainable: bool = True) -> None:
+        super().__init__()
+        self.weights = nn.Parameter(torch.zeros(history_len), requires_grad=trainable)
+        self.bias = nn.Parameter(torch.zeros(()), requires_grad=trainable)
+
+    def forward(self, steering_history: Tensor) -> Tensor:
+        return steering_history @ self.weights + self.bias
+
+    @torch.no_grad()
+    def fit(self, gram: Tensor, moment: Tensor, ridge: float = 1e-6) -> None:
+        """Set the weights and bias from the design [history (L), 1]'s XᵀX (L+1, L+1) and Xᵀy (L+1,)."""
+        solution = least_squares(gram, moment, ridge)
+        self.weights.copy_(solution[:-1].to(self.weights.dtype))
+        self.bias.copy_(solution[-1].to(self.bias.dtype))

@@ -41,6 +41,8 @@ INPUT_SETS = {
     "image+frames": ("frames", "image"),
     "image+steering": ("steering", "image"),
 }
+HIGHWAYS = ("none", "ar", "ar_fixed")
+IMAGE_TOKENS = ("all", "global")
 
 
 # --------------------------------------------------------------------------- tensor maths
@@ -159,6 +161,15 @@ class LTTDConfig:
     # LayerNorm on z before the head: a product of three factors spans orders of magnitude, and
     # normalising it made training far faster (val RMSE 0.039 -> 0.026 after 2 epochs on the demo world).
     normalize_joint: bool = True
+    # a linear autoregression on the steering history added to the output (`SteeringHighway`, LSTNet's
+    # highway): "none" | "ar" (fitted in closed form before training, the fusion's output layer starting at
+    # zero, so training starts exactly at the autoregression; then trained with the rest) | "ar_fixed" (the
+    # same, but the fit is kept fixed)
+    highway: str = "none"
+    # which current-frame tokens form M3: "all" (the backbone's global token and spatial cells) | "global"
+    # (the global token alone, n3 = 1: a linear map of the whole final feature map, so no spatial detail is
+    # lost, and attention runs over the history only)
+    image_tokens: str = "all"
 
     def __post_init__(self) -> None:
         if self.inputs not in INPUT_SETS:
@@ -172,6 +183,13 @@ class LTTDConfig:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"model.fusion.dropout must be in [0, 1), got {self.dropout}")
+        if self.image_tokens not in IMAGE_TOKENS:
+            raise ConfigError(f"model.fusion.image_tokens: unknown {self.image_tokens!r}; valid: {list(IMAGE_TOKENS)}")
+        if self.highway not in HIGHWAYS:
+            raise ConfigError(f"model.fusion.highway: unknown {self.highway!r}; valid: {list(HIGHWAYS)}")
+        if self.highway != "none" and "steering" not in self.modalities:
+            raise ConfigError(f"model.fusion.highway = {self.highway!r} reads the steering history, which "
+                              f"model.fusion.inputs = {self.inputs!r} leaves out: set highway = \"none\"")
 
     @property
     def modalities(self) -> tuple[str, ...]:

@@ -14,6 +14,7 @@ from torch import Tensor, nn
 
 from ltfed.contract import history_windows
 from ltfed.models.backbones import Backbone
+from ltfed.models.layers import SteeringHighway
 from ltfed.models.lttd import LTTDConfig, LTTDFusion, full_interaction_parameters
 
 
@@ -27,8 +28,11 @@ class SteeringModel(nn.Module):
     uses_images: bool = True  # needs the current frame
     uses_history_frames: bool = False  # needs the previous frames' features
     uses_history_steering: bool = False  # reads previous steering (so closed-loop evaluation differs)
-    # no gradient training: `ltfed.train.loop` calls `fit(steering_history, target)` (standardised) once
+    # no gradient training at all (constant, previous_steering, steering_ar)
     fitted_in_closed_form: bool = False
+    # part of the model (steering_ar; LTTD's highway) is solved in closed form from the training
+    # targets' steering history, before any gradient step: `fit(gram, moment)`
+    has_closed_form_part: bool = False
 
     def __init__(self, *, history_len: int) -> None:
         super().__init__()
@@ -39,6 +43,12 @@ class SteeringModel(nn.Module):
     def set_steering_statistics(self, mean: float, std: float) -> None:
         self.steering_mean.fill_(float(mean))
         self.steering_std.fill_(max(float(std), 1e-6))
+
+    def fit(self, gram: Tensor, moment: Tensor) -> None:
+        """Solve the closed-form part (`has_closed_form_part`) by least squares on the design
+        [standardised steering history (history_len), 1] against the standardised target:
+        gram = XᵀX (history_len + 1, history_len + 1) and moment = Xᵀy (history_len + 1,), sums over
+        the training targets (`ltfed.train.loop.history_design_moments`; a federation sums its silos')."""
 
     def encode(self, images: Tensor) -> tuple[Tensor, Tensor]:
         """images (N, 3, H, W) -> (tokens (N, n_tokens, d), pooled (N, d)): the model's `backbone`."""
@@ -74,7 +84,7 @@ class SteeringModel(nn.Module):
         """A `ltfed.data.windows.RunBatch` -> (runs, length - history_len) radians, from the cached
         tokens it carries, else from its images."""
         tokens = batch.tokens if batch.tokens is not None else self.encode_runs(batch.images, batch.valid)
-        return self.forward_tokens(tokens, batch.steering_rad, batch.valid)
+        return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=batch.history_shift)
 
     def encode_runs(self, images: Tensor | None, valid: Tensor) -> Tensor | None:
         """images (runs, length, 3, H, W) -> tokens (runs, length, n_tokens, d), each needed frame
@@ -90,9 +100,11 @@ class SteeringModel(nn.Module):
         tokens[needed.flatten()] = enc_tokens
         return tokens.view(runs, length, *enc_tokens.shape[1:])
 
-    def forward_tokens(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor) -> Tensor:
+    def forward_tokens(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor,
+                       history_shift: Tensor | None = None) -> Tensor:
         """`forward_runs` after the backbone: tokens (runs, length, n_tokens, d) (or None), steering_rad,
-        valid (runs, length) -> (runs, length - history_len) radians. Trains a head on cached features."""
+        valid (runs, length) -> (runs, length - history_len) radians. Trains a head on cached features.
+        history_shift (runs, length): added to the standardised steering read as history (`RunBatch`)."""
         runs, length = valid.shape
         hist = self.history_len
         current = pooled = None
@@ -101,8 +113,10 @@ class SteeringModel(nn.Module):
             if self.uses_history_frames:  # the global token is the pooled vector
                 pooled = history_windows(tokens[:, :, 0], hist).flatten(0, 1)
         mask = history_windows(valid, hist).flatten(0, 1)  # (runs * targets, H)
-        steering = self.standardise(steering_rad) * valid
-        steering_history = history_windows(steering, hist).flatten(0, 1)
+        steering = self.standardise(steering_rad)
+        if history_shift is not None:
+            steering = steering + history_shift
+        steering_history = history_windows(steering * valid, hist).flatten(0, 1)
         out = self.head(current, pooled, steering_history, mask)
         return self.to_radians(out).view(runs, length - hist)
 
@@ -118,7 +132,8 @@ class SteeringModel(nn.Module):
 
 
 class LTTDModel(SteeringModel):
-    """The paper's model: a backbone, the LTTD fusion (`eq:final_hypo`) and a linear head."""
+    """The paper's model: a backbone, the LTTD fusion (`eq:final_hypo`) and a linear head, plus, with
+    `fusion.highway`, a linear autoregression on the steering history added to the head's output."""
 
     uses_history_frames = True
     uses_history_steering = True
@@ -132,17 +147,36 @@ class LTTDModel(SteeringModel):
         self.uses_history_steering = "steering" in fusion.modalities
         self.output = nn.Sequential(nn.LayerNorm(fusion.joint_dim) if fusion.normalize_joint else nn.Identity(),
                                     nn.Dropout(fusion.dropout), nn.Linear(fusion.joint_dim, 1))
+        self.highway = None
+        if fusion.highway != "none":
+            self.highway = SteeringHighway(history_len, trainable=fusion.highway == "ar")
+            self.has_closed_form_part = True
+            # the fusion's contribution starts at exactly zero: the untrained model is the autoregression
+            nn.init.zeros_(self.output[-1].weight)
+            nn.init.zeros_(self.output[-1].bias)
+
+    def fit(self, gram: Tensor, moment: Tensor) -> None:
+        if self.highway is not None:
+            self.highway.fit(gram, moment)
 
     def head(self, tokens, history_pooled, steering_history, history_mask):
         if history_pooled is None:  # "image+steering": the frames modality is unused
             history_pooled = tokens.new_zeros(tokens.shape[0], self.history_len, tokens.shape[-1])
+        if self.fusion.config.image_tokens == "global":
+            tokens = tokens[:, :1]
         z = self.fusion(history_pooled, steering_history, tokens, history_mask)
-        return self.output(z).squeeze(-1)
+        out = self.output(z).squeeze(-1)
+        return out if self.highway is None else out + self.highway(steering_history)
+
+    @property
+    def image_token_count(self) -> int:
+        """n3: how many current-frame tokens the fusion reads (`fusion.image_tokens`)."""
+        return 1 if self.fusion.config.image_tokens == "global" else self.backbone.n_tokens
 
     def parameter_report(self) -> dict[str, float]:
         """Trainable parameters versus the fully parameterised interaction (the paper's decomposition rate)."""
         full = full_interaction_parameters(
-            frame_dim=self.backbone.out_dim, token_dim=self.backbone.out_dim, n_tokens=self.backbone.n_tokens,
+            frame_dim=self.backbone.out_dim, token_dim=self.backbone.out_dim, n_tokens=self.image_token_count,
             history_len=self.history_len, joint_dim=self.fusion.config.joint_dim, inputs=self.fusion.config.inputs,
         )
         fusion = sum(p.numel() for p in self.fusion.parameters()) + sum(p.numel() for p in self.output.parameters())

@@ -44,6 +44,12 @@ class TrainConfig:
     grad_clip: float = 1.0
     augment_flip: bool = True  # mirror a run's frames and negate its steering, with probability 1/2
     augment_shift_px: int = 2  # random translation of a run's frames, up to this many pixels
+    # Closed-loop robustness: `history_noise_fraction` of the training runs read a steering history shifted
+    # by one random offset per run, N(0, history_noise²) in units of the steering std, while their targets
+    # stay the recorded steering, so a model learns to correct a wrong history from what it sees. Driving
+    # on its own predictions, a model's history is wrong in just this way (0: off).
+    history_noise: float = 0.0
+    history_noise_fraction: float = 0.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -58,6 +64,10 @@ class TrainConfig:
             raise ConfigError(f"train.lr must be > 0, got {self.lr}")
         if not 0 <= self.momentum < 1:
             raise ConfigError(f"train.momentum must be in [0, 1), got {self.momentum}")
+        if not 0 <= self.history_noise < math.inf:
+            raise ConfigError(f"train.history_noise must be a finite number >= 0, got {self.history_noise}")
+        if not 0 <= self.history_noise_fraction <= 1:
+            raise ConfigError(f"train.history_noise_fraction must be in [0, 1], got {self.history_noise_fraction}")
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -111,19 +121,30 @@ def epoch_runs(recording: DrivingRecording, config: TrainConfig, rng: np.random.
 def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainConfig, history_len: int,
                    rng: np.random.Generator, with_images: bool, augment: bool = True,
                    features: np.ndarray | None = None):
-    """RunBatches over `runs`, `config.runs_per_batch` at a time, with per-run augmentation
-    (none when training on cached `features`); the recording's target mask, if any, is honoured."""
-    augment = augment and features is None
+    """RunBatches over `runs`, `config.runs_per_batch` at a time, with per-run augmentation (the image
+    augmentations are off when training on cached `features`; the history noise is not); the
+    recording's target mask, if any, is honoured."""
+    augment_images = augment and features is None
     targets = training_targets(recording)
     for start in range(0, len(runs), config.runs_per_batch):
         chunk = runs[start:start + config.runs_per_batch]
         flip = shift = None
-        if augment and config.augment_flip:
+        if augment_images and config.augment_flip:
             flip = rng.random(len(chunk)) < 0.5
-        if augment and config.augment_shift_px > 0:
+        if augment_images and config.augment_shift_px > 0:
             shift = rng.integers(-config.augment_shift_px, config.augment_shift_px + 1, size=(len(chunk), 2))
-        yield load_runs(recording, chunk, history_len=history_len, targets_per_run=config.targets_per_run,
-                        with_images=with_images, flip=flip, shift_px=shift, features=features, target_mask=targets)
+        batch = load_runs(recording, chunk, history_len=history_len, targets_per_run=config.targets_per_run,
+                          with_images=with_images, flip=flip, shift_px=shift, features=features, target_mask=targets)
+        if augment and config.history_noise > 0:
+            batch.history_shift = history_noise(config, len(chunk), batch.steering_rad.shape[1], rng)
+        yield batch
+
+
+def history_noise(config: TrainConfig, runs: int, length: int, rng: np.random.Generator) -> torch.Tensor:
+    """(runs, length) float32: per run, with probability `history_noise_fraction`, one offset
+    N(0, history_noise²) (standardised units) for its whole steering history, else zero."""
+    offsets = rng.normal(0.0, config.history_noise, size=runs) * (rng.random(runs) < config.history_noise_fraction)
+    return torch.from_numpy(np.repeat(offsets[:, None], length, axis=1).astype(np.float32))
 
 
 @dataclass
@@ -133,17 +154,34 @@ class TrainResult:
     seconds: float
 
 
-def fit_closed_form(model: SteeringModel, train: DrivingRecording) -> None:
-    """The one-call fit of a `fitted_in_closed_form` model (steering_ar's least squares; constant and
-    previous_steering have nothing to solve): `model.fit(steering history, target)`, standardised,
-    over the training targets (the recording's target mask, when it has one)."""
-    targets = training_targets(train)
-    runs = tile_runs(train, targets_per_run=256, targets=targets)
-    batch = load_runs(train, runs, history_len=model.history_len, targets_per_run=256, with_images=False,
-                      target_mask=targets)
-    steering = model.standardise(batch.steering_rad) * batch.valid
-    windows = history_windows(steering, model.history_len)[batch.target_valid]
-    model.fit(windows, model.standardise(batch.targets)[batch.target_valid])
+def history_design_moments(model: SteeringModel, recording: DrivingRecording) -> tuple[torch.Tensor, torch.Tensor]:
+    """(XᵀX (H+1, H+1), Xᵀy (H+1,)) float64 of the design X = [standardised steering history (H), 1]
+    against the standardised target y, summed over `recording`'s training targets (its target mask,
+    when it has one), standardised with the model's steering statistics: what a silo shares for the
+    least-squares fit of `SteeringModel.fit`."""
+    hist = model.history_len
+    targets = training_targets(recording)
+    runs = tile_runs(recording, targets_per_run=256, targets=targets)
+    gram, moment = torch.zeros(hist + 1, hist + 1, dtype=torch.float64), torch.zeros(hist + 1, dtype=torch.float64)
+    for start in range(0, len(runs), 64):  # bounded memory on long recordings
+        batch = load_runs(recording, runs[start:start + 64], history_len=hist, targets_per_run=256,
+                          with_images=False, target_mask=targets)
+        steering = model.standardise(batch.steering_rad) * batch.valid
+        windows = history_windows(steering, hist)[batch.target_valid].double()
+        design = torch.cat([windows, torch.ones(len(windows), 1, dtype=torch.float64)], dim=1)
+        gram += design.T @ design
+        moment += design.T @ model.standardise(batch.targets)[batch.target_valid].double()
+    return gram, moment
+
+
+def fit_closed_form(model: SteeringModel, recordings: list[DrivingRecording]) -> None:
+    """Solve the model's closed-form part (`has_closed_form_part`: steering_ar, LTTD's highway) on all
+    `recordings` from their summed `history_design_moments`: the same fit whether the training
+    data are one recording or a federation's silos."""
+    if not model.has_closed_form_part:
+        return
+    parts = [history_design_moments(model, r) for r in recordings]
+    model.fit(sum(p[0] for p in parts), sum(p[1] for p in parts))
 
 
 def train_model(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None,
@@ -154,8 +192,8 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
     rng = np.random.default_rng(config.seed)
     model.set_steering_statistics(float(np.mean(train.steering_rad)), float(np.std(train.steering_rad)))
     start_time = time.perf_counter()
-    if getattr(model, "fitted_in_closed_form", False):
-        fit_closed_form(model, train)
+    fit_closed_form(model, [train])
+    if model.fitted_in_closed_form:
         val = evaluate(model, validation).rmse if validation is not None else float("nan")
         entry = {"epoch": 0, "train_loss": float("nan"), "val_rmse": val, "seconds": time.perf_counter() - start_time}
         if log:

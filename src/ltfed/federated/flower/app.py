@@ -181,6 +181,10 @@ def server_main(grid: Grid, context: Context) -> None:
     mean, std = statistics_from_moments(*(sum(float(r[k]) for r in records) for k in ("count", "sum", "squares")))
     torch.manual_seed(run.train.seed)  # the template initialisation of train_and_evaluate
     template = build(run.model)
+    if template.has_closed_form_part and not template.fitted_in_closed_form:
+        raise ConfigError("flower: model.fusion.highway is fitted on every silo's summed least-squares moments, an "
+                          "exchange this transport does not make yet: set model.fusion.highway = \"none\", or "
+                          "train on the simulator or torch.distributed")
     template.set_steering_statistics(mean, std)
     train = silo_train_config(run.train, fed, n)
     weights = torch.tensor([float(r["frames"]) for r in records], dtype=torch.float64) if fed.weight_by_data else None
