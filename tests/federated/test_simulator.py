@@ -169,6 +169,28 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
     assert len(moved) == sum(p.requires_grad for p in template.parameters())  # every trainable tensor trained
 
 
+@pytest.mark.parametrize("highway", ["none", "ar"])
+def test_batched_engine_equals_the_loop_with_history_noise_and_rollouts(highway):
+    """The closed-loop training options (history noise, own-prediction rollouts) and the highway run under vmap
+    exactly as in the reference loop."""
+    from dataclasses import replace
+
+    from ltfed.data.features import encode_recording
+
+    silos = brightness_world(3)
+    torch.manual_seed(0)
+    template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, highway=highway)))
+    features = [encode_recording(template, s) for s in silos]
+    train = replace(TRAIN, history_noise=0.5, history_noise_jitter=0.2, history_rollout_fraction=0.5)
+    finals = {}
+    for engine in ("loop", "batched"):
+        fed = FederationConfig(scenario="sfl", rounds=3, local_steps=2, engine=engine)
+        finals[engine] = final_parameters(run_federation(build_copy(template), silos, None, fed, train,
+                                                         features=features, progress=False))
+    for name in finals["loop"]:
+        torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-5, msg=name)
+
+
 def test_batched_engine_refuses_a_trainable_backbone():
     silos = brightness_world(2)
     with pytest.raises(ConfigError, match="frozen"):

@@ -333,23 +333,37 @@ def test_predict_rejects_an_unknown_history_mode(model_factory, tiny_recording):
 # ------------------------------------------------------------------------------ history noise
 
 
-def test_history_noise_shifts_the_history_of_a_fraction_of_runs_by_one_offset_and_never_the_targets(task):
+def test_history_noise_shifts_the_history_of_a_fraction_of_runs_by_one_offset_and_never_the_targets(
+        recording_factory):
     from ltfed.data.windows import load_runs, tile_runs
 
+    recording = recording_factory([24] * 100, seed=3)
     config = TrainConfig(runs_per_batch=400, targets_per_run=8, history_noise=0.7, history_noise_fraction=0.25)
-    runs = tile_runs(task.train, targets_per_run=8)
+    runs = tile_runs(recording, targets_per_run=8)
     rng = np.random.default_rng(0)
 
-    batch = next(loop.sample_batches(task.train, runs, config, 3, rng, with_images=False))
+    batch = next(loop.sample_batches(recording, runs, config, 3, rng, with_images=False))
 
     shift = batch.history_shift
     assert shift.shape == batch.steering_rad.shape
     assert torch.equal(shift, shift[:, :1].expand_as(shift))  # one offset per run
     shifted = shift[:, 0] != 0
     assert 0.1 < shifted.float().mean() < 0.4  # about history_noise_fraction of the runs
-    assert shift[shifted, 0].std() == pytest.approx(0.7, rel=0.3)
-    plain = load_runs(task.train, runs, history_len=3, targets_per_run=8, with_images=False)
+    assert shift[shifted, 0].std() == pytest.approx(0.7, rel=0.2)
+    plain = load_runs(recording, runs, history_len=3, targets_per_run=8, with_images=False)
     assert torch.equal(batch.targets.abs(), plain.targets.abs())  # targets: the recorded steering (up to a flip)
+
+
+def test_history_noise_jitter_adds_independent_noise_per_frame_to_the_chosen_runs():
+    config = TrainConfig(history_noise=0.0, history_noise_jitter=0.3, history_noise_fraction=0.5)
+
+    shift = loop.history_noise(config, 2000, 12, np.random.default_rng(1))
+
+    chosen = (shift != 0).any(dim=1)
+    assert 0.45 < chosen.float().mean() < 0.55 and (shift[~chosen] == 0).all()
+    assert shift[chosen].std() == pytest.approx(0.3, rel=0.05)
+    steps = shift[chosen][:, 1:] - shift[chosen][:, :-1]
+    assert steps.std() == pytest.approx(0.3 * 2 ** 0.5, rel=0.05)  # independent from frame to frame
 
 
 def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(model_factory, task):
@@ -377,3 +391,41 @@ def test_bad_history_noise_is_refused_naming_the_field(field, value):
 
     with pytest.raises(ConfigError, match=f"train.{field}"):
         TrainConfig(**{field: value})
+
+
+# ------------------------------------------------------------------------------ own-prediction rollouts
+
+
+@pytest.mark.parametrize("name", ["lttd", "gru", "steering_ar"])
+def test_a_rollout_from_an_episodes_first_frame_feeds_back_exactly_the_closed_loop_predictions(model_factory,
+                                                                                              recording_factory, name):
+    from ltfed.data.windows import load_runs, tile_runs
+
+    model = model_factory(name)
+    recording = recording_factory([10, 12], seed=5)
+    runs = tile_runs(recording, targets_per_run=8)[[0, 2]]  # each starts at an episode's first frame
+    batch = load_runs(recording, runs, history_len=model.history_len, targets_per_run=8,
+                      with_images=model.uses_images)
+    tokens = model.encode_runs(batch.images, batch.valid)
+
+    own = model.rollout_history_shift(tokens, batch.steering_rad, batch.valid) + model.standardise(batch.steering_rad)
+
+    closed_loop = torch.from_numpy(predict(model, recording, history_mode="closed_loop"))
+    for row, (first, _, _) in enumerate(runs):
+        expected = model.standardise(closed_loop[first:first + 8])
+        torch.testing.assert_close(own[row, model.history_len:], expected, rtol=1e-4, atol=1e-5)
+
+
+def test_rolled_out_runs_train_on_their_own_histories_the_others_on_the_recorded_ones(model_factory, task):
+    from ltfed.data.windows import load_runs, tile_runs
+
+    model = model_factory("lttd")
+    batch = load_runs(task.train, tile_runs(task.train, targets_per_run=8)[:4], history_len=3, targets_per_run=8,
+                      with_images=True)
+    plain = model.forward_batch(batch)
+    batch.rollout = torch.tensor([True, False, True, False])
+
+    mixed = model.forward_batch(batch)
+
+    torch.testing.assert_close(mixed[[1, 3]], plain[[1, 3]])
+    assert not torch.allclose(mixed[[0, 2]], plain[[0, 2]])
