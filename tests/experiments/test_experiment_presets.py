@@ -91,15 +91,31 @@ def test_the_table3_world_leaves_a_train_episode_for_each_of_exoduss_79_silos(bu
     assert split_episodes(stand_in, run.data).train.n_episodes >= 79
 
 
-@pytest.mark.parametrize("budget", ["small", "full", "tiny"])
-@pytest.mark.parametrize("name", ["table1", "table2"])
+@pytest.mark.parametrize("budget", ["small", "medium", "full", "tiny"])
+@pytest.mark.parametrize("name", ["table1", "table2", "regimes"])
 def test_every_cell_resolves_and_fits_its_topology(name, budget, tmp_path):
     runs = plan(TABLES[name], budget=budget, seeds=2, out=tmp_path)
 
     assert len(runs) == 2 * len(TABLES[name].cells)
-    seeds = {(r.run.train.seed, r.run.federation.seed) for r in runs}
-    assert seeds == {(0, 0), (1, 1)}
+    seeds = {(r.run.train.seed, r.run.federation.seed, r.run.data.world.seed, r.run.data.split_seed) for r in runs}
+    assert seeds == {(0, 0, 0, 0), (1, 1, 1, 1)}  # a seed is another world and split, not only another init
     assert len({r.run_dir for r in runs}) == len(runs)  # one run directory per cell and seed
+
+
+def test_the_regimes_table_crosses_both_regimes_and_scenarios_with_every_baseline():
+    from ltfed.experiments.presets import REGIME_TABLE
+
+    columns = {"2 fps CLL", "2 fps DFL", "10 fps CLL", "10 fps DFL"}
+    assert {c.column for c in REGIME_TABLE.cells} == columns
+    for column in columns:
+        models = {c.model for c in REGIME_TABLE.cells if c.column == column}
+        assert models == {"lttd", "gru", "concat_mlp", "single_frame", "steering_ar", "previous_steering",
+                          "constant"}, column
+    for c in REGIME_TABLE.cells:
+        run = resolve_cell(c, table="regimes", budget="medium")
+        assert run.data.world.fps == (10.0 if c.column.startswith("10 fps") else 2.0)
+        assert run.federation.scenario == ("cll" if c.column.endswith("CLL") else "dfl")
+    assert BUDGETS["medium"].seeds == 3
 
 
 def test_table3_plans_with_exodus_when_the_topology_folder_is_set(monkeypatch, tmp_path):

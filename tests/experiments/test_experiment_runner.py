@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from ltfed.errors import ConfigError
@@ -87,3 +88,28 @@ def test_decomposition_rows_are_lttds_parameter_report():
             assert row[key] == report[key], key
     assert rows[0]["paper_setting"] and not rows[1]["paper_setting"]
     assert rows[0]["decomposition_rate"] > 1
+
+
+def test_paired_differences_pair_each_row_with_lttd_seed_by_seed_in_its_column():
+    from ltfed.experiments.report import paired_differences, paired_markdown
+
+    def row(label, column, gt, cl, reads_steering=True, seeds=(0, 1, 2)):
+        return {"row": label, "column": column, "seeds": list(seeds), "reads_steering": reads_steering,
+                "rmse_gt": {"values": gt}, "rmse_cl": {"values": cl}}
+
+    rows = [row("LTTD (ours)", "A", [0.010, 0.020, 0.030], [0.02, 0.03, 0.04]),
+            row("GRU", "A", [0.012, 0.019, 0.033], [0.03, 0.03, 0.03]),
+            row("Single", "A", [0.05, 0.05, 0.05], [], reads_steering=False),
+            row("LTTD (ours)", "B", [0.1, 0.1, 0.1], [0.1, 0.1, 0.1]),
+            row("GRU", "B", [0.2, 0.2, 0.2], [0.2, 0.2, 0.2])]
+
+    out = {(d["row"], d["column"]): d for d in paired_differences(rows)}
+
+    gru = out[("GRU", "A")]["rmse_gt"]
+    assert gru["mean"] == pytest.approx(np.mean([0.002, -0.001, 0.003])) and gru["lttd_wins"] == 2 and gru["n"] == 3
+    assert gru["std"] == pytest.approx(np.std([0.002, -0.001, 0.003], ddof=1))
+    single = out[("Single", "A")]["rmse_cl"]  # reads no steering: its closed loop is its gt-history error
+    assert single["mean"] == pytest.approx(np.mean([0.03, 0.02, 0.01])) and single["lttd_wins"] == 3
+    assert out[("GRU", "B")]["rmse_gt"]["mean"] == pytest.approx(0.1)  # paired within its own column only
+    assert ("LTTD (ours)", "A") not in out
+    assert "| GRU | A | +0.0013 ± 0.0021 | 2/3 |" in paired_markdown(list(out.values()))

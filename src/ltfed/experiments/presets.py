@@ -200,7 +200,34 @@ TABLE3 = Table(
              "implemented; a single-frame CNN on the same backbone stands in as the vision-only baseline."),
 )
 
-TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3)}
+# ------------------------------------------------------------------------- regimes: where the history is weak or strong
+
+# the embedded world at its default 2 fps (the frame explains most of the steering) and at 10 fps (the
+# previous angles do: a linear fit of them leaves a few per cent of the variance)
+REGIMES = (("2 fps", {}), ("10 fps", {"data.world.fps": 10.0}))
+REGIME_MODELS = (("LTTD (ours)", "lttd"), ("GRU (temporal)", "gru"), ("Concat-MLP (temporal)", "concat_mlp"),
+                 ("Single-frame CNN", "single_frame"), ("Steering AR (previous angles)", "steering_ar"),
+                 ("Previous steering", "previous_steering"), ("Constant (training mean)", "constant"))
+REGIME_TABLE = Table(
+    name="regimes",
+    title="LTTD against the simple temporal heads and the steering history alone, in both regimes of the world",
+    row_header="method", column_header="regime / scenario",
+    # every row in every column (the closed-form rows too: they are instant), so each column pairs its
+    # rows with LTTD seed by seed
+    cells=tuple(cell(label, f"{regime} {scenario}", model, method, **{k.replace(".", "__"): v for k, v in sets.items()})
+                for regime, sets in REGIMES
+                for scenario, method in (("CLL", "cll"), ("DFL", "ring_dpasgd"))
+                for label, model in REGIME_MODELS),
+    metrics=("rmse_gt", "rmse_cl", "mae_gt", "params", "train_seconds"),
+    caption=("The embedded world in its two regimes: 2 fps (the default: the current frame explains most of the "
+             "steering) and 10 fps (`data.world.fps = 10`, the regime of real recordings: a linear fit of the "
+             "previous angles explains almost all of it). Each model is trained centrally (CLL) and decentralised "
+             "(DFL: DPASGD on the ring overlay of `federation.topology`, Gaia's 11 non-IID silos unless "
+             "overridden) with the same data budget. Seed k shifts the world, the split, the initialisation and "
+             "the training by k, so the seeds are different worlds, not only different initialisations."),
+)
+
+TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE)}
 
 # ------------------------------------------------------------------------- decomposition (no training)
 
@@ -284,8 +311,23 @@ TINY = Budget(
     },
     note="`--budget tiny` (tests only): a 12 x 40-frame world on a 3-node synthetic topology.",
 )
-BUDGETS: dict[str, Budget] = {b.name: b for b in (SMALL, FULL, TINY)}
-PUBLIC_BUDGETS = ("small", "full")
+MEDIUM = Budget(
+    name="medium", seeds=3,
+    base={
+        # the demo's networks (h = 128, d_z = 256, R = 32) on a smaller world: 30 episodes x 240 frames at 48x96,
+        # 21 train episodes (enough for Gaia's 11 silos), 4 epochs of data in every scenario
+        "data.world.n_episodes": 30, "data.world.frames_per_episode": 240,
+        "model.fusion.hidden_dim": 128, "model.fusion.joint_dim": 256,
+        "train.epochs": 4, "federation.rounds": 0, "federation.local_steps": 1, "federation.eval_every": 10,
+        "federation.checkpoint_every": 10,
+    },
+    note=("`--budget medium` (3 seeds, sized for about 30 minutes per table of the `regimes` size on 2 CPU cores): "
+          "a 30 x 240-frame world at 48x96, the demo's networks (h = 128, R = 32, d_z = 256) trained end to end, "
+          "4 epochs of data in every scenario (federated: the rounds that match, 1 local step, the federated "
+          "recipe's silo batch and lr)."),
+)
+BUDGETS: dict[str, Budget] = {b.name: b for b in (SMALL, MEDIUM, FULL, TINY)}
+PUBLIC_BUDGETS = ("small", "medium", "full")
 
 
 def budget_overrides(budget: str, table: str) -> dict[str, Any]:

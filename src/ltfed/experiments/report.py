@@ -54,6 +54,59 @@ def markdown_table(table: Table, rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+OURS = "LTTD (ours)"
+PAIRED_METRICS = ("rmse_gt", "rmse_cl")
+
+
+def paired_differences(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """For every row beside `OURS`'s in the same column: per seed, (its RMSE - LTTD's RMSE), with the mean
+    and sample std of those differences and how many seeds LTTD is at or below it (positive = LTTD better).
+
+    Pairing seed by seed removes what the seeds share (the world, the split), so a difference smaller than
+    either row's own std can still be consistent."""
+    ours = {row["column"]: row for row in rows if row["row"] == OURS}
+    out = []
+    for row in rows:
+        mine = ours.get(row["column"])
+        if mine is None or row is mine:
+            continue
+        entry = {"row": row["row"], "column": row["column"], "seeds": []}
+        for key in PAIRED_METRICS:
+            if key in CLOSED_LOOP_METRICS and not row["reads_steering"]:
+                theirs_values = row[CLOSED_LOOP_METRICS[key]]["values"]  # closed loop = gt history for it
+            else:
+                theirs_values = row[key]["values"]
+            pairs = [(t, o) for seed, t, o in zip(row["seeds"], theirs_values, mine[key]["values"])
+                     if seed in mine["seeds"]]
+            differences = [t - o for t, o in pairs]
+            entry[key] = {**_stat(differences), "lttd_wins": sum(d >= 0 for d in differences), "n": len(differences)}
+        out.append(entry)
+    return out
+
+
+def _stat(values: list[float]) -> dict[str, Any]:
+    if not values:
+        return {"mean": None, "std": None}
+    return {"mean": float(np.mean(values)), "std": float(np.std(values, ddof=1)) if len(values) > 1 else None}
+
+
+def paired_markdown(differences: list[dict[str, Any]]) -> str:
+    lines = [f"| method | column | RMSE (gt) minus {OURS}'s | LTTD at or below (seeds) | "
+             f"RMSE (closed loop) minus {OURS}'s | LTTD at or below (seeds) |", "|---|---|---|---|---|---|"]
+    for d in differences:
+        cells = []
+        for key in PAIRED_METRICS:
+            stat = d[key]
+            cells += [format_stat(stat, 4) if stat["mean"] is None else _signed(stat), f"{stat['lttd_wins']}/{stat['n']}"]
+        lines.append(f"| {d['row']} | {d['column']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _signed(stat: dict[str, Any]) -> str:
+    text = f"{stat['mean']:+.4f}"
+    return text + (f" ± {stat['std']:.4f}" if stat["std"] is not None else "")
+
+
 def _provenance(result: ExperimentResult, command: str, seeds: list[int]) -> str:
     budget = BUDGETS.get(result.budget)
     return (f"Command: `{command}`  \nHardware: {hardware()}  \n"
@@ -68,9 +121,14 @@ def write_table(table: Table, result: ExperimentResult, *, command: str) -> str:
     out = result.out_dir
     out.mkdir(parents=True, exist_ok=True)
     seeds = sorted({s for row in result.rows for s in row["seeds"]})
+    differences = paired_differences(result.rows)
+    paired = ""
+    if differences:
+        paired = (f"\nPaired per seed, each row against {OURS} in the same column (positive: LTTD's error is "
+                  f"lower; `n/m`: the seeds where LTTD is at or below it):\n\n{paired_markdown(differences)}\n")
     text = (f"# {table.title}\n\n{_provenance(result, command, seeds)}\n{table.caption}\n\n"
-            f"{markdown_table(table, result.rows)}\n\n{HONESTY} RMSE and MAE in radians, pooled over every "
-            f"test frame of the held-out episodes. Each cell's runs: `cells/<cell>/seed<S>/` (config, "
+            f"{markdown_table(table, result.rows)}\n{paired}\n{HONESTY} RMSE and MAE in radians, pooled over "
+            f"every test frame of the held-out episodes. Each cell's runs: `cells/<cell>/seed<S>/` (config, "
             f"metrics, checkpoints, report, plots).\n")
     write_text(out / f"{table.name}.md", text)
     write_text(out / f"{table.name}.csv", table_csv(result.rows))
@@ -78,6 +136,7 @@ def write_table(table: Table, result: ExperimentResult, *, command: str) -> str:
         "experiment": table.name, "title": table.title, "caption": table.caption, "budget": result.budget,
         "seeds": seeds, "command": command, "hardware": hardware(), "wall_seconds": result.seconds,
         "ran": [str(p) for p in result.ran], "reused": [str(p) for p in result.reused], "rows": result.rows,
+        "paired_differences": differences,
     })
     plot_rmse(table, result.rows, out / f"{table.name}_rmse.png")
     plot_params(table, result.rows, out / f"{table.name}_params.png")

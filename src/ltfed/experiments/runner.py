@@ -89,8 +89,9 @@ def plan(table: Table, *, budget: str, seeds: int, out: Path, overrides: Sequenc
          data: str | None = None) -> list[CellRun]:
     """Every (cell, seed) of `table`, resolved and checked before anything is trained.
 
-    Seed k (0-based) sets train.seed and federation.seed to the resolved values + k, so
-    `--set train.seed=10 --seeds 3` runs seeds 10, 11, 12.
+    Seed k (0-based) sets train.seed, federation.seed, data.world.seed and data.split_seed to the
+    resolved values + k, so `--set train.seed=10 --seeds 3` runs seeds 10, 11, 12, each on its own
+    world and split: a ranking that holds over the seeds holds over test sets, not one test set.
     """
     if seeds < 1:
         raise ConfigError(f"--seeds must be >= 1, got {seeds}")
@@ -99,8 +100,9 @@ def plan(table: Table, *, budget: str, seeds: int, out: Path, overrides: Sequenc
         run = resolve_cell(cell, table=table.name, budget=budget, overrides=overrides, data=data)
         check_feasible(run, cell)
         for k in range(seeds):
+            world = replace(run.data.world, seed=run.data.world.seed + k)
             seeded = replace(run, name=f"seed{run.train.seed + k}", out_dir=str(out / "cells" / cell.id),
-                             train=replace(run.train, seed=run.train.seed + k),
+                             data=replace(run.data, world=world, split_seed=run.data.split_seed + k), train=replace(run.train, seed=run.train.seed + k),
                              federation=replace(run.federation, seed=run.federation.seed + k))
             runs.append(CellRun(cell, run.train.seed + k, seeded))
     return runs

@@ -43,6 +43,7 @@ INPUT_SETS = {
 }
 HIGHWAYS = ("none", "ar", "ar_fixed")
 IMAGE_TOKENS = ("all", "global")
+STEERING_TOKENS = ("per_step", "vector")
 
 
 # --------------------------------------------------------------------------- tensor maths
@@ -170,6 +171,12 @@ class LTTDConfig:
     # (the global token alone, n3 = 1: a linear map of the whole final feature map, so no spatial detail is
     # lost, and attention runs over the history only)
     image_tokens: str = "all"
+    # how the steering history forms M2: "per_step" (n2 = history_len elements of one angle each) | "vector"
+    # (n2 = 1 element holding the whole standardised history and its validity bits, d2 = 2·history_len).
+    # Attention mixes the elements of a modality with positive weights that sum to one, so per step the
+    # fusion can hardly form a signed combination such as an extrapolation 2·s_{t-1} - s_{t-2}; as one
+    # vector, the embedding MLP forms any such combination directly.
+    steering_tokens: str = "per_step"
 
     def __post_init__(self) -> None:
         if self.inputs not in INPUT_SETS:
@@ -183,6 +190,9 @@ class LTTDConfig:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"model.fusion.dropout must be in [0, 1), got {self.dropout}")
+        if self.steering_tokens not in STEERING_TOKENS:
+            raise ConfigError(f"model.fusion.steering_tokens: unknown {self.steering_tokens!r}; "
+                              f"valid: {list(STEERING_TOKENS)}")
         if self.image_tokens not in IMAGE_TOKENS:
             raise ConfigError(f"model.fusion.image_tokens: unknown {self.image_tokens!r}; valid: {list(IMAGE_TOKENS)}")
         if self.highway not in HIGHWAYS:
@@ -208,14 +218,14 @@ class LTTDFusion(nn.Module):
         self.history_len = history_len
         h, g, r = config.hidden_dim, config.glimpses, config.slices
         rank = h // r
-        in_dims = {"frames": frame_dim, "steering": 1, "image": token_dim}
+        self.steering_vector = config.steering_tokens == "vector"
+        in_dims = {"frames": frame_dim, "steering": 2 * history_len if self.steering_vector else 1, "image": token_dim}
         self.modalities = config.modalities
         self.embed = nn.ModuleDict({m: nn.Linear(in_dims[m], h) for m in self.modalities})
         # learned lag embedding of the history slots (oldest first); the image tokens carry
-        # their own positional embedding from the backbone.
-        self.lag_embedding = nn.ParameterDict(
-            {m: nn.Parameter(torch.zeros(history_len, h)) for m in self.modalities if m != "image"}
-        )
+        # their own positional embedding from the backbone, a steering vector its order.
+        per_slot = [m for m in self.modalities if m == "frames" or (m == "steering" and not self.steering_vector)]
+        self.lag_embedding = nn.ParameterDict({m: nn.Parameter(torch.zeros(history_len, h)) for m in per_slot})
         self.dropout = nn.Dropout(config.dropout)
         # attention side: per glimpse and modality, W_l = [W_l1 | ... | W_lR]  (h -> R * p)
         self.attention_proj = nn.ModuleDict({m: nn.Linear(h, g * r * rank, bias=False) for m in self.modalities})
@@ -229,10 +239,15 @@ class LTTDFusion(nn.Module):
         self.out_dim = config.joint_dim
 
     def embed_modalities(
-        self, frames: Tensor, steering: Tensor, tokens: Tensor
+        self, frames: Tensor, steering: Tensor, tokens: Tensor, valid: Tensor | None = None
     ) -> dict[str, Tensor]:
-        """Embedded modalities E_l, each (batch, n_l, h)."""
-        raw = {"frames": frames, "steering": steering.unsqueeze(-1), "image": tokens}
+        """Embedded modalities E_l, each (batch, n_l, h); valid (batch, history_len): the real history slots."""
+        if self.steering_vector:  # (batch, 1, 2 * history_len): the angles and which of them are real
+            bits = torch.ones_like(steering) if valid is None else valid.to(steering.dtype)
+            steering_input = torch.cat([steering, bits], dim=-1).unsqueeze(1)
+        else:
+            steering_input = steering.unsqueeze(-1)
+        raw = {"frames": frames, "steering": steering_input, "image": tokens}
         embedded = {}
         for m in self.modalities:
             x = self.embed[m](raw[m])
@@ -244,7 +259,8 @@ class LTTDFusion(nn.Module):
     def attention(self, embedded: dict[str, Tensor], history_mask: Tensor | None) -> Tensor:
         """Attention maps (batch, glimpses, n_1, ..., n_L) over the present modalities."""
         g, r = self.config.glimpses, self.config.slices
-        masks = [None if m == "image" else history_mask for m in self.modalities]
+        masks = [history_mask if m == "frames" or (m == "steering" and not self.steering_vector) else None
+                 for m in self.modalities]
         factors = []  # per modality (batch, glimpses, n_l, R, p)
         for m in self.modalities:
             projected = self.attention_proj[m](embedded[m])
@@ -254,11 +270,12 @@ class LTTDFusion(nn.Module):
     def forward(self, frames: Tensor, steering: Tensor, tokens: Tensor, history_mask: Tensor | None = None) -> Tensor:
         """frames (batch, history_len, d1), steering (batch, history_len), tokens (batch, n_tokens, d3),
         history_mask (batch, history_len) bool (True = real history) -> z (batch, d_z)."""
+        valid = history_mask
         if history_mask is not None:
             frames = frames * history_mask[..., None]  # padded content never matters
             steering = steering * history_mask
             history_mask = attend_empty_history(history_mask)
-        embedded = self.embed_modalities(frames, steering, tokens)
+        embedded = self.embed_modalities(frames, steering, tokens, valid)
         maps = self.attention(embedded, history_mask)
         values = [self.joint_proj[m](embedded[m]) for m in self.modalities]
         # W_z is shared by the glimpses, so Σ_g z_g = z(Σ_g M_g): one contraction instead of one per glimpse
