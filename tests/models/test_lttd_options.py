@@ -1,4 +1,5 @@
-"""LTTD's steering highway (`model.fusion.highway`): a closed-form autoregression the fusion learns a residual on."""
+"""LTTD's options beyond the paper: the steering highway (`model.fusion.highway`, a closed-form autoregression
+the fusion learns a residual on) and how the image and the steering history become tokens."""
 
 from __future__ import annotations
 
@@ -95,3 +96,52 @@ def test_without_the_highway_lttd_has_none(tiny_model_config):
 def test_bad_highway_configs_name_the_field(changes, field):
     with pytest.raises(ConfigError, match=field):
         LTTDConfig(hidden_dim=32, slices=4, **changes)
+
+
+def _options(tiny_model_config, **changes):
+    torch.manual_seed(0)
+    return build(replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, **changes))).eval()
+
+
+def _head_inputs(model, batch=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    d, n = model.backbone.out_dim, model.backbone.n_tokens
+    tokens = torch.randn(batch, n, d, generator=g)
+    pooled = torch.randn(batch, model.history_len, d, generator=g)
+    steering = torch.randn(batch, model.history_len, generator=g)
+    mask = torch.ones(batch, model.history_len, dtype=torch.bool)
+    mask[0, :2] = False  # a sample near its episode's start
+    mask[1] = False  # an episode's first frame: no history at all
+    return tokens, pooled, steering * mask, mask
+
+
+def test_global_image_tokens_read_the_global_token_alone(tiny_model_config):
+    model = _options(tiny_model_config, image_tokens="global")
+    tokens, pooled, steering, mask = _head_inputs(model)
+    changed = tokens.clone()
+    changed[:, 1:] = torch.randn_like(changed[:, 1:])  # every spatial cell
+
+    torch.testing.assert_close(model.head(changed, pooled, steering, mask), model.head(tokens, pooled, steering, mask))
+    assert model.image_token_count == 1 and model.parameter_report()["full_interaction"] < \
+        _options(tiny_model_config).parameter_report()["full_interaction"]
+
+
+def test_a_steering_vector_ignores_padded_slots_and_still_reads_every_real_one(tiny_model_config):
+    model = _options(tiny_model_config, steering_tokens="vector")
+    tokens, pooled, steering, mask = _head_inputs(model)
+    padded = steering.clone()
+    padded[0, :2] = 5.0  # garbage where there is no history
+    padded[1] = -3.0
+    base = model.head(tokens, pooled, steering * mask, mask)
+
+    torch.testing.assert_close(model.fusion(pooled, padded, tokens, mask), model.fusion(pooled, steering, tokens, mask))
+    for slot in range(model.history_len):  # each real slot moves the prediction
+        moved = steering.clone()
+        moved[2:, slot] += 0.5
+        assert not torch.allclose(model.head(tokens, pooled, moved, mask)[2:], base[2:]), slot
+
+
+def test_bad_token_layouts_name_the_field():
+    for field in ("image_tokens", "steering_tokens"):
+        with pytest.raises(ConfigError, match=f"model.fusion.{field}"):
+            LTTDConfig(hidden_dim=32, slices=4, **{field: "patches"})
