@@ -126,22 +126,27 @@ def test_global_image_tokens_read_the_global_token_alone(tiny_model_config):
         _options(tiny_model_config).parameter_report()["full_interaction"]
 
 
-def test_a_steering_vector_ignores_padded_slots_and_still_reads_every_real_one(tiny_model_config):
-    model = _options(tiny_model_config, steering_tokens="vector")
+@pytest.mark.parametrize("modality", ["steering", "frames"])
+def test_a_history_vector_ignores_padded_slots_and_still_reads_every_real_one(tiny_model_config, modality):
+    model = _options(tiny_model_config, **{"steering": {"steering_tokens": "vector"}, "frames": {"frame_tokens": "vector"}}[modality])
     tokens, pooled, steering, mask = _head_inputs(model)
-    padded = steering.clone()
+    history = {"steering": steering, "frames": pooled}[modality]
+    padded = history.clone()
     padded[0, :2] = 5.0  # garbage where there is no history
     padded[1] = -3.0
-    base = model.head(tokens, pooled, steering * mask, mask)
+    inputs = {"steering": steering, "frames": pooled}
 
-    torch.testing.assert_close(model.fusion(pooled, padded, tokens, mask), model.fusion(pooled, steering, tokens, mask))
-    for slot in range(model.history_len):  # each real slot moves the prediction
-        moved = steering.clone()
+    def fusion(**replaced):
+        return model.fusion(replaced.get("frames", pooled), replaced.get("steering", steering), tokens, mask)
+
+    torch.testing.assert_close(fusion(**{modality: padded}), fusion())
+    for slot in range(model.history_len):  # each real slot moves the joint representation
+        moved = inputs[modality].clone()
         moved[2:, slot] += 0.5
-        assert not torch.allclose(model.head(tokens, pooled, moved, mask)[2:], base[2:]), slot
+        assert not torch.allclose(fusion(**{modality: moved})[2:], fusion()[2:]), slot
 
 
 def test_bad_token_layouts_name_the_field():
-    for field in ("image_tokens", "steering_tokens"):
+    for field in ("image_tokens", "steering_tokens", "frame_tokens"):
         with pytest.raises(ConfigError, match=f"model.fusion.{field}"):
             LTTDConfig(hidden_dim=32, slices=4, **{field: "patches"})

@@ -43,7 +43,7 @@ INPUT_SETS = {
 }
 HIGHWAYS = ("none", "ar", "ar_fixed")
 IMAGE_TOKENS = ("all", "global")
-STEERING_TOKENS = ("per_step", "vector")
+HISTORY_TOKENS = ("per_step", "vector")
 
 
 # --------------------------------------------------------------------------- tensor maths
@@ -177,6 +177,10 @@ class LTTDConfig:
     # fusion can hardly form a signed combination such as an extrapolation 2·s_{t-1} - s_{t-2}; as one
     # vector, the embedding MLP forms any such combination directly.
     steering_tokens: str = "per_step"
+    # the same choice for the previous frames' pooled features M1: "per_step" (n1 = history_len elements of d
+    # each) | "vector" (n1 = 1 element: every previous frame's features concatenated, d1 = history_len·d, so
+    # differences between frames, the motion, are one linear map away)
+    frame_tokens: str = "per_step"
 
     def __post_init__(self) -> None:
         if self.inputs not in INPUT_SETS:
@@ -190,9 +194,9 @@ class LTTDConfig:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"model.fusion.dropout must be in [0, 1), got {self.dropout}")
-        if self.steering_tokens not in STEERING_TOKENS:
-            raise ConfigError(f"model.fusion.steering_tokens: unknown {self.steering_tokens!r}; "
-                              f"valid: {list(STEERING_TOKENS)}")
+        for name in ("steering_tokens", "frame_tokens"):
+            if getattr(self, name) not in HISTORY_TOKENS:
+                raise ConfigError(f"model.fusion.{name}: unknown {getattr(self, name)!r}; valid: {list(HISTORY_TOKENS)}")
         if self.image_tokens not in IMAGE_TOKENS:
             raise ConfigError(f"model.fusion.image_tokens: unknown {self.image_tokens!r}; valid: {list(IMAGE_TOKENS)}")
         if self.highway not in HIGHWAYS:
@@ -218,13 +222,16 @@ class LTTDFusion(nn.Module):
         self.history_len = history_len
         h, g, r = config.hidden_dim, config.glimpses, config.slices
         rank = h // r
-        self.steering_vector = config.steering_tokens == "vector"
-        in_dims = {"frames": frame_dim, "steering": 2 * history_len if self.steering_vector else 1, "image": token_dim}
+        # the history modalities given as one vector each (n_l = 1) instead of one element per previous step
+        self.vectors = {m for m, layout in (("frames", config.frame_tokens), ("steering", config.steering_tokens))
+                        if layout == "vector"}
+        in_dims = {"frames": (frame_dim + 1) * history_len if "frames" in self.vectors else frame_dim,
+                   "steering": 2 * history_len if "steering" in self.vectors else 1, "image": token_dim}
         self.modalities = config.modalities
         self.embed = nn.ModuleDict({m: nn.Linear(in_dims[m], h) for m in self.modalities})
         # learned lag embedding of the history slots (oldest first); the image tokens carry
-        # their own positional embedding from the backbone, a steering vector its order.
-        per_slot = [m for m in self.modalities if m == "frames" or (m == "steering" and not self.steering_vector)]
+        # their own positional embedding from the backbone, a history vector its order.
+        per_slot = [m for m in self.modalities if m != "image" and m not in self.vectors]
         self.lag_embedding = nn.ParameterDict({m: nn.Parameter(torch.zeros(history_len, h)) for m in per_slot})
         self.dropout = nn.Dropout(config.dropout)
         # attention side: per glimpse and modality, W_l = [W_l1 | ... | W_lR]  (h -> R * p)
@@ -242,12 +249,12 @@ class LTTDFusion(nn.Module):
         self, frames: Tensor, steering: Tensor, tokens: Tensor, valid: Tensor | None = None
     ) -> dict[str, Tensor]:
         """Embedded modalities E_l, each (batch, n_l, h); valid (batch, history_len): the real history slots."""
-        if self.steering_vector:  # (batch, 1, 2 * history_len): the angles and which of them are real
-            bits = torch.ones_like(steering) if valid is None else valid.to(steering.dtype)
-            steering_input = torch.cat([steering, bits], dim=-1).unsqueeze(1)
-        else:
-            steering_input = steering.unsqueeze(-1)
-        raw = {"frames": frames, "steering": steering_input, "image": tokens}
+        bits = torch.ones_like(steering) if valid is None else valid.to(steering.dtype)  # which slots are real
+        raw = {"frames": frames, "steering": steering.unsqueeze(-1), "image": tokens}
+        if "steering" in self.vectors:  # (batch, 1, 2 * history_len): the angles and their validity
+            raw["steering"] = torch.cat([steering, bits], dim=-1).unsqueeze(1)
+        if "frames" in self.vectors:  # (batch, 1, history_len * (d + 1)): the frames and their validity
+            raw["frames"] = torch.cat([frames.flatten(1), bits], dim=-1).unsqueeze(1)
         embedded = {}
         for m in self.modalities:
             x = self.embed[m](raw[m])
@@ -259,8 +266,7 @@ class LTTDFusion(nn.Module):
     def attention(self, embedded: dict[str, Tensor], history_mask: Tensor | None) -> Tensor:
         """Attention maps (batch, glimpses, n_1, ..., n_L) over the present modalities."""
         g, r = self.config.glimpses, self.config.slices
-        masks = [history_mask if m == "frames" or (m == "steering" and not self.steering_vector) else None
-                 for m in self.modalities]
+        masks = [None if m == "image" or m in self.vectors else history_mask for m in self.modalities]
         factors = []  # per modality (batch, glimpses, n_l, R, p)
         for m in self.modalities:
             projected = self.attention_proj[m](embedded[m])
