@@ -22,7 +22,7 @@ import torch
 from ltfed.data.recording import DrivingRecording
 from ltfed.models import ModelConfig, SteeringModel, build
 from ltfed.models.backbones import BackboneConfig
-from ltfed.models.baselines import FullFusionConfig, SteeringAutoregression
+from ltfed.models.baselines import FullFusionConfig
 from ltfed.models.lttd import LTTDConfig
 
 HEIGHT, WIDTH = 16, 32
@@ -78,16 +78,22 @@ def tiny_model_config() -> ModelConfig:
 
 
 def make_model(config: ModelConfig, name: str | None = None, *, seed: int = 0) -> SteeringModel:
-    """A seeded model in eval mode, with non-trivial steering statistics and (for the AR) weights."""
+    """A seeded model in eval mode, with non-trivial steering statistics and, as if partway through
+    training, non-zero weights where a fresh model has zeros: the steering highway (the AR baseline's
+    and LTTD's, fitted in closed form before training) and LTTD's output layer (zero while the highway
+    alone predicts)."""
     if name is not None:
         config = replace(config, name=name)
     torch.manual_seed(seed)
     model = build(config)
     model.set_steering_statistics(0.03, 0.2)
-    if isinstance(model, SteeringAutoregression):  # the AR baseline starts at zero weights: give it some
+    highway = getattr(model, "highway", None)
+    if highway is not None:
         with torch.no_grad():
-            model.highway.weights.copy_(torch.linspace(-0.3, 0.6, config.history_len))
-            model.highway.bias.fill_(0.1)
+            highway.weights.copy_(torch.linspace(-0.3, 0.6, config.history_len))
+            highway.bias.fill_(0.1)
+            if hasattr(model, "output"):
+                torch.nn.init.normal_(model.output[-1].weight, std=0.1)
     return model.eval()
 
 

@@ -21,8 +21,9 @@ DEMO_CONFIG = {
     # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.simulator.silo_train_config)
     "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1, "eval_every": 10},
 }
-# LTTD, a single-frame CNN on the same backbone, and the trivial baselines every table shows
-DEMO_MODELS = ("lttd", "single_frame", "steering_ar", "previous_steering", "constant")
+# LTTD, the simple temporal heads (GRU, concat-MLP), a single-frame CNN on the same backbone, and the
+# trivial baselines every table shows
+DEMO_MODELS = ("lttd", "gru", "concat_mlp", "single_frame", "steering_ar", "previous_steering", "constant")
 # `ltfed train --<key>` is a shortcut for --set federation.<key>=...
 FEDERATION_FLAGS = ("scenario", "topology", "overlay", "rounds", "local_steps", "transport")
 

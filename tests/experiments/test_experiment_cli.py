@@ -107,7 +107,8 @@ def test_decomposition_writes_its_table_with_lttds_parameter_counts(tmp_path):
         assert (tmp_path / name).is_file(), name
     rows = json.loads((tmp_path / "decomposition.json").read_text())["rows"]
     paper = next(r for r in rows if r["paper_setting"])
-    report = build(ModelConfig(fusion=LTTDConfig(slices=32, joint_dim=1024, hidden_dim=256))).parameter_report()
+    report = build(ModelConfig(fusion=LTTDConfig(slices=32, joint_dim=1024, hidden_dim=256, **runner.PAPER_LAYOUT))
+                   ).parameter_report()
     assert (paper["fusion"], paper["full_interaction"]) == (report["fusion"], report["full_interaction"])
     assert f"| {report['fusion']:,} | {report['full_interaction']:,} |" in (tmp_path / "decomposition.md").read_text()
     assert len({(r["R"], r["d_z"], r["h"]) for r in rows}) == len(rows) >= 6

@@ -10,8 +10,8 @@ import pytest
 from ltfed.errors import ConfigError
 from ltfed.experiments.presets import TABLE2, Cell
 from ltfed.experiments.report import cell_text, format_stat, markdown_table
-from ltfed.experiments.runner import (CellRun, aggregate, decomposition_rows, finished_summary, first_difference,
-                                      plan, record_cell, table_row)
+from ltfed.experiments.runner import (PAPER_LAYOUT, CellRun, aggregate, decomposition_rows, finished_summary,
+                                      first_difference, plan, record_cell, table_row)
 from ltfed.models import ModelConfig, build
 from ltfed.models.lttd import LTTDConfig
 
@@ -82,7 +82,8 @@ def test_decomposition_rows_are_lttds_parameter_report():
     rows = decomposition_rows(sweep=[(32, 1024, 256), (8, 128, 64)])
 
     for row in rows:
-        config = ModelConfig(fusion=LTTDConfig(slices=row["R"], joint_dim=row["d_z"], hidden_dim=row["h"]))
+        config = ModelConfig(fusion=LTTDConfig(slices=row["R"], joint_dim=row["d_z"], hidden_dim=row["h"],
+                                               **PAPER_LAYOUT))  # the paper's layout, as the sweep counts it
         report = build(config).parameter_report()  # the library defaults: 48x96 frames, as the world's
         for key in ("trainable", "fusion", "full_interaction", "decomposition_rate"):
             assert row[key] == report[key], key

@@ -133,10 +133,16 @@ def test_bad_federation_config_names_the_field(field, value):
         FederationConfig(**{field: value})
 
 
+# The paper's layout without the highway: the engine tests below compare 4 optimisers x 3 scenarios at tight
+# tolerances, and the library's default layout (one global image token, the steering history as one vector,
+# the highway's output layer starting at zero) gives some attention weights near-zero gradients early on,
+# which Adam's normalisation amplifies from float rounding (the engines sum in different orders) to 1e-5.
+# The default layout's own engine equality: `test_batched_engine_equals_the_loop_with_history_noise_and_rollouts`.
 FROZEN = ModelConfig(
     name="lttd", history_len=3,
     backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=16, cnn_channels=(8, 8, 16, 16), frozen=True),
-    fusion=LTTDConfig(hidden_dim=32, slices=4, joint_dim=32, dropout=0.0),
+    fusion=LTTDConfig(hidden_dim=32, slices=4, joint_dim=32, dropout=0.0, highway="none", image_tokens="all",
+                      steering_tokens="per_step"),
 )
 
 
@@ -179,7 +185,8 @@ def test_batched_engine_equals_the_loop_with_history_noise_and_rollouts(highway)
 
     silos = brightness_world(3)
     torch.manual_seed(0)
-    template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, highway=highway)))
+    template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, highway=highway, image_tokens="global",
+                                                    steering_tokens="vector")))  # the library's layout
     features = [encode_recording(template, s) for s in silos]
     train = replace(TRAIN, history_noise=0.5, history_noise_jitter=0.2, history_rollout_fraction=0.5)
     finals = {}

@@ -23,8 +23,9 @@ FRAME_DIM, TOKEN_DIM, N_TOKENS = 5, 7, 4
 
 def make_fusion(inputs="all", glimpses=2, seed=0, affine_joint=True):
     torch.manual_seed(seed)
+    # the paper's layout: one element per previous step in M1 and M2 (the equations are the same for vectors)
     config = LTTDConfig(inputs=inputs, hidden_dim=8, slices=4, glimpses=glimpses, joint_dim=6, dropout=0.0,
-                        affine_joint=affine_joint)
+                        affine_joint=affine_joint, steering_tokens="per_step", frame_tokens="per_step")
     return LTTDFusion(config, frame_dim=FRAME_DIM, token_dim=TOKEN_DIM, history_len=HISTORY).double().eval()
 
 

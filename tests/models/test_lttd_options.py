@@ -91,11 +91,14 @@ def test_without_the_highway_lttd_has_none(tiny_model_config):
     assert model.highway is None and not model.has_closed_form_part
 
 
-@pytest.mark.parametrize("changes, field", [({"highway": "linear"}, "model.fusion.highway"),
-                                            ({"highway": "ar", "inputs": "image+frames"}, "model.fusion.highway")])
-def test_bad_highway_configs_name_the_field(changes, field):
-    with pytest.raises(ConfigError, match=field):
-        LTTDConfig(hidden_dim=32, slices=4, **changes)
+def test_an_unknown_highway_names_the_field():
+    with pytest.raises(ConfigError, match="model.fusion.highway"):
+        LTTDConfig(hidden_dim=32, slices=4, highway="linear")
+
+
+def test_an_input_set_without_the_steering_history_has_no_highway(tiny_model_config):
+    model = _options(tiny_model_config, highway="ar", inputs="image+frames")
+    assert model.highway is None and not model.has_closed_form_part and not model.uses_history_steering
 
 
 def _options(tiny_model_config, **changes):
@@ -123,7 +126,7 @@ def test_global_image_tokens_read_the_global_token_alone(tiny_model_config):
 
     torch.testing.assert_close(model.head(changed, pooled, steering, mask), model.head(tokens, pooled, steering, mask))
     assert model.image_token_count == 1 and model.parameter_report()["full_interaction"] < \
-        _options(tiny_model_config).parameter_report()["full_interaction"]
+        _options(tiny_model_config, image_tokens="all").parameter_report()["full_interaction"]
 
 
 @pytest.mark.parametrize("modality", ["steering", "frames"])

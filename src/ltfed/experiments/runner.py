@@ -31,6 +31,9 @@ from ltfed.io import write_json
 from ltfed.pipeline import DataConfig, RunConfig, run_models, split_episodes
 
 CELL_FILE = "cell.json"
+# LTTD's token layout as the paper describes it (the library defaults read one global image token and the
+# steering history as one vector: `ltfed.models.lttd.LTTDConfig`)
+PAPER_LAYOUT = {"image_tokens": "all", "steering_tokens": "per_step", "frame_tokens": "per_step"}
 RESULTS_FILE = "results.json"  # written last by run_models: its presence means the run finished
 
 
@@ -261,12 +264,14 @@ def decomposition_rows(*, overrides: Sequence[str] = (), data: str | None = None
     """LTTD's `parameter_report()` for each (R, d_z, h) of `sweep`; nothing is trained.
 
     The backbone is built for the data's frame size: the world's, or `data.reader`'s for real data.
+    The fusion reads the paper's layout (`PAPER_LAYOUT`: every previous step and every image token an
+    element of its modality), which is what the paper's 5.9 billion are counted on; `overrides` may change it.
     """
     from ltfed.models import build
 
     rows = []
     for slices, joint_dim, hidden_dim in sweep:
-        sets = [*overrides, *([f"data.source={json.dumps(data)}"] if data else []), "model.name=lttd",
+        sets = [*(f"model.fusion.{k}={json.dumps(v)}" for k, v in PAPER_LAYOUT.items()), *overrides, *([f"data.source={json.dumps(data)}"] if data else []), "model.name=lttd",
                 f"model.fusion.slices={slices}", f"model.fusion.joint_dim={joint_dim}",
                 f"model.fusion.hidden_dim={hidden_dim}"]
         run = load_config(RunConfig, None, sets)
@@ -277,7 +282,9 @@ def decomposition_rows(*, overrides: Sequence[str] = (), data: str | None = None
         rows.append({"R": slices, "d_z": joint_dim, "h": hidden_dim,
                      "paper_setting": (slices, joint_dim, hidden_dim) == DECOMPOSITION_SWEEP[0],
                      "image_size": list(size), "embed_dim": run.model.backbone.embed_dim,
-                     "history_len": run.model.history_len, "inputs": run.model.fusion.inputs, **report})
+                     "history_len": run.model.history_len, "inputs": run.model.fusion.inputs,
+                     "image_tokens": run.model.fusion.image_tokens, "steering_tokens": run.model.fusion.steering_tokens,
+                     **report})
     return rows
 
 

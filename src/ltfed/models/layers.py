@@ -246,7 +246,9 @@ class SteeringHighway(nn.Module):
     def __init__(self, history_len: int, *, trainable: bool = True) -> None:
         super().__init__()
         self.weights = nn.Parameter(torch.zeros(history_len), requires_grad=trainable)
-        self.bias = nn.Parameter(torch.zeros(()), requires_grad=trainable)
+        # (1,), not 0-d: every tensor of the model (and its optimiser state) then has a shape that
+        # survives transports that cannot carry 0-d arrays (Flower's ArrayRecord)
+        self.bias = nn.Parameter(torch.zeros(1), requires_grad=trainable)
 
     def forward(self, steering_history: Tensor) -> Tensor:
         return steering_history @ self.weights + self.bias
@@ -256,4 +258,4 @@ class SteeringHighway(nn.Module):
         """Set the weights and bias from the design [history (L), 1]'s XᵀX (L+1, L+1) and Xᵀy (L+1,)."""
         solution = least_squares(gram, moment, ridge)
         self.weights.copy_(solution[:-1].to(self.weights.dtype))
-        self.bias.copy_(solution[-1].to(self.bias.dtype))
+        self.bias.copy_(solution[-1:].to(self.bias.dtype))

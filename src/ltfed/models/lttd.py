@@ -163,23 +163,34 @@ class LTTDConfig:
     # normalising it made training far faster (val RMSE 0.039 -> 0.026 after 2 epochs on the demo world).
     normalize_joint: bool = True
     # a linear autoregression on the steering history added to the output (`SteeringHighway`, LSTNet's
-    # highway): "none" | "ar" (fitted in closed form before training, the fusion's output layer starting at
-    # zero, so training starts exactly at the autoregression; then trained with the rest) | "ar_fixed" (the
-    # same, but the fit is kept fixed)
-    highway: str = "none"
-    # which current-frame tokens form M3: "all" (the backbone's global token and spatial cells) | "global"
-    # (the global token alone, n3 = 1: a linear map of the whole final feature map, so no spatial detail is
-    # lost, and attention runs over the history only)
-    image_tokens: str = "all"
+    # highway): "ar" (fitted in closed form before training, the fusion's output layer starting at zero, so
+    # training starts exactly at the autoregression; then trained with the rest) | "ar_fixed" (the same, but
+    # the fit is kept fixed) | "none". Measured with the token layouts below (world seed 0, CLL): 0.0066 ->
+    # 0.0031 at 10 fps, where the autoregression alone gets 0.0031, and 0.0140 -> 0.0142 at 2 fps. It reads
+    # the steering history, so an input set without it ("image+frames") has no highway.
+    highway: str = "ar"
+
+    @property
+    def uses_highway(self) -> bool:
+        return self.highway != "none" and "steering" in self.modalities
+    # which current-frame tokens form M3: "global" (the global token alone, n3 = 1: a linear map of the whole
+    # final feature map, so no spatial detail is lost, and attention runs over the history) | "all" (the
+    # backbone's global token and spatial cells, the paper's layout). Attention spread over 19 cells dilutes
+    # the global token; measured (world seed 0, CLL, demo sizes; README "Making LTTD earn its place"):
+    # test RMSE 0.0181 -> 0.0177 at 2 fps, 0.0091 -> 0.0064 at 10 fps, and 20 % faster
+    image_tokens: str = "global"
     # how the steering history forms M2: "per_step" (n2 = history_len elements of one angle each) | "vector"
     # (n2 = 1 element holding the whole standardised history and its validity bits, d2 = 2·history_len).
     # Attention mixes the elements of a modality with positive weights that sum to one, so per step the
     # fusion can hardly form a signed combination such as an extrapolation 2·s_{t-1} - s_{t-2}; as one
-    # vector, the embedding MLP forms any such combination directly.
-    steering_tokens: str = "per_step"
+    # vector, the embedding MLP forms any such combination directly. Measured with image_tokens = "global"
+    # (as above): 0.0177 -> 0.0140 at 2 fps (the GRU: 0.0142), 0.0064 -> 0.0066 at 10 fps. "per_step" is
+    # the paper's layout.
+    steering_tokens: str = "vector"
     # the same choice for the previous frames' pooled features M1: "per_step" (n1 = history_len elements of d
     # each) | "vector" (n1 = 1 element: every previous frame's features concatenated, d1 = history_len·d, so
-    # differences between frames, the motion, are one linear map away)
+    # differences between frames, the motion, are one linear map away; measured with the paper's layout
+    # otherwise: 0.0181 -> 0.0142 at 2 fps but 0.0091 -> 0.0088 at 10 fps, and worse closed loop there)
     frame_tokens: str = "per_step"
 
     def __post_init__(self) -> None:
@@ -201,9 +212,6 @@ class LTTDConfig:
             raise ConfigError(f"model.fusion.image_tokens: unknown {self.image_tokens!r}; valid: {list(IMAGE_TOKENS)}")
         if self.highway not in HIGHWAYS:
             raise ConfigError(f"model.fusion.highway: unknown {self.highway!r}; valid: {list(HIGHWAYS)}")
-        if self.highway != "none" and "steering" not in self.modalities:
-            raise ConfigError(f"model.fusion.highway = {self.highway!r} reads the steering history, which "
-                              f"model.fusion.inputs = {self.inputs!r} leaves out: set highway = \"none\"")
 
     @property
     def modalities(self) -> tuple[str, ...]:

@@ -175,7 +175,7 @@ class LTTDModel(SteeringModel):
         self.output = nn.Sequential(nn.LayerNorm(fusion.joint_dim) if fusion.normalize_joint else nn.Identity(),
                                     nn.Dropout(fusion.dropout), nn.Linear(fusion.joint_dim, 1))
         self.highway = None
-        if fusion.highway != "none":
+        if fusion.uses_highway:
             self.highway = SteeringHighway(history_len, trainable=fusion.highway == "ar")
             self.has_closed_form_part = True
             # the fusion's contribution starts at exactly zero: the untrained model is the autoregression

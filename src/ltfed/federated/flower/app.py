@@ -44,6 +44,7 @@ from ltfed.io import append_jsonl, write_json
 from ltfed.models import build
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
+from ltfed.train.loop import history_design_moments
 
 server_app = ServerApp()
 client_app = ClientApp()
@@ -83,9 +84,16 @@ def _local_silo(context: Context, run: Any) -> tuple[DrivingRecording, int, str]
 
 @client_app.query()
 def client_query(msg: Message, context: Context) -> Message:
-    """The silo's id, size and steering moments: all it shares before training."""
+    """The silo's id, size and steering moments: all it shares before training. Asked again with the
+    federation's steering statistics, its least-squares moments for a model's closed-form part."""
     run = run_config_of(context)
     recording, silo, _ = _local_silo(context, run)
+    if "statistics" in msg.content:
+        statistics = msg.content["statistics"]
+        template = build(run.model)
+        template.set_steering_statistics(float(statistics["mean"]), float(statistics["std"]))
+        gram, moment = history_design_moments(template, recording)
+        return Message(content=RecordDict({"moments": ArrayRecord({"gram": gram, "moment": moment})}), reply_to=msg)
     count, total, squares = steering_moments(recording)
     record = ConfigRecord({"silo": silo, "count": count, "sum": total, "squares": squares,
                            "frames": int(recording.n_frames)})
@@ -181,11 +189,12 @@ def server_main(grid: Grid, context: Context) -> None:
     mean, std = statistics_from_moments(*(sum(float(r[k]) for r in records) for k in ("count", "sum", "squares")))
     torch.manual_seed(run.train.seed)  # the template initialisation of train_and_evaluate
     template = build(run.model)
-    if template.has_closed_form_part and not template.fitted_in_closed_form:
-        raise ConfigError("flower: model.fusion.highway is fitted on every silo's summed least-squares moments, an "
-                          "exchange this transport does not make yet: set model.fusion.highway = \"none\", or "
-                          "train on the simulator or torch.distributed")
     template.set_steering_statistics(mean, std)
+    if template.has_closed_form_part:  # LTTD's highway: least squares on all silos from their summed moments
+        requests = {node: RecordDict({"statistics": ConfigRecord({"mean": mean, "std": std})}) for node in nodes}
+        replies = _exchange(grid, requests, "query", timeout, "least-squares moments")
+        moments = [replies[node]["moments"].to_torch_state_dict() for node in nodes]
+        template.fit(sum(m["gram"] for m in moments), sum(m["moment"] for m in moments))
     train = silo_train_config(run.train, fed, n)
     weights = torch.tensor([float(r["frames"]) for r in records], dtype=torch.float64) if fed.weight_by_data else None
     test = None
