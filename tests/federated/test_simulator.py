@@ -137,7 +137,7 @@ def test_bad_federation_config_names_the_field(field, value):
 # tolerances, and the library's default layout (one global image token, the steering history as one vector,
 # the highway's output layer starting at zero) gives some attention weights near-zero gradients early on,
 # which Adam's normalisation amplifies from float rounding (the engines sum in different orders) to 1e-5.
-# The default layout's own engine equality: `test_batched_engine_equals_the_loop_with_history_noise_and_rollouts`.
+# The default layout's own engine equality: `test_batched_engine_equals_the_loop_with_rollouts`.
 FROZEN = ModelConfig(
     name="lttd", history_len=3,
     backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=16, cnn_channels=(8, 8, 16, 16), frozen=True),
@@ -176,9 +176,8 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
 
 
 @pytest.mark.parametrize("highway", ["none", "ar"])
-def test_batched_engine_equals_the_loop_with_history_noise_and_rollouts(highway):
-    """The closed-loop training options (history noise, own-prediction rollouts) and the highway run under vmap
-    exactly as in the reference loop."""
+def test_batched_engine_equals_the_loop_with_rollouts(highway):
+    """Closed-loop training (own-prediction rollouts) and the highway run under vmap exactly as in the loop."""
     from dataclasses import replace
 
     from ltfed.data.features import encode_recording
@@ -188,7 +187,7 @@ def test_batched_engine_equals_the_loop_with_history_noise_and_rollouts(highway)
     template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, highway=highway, image_tokens="global",
                                                     steering_tokens="vector")))  # the library's layout
     features = [encode_recording(template, s) for s in silos]
-    train = replace(TRAIN, history_noise=0.5, history_noise_jitter=0.2, history_rollout_fraction=0.5)
+    train = replace(TRAIN, history_rollout_fraction=0.5)
     finals = {}
     for engine in ("loop", "batched"):
         fed = FederationConfig(scenario="sfl", rounds=3, local_steps=2, engine=engine)

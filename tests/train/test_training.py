@@ -330,40 +330,23 @@ def test_predict_rejects_an_unknown_history_mode(model_factory, tiny_recording):
         predict(model_factory("single_frame"), tiny_recording, history_mode="teacher")
 
 
-# ------------------------------------------------------------------------------ history noise
+# ------------------------------------------------------------------------------ own-prediction rollouts
 
 
-def test_history_noise_shifts_the_history_of_a_fraction_of_runs_by_one_offset_and_never_the_targets(
-        recording_factory):
+def test_a_fraction_of_training_runs_is_rolled_out_and_evaluation_never_is(recording_factory):
     from ltfed.data.windows import load_runs, tile_runs
 
-    recording = recording_factory([24] * 100, seed=3)
-    config = TrainConfig(runs_per_batch=400, targets_per_run=8, history_noise=0.7, history_noise_fraction=0.25)
+    recording = recording_factory([24] * 50, seed=3)
+    config = TrainConfig(runs_per_batch=200, targets_per_run=8, history_rollout_fraction=0.25)
     runs = tile_runs(recording, targets_per_run=8)
-    rng = np.random.default_rng(0)
 
-    batch = next(loop.sample_batches(recording, runs, config, 3, rng, with_images=False))
+    batch = next(loop.sample_batches(recording, runs, config, 3, np.random.default_rng(0), with_images=False))
 
-    shift = batch.history_shift
-    assert shift.shape == batch.steering_rad.shape
-    assert torch.equal(shift, shift[:, :1].expand_as(shift))  # one offset per run
-    shifted = shift[:, 0] != 0
-    assert 0.1 < shifted.float().mean() < 0.4  # about history_noise_fraction of the runs
-    assert shift[shifted, 0].std() == pytest.approx(0.7, rel=0.2)
-    plain = load_runs(recording, runs, history_len=3, targets_per_run=8, with_images=False)
-    assert torch.equal(batch.targets.abs(), plain.targets.abs())  # targets: the recorded steering (up to a flip)
-
-
-def test_history_noise_jitter_adds_independent_noise_per_frame_to_the_chosen_runs():
-    config = TrainConfig(history_noise=0.0, history_noise_jitter=0.3, history_noise_fraction=0.5)
-
-    shift = loop.history_noise(config, 2000, 12, np.random.default_rng(1))
-
-    chosen = (shift != 0).any(dim=1)
-    assert 0.45 < chosen.float().mean() < 0.55 and (shift[~chosen] == 0).all()
-    assert shift[chosen].std() == pytest.approx(0.3, rel=0.05)
-    steps = shift[chosen][:, 1:] - shift[chosen][:, :-1]
-    assert steps.std() == pytest.approx(0.3 * 2 ** 0.5, rel=0.05)  # independent from frame to frame
+    assert batch.rollout.dtype == torch.bool and 0.15 < batch.rollout.float().mean() < 0.35
+    assert load_runs(recording, runs, history_len=3, targets_per_run=8, with_images=False).rollout is None
+    plain = next(loop.sample_batches(recording, runs, TrainConfig(runs_per_batch=200, targets_per_run=8), 3,
+                                     np.random.default_rng(0), with_images=False))
+    assert plain.rollout is None  # off by default: no rollout, and no draw from the rng
 
 
 def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(model_factory, task):
@@ -372,11 +355,10 @@ def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(mo
     model = model_factory("steering_ar")
     batch = load_runs(task.train, tile_runs(task.train, targets_per_run=8)[:5], history_len=3, targets_per_run=8,
                       with_images=False)
-    shifted = load_runs(task.train, tile_runs(task.train, targets_per_run=8)[:5], history_len=3, targets_per_run=8,
-                        with_images=False)
-    shifted.history_shift = torch.full_like(batch.steering_rad, 0.5)
 
-    moved = model.forward_batch(shifted) - model.forward_batch(batch)
+    moved = (model.forward_tokens(None, batch.steering_rad, batch.valid,
+                                  history_shift=torch.full_like(batch.steering_rad, 0.5))
+             - model.forward_tokens(None, batch.steering_rad, batch.valid))
 
     # the AR is linear: shifting every real history slot by 0.5 std moves its output by 0.5 std x Σ weights
     full = batch.valid[:, :3].all(dim=1)  # runs whose first target has a whole history
@@ -384,16 +366,12 @@ def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(mo
     torch.testing.assert_close(moved[full, 0], expected.expand(int(full.sum())), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("field, value", [("history_noise", -0.1), ("history_noise", float("nan")),
-                                          ("history_noise_fraction", 1.5)])
-def test_bad_history_noise_is_refused_naming_the_field(field, value):
+@pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
+def test_a_bad_rollout_fraction_is_refused_naming_the_field(value):
     from ltfed.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=f"train.{field}"):
-        TrainConfig(**{field: value})
-
-
-# ------------------------------------------------------------------------------ own-prediction rollouts
+    with pytest.raises(ConfigError, match="train.history_rollout_fraction"):
+        TrainConfig(history_rollout_fraction=value)
 
 
 @pytest.mark.parametrize("name", ["lttd", "gru", "steering_ar"])

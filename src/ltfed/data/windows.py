@@ -42,9 +42,6 @@ class RunBatch:
     # (runs, length - history_len) bool: target positions that count in the loss; separate from `valid`,
     # which also marks the real history frames an unselected position still provides
     target_mask: Tensor | None = None
-    # (runs, length) float: added to the standardised steering a model reads as history (training's
-    # `history_noise`); the targets stay the recorded steering
-    history_shift: Tensor | None = None
     # (runs,) bool: these runs read the model's own predictions, fed back from their first target on, as
     # steering history (training's `history_rollout_fraction`; `SteeringModel.rollout_history_shift`)
     rollout: Tensor | None = None

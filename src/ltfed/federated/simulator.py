@@ -287,7 +287,7 @@ class LoopEngine:
 
 
 class _LossOnTokens(nn.Module):
-    """forward(tokens, steering, valid, target_mask, history_shift) -> the model's masked MSE: what vmap
+    """forward(tokens, steering, valid, target_mask, rollout) -> the model's masked MSE: what vmap
     differentiates per silo."""
 
     def __init__(self, model: SteeringModel) -> None:
@@ -295,9 +295,9 @@ class _LossOnTokens(nn.Module):
         self.model = model
 
     def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor, target_mask: Tensor,
-                history_shift: Tensor, rollout: Tensor | None) -> Tensor:
+                rollout: Tensor | None) -> Tensor:
         return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens, target_mask,
-                                               history_shift, rollout))
+                                               rollout))
 
 
 SILOS_PER_PASS = 64  # silos in one vmap pass (more only grows the working set beyond the caches)
@@ -329,11 +329,11 @@ class BatchedEngine:
         self.grad_clip = train.grad_clip
         self.optimizer = _stacked_optimizer(train)
         self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
-        self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0, 0 if self.rollout else None),
+        self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0 if self.rollout else None),
                           randomness="different")
 
     def _chunked_grad(self, tokens: Tensor, steering: Tensor, valid: Tensor, targets: Tensor,
-                      shift: Tensor, rollout: Tensor | None) -> tuple[dict[str, Tensor], Tensor]:
+                      rollout: Tensor | None) -> tuple[dict[str, Tensor], Tensor]:
         """Per-silo gradients and losses, `SILOS_PER_PASS` silos per vmap pass: the working set stays
         bounded, so the cost of a round grows linearly with the number of silos."""
         n = steering.shape[0]
@@ -341,7 +341,7 @@ class BatchedEngine:
         for start in range(0, n, SILOS_PER_PASS):
             part = slice(start, start + SILOS_PER_PASS)
             g, loss = self._grad({k: v[part] for k, v in self.params.items()},
-                                 self.shared, tokens[part], steering[part], valid[part], targets[part], shift[part],
+                                 self.shared, tokens[part], steering[part], valid[part], targets[part],
                                  None if rollout is None else rollout[part])
             grads.append(g)
             losses.append(loss)
@@ -349,8 +349,8 @@ class BatchedEngine:
             return grads[0], losses[0]
         return {k: torch.cat([g[k] for g in grads]) for k in grads[0]}, torch.cat(losses)
 
-    def _loss(self, params, shared, tokens, steering, valid, targets, shift, rollout):
-        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, shift, rollout))
+    def _loss(self, params, shared, tokens, steering, valid, targets, rollout):
+        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, rollout))
 
     def local_steps(self, steps: int, lr: float, prox: tuple[dict[str, Tensor], float] | None) -> list[float]:
         self.optimizer.lr = lr
@@ -361,12 +361,10 @@ class BatchedEngine:
             steering = torch.stack([b.steering_rad for b in batches])
             valid = torch.stack([b.valid for b in batches])
             targets = torch.stack([b.target_valid for b in batches])  # honours each silo's target mask
-            shift = torch.stack([b.history_shift if b.history_shift is not None else torch.zeros_like(b.steering_rad)
-                                 for b in batches])
             rollout = torch.stack([b.rollout for b in batches]) if self.rollout else None
             if tokens is None:  # a model that reads no frames: vmap needs a tensor, any will do
                 tokens = torch.zeros(len(batches), 1)
-            grads, loss = self._chunked_grad(tokens, steering, valid, targets, shift, rollout)
+            grads, loss = self._chunked_grad(tokens, steering, valid, targets, rollout)
             if prox is not None:
                 global_params, mu = prox
                 for k in grads:

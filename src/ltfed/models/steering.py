@@ -84,24 +84,22 @@ class SteeringModel(nn.Module):
         """A `ltfed.data.windows.RunBatch` -> (runs, length - history_len) radians, from the cached
         tokens it carries, else from its images."""
         tokens = batch.tokens if batch.tokens is not None else self.encode_runs(batch.images, batch.valid)
-        shift = batch.history_shift
-        if batch.rollout is not None and self.uses_history_steering:
-            own = self.rollout_history_shift(tokens, batch.steering_rad, batch.valid, shift)
-            shift = torch.where(batch.rollout[:, None], own, shift if shift is not None else torch.zeros_like(own))
+        shift = None
+        if batch.rollout is not None and self.uses_history_steering:  # training's own-prediction rollouts
+            own = self.rollout_history_shift(tokens, batch.steering_rad, batch.valid)
+            shift = own * batch.rollout[:, None]
         return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=shift)
 
     @torch.no_grad()
-    def rollout_history_shift(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor,
-                              history_shift: Tensor | None = None) -> Tensor:
+    def rollout_history_shift(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor) -> Tensor:
         """(runs, length) standardised: how far the model's own predictions, fed back as steering history
         from each run's first target on (as when it drives by itself), stray from the recorded steering;
-        0 on the run's `history_len` leading positions, which keep the recorded (or `history_shift`ed)
-        history. One head call per target position, without gradient: training then teaches the model to
-        predict the recorded steering from the histories it makes itself (DAgger-style)."""
+        0 on the run's `history_len` leading positions, which keep the recorded history. One head call per
+        target position, without gradient: training then teaches the model to predict the recorded
+        steering from the histories it makes itself (DAgger-style)."""
         hist, length = self.history_len, valid.shape[1]
         recorded = self.standardise(steering_rad)
-        start = recorded if history_shift is None else recorded + history_shift
-        window = start[:, :hist]
+        window = recorded[:, :hist]
         predictions = []
         for t in range(hist, length):
             mask = valid[:, t - hist:t]
@@ -110,7 +108,7 @@ class SteeringModel(nn.Module):
             prediction = self.head(current, pooled, window * mask, mask)
             predictions.append(prediction)
             window = torch.cat([window[:, 1:], prediction[:, None]], dim=1)
-        own = torch.cat([start[:, :hist], torch.stack(predictions, dim=1)], dim=1)
+        own = torch.cat([recorded[:, :hist], torch.stack(predictions, dim=1)], dim=1)
         return (own - recorded) * valid
 
     def encode_runs(self, images: Tensor | None, valid: Tensor) -> Tensor | None:
@@ -131,7 +129,7 @@ class SteeringModel(nn.Module):
                        history_shift: Tensor | None = None) -> Tensor:
         """`forward_runs` after the backbone: tokens (runs, length, n_tokens, d) (or None), steering_rad,
         valid (runs, length) -> (runs, length - history_len) radians. Trains a head on cached features.
-        history_shift (runs, length): added to the standardised steering read as history (`RunBatch`)."""
+        history_shift (runs, length): added to the standardised steering read as history (the rollouts)."""
         runs, length = valid.shape
         hist = self.history_len
         current = pooled = None

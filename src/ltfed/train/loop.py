@@ -44,14 +44,6 @@ class TrainConfig:
     grad_clip: float = 1.0
     augment_flip: bool = True  # mirror a run's frames and negate its steering, with probability 1/2
     augment_shift_px: int = 2  # random translation of a run's frames, up to this many pixels
-    # Closed-loop robustness: `history_noise_fraction` of the training runs read a perturbed steering history,
-    # one random offset per run, N(0, history_noise²), plus independent noise per frame, N(0,
-    # history_noise_jitter²), both in units of the steering std, while their targets stay the recorded
-    # steering: a model learns to correct a wrong history from what it sees. Driving on its own predictions,
-    # a model's history is wrong in just these two ways, a slowly varying bias and frame-to-frame error (0: off).
-    history_noise: float = 0.0
-    history_noise_jitter: float = 0.0
-    history_noise_fraction: float = 0.5
     # Closed-loop training: this fraction of the training runs reads, as steering history from its first
     # target on, the model's own predictions fed back one frame at a time (no gradient through them), so a
     # model learns from the very histories it makes when it drives by itself (0: off; costs one extra
@@ -71,12 +63,8 @@ class TrainConfig:
             raise ConfigError(f"train.lr must be > 0, got {self.lr}")
         if not 0 <= self.momentum < 1:
             raise ConfigError(f"train.momentum must be in [0, 1), got {self.momentum}")
-        for name in ("history_noise", "history_noise_jitter"):
-            if not 0 <= getattr(self, name) < math.inf:
-                raise ConfigError(f"train.{name} must be a finite number >= 0, got {getattr(self, name)}")
-        for name in ("history_noise_fraction", "history_rollout_fraction"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ConfigError(f"train.{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0 <= self.history_rollout_fraction <= 1:
+            raise ConfigError(f"train.history_rollout_fraction must be in [0, 1], got {self.history_rollout_fraction}")
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -131,8 +119,8 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
                    rng: np.random.Generator, with_images: bool, augment: bool = True,
                    features: np.ndarray | None = None):
     """RunBatches over `runs`, `config.runs_per_batch` at a time, with per-run augmentation (the image
-    augmentations are off when training on cached `features`; the history noise is not); the
-    recording's target mask, if any, is honoured."""
+    augmentations are off when training on cached `features`; the own-prediction rollouts are not);
+    the recording's target mask, if any, is honoured."""
     augment_images = augment and features is None
     targets = training_targets(recording)
     for start in range(0, len(runs), config.runs_per_batch):
@@ -144,21 +132,9 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
             shift = rng.integers(-config.augment_shift_px, config.augment_shift_px + 1, size=(len(chunk), 2))
         batch = load_runs(recording, chunk, history_len=history_len, targets_per_run=config.targets_per_run,
                           with_images=with_images, flip=flip, shift_px=shift, features=features, target_mask=targets)
-        if augment and (config.history_noise > 0 or config.history_noise_jitter > 0):
-            batch.history_shift = history_noise(config, len(chunk), batch.steering_rad.shape[1], rng)
         if augment and config.history_rollout_fraction > 0:
             batch.rollout = torch.from_numpy(rng.random(len(chunk)) < config.history_rollout_fraction)
         yield batch
-
-
-def history_noise(config: TrainConfig, runs: int, length: int, rng: np.random.Generator) -> torch.Tensor:
-    """(runs, length) float32, standardised units: per run, with probability `history_noise_fraction`, one
-    offset N(0, history_noise²) plus per-frame N(0, history_noise_jitter²); zero for the other runs."""
-    chosen = rng.random(runs) < config.history_noise_fraction
-    shift = np.repeat(rng.normal(0.0, config.history_noise, size=(runs, 1)), length, axis=1)
-    if config.history_noise_jitter > 0:
-        shift = shift + rng.normal(0.0, config.history_noise_jitter, size=(runs, length))
-    return torch.from_numpy((shift * chosen[:, None]).astype(np.float32))
 
 
 @dataclass
