@@ -94,13 +94,19 @@ class SteeringModel(nn.Module):
     def rollout_history_shift(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor) -> Tensor:
         """(runs, length) standardised: how far the model's own predictions, fed back as steering history
         from each run's first target on (as when it drives by itself), stray from the recorded steering;
-        0 on the run's `history_len` leading positions, which keep the recorded history. One head call per
-        target position, without gradient: training then teaches the model to predict the recorded
-        steering from the histories it makes itself (DAgger-style)."""
-        hist, length = self.history_len, valid.shape[1]
+        0 on the run's `history_len` leading positions, which keep the recorded history. Training then
+        teaches the model to predict the recorded steering from the histories it makes itself (DAgger-style)."""
         recorded = self.standardise(steering_rad)
-        window = recorded[:, :hist]
-        predictions = []
+        own = self.feed_back(tokens, recorded[:, :self.history_len], valid)
+        return (torch.cat([recorded[:, :self.history_len], own], dim=1) - recorded) * valid
+
+    def feed_back(self, tokens: Tensor | None, start: Tensor, valid: Tensor) -> Tensor:
+        """Predict a run's targets one after another, each prediction becoming the steering history of the
+        next ones (closed loop): tokens (runs, length, n_tokens, d) or None, start (runs, history_len) the
+        standardised steering before the first target, valid (runs, length) -> (runs, length - history_len)
+        standardised. One head call per target position."""
+        hist, length = self.history_len, valid.shape[1]
+        window, predictions = start, []
         for t in range(hist, length):
             mask = valid[:, t - hist:t]
             current = tokens[:, t] if tokens is not None else None
@@ -108,8 +114,7 @@ class SteeringModel(nn.Module):
             prediction = self.head(current, pooled, window * mask, mask)
             predictions.append(prediction)
             window = torch.cat([window[:, 1:], prediction[:, None]], dim=1)
-        own = torch.cat([recorded[:, :hist], torch.stack(predictions, dim=1)], dim=1)
-        return (own - recorded) * valid
+        return torch.stack(predictions, dim=1)
 
     def encode_runs(self, images: Tensor | None, valid: Tensor) -> Tensor | None:
         """images (runs, length, 3, H, W) -> tokens (runs, length, n_tokens, d), each needed frame

@@ -94,15 +94,8 @@ def _predict_closed_loop(model: SteeringModel, recording: DrivingRecording, *, r
             tokens = encoded[0].new_zeros(n, hist + length, *encoded[0].shape[1:])
             for row, episode_tokens in enumerate(encoded):
                 tokens[row, hist:hist + episode_tokens.shape[0]] = episode_tokens
-        history = torch.zeros(n, hist + length)  # standardised steering, own predictions
-        for t in range(length):
-            position = hist + t
-            mask = valid[:, t:position]
-            current = tokens[:, position] if tokens is not None else None
-            pooled = tokens[:, t:position, 0] if (tokens is not None and model.uses_history_frames) else None
-            pred = model.head(current, pooled, history[:, t:position] * mask, mask)
-            history[:, position] = pred
-        radians = model.to_radians(history[:, hist:]).numpy()
+        own = model.feed_back(tokens, torch.zeros(n, hist), valid)  # standardised, every episode from its start
+        radians = model.to_radians(own).numpy()
         for row, (a, b) in enumerate(group):
             out[a:b] = radians[row, : b - a]
     return out
