@@ -18,8 +18,9 @@ DEMO_CONFIG = {
     "model": {"fusion": {"hidden_dim": 128, "joint_dim": 256}},
     "train": {"epochs": 4},
     # decentralised: DPASGD over a ring of the 11 Gaia regions, 1 local step per round, as many
-    # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.simulator.silo_train_config)
-    "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1, "eval_every": 10},
+    # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.simulator.silo_train_config);
+    # the global model is scored on the validation (selection) and test episodes every 30 of the 150 rounds
+    "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1, "eval_every": 30},
 }
 # LTTD, the simple temporal heads (GRU, concat-MLP), a single-frame CNN on the same backbone, and the
 # trivial baselines every table shows
