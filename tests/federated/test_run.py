@@ -34,9 +34,12 @@ def test_federated_training_logs_every_round_with_simulated_time(tmp_path, scena
     assert [r["round"] for r in rounds] == [1, 2, 3]
     cycle = rounds[0]["simulated_ms"]
     assert cycle > 0 and rounds[2]["simulated_ms"] == pytest.approx(3 * cycle)
-    assert all({"train_loss", "test_rmse", "test_mae", "consensus_distance"} <= set(r) for r in rounds)
+    assert all({"train_loss", "val_rmse", "test_rmse", "test_mae", "consensus_distance"} <= set(r) for r in rounds)
     result = json.loads((run_dir / "results.json").read_text())[0]
     assert result["scenario"] == scenario and result["silos"] == 4
+    best = min(rounds, key=lambda r: r["val_rmse"])  # the saved model is the best validation round's
+    assert (result["model_selection"], result["selected_round"]) == ("best_val", best["round"])
+    assert result["selected_val_rmse"] == pytest.approx(best["val_rmse"])
     assert result["overlay"] == (overlay or "star")
     assert result["cycle_time_ms"] == pytest.approx(cycle)
     assert (run_dir / "rmse_vs_simulated_time.png").read_bytes()[:4] == b"\x89PNG"
