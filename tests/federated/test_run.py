@@ -37,6 +37,8 @@ def test_federated_training_logs_every_round_with_simulated_time(tmp_path, scena
     assert all({"train_loss", "val_rmse", "test_rmse", "test_mae", "consensus_distance"} <= set(r) for r in rounds)
     result = json.loads((run_dir / "results.json").read_text())[0]
     assert result["scenario"] == scenario and result["silos"] == 4
+    assert all(len(r["silo_train_loss"]) == 4 and r["train_loss"] == pytest.approx(sum(r["silo_train_loss"]) / 4)
+               for r in rounds)  # every silo's own loss, and their mean
     best = min(rounds, key=lambda r: r["val_rmse"])  # the saved model is the best validation round's
     assert (result["model_selection"], result["selected_round"]) == ("best_val", best["round"])
     assert result["selected_val_rmse"] == pytest.approx(best["val_rmse"])

@@ -549,7 +549,8 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
             stacked = mix(stacked, torch.as_tensor(A, dtype=torch.float64))
         engine.load_stacked(stacked)
         global_model.load_state_dict(fedavg(stacked))
-        entry = {"round": round_index + 1, "train_loss": float(np.mean(losses)), "lr": lr,
+        entry = {"round": round_index + 1, "train_loss": float(np.mean(losses)),
+                 "silo_train_loss": [float(v) for v in losses], "lr": lr,
                  "consensus_distance": consensus_distance(stacked), "seconds": time.perf_counter() - started}
         if (round_index + 1) % fed.eval_every == 0 or round_index + 1 == fed.rounds:
             if validation is not None:
