@@ -131,7 +131,8 @@ def test_global_image_tokens_read_the_global_token_alone(tiny_model_config):
 
 @pytest.mark.parametrize("modality", ["steering", "frames"])
 def test_a_history_vector_ignores_padded_slots_and_still_reads_every_real_one(tiny_model_config, modality):
-    model = _options(tiny_model_config, **{"steering": {"steering_tokens": "vector"}, "frames": {"frame_tokens": "vector"}}[modality])
+    layout = {"steering": {"steering_tokens": "vector"}, "frames": {"frame_tokens": "vector"}}[modality]
+    model = _options(tiny_model_config, **layout)
     tokens, pooled, steering, mask = _head_inputs(model)
     history = {"steering": steering, "frames": pooled}[modality]
     padded = history.clone()

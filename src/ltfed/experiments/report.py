@@ -97,7 +97,8 @@ def paired_markdown(differences: list[dict[str, Any]]) -> str:
         cells = []
         for key in PAIRED_METRICS:
             stat = d[key]
-            cells += [format_stat(stat, 4) if stat["mean"] is None else _signed(stat), f"{stat['lttd_wins']}/{stat['n']}"]
+            text = format_stat(stat, 4) if stat["mean"] is None else _signed(stat)
+            cells += [text, f"{stat['lttd_wins']}/{stat['n']}"]
         lines.append(f"| {d['row']} | {d['column']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

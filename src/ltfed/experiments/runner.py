@@ -105,7 +105,8 @@ def plan(table: Table, *, budget: str, seeds: int, out: Path, overrides: Sequenc
         for k in range(seeds):
             world = replace(run.data.world, seed=run.data.world.seed + k)
             seeded = replace(run, name=f"seed{run.train.seed + k}", out_dir=str(out / "cells" / cell.id),
-                             data=replace(run.data, world=world, split_seed=run.data.split_seed + k), train=replace(run.train, seed=run.train.seed + k),
+                             data=replace(run.data, world=world, split_seed=run.data.split_seed + k),
+                             train=replace(run.train, seed=run.train.seed + k),
                              federation=replace(run.federation, seed=run.federation.seed + k))
             runs.append(CellRun(cell, run.train.seed + k, seeded))
     return runs
@@ -271,7 +272,8 @@ def decomposition_rows(*, overrides: Sequence[str] = (), data: str | None = None
 
     rows = []
     for slices, joint_dim, hidden_dim in sweep:
-        sets = [*(f"model.fusion.{k}={json.dumps(v)}" for k, v in PAPER_LAYOUT.items()), *overrides, *([f"data.source={json.dumps(data)}"] if data else []), "model.name=lttd",
+        sets = [*(f"model.fusion.{k}={json.dumps(v)}" for k, v in PAPER_LAYOUT.items()), *overrides,
+                *([f"data.source={json.dumps(data)}"] if data else []), "model.name=lttd",
                 f"model.fusion.slices={slices}", f"model.fusion.joint_dim={joint_dim}",
                 f"model.fusion.hidden_dim={hidden_dim}"]
         run = load_config(RunConfig, None, sets)

@@ -207,7 +207,8 @@ class LTTDConfig:
             raise ConfigError(f"model.fusion.dropout must be in [0, 1), got {self.dropout}")
         for name in ("steering_tokens", "frame_tokens"):
             if getattr(self, name) not in HISTORY_TOKENS:
-                raise ConfigError(f"model.fusion.{name}: unknown {getattr(self, name)!r}; valid: {list(HISTORY_TOKENS)}")
+                raise ConfigError(f"model.fusion.{name}: unknown {getattr(self, name)!r}; "
+                                  f"valid: {list(HISTORY_TOKENS)}")
         if self.image_tokens not in IMAGE_TOKENS:
             raise ConfigError(f"model.fusion.image_tokens: unknown {self.image_tokens!r}; valid: {list(IMAGE_TOKENS)}")
         if self.highway not in HIGHWAYS:
