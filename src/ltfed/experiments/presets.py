@@ -214,7 +214,7 @@ REGIME_TABLE = Table(
     row_header="method", column_header="regime / scenario",
     # every row in every column (the closed-form rows too: they are instant), so each column pairs its
     # rows with LTTD seed by seed
-    cells=tuple(cell(label, f"{regime} {scenario}", model, method, **{k.replace(".", "__"): v for k, v in sets.items()})
+    cells=tuple(Cell(label, f"{regime} {scenario}", model, method, dict(sets))
                 for regime, sets in REGIMES
                 for scenario, method in (("CLL", "cll"), ("DFL", "ring_dpasgd"))
                 for label, model in REGIME_MODELS),

@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from ltfed.experiments.presets import (BUDGETS, CLOSED_LOOP_METRICS, DECOMPOSITION_CAPTION, HONESTY,  # noqa: E402
                                        METRICS, Table)
-from ltfed.experiments.runner import ExperimentResult  # noqa: E402
+from ltfed.experiments.runner import ExperimentResult, aggregate  # noqa: E402
 from ltfed.io import atomic_path, write_json, write_text  # noqa: E402
 from ltfed.pipeline import hardware  # noqa: E402
 
@@ -70,24 +70,16 @@ def paired_differences(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         mine = ours.get(row["column"])
         if mine is None or row is mine:
             continue
-        entry = {"row": row["row"], "column": row["column"], "seeds": []}
+        entry = {"row": row["row"], "column": row["column"]}
         for key in PAIRED_METRICS:
+            theirs = key
             if key in CLOSED_LOOP_METRICS and not row["reads_steering"]:
-                theirs_values = row[CLOSED_LOOP_METRICS[key]]["values"]  # closed loop = gt history for it
-            else:
-                theirs_values = row[key]["values"]
-            pairs = [(t, o) for seed, t, o in zip(row["seeds"], theirs_values, mine[key]["values"])
-                     if seed in mine["seeds"]]
-            differences = [t - o for t, o in pairs]
-            entry[key] = {**_stat(differences), "lttd_wins": sum(d >= 0 for d in differences), "n": len(differences)}
+                theirs = CLOSED_LOOP_METRICS[key]  # reads no steering: its closed loop is its gt-history error
+            # one table's rows come from one plan, so their values are listed in the same seed order
+            differences = [t - o for t, o in zip(row[theirs]["values"], mine[key]["values"])]
+            entry[key] = {**aggregate(differences), "lttd_wins": sum(d >= 0 for d in differences)}
         out.append(entry)
     return out
-
-
-def _stat(values: list[float]) -> dict[str, Any]:
-    if not values:
-        return {"mean": None, "std": None}
-    return {"mean": float(np.mean(values)), "std": float(np.std(values, ddof=1)) if len(values) > 1 else None}
 
 
 def paired_markdown(differences: list[dict[str, Any]]) -> str:

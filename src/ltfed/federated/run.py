@@ -99,7 +99,7 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
 
     started = time.perf_counter()
     transport: dict[str, Any] = {}
-    selected: dict[str, Any] = {"selected_round": fed.rounds}  # the last round, unless chosen on validation
+    selection = BestRound()  # filled by the simulator under best_val; empty: the last round's model
     if peer is not None:
         lead = peer.rank == 0  # rank 0 evaluates and logs; state_path/resume: no resumable state yet
         result = run_dfl_rank(model, silos[own], splits.test if lead else None, fed, train,
@@ -110,20 +110,21 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
     else:
-        selection = BestRound()
         global_model = run_federation(model, silos, splits.test, fed, train,
                                       consensus=torch.from_numpy(overlay.A), consensus_sampler=sampler,
                                       features=features, test_features=test_features, progress=progress,
                                       log=log_round, state_path=state_path, resume=resume, validation=validation,
                                       validation_features=val_features, selection=selection)
-        if selection.state is not None:
-            selected = {"selected_round": selection.round, "selected_val_rmse": selection.val_rmse}
+    chosen = selection.state is not None
+    selected = {"model_selection": "best_val" if chosen else "last",
+                "selected_round": selection.round if chosen else fed.rounds,
+                **({"selected_val_rmse": selection.val_rmse} if chosen else {})}
     info = {
         "topology": topology.name, "silos": topology.n_nodes, "overlay": overlay.name, "rounds": fed.rounds,
         "local_steps": fed.local_steps, "silo_runs_per_batch": train.runs_per_batch, "silo_lr": train.lr,
         "cycle_time_ms": cycle_ms, "model_bits": model_bits,
         "measured_step_ms": step_ms, "simulated_training_ms": cycle_ms * fed.rounds,
         "simulator_seconds": time.perf_counter() - started, "engine": resolve_engine(fed, model), **transport,
-        "model_selection": fed.model_selection if "selected_val_rmse" in selected else "last", **selected,
+        **selected,
     }
     return global_model, info

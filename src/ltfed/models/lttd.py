@@ -169,10 +169,6 @@ class LTTDConfig:
     # 0.0031 at 10 fps, where the autoregression alone gets 0.0031, and 0.0140 -> 0.0142 at 2 fps. It reads
     # the steering history, so an input set without it ("image+frames") has no highway.
     highway: str = "ar"
-
-    @property
-    def uses_highway(self) -> bool:
-        return self.highway != "none" and "steering" in self.modalities
     # which current-frame tokens form M3: "global" (the global token alone, n3 = 1: a linear map of the whole
     # final feature map, so no spatial detail is lost, and attention runs over the history) | "all" (the
     # backbone's global token and spatial cells, the paper's layout). Attention spread over 19 cells dilutes
@@ -217,6 +213,11 @@ class LTTDConfig:
     @property
     def modalities(self) -> tuple[str, ...]:
         return INPUT_SETS[self.inputs]
+
+    @property
+    def uses_highway(self) -> bool:
+        """Whether the model gets a highway: asked for, and the steering history is among the inputs."""
+        return self.highway != "none" and "steering" in self.modalities
 
 
 # --------------------------------------------------------------------------- model
