@@ -39,9 +39,9 @@ def test_federated_training_logs_every_round_with_simulated_time(tmp_path, scena
     assert result["scenario"] == scenario and result["silos"] == 4
     assert all(len(r["silo_train_loss"]) == 4 and r["train_loss"] == pytest.approx(sum(r["silo_train_loss"]) / 4)
                for r in rounds)  # every silo's own loss, and their mean
-    best = min(rounds, key=lambda r: r["val_rmse"])  # the saved model is the best validation round's
+    best = min(rounds, key=lambda r: r["val_score"])  # the saved model is the best validation round's
     assert (result["model_selection"], result["selected_round"]) == ("best_val", best["round"])
-    assert result["selected_val_rmse"] == pytest.approx(best["val_rmse"])
+    assert result["selected_val_score"] == pytest.approx(best["val_score"])
     assert result["overlay"] == (overlay or "star")
     assert result["cycle_time_ms"] == pytest.approx(cycle)
     assert (run_dir / "rmse_vs_simulated_time.png").read_bytes()[:4] == b"\x89PNG"

@@ -175,8 +175,8 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
     assert len(moved) == sum(p.requires_grad for p in template.parameters())  # every trainable tensor trained
 
 
-@pytest.mark.parametrize("highway", ["none", "ar"])
-def test_batched_engine_equals_the_loop_with_rollouts(highway):
+@pytest.mark.parametrize("highway, start", [("none", "recorded"), ("ar", "recorded"), ("ar", "cold")])
+def test_batched_engine_equals_the_loop_with_rollouts(highway, start):
     """Closed-loop training (own-prediction rollouts) and the highway run under vmap exactly as in the loop."""
     from dataclasses import replace
 
@@ -187,7 +187,7 @@ def test_batched_engine_equals_the_loop_with_rollouts(highway):
     template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, highway=highway, image_tokens="global",
                                                     steering_tokens="vector")))  # the library's layout
     features = [encode_recording(template, s) for s in silos]
-    train = replace(TRAIN, history_rollout_fraction=0.5)
+    train = replace(TRAIN, history_rollout_fraction=0.5, history_rollout_start=start)
     finals = {}
     for engine in ("loop", "batched"):
         fed = FederationConfig(scenario="sfl", rounds=3, local_steps=2, engine=engine)
@@ -333,15 +333,17 @@ def test_the_global_model_is_the_best_validation_round_or_the_last(selection):
     model = run_federation(build(TINY), silos, None, fed, train, progress=False, log=log.append, validation=validation,
                            selection=chosen)
 
-    scored = [(e["round"], e["val_rmse"]) for e in log if "val_rmse" in e]
-    assert [r for r, _ in scored] == [2, 4, 6]  # every eval_every rounds and the last
+    scored = [(e["round"], e["val_score"], e["val_rmse"]) for e in log if "val_rmse" in e]
+    assert [r for r, _, _ in scored] == [2, 4, 6]  # every eval_every rounds and the last
     final_rmse = evaluate(model, validation).rmse
+    # the score mixes ground-truth and closed-loop validation RMSE as the training mixes its runs
+    assert all(score != rmse for _, score, rmse in scored)
     if selection == "best_val":
-        best_round, best_rmse = min(scored, key=lambda item: item[1])
-        assert (chosen.round, chosen.val_rmse) == (best_round, pytest.approx(best_rmse))
+        best_round, best_score, best_rmse = min(scored, key=lambda item: item[1])
+        assert (chosen.round, chosen.val_rmse) == (best_round, pytest.approx(best_score))
         assert final_rmse == pytest.approx(best_rmse, rel=1e-6)
     else:
-        assert chosen.state is None and final_rmse == pytest.approx(scored[-1][1], rel=1e-6)
+        assert chosen.state is None and final_rmse == pytest.approx(scored[-1][2], rel=1e-6)
 
 
 def test_a_resumed_run_selects_the_same_round_as_an_uninterrupted_one(tmp_path):

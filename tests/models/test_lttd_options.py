@@ -28,8 +28,8 @@ def _smooth_recording(recording_factory, lengths=(40, 30, 50), seed=0):
     return recording
 
 
-def _lttd(tiny_model_config, highway: str, seed: int = 0):
-    config = replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, highway=highway))
+def _lttd(tiny_model_config, highway: str, seed: int = 0, **fusion):
+    config = replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, highway=highway, **fusion))
     torch.manual_seed(seed)
     return build(config)
 
@@ -39,19 +39,57 @@ def _with_statistics(model, recording):
     return model
 
 
-@pytest.mark.parametrize("history_mode", ["ground_truth", "closed_loop"])
+@pytest.mark.parametrize("provenance", [True, False])
 @pytest.mark.parametrize("highway", ["ar", "ar_fixed"])
 def test_lttd_with_the_highway_starts_exactly_at_the_steering_autoregression(tiny_model_config, recording_factory,
-                                                                             highway, history_mode):
+                                                                             highway, provenance):
     recording = _smooth_recording(recording_factory)
-    lttd = _with_statistics(_lttd(tiny_model_config, highway), recording)
+    lttd = _with_statistics(_lttd(tiny_model_config, highway, history_provenance=provenance), recording)
     ar = _with_statistics(SteeringAutoregression(history_len=tiny_model_config.history_len), recording)
 
     fit_closed_form(lttd, [recording])
     fit_closed_form(ar, [recording])
 
-    np.testing.assert_allclose(predict(lttd, recording, history_mode=history_mode),
-                               predict(ar, recording, history_mode=history_mode), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(predict(lttd, recording), predict(ar, recording), rtol=0, atol=1e-6)
+    if not provenance:  # the highway extrapolates whatever history it reads, its own predictions too
+        np.testing.assert_allclose(predict(lttd, recording, history_mode="closed_loop"),
+                                   predict(ar, recording, history_mode="closed_loop"), rtol=0, atol=1e-6)
+
+
+def test_with_provenance_the_highway_never_extrapolates_the_models_own_predictions(tiny_model_config,
+                                                                                  recording_factory):
+    recording = _smooth_recording(recording_factory)
+    lttd = _with_statistics(_lttd(tiny_model_config, "ar"), recording)
+    fit_closed_form(lttd, [recording])
+
+    closed_loop = predict(lttd, recording, history_mode="closed_loop")
+
+    # untrained, the fusion adds nothing: fed its own predictions the model is the fit's intercept alone,
+    # where without provenance it would follow the autoregression's extrapolation of them
+    intercept = float(lttd.to_radians(lttd.highway.bias.detach())[0])
+    np.testing.assert_allclose(closed_loop, intercept, rtol=0, atol=1e-6)
+    assert np.abs(lttd.highway.weights.detach().numpy()).sum() > 1.0  # a real extrapolation it is kept from
+
+
+def test_the_fusion_reads_where_each_angle_comes_from(tiny_model_config):
+    torch.manual_seed(0)
+    model = build(tiny_model_config).eval()
+    hist = model.history_len
+    tokens = torch.randn(4, model.backbone.n_tokens, model.backbone.out_dim)
+    pooled, steering = torch.randn(4, hist, model.backbone.out_dim), torch.randn(4, hist)
+    valid = torch.ones(4, hist, dtype=torch.bool)
+    torch.nn.init.normal_(model.output[-1].weight)  # an untrained output layer is zero: give the fusion a voice
+
+    measured = model.fusion(pooled, steering, tokens[:, :1], valid)
+    own = model.fusion(pooled, steering, tokens[:, :1], valid, valid)
+
+    assert torch.equal(model.fusion(pooled, steering, tokens[:, :1], valid, ~valid), measured)
+    assert not torch.allclose(own, measured)
+    off = replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, history_provenance=False))
+    torch.manual_seed(0)
+    blind = build(off).eval()
+    torch.testing.assert_close(blind.head(tokens, pooled, steering, valid, valid),
+                               blind.head(tokens, pooled, steering, valid))
 
 
 def test_the_fit_from_silos_summed_moments_equals_the_fit_on_their_union(tiny_model_config, recording_factory):
@@ -79,7 +117,8 @@ def test_ar_fixed_keeps_the_fit_while_ar_trains_it(tiny_model_config, recording_
         reference = _with_statistics(SteeringAutoregression(history_len=model.history_len), recording)
         fit_closed_form(reference, [recording])
         weights[highway] = (model.highway.weights.detach().clone(), reference.highway.weights)
-        assert any(p.requires_grad for p in model.highway.parameters()) == (highway == "ar")
+        fitted = (model.highway.weights, model.highway.bias)  # own_weights (own predictions) always train
+        assert all(p.requires_grad == (highway == "ar") for p in fitted)
     fixed, fit = weights["ar_fixed"]
     torch.testing.assert_close(fixed, fit)
     trained, fit = weights["ar"]

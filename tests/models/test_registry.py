@@ -14,6 +14,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+
+from ltfed.data.windows import RunBatch
 from tiny import TINY_MODEL, TINY_WORLD
 
 from ltfed.checkpoint import load_model, save_model
@@ -51,7 +53,10 @@ def test_forward_shape_finite_and_backward_reaches_every_trainable_parameter(mod
     model = model_factory(name).train()
     images, steering, valid = runs_batch(model)
 
-    pred = model.forward_runs(images if model.uses_images else None, steering, valid)
+    # one run rolled out (its own predictions as history), so weights that read only own history are reached too
+    batch = RunBatch(images if model.uses_images else None, steering, valid, model.history_len,
+                     rollout=torch.tensor([True, False, False]))
+    pred = model.forward_batch(batch)
 
     assert pred.shape == (3, 4) and torch.isfinite(pred).all()
     trainable = [(k, p) for k, p in model.named_parameters() if p.requires_grad]

@@ -11,6 +11,7 @@ import torch
 
 import ltfed.train.loop as loop
 from ltfed.data.recording import DrivingRecording
+from ltfed.errors import ConfigError
 from ltfed.models.baselines import SteeringAutoregression
 from ltfed.train.evaluate import evaluate, pooled_errors, predict
 from ltfed.train.loop import OPTIMIZERS, SCHEDULES, TrainConfig, learning_rate_factor, train_model
@@ -163,7 +164,7 @@ def test_early_stopping_restores_the_best_epochs_weights(model_factory, task, mo
     seen = _scripted_validation(monkeypatch, [0.5, 0.3, 0.4, 0.45, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1])
     model = model_factory("lttd")
 
-    result = train_model(model, task.train, task.val, TrainConfig(epochs=10, patience=2, **FAST), progress=False)
+    result = train_model(model, task.train, task.val, TrainConfig(epochs=10, patience=2, history_rollout_fraction=0.0, **FAST), progress=False)
 
     assert result.best_epoch == 2
     assert len(result.history) < 10  # it stopped early
@@ -344,9 +345,10 @@ def test_a_fraction_of_training_runs_is_rolled_out_and_evaluation_never_is(recor
 
     assert batch.rollout.dtype == torch.bool and 0.15 < batch.rollout.float().mean() < 0.35
     assert load_runs(recording, runs, history_len=3, targets_per_run=8, with_images=False).rollout is None
-    plain = next(loop.sample_batches(recording, runs, TrainConfig(runs_per_batch=200, targets_per_run=8), 3,
-                                     np.random.default_rng(0), with_images=False))
-    assert plain.rollout is None  # off by default: no rollout, and no draw from the rng
+    off = TrainConfig(runs_per_batch=200, targets_per_run=8, history_rollout_fraction=0.0)
+    plain = next(loop.sample_batches(recording, runs, off, 3, np.random.default_rng(0), with_images=False))
+    assert plain.rollout is None  # off: no rollout, and no draw from the rng
+    assert TrainConfig().history_rollout_fraction == 0.5 and TrainConfig().history_rollout_start == "cold"
 
 
 def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(model_factory, task):
@@ -364,6 +366,55 @@ def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(mo
     full = batch.valid[:, :3].all(dim=1)  # runs whose first target has a whole history
     expected = 0.5 * model.steering_std * model.highway.weights.sum()
     torch.testing.assert_close(moved[full, 0], expected.expand(int(full.sum())), rtol=1e-5, atol=1e-6)
+
+
+def test_a_cold_rollout_starts_with_no_history_whatever_was_recorded_before_it(model_factory, task):
+    from ltfed.data.windows import load_runs, tile_runs
+
+    model = model_factory("lttd")
+    runs = tile_runs(task.train, targets_per_run=8)
+    runs = runs[runs[:, 0] - runs[:, 1] >= model.history_len][:4]  # runs with a whole recorded history before them
+    config = TrainConfig(runs_per_batch=4, targets_per_run=8, history_rollout_fraction=1.0,
+                         history_rollout_start="cold", augment_flip=False, augment_shift_px=0)
+    batch = next(loop.sample_batches(task.train, runs, config, model.history_len, np.random.default_rng(0),
+                                     with_images=True))
+    altered = load_runs(task.train, runs, history_len=model.history_len, targets_per_run=8, with_images=True)
+    altered.steering_rad[:, :model.history_len] += 0.3  # another recorded past
+    altered.images[:, :model.history_len] = 1.0 - altered.images[:, :model.history_len]
+    altered.rollout = torch.ones(4, dtype=torch.bool)
+    altered.start_cold(altered.rollout)
+
+    assert not batch.valid[:, :model.history_len].any() and batch.valid[:, model.history_len:].all()
+    torch.testing.assert_close(model.forward_batch(batch), model.forward_batch(altered))
+    with pytest.raises(ConfigError, match="train.history_rollout_start"):
+        TrainConfig(history_rollout_start="warm")
+
+
+@pytest.mark.parametrize("name", ["lttd", "single_frame"])
+def test_with_closed_loop_training_validation_scores_the_mix_it_trains_on(model_factory, task, name):
+    model = model_factory(name)
+    plain = loop.validation_scores(model, task.val, TrainConfig(history_rollout_fraction=0.0))
+    mixed = loop.validation_scores(model, task.val, TrainConfig(history_rollout_fraction=0.25))
+
+    gt = evaluate(model, task.val).rmse
+    assert plain == {"val_rmse": gt, "val_score": gt}
+    if not model.uses_history_steering:  # closed loop is ground truth for it: nothing to mix
+        assert mixed == plain
+        return
+    closed = evaluate(model, task.val, history_mode="closed_loop").rmse
+    assert mixed["val_closed_loop_rmse"] == closed != gt
+    assert mixed["val_score"] == pytest.approx(math.sqrt(0.75 * gt**2 + 0.25 * closed**2))
+
+
+def test_early_stopping_and_selection_follow_the_validation_score(model_factory, task):
+    model = model_factory("lttd")
+    config = TrainConfig(epochs=3, patience=5, runs_per_batch=4, targets_per_run=8, history_rollout_fraction=0.5)
+
+    result = train_model(model, task.train, task.val, config, progress=False)
+
+    best = min(result.history, key=lambda entry: entry["val_score"])
+    assert result.best_epoch == best["epoch"]
+    assert all("val_closed_loop_rmse" in entry for entry in result.history)
 
 
 @pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])

@@ -46,6 +46,15 @@ class RunBatch:
     # steering history (training's `history_rollout_fraction`; `SteeringModel.rollout_history_shift`)
     rollout: Tensor | None = None
 
+    def start_cold(self, runs: Tensor) -> None:
+        """Mask the leading `history_len` positions of the selected runs (runs,) bool, frames and steering, so
+        their first target sees no history at all, as an episode's first frame does."""
+        self.valid[runs, :self.history_len] = False
+        self.steering_rad[runs, :self.history_len] = 0.0
+        for frames in (self.images, self.tokens):
+            if frames is not None:
+                frames[runs, :self.history_len] = 0.0
+
     @property
     def target_valid(self) -> Tensor:
         real = self.valid[:, self.history_len:]

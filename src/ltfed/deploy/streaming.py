@@ -29,6 +29,7 @@ class StreamingPredictor:
         self._pooled: Tensor | None = None  # (history_len, d), oldest first
         self._steering = torch.zeros(1, self.history_len, device=self.device)  # standardised, oldest first
         self._mask = torch.zeros(1, self.history_len, dtype=torch.bool, device=self.device)
+        self._own = torch.zeros(1, self.history_len, dtype=torch.bool, device=self.device)  # own predictions
 
     @torch.no_grad()
     def step(self, frame: np.ndarray | Tensor, previous_steering_rad: float | None = None) -> float:
@@ -40,6 +41,7 @@ class StreamingPredictor:
         model = self.model
         if previous_steering_rad is not None and self._mask[0, -1]:
             self._steering[0, -1] = model.standardise(torch.tensor(float(previous_steering_rad), device=self.device))
+            self._own[0, -1] = False
         tokens = pooled = None
         if model.uses_images:
             tokens, current_pooled = model.encode(frames_to_tensor(frame)[None].to(self.device))
@@ -47,7 +49,7 @@ class StreamingPredictor:
                 self._pooled = current_pooled.new_zeros(self.history_len, current_pooled.shape[-1])
             if model.uses_history_frames:
                 pooled = self._pooled[None]
-        prediction = model.head(tokens, pooled, self._steering * self._mask, self._mask)
+        prediction = model.head(tokens, pooled, self._steering * self._mask, self._mask, self._own & self._mask)
         # push this frame into the ring buffer (roll: history_len is small, a copy is cheaper than index bookkeeping)
         if model.uses_images:
             self._pooled = torch.roll(self._pooled, -1, dims=0)
@@ -56,4 +58,6 @@ class StreamingPredictor:
         self._steering[0, -1] = prediction[0]
         self._mask = torch.roll(self._mask, -1, dims=1)
         self._mask[0, -1] = True
+        self._own = torch.roll(self._own, -1, dims=1)
+        self._own[0, -1] = True  # until a measured angle replaces it
         return float(model.to_radians(prediction)[0])

@@ -33,7 +33,8 @@ from ltfed.pipeline import DataConfig, RunConfig, run_models, split_episodes
 CELL_FILE = "cell.json"
 # LTTD's token layout as the paper describes it (the library defaults read one global image token and the
 # steering history as one vector: `ltfed.models.lttd.LTTDConfig`)
-PAPER_LAYOUT = {"image_tokens": "all", "steering_tokens": "per_step", "frame_tokens": "per_step"}
+PAPER_LAYOUT = {"image_tokens": "all", "steering_tokens": "per_step", "frame_tokens": "per_step",
+                "history_provenance": False}
 RESULTS_FILE = "results.json"  # written last by run_models: its presence means the run finished
 
 

@@ -118,7 +118,7 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
     chosen = selection.state is not None
     selected = {"model_selection": "best_val" if chosen else "last",
                 "selected_round": selection.round if chosen else fed.rounds,
-                **({"selected_val_rmse": selection.val_rmse} if chosen else {})}
+                **({"selected_val_score": selection.val_rmse} if chosen else {})}
     info = {
         "topology": topology.name, "silos": topology.n_nodes, "overlay": overlay.name, "rounds": fed.rounds,
         "local_steps": fed.local_steps, "silo_runs_per_batch": train.runs_per_batch, "silo_lr": train.lr,

@@ -42,7 +42,7 @@ from ltfed.io import atomic_path
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
 from ltfed.train.loop import (TrainConfig, epoch_runs, fit_closed_form, gradient_step, learning_rate_factor,
-                              make_optimizer, masked_mse, sample_batches)
+                              make_optimizer, masked_mse, sample_batches, validation_scores)
 
 SCENARIOS = ("cll", "sfl", "dfl")
 LR_SCALINGS = ("auto", "none")
@@ -554,9 +554,9 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
                  "consensus_distance": consensus_distance(stacked), "seconds": time.perf_counter() - started}
         if (round_index + 1) % fed.eval_every == 0 or round_index + 1 == fed.rounds:
             if validation is not None:
-                entry["val_rmse"] = evaluate(global_model, validation, features=validation_features).rmse
+                entry.update(validation_scores(global_model, validation, train, features=validation_features))
                 if best is not None:
-                    best.offer(round_index + 1, entry["val_rmse"], global_model)
+                    best.offer(round_index + 1, entry["val_score"], global_model)
             if test is not None:
                 result = evaluate(global_model, test, features=test_features)
                 entry.update(test_rmse=result.rmse, test_mae=result.mae)
@@ -573,14 +573,15 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
 
 
 class BestRound:
-    """The global model of the evaluated round with the lowest validation RMSE so far (ties: the earlier)."""
+    """The global model of the evaluated round with the lowest validation score so far (ties: the earlier;
+    the score is `ltfed.train.loop.validation_scores`'s `val_score`, kept as `val_rmse`)."""
 
     def __init__(self) -> None:
         self.round, self.val_rmse, self.state = 0, math.inf, None
 
-    def offer(self, round_number: int, val_rmse: float, model: nn.Module) -> None:
-        if val_rmse < self.val_rmse:  # a NaN never wins
-            self.round, self.val_rmse = round_number, float(val_rmse)
+    def offer(self, round_number: int, val_score: float, model: nn.Module) -> None:
+        if val_score < self.val_rmse:  # a NaN never wins
+            self.round, self.val_rmse = round_number, float(val_score)
             self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 

@@ -50,7 +50,7 @@ class SingleFrameModel(SteeringModel):
             nn.Linear(hidden_dim, 1),
         )
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         return self.mlp(tokens.flatten(1)).squeeze(-1)
 
 
@@ -73,7 +73,7 @@ class FADNetModel(SteeringModel):
         self.accumulation = Accumulation(backbone.n_tokens - 1)
         self.dropout = nn.Dropout(dropout)
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         support = self.accumulation(tokens[:, 1:])  # f_c (B, d)
         return (self.dropout(tokens[:, 0]) * support).mean(dim=-1)
 
@@ -133,7 +133,7 @@ class FullFusionModel(SteeringModel):
         return vectorised_sizes(frame_dim=self.backbone.out_dim, token_dim=self.backbone.out_dim,
                                 n_tokens=self.backbone.n_tokens, history_len=self.history_len)
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         vectors = {"image": tokens.flatten(1)}
         if self.uses_history_frames:
             vectors["frames"] = (history_pooled * history_mask[..., None]).flatten(1)
@@ -176,7 +176,7 @@ class ConcatMLPModel(SteeringModel):
         self.mlp = nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Dropout(dropout),
                                  nn.Linear(hidden_dim, 1))
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         frames = (history_pooled * history_mask[..., None]).flatten(1)
         return self.mlp(torch.cat([tokens.flatten(1), frames, steering_history * history_mask], dim=1)).squeeze(-1)
 
@@ -195,7 +195,7 @@ class HistoryGRUModel(SteeringModel):
         self.mlp = nn.Sequential(nn.Linear(hidden_dim + backbone.out_dim * backbone.n_tokens, hidden_dim), nn.ReLU(),
                                  nn.Dropout(dropout), nn.Linear(hidden_dim, 1))
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         steps = torch.cat([history_pooled, steering_history[..., None]], dim=-1)  # (B, history_len, d + 1)
         state = self.gru(steps, history_mask)
         return self.mlp(torch.cat([state, tokens.flatten(1)], dim=1)).squeeze(-1)
@@ -214,7 +214,7 @@ class ConstantModel(SteeringModel):
     uses_images = False
     fitted_in_closed_form = True
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         return steering_history.new_zeros(steering_history.shape[0])
 
 
@@ -226,7 +226,7 @@ class PreviousSteeringModel(SteeringModel):
     uses_history_steering = True
     fitted_in_closed_form = True
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         return steering_history[:, -1] * history_mask[:, -1]
 
 
@@ -247,7 +247,7 @@ class SteeringAutoregression(SteeringModel):
         super().__init__(history_len=history_len)
         self.highway = SteeringHighway(history_len, trainable=False)
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         return self.highway(steering_history)
 
     def fit(self, gram: Tensor, moment: Tensor) -> None:

@@ -243,15 +243,23 @@ class SteeringHighway(nn.Module):
     `trainable=False` keeps the fit fixed (buffers-like parameters that no optimiser touches).
     """
 
-    def __init__(self, history_len: int, *, trainable: bool = True) -> None:
+    def __init__(self, history_len: int, *, trainable: bool = True, own_weights: bool = False) -> None:
         super().__init__()
         self.weights = nn.Parameter(torch.zeros(history_len), requires_grad=trainable)
         # (1,), not 0-d: every tensor of the model (and its optimiser state) then has a shape that
         # survives transports that cannot carry 0-d arrays (Flower's ArrayRecord)
         self.bias = nn.Parameter(torch.zeros(1), requires_grad=trainable)
+        # separate weights for the slots that hold the model's own predictions (closed loop), starting at
+        # zero and always trained: the least-squares fit extrapolates measured angles, and fed its own
+        # predictions that extrapolation amplifies their errors
+        self.own_weights = nn.Parameter(torch.zeros(history_len)) if own_weights else None
 
-    def forward(self, steering_history: Tensor) -> Tensor:
-        return steering_history @ self.weights + self.bias
+    def forward(self, steering_history: Tensor, own_mask: Tensor | None = None) -> Tensor:
+        """own_mask (N, L) bool or None: the slots holding own predictions (read by `own_weights` only)."""
+        if self.own_weights is None or own_mask is None:
+            return steering_history @ self.weights + self.bias
+        own = steering_history * own_mask
+        return (steering_history - own) @ self.weights + own @ self.own_weights + self.bias
 
     @torch.no_grad()
     def fit(self, gram: Tensor, moment: Tensor, ridge: float = 1e-6) -> None:

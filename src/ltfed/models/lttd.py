@@ -188,6 +188,14 @@ class LTTDConfig:
     # differences between frames, the motion, are one linear map away; measured with the paper's layout
     # otherwise: 0.0181 -> 0.0142 at 2 fps but 0.0091 -> 0.0088 at 10 fps, and worse closed loop there)
     frame_tokens: str = "per_step"
+    # whether M2 also says, per history slot, where the angle comes from: measured (a recording, the car's
+    # steering sensor) or the model's own earlier prediction (closed loop, driving by itself), and the highway
+    # then extrapolates measured angles only. Without it one network must serve both histories, and the
+    # history-dominated regime forces a trade: trained on its own rollouts (`train.history_rollout_*`) LTTD
+    # drives well but loses ground-truth accuracy to the AR, trained without them it extrapolates its own
+    # errors in closed loop. Needs nothing at inference but the caller saying which angles it measured
+    # (`StreamingPredictor.step`'s `previous_steering_rad`). False is the paper's layout.
+    history_provenance: bool = True
 
     def __post_init__(self) -> None:
         if self.inputs not in INPUT_SETS:
@@ -235,8 +243,11 @@ class LTTDFusion(nn.Module):
         # the history modalities given as one vector each (n_l = 1) instead of one element per previous step
         self.vectors = {m for m, layout in (("frames", config.frame_tokens), ("steering", config.steering_tokens))
                         if layout == "vector"}
+        # the steering's per-slot flags: validity (vector layout) and provenance (`history_provenance`)
+        flags = int("steering" in self.vectors) + int(config.history_provenance)
         in_dims = {"frames": (frame_dim + 1) * history_len if "frames" in self.vectors else frame_dim,
-                   "steering": 2 * history_len if "steering" in self.vectors else 1, "image": token_dim}
+                   "steering": (1 + flags) * history_len if "steering" in self.vectors else 1 + flags,
+                   "image": token_dim}
         self.modalities = config.modalities
         self.embed = nn.ModuleDict({m: nn.Linear(in_dims[m], h) for m in self.modalities})
         # learned lag embedding of the history slots (oldest first); the image tokens carry
@@ -256,13 +267,18 @@ class LTTDFusion(nn.Module):
         self.out_dim = config.joint_dim
 
     def embed_modalities(
-        self, frames: Tensor, steering: Tensor, tokens: Tensor, valid: Tensor | None = None
+        self, frames: Tensor, steering: Tensor, tokens: Tensor, valid: Tensor | None = None,
+        own: Tensor | None = None,
     ) -> dict[str, Tensor]:
-        """Embedded modalities E_l, each (batch, n_l, h); valid (batch, history_len): the real history slots."""
+        """Embedded modalities E_l, each (batch, n_l, h); valid (batch, history_len): the real history slots;
+        own (batch, history_len): the slots holding the model's own predictions (read with `history_provenance`)."""
         bits = torch.ones_like(steering) if valid is None else valid.to(steering.dtype)  # which slots are real
-        raw = {"frames": frames, "steering": steering.unsqueeze(-1), "image": tokens}
-        if "steering" in self.vectors:  # (batch, 1, 2 * history_len): the angles and their validity
-            raw["steering"] = torch.cat([steering, bits], dim=-1).unsqueeze(1)
+        per_slot = [steering]  # the steering's channels per slot: angle[, own]
+        if self.config.history_provenance:
+            per_slot.append(torch.zeros_like(steering) if own is None else (own & bits.bool()).to(steering.dtype))
+        raw = {"frames": frames, "steering": torch.stack(per_slot, dim=-1), "image": tokens}
+        if "steering" in self.vectors:  # (batch, 1, (2 or 3) * history_len): the angles, validity[, provenance]
+            raw["steering"] = torch.cat([steering, bits, *per_slot[1:]], dim=-1).unsqueeze(1)
         if "frames" in self.vectors:  # (batch, 1, history_len * (d + 1)): the frames and their validity
             raw["frames"] = torch.cat([frames.flatten(1), bits], dim=-1).unsqueeze(1)
         embedded = {}
@@ -283,15 +299,17 @@ class LTTDFusion(nn.Module):
             factors.append(projected.view(*projected.shape[:2], g, r, -1).transpose(1, 2))
         return masked_triplet_softmax(decomposed_logits(factors, self.cores), masks)
 
-    def forward(self, frames: Tensor, steering: Tensor, tokens: Tensor, history_mask: Tensor | None = None) -> Tensor:
+    def forward(self, frames: Tensor, steering: Tensor, tokens: Tensor, history_mask: Tensor | None = None,
+                own: Tensor | None = None) -> Tensor:
         """frames (batch, history_len, d1), steering (batch, history_len), tokens (batch, n_tokens, d3),
-        history_mask (batch, history_len) bool (True = real history) -> z (batch, d_z)."""
+        history_mask (batch, history_len) bool (True = real history), own (batch, history_len) bool or None
+        (True = the model's own prediction, False or None = measured) -> z (batch, d_z)."""
         valid = history_mask
         if history_mask is not None:
             frames = frames * history_mask[..., None]  # padded content never matters
             steering = steering * history_mask
             history_mask = attend_empty_history(history_mask)
-        embedded = self.embed_modalities(frames, steering, tokens, valid)
+        embedded = self.embed_modalities(frames, steering, tokens, valid, own)
         maps = self.attention(embedded, history_mask)
         values = [self.joint_proj[m](embedded[m]) for m in self.modalities]
         # W_z is shared by the glimpses, so Σ_g z_g = z(Σ_g M_g): one contraction instead of one per glimpse

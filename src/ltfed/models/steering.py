@@ -58,9 +58,11 @@ class SteeringModel(nn.Module):
         return backbone(images)
 
     def head(self, tokens: Tensor | None, history_pooled: Tensor | None, steering_history: Tensor,
-             history_mask: Tensor) -> Tensor:
+             history_mask: Tensor, own_mask: Tensor | None = None) -> Tensor:
         """tokens (B, n_tokens, d) of the current frame, history_pooled (B, history_len, d),
-        steering_history (B, history_len) standardised, history_mask (B, history_len) bool
+        steering_history (B, history_len) standardised, history_mask (B, history_len) bool,
+        own_mask (B, history_len) bool or None: the slots that hold the model's own earlier predictions
+        rather than measured steering (None: all measured; only models that read provenance use it)
         -> standardised steering (B,)."""
         raise NotImplementedError
 
@@ -84,11 +86,11 @@ class SteeringModel(nn.Module):
         """A `ltfed.data.windows.RunBatch` -> (runs, length - history_len) radians, from the cached
         tokens it carries, else from its images."""
         tokens = batch.tokens if batch.tokens is not None else self.encode_runs(batch.images, batch.valid)
-        shift = None
+        shift = own = None
         if batch.rollout is not None and self.uses_history_steering:  # training's own-prediction rollouts
-            own = self.rollout_history_shift(tokens, batch.steering_rad, batch.valid)
-            shift = own * batch.rollout[:, None]
-        return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=shift)
+            shift = self.rollout_history_shift(tokens, batch.steering_rad, batch.valid) * batch.rollout[:, None]
+            own = batch.rollout[:, None] & (torch.arange(batch.valid.shape[1]) >= self.history_len) & batch.valid
+        return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=shift, own=own)
 
     @torch.no_grad()
     def rollout_history_shift(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor) -> Tensor:
@@ -107,13 +109,15 @@ class SteeringModel(nn.Module):
         standardised. One head call per target position."""
         hist, length = self.history_len, valid.shape[1]
         window, predictions = start, []
+        own = torch.zeros(valid.shape[0], hist, dtype=torch.bool, device=valid.device)  # `start` is measured
         for t in range(hist, length):
             mask = valid[:, t - hist:t]
             current = tokens[:, t] if tokens is not None else None
             pooled = tokens[:, t - hist:t, 0] if tokens is not None and self.uses_history_frames else None
-            prediction = self.head(current, pooled, window * mask, mask)
+            prediction = self.head(current, pooled, window * mask, mask, own & mask)
             predictions.append(prediction)
             window = torch.cat([window[:, 1:], prediction[:, None]], dim=1)
+            own = torch.cat([own[:, 1:], torch.ones_like(own[:, :1])], dim=1)
         return torch.stack(predictions, dim=1)
 
     def encode_runs(self, images: Tensor | None, valid: Tensor) -> Tensor | None:
@@ -131,10 +135,11 @@ class SteeringModel(nn.Module):
         return tokens.view(runs, length, *enc_tokens.shape[1:])
 
     def forward_tokens(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor,
-                       history_shift: Tensor | None = None) -> Tensor:
+                       history_shift: Tensor | None = None, own: Tensor | None = None) -> Tensor:
         """`forward_runs` after the backbone: tokens (runs, length, n_tokens, d) (or None), steering_rad,
         valid (runs, length) -> (runs, length - history_len) radians. Trains a head on cached features.
-        history_shift (runs, length): added to the standardised steering read as history (the rollouts)."""
+        history_shift (runs, length): added to the standardised steering read as history (the rollouts);
+        own (runs, length) bool: the positions whose steering, read as history, is the model's own."""
         runs, length = valid.shape
         hist = self.history_len
         current = pooled = None
@@ -147,7 +152,8 @@ class SteeringModel(nn.Module):
         if history_shift is not None:
             steering = steering + history_shift
         steering_history = history_windows(steering * valid, hist).flatten(0, 1)
-        out = self.head(current, pooled, steering_history, mask)
+        own_mask = None if own is None else history_windows(own, hist).flatten(0, 1)
+        out = self.head(current, pooled, steering_history, mask, own_mask)
         return self.to_radians(out).view(runs, length - hist)
 
     @property
@@ -179,7 +185,8 @@ class LTTDModel(SteeringModel):
                                     nn.Dropout(fusion.dropout), nn.Linear(fusion.joint_dim, 1))
         self.highway = None
         if fusion.uses_highway:
-            self.highway = SteeringHighway(history_len, trainable=fusion.highway == "ar")
+            self.highway = SteeringHighway(history_len, trainable=fusion.highway == "ar",
+                                           own_weights=fusion.history_provenance)
             self.has_closed_form_part = True
             # the fusion's contribution starts at exactly zero: the untrained model is the autoregression
             nn.init.zeros_(self.output[-1].weight)
@@ -189,14 +196,20 @@ class LTTDModel(SteeringModel):
         if self.highway is not None:
             self.highway.fit(gram, moment)
 
-    def head(self, tokens, history_pooled, steering_history, history_mask):
+    def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         if history_pooled is None:  # "image+steering": the frames modality is unused
             history_pooled = tokens.new_zeros(tokens.shape[0], self.history_len, tokens.shape[-1])
         if self.fusion.config.image_tokens == "global":
             tokens = tokens[:, :1]
-        z = self.fusion(history_pooled, steering_history, tokens, history_mask)
+        if not self.fusion.config.history_provenance:
+            own_mask = None
+        z = self.fusion(history_pooled, steering_history, tokens, history_mask, own_mask)
         out = self.output(z).squeeze(-1)
-        return out if self.highway is None else out + self.highway(steering_history)
+        if self.highway is None:
+            return out
+        # with provenance the fitted autoregression extrapolates measured angles only; the model's own
+        # predictions (closed loop) have weights of their own (`SteeringHighway.own_weights`)
+        return out + self.highway(steering_history, own_mask)
 
     @property
     def image_token_count(self) -> int:

@@ -89,7 +89,7 @@ def _predict_closed_loop(model: SteeringModel, recording: DrivingRecording, *, r
         for row, (a, b) in enumerate(group):
             valid[row, hist:hist + b - a] = True
         if model.uses_images:
-            encoded = [torch.from_numpy(np.asarray(features[a:b])) if features is not None
+            encoded = [torch.from_numpy(np.array(features[a:b])) if features is not None
                        else _encode_frames(model, recording, a, b, encode_batch) for a, b in group]
             tokens = encoded[0].new_zeros(n, hist + length, *encoded[0].shape[1:])
             for row, episode_tokens in enumerate(encoded):

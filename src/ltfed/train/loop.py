@@ -27,6 +27,9 @@ OPTIMIZERS = ("rmsprop", "adam", "sgd")
 SCHEDULES = ("constant", "cosine", "step")
 
 
+ROLLOUT_STARTS = ("recorded", "cold")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation of one model. RMSprop is the paper's optimiser."""
@@ -47,8 +50,12 @@ class TrainConfig:
     # Closed-loop training: this fraction of the training runs reads, as steering history from its first
     # target on, the model's own predictions fed back one frame at a time (no gradient through them), so a
     # model learns from the very histories it makes when it drives by itself (0: off; costs one extra
-    # forward pass of the head per rolled-out run)
-    history_rollout_fraction: float = 0.0
+    # forward pass of the head per rolled-out run). Validation then scores the same mix (`validation_scores`)
+    history_rollout_fraction: float = 0.5
+    # where a rolled-out run's history begins: "recorded" (the run's leading angles and frames, as recorded)
+    # or "cold" (none: masked as at an episode's first frame, which is where closed-loop driving starts;
+    # measured, 10 fps, 3 seeds: closed loop 0.0398 -> 0.0323 without provenance)
+    history_rollout_start: str = "cold"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -65,6 +72,9 @@ class TrainConfig:
             raise ConfigError(f"train.momentum must be in [0, 1), got {self.momentum}")
         if not 0 <= self.history_rollout_fraction <= 1:
             raise ConfigError(f"train.history_rollout_fraction must be in [0, 1], got {self.history_rollout_fraction}")
+        if self.history_rollout_start not in ROLLOUT_STARTS:
+            raise ConfigError(f"train.history_rollout_start: unknown {self.history_rollout_start!r}; "
+                              f"valid: {list(ROLLOUT_STARTS)}")
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -134,6 +144,8 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
                           with_images=with_images, flip=flip, shift_px=shift, features=features, target_mask=targets)
         if augment and config.history_rollout_fraction > 0:
             batch.rollout = torch.from_numpy(rng.random(len(chunk)) < config.history_rollout_fraction)
+            if config.history_rollout_start == "cold":
+                batch.start_cold(batch.rollout)
         yield batch
 
 
@@ -172,6 +184,22 @@ def fit_closed_form(model: SteeringModel, recordings: list[DrivingRecording]) ->
         return
     parts = [history_design_moments(model, r) for r in recordings]
     model.fit(sum(p[0] for p in parts), sum(p[1] for p in parts))
+
+
+def validation_scores(model: SteeringModel, validation: DrivingRecording, config: TrainConfig,
+                      features: np.ndarray | None = None) -> dict[str, float]:
+    """What a validation pass logs: `val_rmse` (ground-truth history) and `val_score`, what model selection
+    and early stopping minimise. Without closed-loop training the score is `val_rmse`; with it
+    (`history_rollout_fraction` f > 0, a model that reads steering) it is sqrt((1 - f)·gt² + f·cl²) with the
+    closed-loop RMSE `val_closed_loop_rmse`: the validation estimate of the mix the training optimises, so a
+    model is not kept from before it learnt to drive on its own histories."""
+    scores = {"val_rmse": evaluate(model, validation, features=features).rmse}
+    fraction = config.history_rollout_fraction
+    if fraction == 0 or not model.uses_history_steering:
+        return {**scores, "val_score": scores["val_rmse"]}
+    closed = evaluate(model, validation, history_mode="closed_loop", features=features).rmse
+    score = math.sqrt((1 - fraction) * scores["val_rmse"] ** 2 + fraction * closed ** 2)
+    return {**scores, "val_closed_loop_rmse": closed, "val_score": score}
 
 
 def train_model(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None,
@@ -217,14 +245,15 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
             step += 1
             if len(losses) % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-10:]):.4f}")
-        val_rmse = evaluate(model, validation).rmse if validation is not None else float("nan")
-        entry = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_rmse": val_rmse,
+        scores = (validation_scores(model, validation, config) if validation is not None
+                  else {"val_rmse": float("nan"), "val_score": float("nan")})
+        entry = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), **scores,
                  "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - epoch_start}
         history.append(entry)
         if log:
             log(entry)
-        if validation is None or val_rmse < best_val:
-            best_val, best_epoch, stale = val_rmse, epoch + 1, 0
+        if validation is None or scores["val_score"] < best_val:
+            best_val, best_epoch, stale = scores["val_score"], epoch + 1, 0
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             stale += 1
