@@ -80,8 +80,8 @@ def tiny_model_config() -> ModelConfig:
 def make_model(config: ModelConfig, name: str | None = None, *, seed: int = 0) -> SteeringModel:
     """A seeded model in eval mode, with non-trivial steering statistics and, as if partway through
     training, non-zero weights where a fresh model has zeros: the steering highway (the AR baseline's
-    and LTTD's, fitted in closed form before training) and LTTD's output layer (zero while the highway
-    alone predicts)."""
+    and LTTD's, fitted in closed form before training, and LTTD's weights on its own predictions) and
+    LTTD's output layer (zero while the highway alone predicts)."""
     if name is not None:
         config = replace(config, name=name)
     torch.manual_seed(seed)
@@ -92,6 +92,8 @@ def make_model(config: ModelConfig, name: str | None = None, *, seed: int = 0) -
         with torch.no_grad():
             highway.weights.copy_(torch.linspace(-0.3, 0.6, config.history_len))
             highway.bias.fill_(0.1)
+            if highway.own_weights is not None:  # the weights on the model's own predictions (closed loop)
+                highway.own_weights.copy_(torch.linspace(0.4, -0.2, config.history_len))
             if hasattr(model, "output"):
                 torch.nn.init.normal_(model.output[-1].weight, std=0.1)
     return model.eval()

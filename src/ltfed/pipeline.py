@@ -77,6 +77,12 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     federation: FederationConfig = field(default_factory=FederationConfig)
 
+    def __post_init__(self) -> None:
+        trains_lttd = "lttd" in (self.models or (self.model.name,))
+        if trains_lttd and self.model.fusion.history_provenance and self.train.history_rollout_fraction == 0:
+            raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0: "
+                              "a model never trained on its own predictions cannot read them as its own")
+
 
 @dataclass
 class Splits:

@@ -185,7 +185,8 @@ def test_batched_engine_equals_the_loop_with_rollouts(highway, start):
     silos = brightness_world(3)
     torch.manual_seed(0)
     template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, highway=highway, image_tokens="global",
-                                                    steering_tokens="vector")))  # the library's layout
+                                                    steering_tokens="vector",  # the library's layout
+                                                    history_provenance=start == "cold")))  # the recipe
     features = [encode_recording(template, s) for s in silos]
     train = replace(TRAIN, history_rollout_fraction=0.5, history_rollout_start=start)
     finals = {}
@@ -327,7 +328,8 @@ def test_the_global_model_is_the_best_validation_round_or_the_last(selection):
     torch.manual_seed(0)
     fed = FederationConfig(scenario="sfl", rounds=6, local_steps=1, eval_every=2, model_selection=selection)
     train = TrainConfig(optimizer="adam", lr=0.05, runs_per_batch=4, targets_per_run=8, augment_flip=False,
-                        augment_shift_px=0, warmup_steps=0, schedule="constant")  # a noisy, large lr
+                        augment_shift_px=0, warmup_steps=0, schedule="constant",  # a noisy, large lr
+                        history_rollout_fraction=0.5)  # closed-loop training: the score mixes both histories
     log, chosen = [], BestRound()
 
     model = run_federation(build(TINY), silos, None, fed, train, progress=False, log=log.append, validation=validation,

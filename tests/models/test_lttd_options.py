@@ -56,10 +56,20 @@ def test_lttd_with_the_highway_starts_exactly_at_the_steering_autoregression(tin
                                    predict(ar, recording, history_mode="closed_loop"), rtol=0, atol=1e-6)
 
 
+def test_provenance_needs_closed_loop_training():
+    from ltfed.config import load_config
+    from ltfed.pipeline import RunConfig
+
+    with pytest.raises(ConfigError, match="train.history_rollout_fraction"):
+        load_config(RunConfig, None, ["model.fusion.history_provenance=true"])
+    load_config(RunConfig, None, ["model.fusion.history_provenance=true", "train.history_rollout_fraction=0.5"])
+    load_config(RunConfig, None, ["model.fusion.history_provenance=true", "models=['gru']"])  # reads no provenance
+
+
 def test_with_provenance_the_highway_never_extrapolates_the_models_own_predictions(tiny_model_config,
                                                                                   recording_factory):
     recording = _smooth_recording(recording_factory)
-    lttd = _with_statistics(_lttd(tiny_model_config, "ar"), recording)
+    lttd = _with_statistics(_lttd(tiny_model_config, "ar", history_provenance=True), recording)
     fit_closed_form(lttd, [recording])
 
     closed_loop = predict(lttd, recording, history_mode="closed_loop")
@@ -73,7 +83,7 @@ def test_with_provenance_the_highway_never_extrapolates_the_models_own_predictio
 
 def test_the_fusion_reads_where_each_angle_comes_from(tiny_model_config):
     torch.manual_seed(0)
-    model = build(tiny_model_config).eval()
+    model = build(replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, history_provenance=True))).eval()
     hist = model.history_len
     tokens = torch.randn(4, model.backbone.n_tokens, model.backbone.out_dim)
     pooled, steering = torch.randn(4, hist, model.backbone.out_dim), torch.randn(4, hist)
@@ -85,9 +95,8 @@ def test_the_fusion_reads_where_each_angle_comes_from(tiny_model_config):
 
     assert torch.equal(model.fusion(pooled, steering, tokens[:, :1], valid, ~valid), measured)
     assert not torch.allclose(own, measured)
-    off = replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, history_provenance=False))
     torch.manual_seed(0)
-    blind = build(off).eval()
+    blind = build(tiny_model_config).eval()  # the default: no provenance
     torch.testing.assert_close(blind.head(tokens, pooled, steering, valid, valid),
                                blind.head(tokens, pooled, steering, valid))
 

@@ -348,7 +348,7 @@ def test_a_fraction_of_training_runs_is_rolled_out_and_evaluation_never_is(recor
     off = TrainConfig(runs_per_batch=200, targets_per_run=8, history_rollout_fraction=0.0)
     plain = next(loop.sample_batches(recording, runs, off, 3, np.random.default_rng(0), with_images=False))
     assert plain.rollout is None  # off: no rollout, and no draw from the rng
-    assert TrainConfig().history_rollout_fraction == 0.5 and TrainConfig().history_rollout_start == "cold"
+    assert TrainConfig().history_rollout_fraction == 0.0 and TrainConfig().history_rollout_start == "cold"
 
 
 def test_a_history_shift_moves_what_a_model_reads_as_history_in_steering_stds(model_factory, task):

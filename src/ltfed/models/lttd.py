@@ -194,8 +194,9 @@ class LTTDConfig:
     # history-dominated regime forces a trade: trained on its own rollouts (`train.history_rollout_*`) LTTD
     # drives well but loses ground-truth accuracy to the AR, trained without them it extrapolates its own
     # errors in closed loop. Needs nothing at inference but the caller saying which angles it measured
-    # (`StreamingPredictor.step`'s `previous_steering_rad`). False is the paper's layout.
-    history_provenance: bool = True
+    # (`StreamingPredictor.step`'s `previous_steering_rad`), but training on its own predictions
+    # (`train.history_rollout_fraction` > 0; a run refuses it otherwise). False is the paper's layout.
+    history_provenance: bool = False
 
     def __post_init__(self) -> None:
         if self.inputs not in INPUT_SETS:

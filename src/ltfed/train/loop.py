@@ -50,8 +50,10 @@ class TrainConfig:
     # Closed-loop training: this fraction of the training runs reads, as steering history from its first
     # target on, the model's own predictions fed back one frame at a time (no gradient through them), so a
     # model learns from the very histories it makes when it drives by itself (0: off; costs one extra
-    # forward pass of the head per rolled-out run). Validation then scores the same mix (`validation_scores`)
-    history_rollout_fraction: float = 0.5
+    # forward pass of the head per rolled-out run). Validation then scores the same mix (`validation_scores`).
+    # Off by default: at the demo's and the medium budget's 4 epochs it costs more measured-history accuracy
+    # than it gains (README "Closed-loop training, measured")
+    history_rollout_fraction: float = 0.0
     # where a rolled-out run's history begins: "recorded" (the run's leading angles and frames, as recorded)
     # or "cold" (none: masked as at an episode's first frame, which is where closed-loop driving starts;
     # measured, 10 fps, 3 seeds: closed loop 0.0398 -> 0.0323 without provenance)
