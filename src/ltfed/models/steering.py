@@ -89,7 +89,8 @@ class SteeringModel(nn.Module):
         shift = own = None
         if batch.rollout is not None and self.uses_history_steering:  # training's own-prediction rollouts
             shift = self.rollout_history_shift(tokens, batch.steering_rad, batch.valid) * batch.rollout[:, None]
-            own = batch.rollout[:, None] & (torch.arange(batch.valid.shape[1]) >= self.history_len) & batch.valid
+            positions = torch.arange(batch.valid.shape[1], device=batch.valid.device)
+            own = batch.rollout[:, None] & (positions >= self.history_len) & batch.valid
         return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=shift, own=own)
 
     @torch.no_grad()
