@@ -274,12 +274,14 @@ class LTTDFusion(nn.Module):
         """Embedded modalities E_l, each (batch, n_l, h); valid (batch, history_len): the real history slots;
         own (batch, history_len): the slots holding the model's own predictions (read with `history_provenance`)."""
         bits = torch.ones_like(steering) if valid is None else valid.to(steering.dtype)  # which slots are real
-        per_slot = [steering]  # the steering's channels per slot: angle[, own]
+        provenance = []  # with `history_provenance`: 1 where the slot holds the model's own prediction
         if self.config.history_provenance:
-            per_slot.append(torch.zeros_like(steering) if own is None else (own & bits.bool()).to(steering.dtype))
-        raw = {"frames": frames, "steering": torch.stack(per_slot, dim=-1), "image": tokens}
+            provenance.append(torch.zeros_like(steering) if own is None else (own & bits.bool()).to(steering.dtype))
+        raw = {"frames": frames, "image": tokens}
         if "steering" in self.vectors:  # (batch, 1, (2 or 3) * history_len): the angles, validity[, provenance]
-            raw["steering"] = torch.cat([steering, bits, *per_slot[1:]], dim=-1).unsqueeze(1)
+            raw["steering"] = torch.cat([steering, bits, *provenance], dim=-1).unsqueeze(1)
+        else:  # (batch, history_len, 1 or 2): per slot the angle[, provenance]
+            raw["steering"] = torch.stack([steering, *provenance], dim=-1)
         if "frames" in self.vectors:  # (batch, 1, history_len * (d + 1)): the frames and their validity
             raw["frames"] = torch.cat([frames.flatten(1), bits], dim=-1).unsqueeze(1)
         embedded = {}

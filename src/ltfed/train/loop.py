@@ -25,8 +25,6 @@ from ltfed.train.evaluate import evaluate
 
 OPTIMIZERS = ("rmsprop", "adam", "sgd")
 SCHEDULES = ("constant", "cosine", "step")
-
-
 ROLLOUT_STARTS = ("recorded", "cold")
 
 
