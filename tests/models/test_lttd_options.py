@@ -101,6 +101,36 @@ def test_the_fusion_reads_where_each_angle_comes_from(tiny_model_config):
                                blind.head(tokens, pooled, steering, valid))
 
 
+def test_with_provenance_measured_and_own_histories_have_their_own_output_layers(tiny_model_config):
+    torch.manual_seed(0)
+    model = build(replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, history_provenance=True))).eval()
+    hist = model.history_len
+    tokens = torch.randn(3, model.backbone.n_tokens, model.backbone.out_dim)
+    pooled, steering = torch.randn(3, hist, model.backbone.out_dim), torch.randn(3, hist)
+    valid = torch.ones(3, hist, dtype=torch.bool)
+    half = torch.zeros(3, hist, dtype=torch.bool)
+    half[:, hist // 2:] = True
+    measured_before = model.head(tokens, pooled, steering, valid, ~valid)
+    own_before = model.head(tokens, pooled, steering, valid, valid)
+
+    with torch.no_grad():  # what training on its own rollouts may do to the own-history output layer
+        model.own_output.weight.normal_()
+        model.own_output.bias.fill_(3.0)
+
+    # a measured history never reads the own-history layer, so learning to drive cannot move it ...
+    torch.testing.assert_close(model.head(tokens, pooled, steering, valid, ~valid), measured_before)
+    torch.testing.assert_close(model.head(tokens, pooled, steering, valid), measured_before)
+    # ... a history of its own predictions reads it alone, and a mixed one blends by the share of own slots
+    own = model.head(tokens, pooled, steering, valid, valid)
+    assert not torch.allclose(own, own_before)
+    z = model.fusion(pooled, steering, tokens[:, :1], valid, half)
+    features = model.output[:-1](z)
+    share = half.sum(1) / hist
+    expected = ((1 - share) * model.output[-1](features).squeeze(-1) + share * model.own_output(features).squeeze(-1)
+                + model.highway(steering, half))
+    torch.testing.assert_close(model.head(tokens, pooled, steering, valid, half), expected)
+
+
 def test_the_fit_from_silos_summed_moments_equals_the_fit_on_their_union(tiny_model_config, recording_factory):
     recording = _smooth_recording(recording_factory, lengths=(40, 30, 50, 20))
     silos = [recording.select_episodes(np.array([0, 2])), recording.select_episodes(np.array([1, 3]))]

@@ -43,6 +43,8 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("matcha", "DPASGD, MATCHA", {"federation.scenario": "dfl", "federation.overlay": "matcha"}),
     Method("mbst", "DPASGD, MBST overlay", {"federation.scenario": "dfl", "federation.overlay": "mbst"}),
     Method("ring_dpasgd", "DPASGD, ring overlay", {"federation.scenario": "dfl", "federation.overlay": "ring"}),
+    Method("complete_dpasgd", "DPASGD, complete overlay",
+           {"federation.scenario": "dfl", "federation.overlay": "complete"}),
 )}
 
 # ----------------------------------------------------------------------------- cells and tables
@@ -208,22 +210,29 @@ REGIMES = (("2 fps", {}), ("10 fps", {"data.world.fps": 10.0}))
 REGIME_MODELS = (("LTTD (ours)", "lttd"), ("GRU (temporal)", "gru"), ("Concat-MLP (temporal)", "concat_mlp"),
                  ("Single-frame CNN", "single_frame"), ("Steering AR (previous angles)", "steering_ar"),
                  ("Previous steering", "previous_steering"), ("Constant (training mean)", "constant"))
+# the closed-loop recipe (README "Closed-loop training, measured"): every trained model also learns on runs fed
+# its own predictions (started with no history, as a drive starts); LTTD reads which angles are its own
+CLOSED_LOOP_RECIPE = {"train.history_rollout_fraction": 0.5, "model.fusion.history_provenance": True}
+# DFL on the complete overlay: on the ring the own-history mode forms too slowly (README "DFL against CLL")
+REGIME_SCENARIOS = (("CLL", "cll"), ("DFL", "complete_dpasgd"))
 REGIME_TABLE = Table(
     name="regimes",
     title="LTTD against the simple temporal heads and the steering history alone, in both regimes of the world",
     row_header="method", column_header="regime / scenario",
     # every row in every column (the closed-form rows too: they are instant), so each column pairs its
     # rows with LTTD seed by seed
-    cells=tuple(Cell(label, f"{regime} {scenario}", model, method, dict(sets))
+    cells=tuple(Cell(label, f"{regime} {scenario}", model, method, {**CLOSED_LOOP_RECIPE, **sets})
                 for regime, sets in REGIMES
-                for scenario, method in (("CLL", "cll"), ("DFL", "ring_dpasgd"))
+                for scenario, method in REGIME_SCENARIOS
                 for label, model in REGIME_MODELS),
     metrics=("rmse_gt", "rmse_cl", "mae_gt", "params", "train_seconds"),
     caption=("The embedded world in its two regimes: 2 fps (the default: the current frame explains most of the "
              "steering) and 10 fps (`data.world.fps = 10`, the regime of real recordings: a linear fit of the "
              "previous angles explains almost all of it). Each model is trained centrally (CLL) and decentralised "
-             "(DFL: DPASGD on the ring overlay of `federation.topology`, Gaia's 11 non-IID silos unless "
-             "overridden) with the same data budget. Seed k shifts the world, the split, the initialisation and "
+             "(DFL: DPASGD on the complete overlay of `federation.topology`, Gaia's 11 non-IID silos unless "
+             "overridden) with the same data budget and the closed-loop recipe (half the training runs fed the "
+             "model's own predictions, `train.history_rollout_fraction = 0.5`; LTTD with "
+             "`model.fusion.history_provenance`). Seed k shifts the world, the split, the initialisation and "
              "the training by k, so the seeds are different worlds, not only different initialisations."),
 )
 
@@ -321,10 +330,13 @@ MEDIUM = Budget(
         "train.epochs": 4, "federation.rounds": 0, "federation.local_steps": 1, "federation.eval_every": 10,
         "federation.checkpoint_every": 10,
     },
+    # learning to drive on its own predictions is a late phase of training: 8 epochs (README "Closed-loop
+    # training, measured")
+    per_table={"regimes": {"train.epochs": 8}},
     note=("`--budget medium` (3 seeds, sized for about 30 minutes per table of the `regimes` size on 2 CPU cores): "
           "a 30 x 240-frame world at 48x96, the demo's networks (h = 128, R = 32, d_z = 256) trained end to end, "
-          "4 epochs of data in every scenario (federated: the rounds that match, 1 local step, the federated "
-          "recipe's silo batch and lr)."),
+          "4 epochs of data in every scenario, 8 for `regimes` (federated: the rounds that match, 1 local step, "
+          "the federated recipe's silo batch and lr)."),
 )
 BUDGETS: dict[str, Budget] = {b.name: b for b in (SMALL, MEDIUM, FULL, TINY)}
 PUBLIC_BUDGETS = ("small", "medium", "full")

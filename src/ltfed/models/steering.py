@@ -184,14 +184,22 @@ class LTTDModel(SteeringModel):
         self.uses_history_steering = "steering" in fusion.modalities
         self.output = nn.Sequential(nn.LayerNorm(fusion.joint_dim) if fusion.normalize_joint else nn.Identity(),
                                     nn.Dropout(fusion.dropout), nn.Linear(fusion.joint_dim, 1))
+        # with provenance, a second output layer for histories of the model's own predictions, blended by the
+        # share of own slots: learning to drive on its own rollouts then moves the shared fusion but not the
+        # measured-history output, which otherwise left the history-dominated regime behind the AR's fit
+        self.own_output = None
+        if fusion.history_provenance:
+            self.own_output = nn.Linear(fusion.joint_dim, 1)
         self.highway = None
         if fusion.uses_highway:
             self.highway = SteeringHighway(history_len, trainable=fusion.highway == "ar",
                                            own_weights=fusion.history_provenance)
             self.has_closed_form_part = True
             # the fusion's contribution starts at exactly zero: the untrained model is the autoregression
-            nn.init.zeros_(self.output[-1].weight)
-            nn.init.zeros_(self.output[-1].bias)
+            for layer in (self.output[-1], self.own_output):
+                if layer is not None:
+                    nn.init.zeros_(layer.weight)
+                    nn.init.zeros_(layer.bias)
 
     def fit(self, gram: Tensor, moment: Tensor) -> None:
         if self.highway is not None:
@@ -205,7 +213,11 @@ class LTTDModel(SteeringModel):
         if not self.fusion.config.history_provenance:
             own_mask = None
         z = self.fusion(history_pooled, steering_history, tokens, history_mask, own_mask)
-        out = self.output(z).squeeze(-1)
+        features = self.output[:-1](z)
+        out = self.output[-1](features).squeeze(-1)
+        if self.own_output is not None and own_mask is not None:
+            own_share = (own_mask & history_mask).sum(1) / history_mask.sum(1).clamp(min=1)  # (B,) in [0, 1]
+            out = out + own_share.to(out.dtype) * (self.own_output(features).squeeze(-1) - out)
         if self.highway is None:
             return out
         # with provenance the fitted autoregression extrapolates measured angles only; the model's own
@@ -223,7 +235,8 @@ class LTTDModel(SteeringModel):
             frame_dim=self.backbone.out_dim, token_dim=self.backbone.out_dim, n_tokens=self.image_token_count,
             history_len=self.history_len, joint_dim=self.fusion.config.joint_dim, inputs=self.fusion.config.inputs,
         )
-        fusion = sum(p.numel() for p in self.fusion.parameters()) + sum(p.numel() for p in self.output.parameters())
+        heads = [self.output] + ([self.own_output] if self.own_output is not None else [])
+        fusion = sum(p.numel() for m in (self.fusion, *heads) for p in m.parameters())
         return {
             "trainable": self.count_parameters(),
             "fusion": fusion,
