@@ -10,7 +10,7 @@ BIN := $(VENV)/bin
 $(BIN)/ltfed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[test,flower]'
+	$(BIN)/pip install --quiet -e '.[test,flower,deploy]'
 	touch $(BIN)/ltfed
 
 install: $(BIN)/ltfed

@@ -163,7 +163,8 @@ def test_installed_ltfed_eval_rescores_each_checkpoint(trained_run):
     for row in results:
         line = by_model[row["model"]]
         assert "closed_loop history" in line and "(40 frames" in line
-        assert f"RMSE {row['test_closed_loop']['rmse']:.4f}" in line  # same checkpoint, same test split
+        rmse = float(line.split("RMSE ")[1].split()[0])
+        assert rmse == pytest.approx(row["test_closed_loop"]["rmse"], abs=1e-6)  # same checkpoint, same test split
 
 
 # ------------------------------------------------------------------------------ demo

@@ -1,4 +1,4 @@
-"""The `ltfed` command line: demo, train, eval, params, topology: argument parsing over `ltfed.pipeline`."""
+"""The `ltfed` command line: demo, train, eval, export, params, topology: argument parsing over `ltfed.pipeline`."""
 
 from __future__ import annotations
 
@@ -78,10 +78,12 @@ def cmd_eval(args) -> int:
     from ltfed.pipeline import evaluate_run
 
     mode = args.history.replace("-", "_")
-    rows = evaluate_run(args.run_dir, history_mode=mode, progress=not args.no_progress)
+    models = args.model.split(",") if args.model else None
+    rows = evaluate_run(args.run_dir, history_mode=mode, progress=not args.no_progress, backend=args.backend,
+                        models=models)
     for row in rows:
-        print(f"{row['model']}: RMSE {row['rmse']:.4f}  MAE {row['mae']:.4f}  ({row['n_samples']} frames, "
-              f"{mode} history)")
+        print(f"{row['model']}: RMSE {row['rmse']:.6f}  MAE {row['mae']:.6f}  ({row['n_samples']} frames, "
+              f"{mode} history, {row['backend']})")
     return 0
 
 
@@ -133,8 +135,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir")
     p.add_argument("--history", choices=["ground-truth", "closed-loop"], default="ground-truth",
                    help="previous steering from the recording, or from the model's own predictions")
+    p.add_argument("--backend", choices=["torch", "onnxruntime"], default="torch",
+                   help="torch: the checkpoints; onnxruntime: the graphs `ltfed export` wrote (RUN_DIR/export/), "
+                        "streamed frame by frame as on the vehicle (needs the deploy extra)")
+    p.add_argument("--model", help="comma-separated checkpoint names to evaluate (default: every one)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
+    from ltfed.deploy.cli import register as register_deploy
+
+    register_deploy(sub)
     from ltfed.federated.topology_cli import register as register_topology
 
     register_topology(sub)

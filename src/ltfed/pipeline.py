@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ltfed.checkpoint import checkpoint_stems, load_model, save_model
+from ltfed.checkpoint import load_model, save_model
 from ltfed.config import from_dict, to_dict
 from ltfed.data.groups import episode_groups, take_groups
 from ltfed.data.readers import READERS, ReaderConfig, parse_source, read_source
@@ -31,7 +31,7 @@ from ltfed.federated.simulator import FederationConfig, read_federation_state
 from ltfed.io import append_jsonl, read_jsonl, write_json, write_text
 from ltfed.models import ModelConfig, SteeringModel, build
 from ltfed.tensorboard import ScalarWriter
-from ltfed.train.evaluate import HISTORY_MODES, EvalResult, evaluate
+from ltfed.train.evaluate import HISTORY_MODES, EvalResult, evaluate, pooled_errors
 from ltfed.train.loop import TrainConfig, train_model
 
 DATA_SOURCES = ("embedded", *(f"{kind}:PATH" for kind in READERS))
@@ -244,23 +244,48 @@ def prepare_run_dir(run: RunConfig) -> Path:
     return run_dir
 
 
-def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", progress: bool = True) -> list[dict]:
-    """Re-evaluate every checkpoint in a run directory on its test split."""
+BACKENDS = ("torch", "onnxruntime")
+
+
+def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", progress: bool = True,
+                 backend: str = "torch", models: list[str] | None = None) -> list[dict]:
+    """Re-evaluate a run's checkpoints (all, or those named in `models`) on its test split.
+
+    backend "torch": the checkpoints, batched; "onnxruntime": the graphs `ltfed export` wrote
+    (RUN_DIR/export/<model>.onnx), streamed frame by frame as on the vehicle."""
+    from ltfed.deploy.export import export_dir, select_checkpoints
+
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: unknown backend {backend!r}; valid: {list(BACKENDS)}")
     run_dir = Path(run_dir)
-    config_path = run_dir / "config.json"
-    if not config_path.is_file():
-        raise CheckpointError(f"{run_dir} is not a run directory (no config.json)")
-    run = from_dict(RunConfig, json.loads(config_path.read_text()))
+    stems = select_checkpoints(run_dir, models)  # checks the folder first: nothing is loaded for a wrong one
+    exported = {s.name: export_dir(run_dir) / f"{s.name}.onnx" for s in stems}
+    if backend == "onnxruntime":
+        missing = [str(path) for path in exported.values() if not path.is_file()]
+        if missing:
+            raise CheckpointError(f"{missing[0]} does not exist: export the run first (ltfed export {run_dir})")
+    try:
+        run = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{run_dir / 'config.json'}: not valid JSON ({error})") from None
     splits = apply_windowing(split_episodes(load_recording(run.data, progress=progress), run.data),
                              run.data.windowing, run.data.reference_windowing)
     rows = []
-    stems = checkpoint_stems(run_dir)  # not the resumable federation states beside them
-    if not stems:
-        raise CheckpointError(f"{run_dir} holds no checkpoint (*.safetensors)")
     for stem in stems:
-        model, _, _ = load_model(stem)
-        result: EvalResult = evaluate(model, splits.test, history_mode=history_mode, progress=progress)
-        rows.append({"model": stem.name, "history_mode": history_mode, **result.as_dict()})
+        if backend == "torch":
+            model, _, _ = load_model(stem)
+            result: EvalResult = evaluate(model, splits.test, history_mode=history_mode, progress=progress)
+            rmse, mae, n_samples = result.rmse, result.mae, result.n_samples
+        else:
+            from ltfed.deploy.runtime import OnnxStreamingPredictor
+            from ltfed.deploy.streaming import stream_recording
+
+            predictions = stream_recording(OnnxStreamingPredictor(exported[stem.name]), splits.test,
+                                           history_mode=history_mode)
+            rmse, mae = pooled_errors(predictions, splits.test.steering_rad)
+            n_samples = splits.test.n_frames
+        rows.append({"model": stem.name, "history_mode": history_mode, "backend": backend,
+                     "rmse": rmse, "mae": mae, "n_samples": n_samples})
     return rows
 
 

@@ -2,7 +2,8 @@
 
 A ring buffer keeps the pooled features and steering of the last `history_len` frames, so
 each new frame costs one backbone pass plus the fusion head, instead of re-encoding all
-`history_len + 1` frames as the paper's reference implementation does.
+`history_len + 1` frames as the paper's reference implementation does. The step itself is
+`ltfed.deploy.step.StreamingStep`, the same module the ONNX export traces.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ltfed.contract import frames_to_tensor
+from ltfed.deploy.step import StreamingStep, initial_state
 from ltfed.models.steering import SteeringModel
 
 
@@ -23,13 +24,11 @@ class StreamingPredictor:
         self.model = model.eval()
         self.device = model.steering_mean.device
         self.history_len = model.history_len
+        self._step = StreamingStep(model)
         self.reset()
 
     def reset(self) -> None:
-        self._pooled: Tensor | None = None  # (history_len, d), oldest first
-        self._steering = torch.zeros(1, self.history_len, device=self.device)  # standardised, oldest first
-        self._mask = torch.zeros(1, self.history_len, dtype=torch.bool, device=self.device)
-        self._own = torch.zeros(1, self.history_len, dtype=torch.bool, device=self.device)  # own predictions
+        self.state = initial_state(self.model, self.device)
 
     @torch.no_grad()
     def step(self, frame: np.ndarray | Tensor, previous_steering_rad: float | None = None) -> float:
@@ -38,26 +37,28 @@ class StreamingPredictor:
         `previous_steering_rad` is the steering measured at the previous frame (it replaces the
         model's own previous prediction in the history); `None` drives closed loop.
         """
-        model = self.model
-        if previous_steering_rad is not None and self._mask[0, -1]:
-            self._steering[0, -1] = model.standardise(torch.tensor(float(previous_steering_rad), device=self.device))
-            self._own[0, -1] = False
-        tokens = pooled = None
-        if model.uses_images:
-            tokens, current_pooled = model.encode(frames_to_tensor(frame)[None].to(self.device))
-            if self._pooled is None:
-                self._pooled = current_pooled.new_zeros(self.history_len, current_pooled.shape[-1])
-            if model.uses_history_frames:
-                pooled = self._pooled[None]
-        prediction = model.head(tokens, pooled, self._steering * self._mask, self._mask, self._own & self._mask)
-        # push this frame into the ring buffer (roll: history_len is small, a copy is cheaper than index bookkeeping)
-        if model.uses_images:
-            self._pooled = torch.roll(self._pooled, -1, dims=0)
-            self._pooled[-1] = current_pooled[0]
-        self._steering = torch.roll(self._steering, -1, dims=1)
-        self._steering[0, -1] = prediction[0]
-        self._mask = torch.roll(self._mask, -1, dims=1)
-        self._mask[0, -1] = True
-        self._own = torch.roll(self._own, -1, dims=1)
-        self._own[0, -1] = True  # until a measured angle replaces it
-        return float(model.to_radians(prediction)[0])
+        frame = torch.as_tensor(np.asarray(frame) if not isinstance(frame, Tensor) else frame, device=self.device)
+        measured = torch.tensor([0.0 if previous_steering_rad is None else float(previous_steering_rad)],
+                                device=self.device)
+        has_measured = torch.tensor([previous_steering_rad is not None], device=self.device)
+        angle, *state = self._step(frame, **self.state, measured_previous_rad=measured,
+                                   has_measured_previous=has_measured)
+        self.state = dict(zip(self.state, state))
+        return float(angle[0])
+
+
+def stream_recording(predictor, recording, *, history_mode: str = "ground_truth") -> np.ndarray:
+    """Drive every episode of `recording` with `predictor` (a `StreamingPredictor` or anything with its
+    `reset`/`step`), from each episode's first frame -> (n_frames,) radians in storage order.
+
+    history_mode "ground_truth" passes the recorded previous angle at each step; "closed_loop" passes
+    none, so the model's own predictions fill its history."""
+    if history_mode not in ("ground_truth", "closed_loop"):
+        raise ValueError(f"history_mode must be 'ground_truth' or 'closed_loop', got {history_mode!r}")
+    out = np.zeros(recording.n_frames, dtype=np.float32)
+    for a, b in recording.episode_bounds():
+        predictor.reset()
+        for t in range(a, b):
+            measured = float(recording.steering_rad[t - 1]) if history_mode == "ground_truth" and t > a else None
+            out[t] = predictor.step(recording.frames[t], previous_steering_rad=measured)
+    return out
