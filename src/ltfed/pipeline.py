@@ -289,6 +289,68 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
     return rows
 
 
+def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes: int = 2, backend: str = "torch",
+              out: str | Path | None = None, animation_frames: int = 120, progress: bool = True) -> dict[str, Any]:
+    """Closed-loop driving (`ltfed.deploy.drive`) of a run's models on its first `episodes` test episodes of
+    the embedded world, beside the recorded driver; writes <out>/drive.json, drive.md, lateral_offset.png
+    and <model>.gif (default out: RUN_DIR/drive). Returns the report."""
+    from ltfed.deploy.drive import (
+        DRIVER, DriveConfig, drive_episode, drive_report, drive_summary, drive_table, recorded_drive, write_animation,
+    )
+    from ltfed.deploy.export import export_dir, select_checkpoints
+    from ltfed.plots import plot_lateral_offsets
+
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ConfigError(f"--episodes must be a positive integer, got {episodes!r}")
+    run_dir = Path(run_dir)
+    stems = select_checkpoints(run_dir, models)
+    run = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
+    if run.data.source != "embedded":
+        raise ConfigError(f"ltfed drive needs the embedded world: {run_dir} was trained on {run.data.source!r}, "
+                          f"where no simulator can render what a model's own steering leads to")
+    if backend == "onnxruntime":
+        missing = [str(export_dir(run_dir) / f"{s.name}.onnx") for s in stems
+                   if not (export_dir(run_dir) / f"{s.name}.onnx").is_file()]
+        if missing:
+            raise CheckpointError(f"{missing[0]} does not exist: export the run first (ltfed export {run_dir})")
+    splits = split_episodes(load_recording(run.data, progress=progress), run.data)
+    chosen = splits.test.episode_ids()[:episodes].tolist()
+    world = run.data.world
+    config = DriveConfig(keep_frames=animation_frames)
+    logs = {DRIVER: [recorded_drive(world, e) for e in chosen]}
+    for stem in stems:
+        if backend == "torch":
+            model, _, _ = load_model(stem)
+            predictor = StreamingPredictor(model)
+        else:
+            from ltfed.deploy.runtime import OnnxStreamingPredictor
+
+            predictor = OnnxStreamingPredictor(export_dir(run_dir) / f"{stem.name}.onnx")
+        logs[stem.name] = [drive_episode(predictor, world, e, config) for e in chosen]
+        if progress:
+            print(f"drive: {stem.name}: {drive_summary(logs[stem.name])['departures']} departures in "
+                  f"{len(chosen)} episode(s)", flush=True)
+    report = {"episodes": chosen, "backend": backend, "departure_offset_m": 0.5 * world.lane_width_m,
+              "drivers": drive_report(logs)}
+    folder = run_dir / "drive" if out is None else Path(out)
+    write_json(folder / "drive.json", report)
+    table = drive_table(report["drivers"])
+    write_text(folder / "drive.md", f"# Closed-loop drives of `{run_dir.name}`\n\nTest episodes {chosen} of the "
+               f"embedded world, {backend} backend; a departure is |lateral offset| > "
+               f"{report['departure_offset_m']:.2f} m (then the car is put back on the lane centre).\n\n{table}\n")
+    plot_lateral_offsets({name: (runs[0].distance_m, runs[0].lateral_offset_m, runs[0].departures_at_m)
+                          for name, runs in logs.items()}, report["departure_offset_m"],
+                         folder / "lateral_offset.png", title=f"closed-loop drive, test episode {chosen[0]}")
+    if animation_frames > 0:
+        for name, runs in logs.items():
+            if runs[0].frames:
+                write_animation(runs[0], folder / f"{name}.gif", fps=world.fps,
+                                max_steering_rad=world.max_steering_rad, name=name)
+    return report
+
+
 def results_table(rows: list[dict[str, Any]]) -> str:
     """Markdown table of `train_and_evaluate` summaries."""
     lines = [

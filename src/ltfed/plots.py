@@ -74,3 +74,23 @@ def plot_federated_curves(metrics_path: Path, out: Path) -> bool:
         ax.legend()
     _save(fig, out)
     return True
+
+
+def plot_lateral_offsets(drives: dict[str, tuple[list[float], list[float], list[float]]], limit_m: float,
+                         out: Path, title: str = "") -> None:
+    """Lateral offset from the lane centre against distance, one line per driver.
+
+    drives: name -> (distance_m, lateral_offset_m, departures_at_m); limit_m: the departure threshold."""
+    fig, ax = plt.subplots(figsize=(10, 3.5))
+    for name, (distance, offset, departures) in drives.items():
+        line, = ax.plot(distance, offset, label=name, lw=1.2 if name != "recorded driver" else 2.0,
+                        color="k" if name == "recorded driver" else None)
+        if departures:
+            ax.plot(departures, [0.0] * len(departures), "x", color=line.get_color(), ms=8)
+    for bound in (-limit_m, limit_m):
+        ax.axhline(bound, color="0.5", ls="--", lw=0.8)
+    ax.set_xlabel("distance along the road (m)")
+    ax.set_ylabel("lateral offset (m, + left)")
+    ax.set_title(title or "closed-loop drive: lateral offset from the lane centre (x: intervention)")
+    ax.legend(fontsize=8, ncol=4)
+    _save(fig, out)

@@ -273,18 +273,48 @@ class Drive:
     command: np.ndarray  # pure-pursuit command before noise and lag (rad)
 
 
+def pure_pursuit_command(road: Road, s: float, e: float, mu: float, config: WorldConfig) -> float:
+    """The driver's command (rad, before noise and lag) at the rear-axle state (s, e, mu): pure pursuit of
+    the right-hand lane centre `lookahead_m` ahead in arc length, seen from the car."""
+    last = len(road.x) - 1
+    lane = -0.5 * config.lane_width_m  # right-hand lane centre, relative to the road centreline
+    i = min(int(s / ROAD_DS_M + 0.5), last)
+    j = min(int((s + config.lookahead_m) / ROAD_DS_M + 0.5), last)
+    th = road.heading[i]
+    nx, ny = -math.sin(th), math.cos(th)
+    px, py = road.x[i] + e * nx, road.y[i] + e * ny
+    psi = th + mu
+    thj = road.heading[j]
+    tx = road.x[j] - lane * math.sin(thj) - px
+    ty = road.y[j] + lane * math.cos(thj) - py
+    c, sn = math.cos(psi), math.sin(psi)
+    fx, fy = c * tx + sn * ty, -sn * tx + c * ty
+    return math.atan2(2.0 * config.wheelbase_m * fy, fx * fx + fy * fy)  # = atan(2 L sin(alpha) / ld)
+
+
+def bicycle_step(road: Road, s: float, e: float, mu: float, delta: float, speed: float, dt: float,
+                 config: WorldConfig) -> tuple[float, float, float]:
+    """One Euler step of the kinematic bicycle in road (Frenet) coordinates -> the next (s, e, mu)."""
+    k = road.curvature[min(int(s / ROAD_DS_M + 0.5), len(road.x) - 1)]
+    ds = speed * math.cos(mu) / (1.0 - k * e) * dt
+    e_next = e + speed * math.sin(mu) * dt
+    mu_next = mu + (speed * math.tan(delta) / config.wheelbase_m) * dt - k * ds
+    return s + ds, e_next, mu_next
+
+
+def substeps_per_frame(config: WorldConfig) -> tuple[int, float]:
+    """(integration steps per frame, their length in s): `sim_dt_s` rounded to divide the frame interval."""
+    substeps = max(1, int(round(1.0 / (config.fps * config.sim_dt_s))))
+    return substeps, 1.0 / (config.fps * substeps)
+
+
 def simulate_drive(road: Road, speed: float, lag_s: float, config: WorldConfig,
                    rng: np.random.Generator) -> Drive:
     """Integrate the bicycle model in road (Frenet) coordinates, recording once per frame."""
     n_frames = config.frames_per_episode
-    substeps = max(1, int(round(1.0 / (config.fps * config.sim_dt_s))))
-    dt = 1.0 / (config.fps * substeps)
-    L = config.wheelbase_m
-    ld = config.lookahead_m
+    substeps, dt = substeps_per_frame(config)
     lane = -0.5 * config.lane_width_m  # right-hand lane centre, relative to the road centreline
     max_steer = config.max_steering_rad
-    kappa_arr, heading_arr, x_arr, y_arr = road.curvature, road.heading, road.x, road.y
-    last = len(x_arr) - 1
     noise_sigma = config.driver_noise_rad
     noise_decay = math.exp(-dt / config.driver_noise_tau_s)
     noise_kick = noise_sigma * math.sqrt(1.0 - noise_decay**2)
@@ -300,30 +330,14 @@ def simulate_drive(road: Road, speed: float, lag_s: float, config: WorldConfig,
     step = 0
     for frame in range(n_frames):
         for sub in range(substeps):
-            # Pure pursuit: the lane-centre point `ld` ahead (in arc length) in the car's frame.
-            i = min(int(s / ROAD_DS_M + 0.5), last)
-            j = min(int((s + ld) / ROAD_DS_M + 0.5), last)
-            th = heading_arr[i]
-            nx, ny = -math.sin(th), math.cos(th)
-            px, py = x_arr[i] + e * nx, y_arr[i] + e * ny
-            psi = th + mu
-            thj = heading_arr[j]
-            tx = x_arr[j] - lane * math.sin(thj) - px
-            ty = y_arr[j] + lane * math.cos(thj) - py
-            c, sn = math.cos(psi), math.sin(psi)
-            fx, fy = c * tx + sn * ty, -sn * tx + c * ty
-            command = math.atan2(2.0 * L * fy, fx * fx + fy * fy)  # = atan(2 L sin(alpha) / ld)
+            command = pure_pursuit_command(road, s, e, mu, config)
             if sub == 0:
                 out[:, frame] = (s, e, mu, delta, command)
             target = min(max(command + noise, -max_steer), max_steer)
             delta += lag_gain * (target - delta)
             noise = noise * noise_decay + kicks[step]
             step += 1
-            k = kappa_arr[i]
-            ds = speed * math.cos(mu) / (1.0 - k * e) * dt
-            e += speed * math.sin(mu) * dt
-            mu += (speed * math.tan(delta) / L) * dt - k * ds
-            s += ds
+            s, e, mu = bicycle_step(road, s, e, mu, delta, speed, dt, config)
     return Drive(s=out[0], offset=out[1], heading_error=out[2], steering=out[3], command=out[4])
 
 
@@ -587,18 +601,50 @@ def mirror_episode(frames: np.ndarray, steering: np.ndarray, extras: dict[str, n
     return np.ascontiguousarray(frames[:, :, ::-1]), -steering, mirrored
 
 
-def generate_episode(config: WorldConfig, episode: int) -> dict[str, Any]:
-    """Frames, steering, extras and conditions of one episode; depends only on (config, episode)."""
+@dataclass
+class EpisodeScene:
+    """What an episode is before anyone drives it: its road, car, conditions and random streams."""
+
+    road: Road
+    speed_mps: float
+    steering_lag_s: float
+    conditions: dict[str, Any]
+    mirrored: bool  # recorded left-right mirrored (frames flipped, steering negated)
+    driver_rng: np.random.Generator  # the recorded driver's start state and noise
+    render_rng: np.random.Generator  # camera jitter and sensor noise
+
+
+def episode_scene(config: WorldConfig, episode: int) -> EpisodeScene:
+    """Episode `episode`'s scene; depends only on (config, episode)."""
     road_rng, driver_rng, cond_rng, render_rng, mirror_rng = _episode_rngs(config, episode)
     speed = float(driver_rng.uniform(*config.speed_mps))
     lag = float(driver_rng.uniform(*config.steering_lag_s))
     # Margin: on the inside of right curves the axle's arc-length rate exceeds the speed.
     length = 1.3 * config.frames_per_episode / config.fps * speed + config.max_range_m + 50.0
     road = make_road(length, speed, config, road_rng)
-    drive = simulate_drive(road, speed, lag, config, driver_rng)
     cond = draw_conditions(config, cond_rng)
     cond.update(episode=int(episode), speed_mps=round(speed, 4), steering_lag_s=round(lag, 4))
-    frames = render_episode(road, drive, cond, config, render_rng)
+    mirrored = bool(config.mirrored_fraction > 0 and mirror_rng.random() < config.mirrored_fraction)
+    return EpisodeScene(road=road, speed_mps=speed, steering_lag_s=lag, conditions=cond, mirrored=mirrored,
+                        driver_rng=driver_rng, render_rng=render_rng)
+
+
+def render_view(scene: EpisodeScene, s: float, offset: float, heading_error: float,
+                config: WorldConfig) -> np.ndarray:
+    """The camera's frame (height, width, 3) uint8 with the rear axle at (s, offset, heading_error), as the
+    episode records it (mirrored if the episode is); draws its jitter and noise from `scene.render_rng`."""
+    at = Drive(s=np.array([s]), offset=np.array([offset]), heading_error=np.array([heading_error]),
+               steering=np.zeros(1), command=np.zeros(1))
+    frame = render_episode(scene.road, at, scene.conditions, config, scene.render_rng)[0]
+    return np.ascontiguousarray(frame[:, ::-1]) if scene.mirrored else frame
+
+
+def generate_episode(config: WorldConfig, episode: int) -> dict[str, Any]:
+    """Frames, steering, extras and conditions of one episode; depends only on (config, episode)."""
+    scene = episode_scene(config, episode)
+    road, speed, cond = scene.road, scene.speed_mps, scene.conditions
+    drive = simulate_drive(road, speed, scene.steering_lag_s, config, scene.driver_rng)
+    frames = render_episode(road, drive, cond, config, scene.render_rng)
     n = config.frames_per_episode
     curv = np.stack([road.curvature[road.index(drive.s + d)] for d in config.curvature_distances_m], axis=1)
     extras = {
@@ -610,7 +656,7 @@ def generate_episode(config: WorldConfig, episode: int) -> dict[str, Any]:
         "distance_m": drive.s.astype(np.float32),
     }
     steering = drive.steering.astype(np.float32)
-    if config.mirrored_fraction > 0 and mirror_rng.random() < config.mirrored_fraction:
+    if scene.mirrored:
         frames, steering, extras = mirror_episode(frames, steering, extras)
         cond.update(mirrored=True, condition=f"{cond['condition']}_mirrored")
     return {"episode": episode, "frames": frames, "steering": steering, "extras": extras, "conditions": cond}

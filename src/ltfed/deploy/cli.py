@@ -1,4 +1,5 @@
-"""`ltfed export RUN_DIR [--model NAME] [--format onnx] [--out PATH]`: a run's models as streaming-step graphs."""
+"""`ltfed export RUN_DIR [--model NAME] [--format onnx] [--out PATH]`: a run's models as streaming-step graphs;
+`ltfed drive RUN_DIR [--model NAME] [--episodes N] [--backend torch|onnxruntime]`: closed-loop driving."""
 
 from __future__ import annotations
 
@@ -24,3 +25,35 @@ def register(subparsers) -> None:
     p.add_argument("--out", help="folder for <model>.onnx, or an .onnx file with one --model "
                                  "(default RUN_DIR/export/)")
     p.set_defaults(func=cmd_export)
+    register_drive(subparsers)
+
+
+def cmd_drive(args) -> int:
+    from ltfed.pipeline import drive_run
+
+    models = args.model.split(",") if args.model else None
+    report = drive_run(args.run_dir, models=models, episodes=args.episodes, backend=args.backend, out=args.out,
+                       animation_frames=args.animation_frames, progress=not args.no_progress)
+    from ltfed.deploy.drive import drive_table
+
+    print(drive_table(report["drivers"]))
+    return 0
+
+
+def register_drive(subparsers) -> None:
+    p = subparsers.add_parser(
+        "drive", help="let a run's models steer the embedded world's car (closed-loop driving, lane keeping)",
+        description="Each model steers the car through held-out test episodes: the camera renders where the car "
+                    "is, the bicycle model integrates the predicted steering; lane departures are counted (and "
+                    "the car put back on the lane centre). Writes RUN_DIR/drive/: drive.json, drive.md, "
+                    "lateral_offset.png and one GIF per driver.")
+    p.add_argument("run_dir")
+    p.add_argument("--model", help="comma-separated checkpoint names (default: every model of the run)")
+    p.add_argument("--episodes", type=int, default=2, help="test episodes to drive (default 2)")
+    p.add_argument("--backend", choices=["torch", "onnxruntime"], default="torch",
+                   help="torch: the checkpoints; onnxruntime: the graphs `ltfed export` wrote")
+    p.add_argument("--out", help="output folder (default RUN_DIR/drive)")
+    p.add_argument("--animation-frames", dest="animation_frames", type=int, default=120,
+                   help="frames of the first episode in each GIF (0: no animation; default 120)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_drive)
