@@ -80,7 +80,7 @@ def cmd_eval(args) -> int:
     mode = args.history.replace("-", "_")
     models = args.model.split(",") if args.model else None
     rows = evaluate_run(args.run_dir, history_mode=mode, progress=not args.no_progress, backend=args.backend,
-                        models=models)
+                        models=models, precision=args.precision)
     for row in rows:
         print(f"{row['model']}: RMSE {row['rmse']:.6f}  MAE {row['mae']:.6f}  ({row['n_samples']} frames, "
               f"{mode} history, {row['backend']})")
@@ -141,8 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="comma-separated checkpoint names to evaluate (default: every one)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
-    from ltfed.deploy.cli import register as register_deploy
+    from ltfed.deploy.cli import add_precision, register as register_deploy
 
+    add_precision(p)
     register_deploy(sub)
     from ltfed.federated.topology_cli import register as register_topology
 

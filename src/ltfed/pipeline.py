@@ -244,32 +244,45 @@ def prepare_run_dir(run: RunConfig) -> Path:
     return run_dir
 
 
+def read_run_config(run_dir: str | Path) -> RunConfig:
+    """The `RunConfig` a run directory was trained with (its config.json)."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{run_dir} is not a run directory (no config.json)")
+    try:
+        return from_dict(RunConfig, json.loads(path.read_text()))
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{path}: not valid JSON ({error})") from None
+
+
+def run_splits(run_dir: str | Path, *, progress: bool = True, windowed: bool = True) -> tuple[RunConfig, Splits]:
+    """A run's config and its train/val/test episodes, as it was trained (`windowed`: with its windowing)."""
+    run = read_run_config(run_dir)
+    splits = split_episodes(load_recording(run.data, progress=progress), run.data)
+    if windowed:
+        splits = apply_windowing(splits, run.data.windowing, run.data.reference_windowing)
+    return run, splits
+
+
 BACKENDS = ("torch", "onnxruntime")
 
 
 def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", progress: bool = True,
-                 backend: str = "torch", models: list[str] | None = None) -> list[dict]:
+                 backend: str = "torch", models: list[str] | None = None, precision: str = "fp32") -> list[dict]:
     """Re-evaluate a run's checkpoints (all, or those named in `models`) on its test split.
 
     backend "torch": the checkpoints, batched; "onnxruntime": the graphs `ltfed export` wrote
-    (RUN_DIR/export/<model>.onnx), streamed frame by frame as on the vehicle."""
-    from ltfed.deploy.export import export_dir, select_checkpoints
+    (RUN_DIR/export/<model>.onnx, or <model>.int8.onnx with precision "int8"), streamed frame by frame
+    as on the vehicle."""
+    from ltfed.deploy.export import require_exported, select_checkpoints
 
     if backend not in BACKENDS:
         raise ConfigError(f"--backend: unknown backend {backend!r}; valid: {list(BACKENDS)}")
     run_dir = Path(run_dir)
     stems = select_checkpoints(run_dir, models)  # checks the folder first: nothing is loaded for a wrong one
-    exported = {s.name: export_dir(run_dir) / f"{s.name}.onnx" for s in stems}
     if backend == "onnxruntime":
-        missing = [str(path) for path in exported.values() if not path.is_file()]
-        if missing:
-            raise CheckpointError(f"{missing[0]} does not exist: export the run first (ltfed export {run_dir})")
-    try:
-        run = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
-    except json.JSONDecodeError as error:
-        raise CheckpointError(f"{run_dir / 'config.json'}: not valid JSON ({error})") from None
-    splits = apply_windowing(split_episodes(load_recording(run.data, progress=progress), run.data),
-                             run.data.windowing, run.data.reference_windowing)
+        exported = require_exported(run_dir, [s.name for s in stems], precision)
+    run, splits = run_splits(run_dir, progress=progress)
     rows = []
     for stem in stems:
         if backend == "torch":
@@ -284,20 +297,22 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
                                            history_mode=history_mode)
             rmse, mae = pooled_errors(predictions, splits.test.steering_rad)
             n_samples = splits.test.n_frames
-        rows.append({"model": stem.name, "history_mode": history_mode, "backend": backend,
+        rows.append({"model": stem.name, "history_mode": history_mode,
+                     "backend": backend if backend == "torch" else f"{backend} {precision}",
                      "rmse": rmse, "mae": mae, "n_samples": n_samples})
     return rows
 
 
 def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes: int = 2, backend: str = "torch",
-              out: str | Path | None = None, animation_frames: int = 120, progress: bool = True) -> dict[str, Any]:
+              out: str | Path | None = None, animation_frames: int = 120, progress: bool = True,
+              precision: str = "fp32") -> dict[str, Any]:
     """Closed-loop driving (`ltfed.deploy.drive`) of a run's models on its first `episodes` test episodes of
     the embedded world, beside the recorded driver; writes <out>/drive.json, drive.md, lateral_offset.png
     and <model>.gif (default out: RUN_DIR/drive). Returns the report."""
     from ltfed.deploy.drive import (
         DRIVER, DriveConfig, drive_episode, drive_report, drive_summary, drive_table, recorded_drive, write_animation,
     )
-    from ltfed.deploy.export import export_dir, select_checkpoints
+    from ltfed.deploy.export import require_exported, select_checkpoints
     from ltfed.plots import plot_lateral_offsets
 
     if backend not in BACKENDS:
@@ -306,16 +321,12 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
         raise ConfigError(f"--episodes must be a positive integer, got {episodes!r}")
     run_dir = Path(run_dir)
     stems = select_checkpoints(run_dir, models)
-    run = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
+    run = read_run_config(run_dir)
     if run.data.source != "embedded":
         raise ConfigError(f"ltfed drive needs the embedded world: {run_dir} was trained on {run.data.source!r}, "
                           f"where no simulator can render what a model's own steering leads to")
-    if backend == "onnxruntime":
-        missing = [str(export_dir(run_dir) / f"{s.name}.onnx") for s in stems
-                   if not (export_dir(run_dir) / f"{s.name}.onnx").is_file()]
-        if missing:
-            raise CheckpointError(f"{missing[0]} does not exist: export the run first (ltfed export {run_dir})")
-    splits = split_episodes(load_recording(run.data, progress=progress), run.data)
+    exported = require_exported(run_dir, [s.name for s in stems], precision) if backend == "onnxruntime" else {}
+    _, splits = run_splits(run_dir, progress=progress, windowed=False)
     chosen = splits.test.episode_ids()[:episodes].tolist()
     world = run.data.world
     config = DriveConfig(keep_frames=animation_frames)
@@ -327,12 +338,13 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
         else:
             from ltfed.deploy.runtime import OnnxStreamingPredictor
 
-            predictor = OnnxStreamingPredictor(export_dir(run_dir) / f"{stem.name}.onnx")
+            predictor = OnnxStreamingPredictor(exported[stem.name])
         logs[stem.name] = [drive_episode(predictor, world, e, config) for e in chosen]
         if progress:
             print(f"drive: {stem.name}: {drive_summary(logs[stem.name])['departures']} departures in "
                   f"{len(chosen)} episode(s)", flush=True)
-    report = {"episodes": chosen, "backend": backend, "departure_offset_m": 0.5 * world.lane_width_m,
+    report = {"episodes": chosen, "backend": backend if backend == "torch" else f"{backend} {precision}",
+              "departure_offset_m": 0.5 * world.lane_width_m,
               "drivers": drive_report(logs)}
     folder = run_dir / "drive" if out is None else Path(out)
     write_json(folder / "drive.json", report)

@@ -195,3 +195,25 @@ def test_export_and_eval_refuse_unknown_models_missing_graphs_and_one_file_for_m
     code = main(["eval", str(copy), "--backend", "onnxruntime", "--no-progress"])
 
     assert code == 2 and "ltfed export" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_int8_export_quantises_the_image_path_only_and_is_scored_like_fp32(run_dir, capsys):
+    import onnx
+
+    code, stdout = _cli("export", str(run_dir), "--int8", "--no-progress")
+    assert code == 0 and stdout.count(".int8.onnx") == 3
+
+    graphs = {name: onnx.load(str(run_dir / "export" / f"{name}.int8.onnx")) for name in ("lttd", "steering_ar")}
+    quantised = {name: sum(n.op_type == "QuantizeLinear" for n in g.graph.node) for name, g in graphs.items()}
+    assert quantised["lttd"] > 0 and quantised["steering_ar"] == 0  # the AR reads no image: nothing to quantise
+    meta = OnnxStreamingPredictor(run_dir / "export" / "lttd.int8.onnx").metadata
+    assert meta["precision"] == "int8" and meta["calibration_steps"] > 0
+
+    _, fp32 = _cli("eval", str(run_dir), "--backend", "onnxruntime", "--no-progress")
+    _, int8 = _cli("eval", str(run_dir), "--backend", "onnxruntime", "--precision", "int8", "--no-progress")
+    fp32_scores, int8_scores = _scores(fp32), _scores(int8)
+    assert "onnxruntime int8" in int8
+    assert int8_scores["steering_ar"] == pytest.approx(fp32_scores["steering_ar"], abs=1e-7)
+    assert int8_scores["lttd"] == pytest.approx(fp32_scores["lttd"], rel=0.5)  # close, not equal
+    assert int8_scores["lttd"] != fp32_scores["lttd"]

@@ -8,7 +8,14 @@ def cmd_export(args) -> int:
     from ltfed.deploy.export import export_run
 
     models = args.model.split(",") if args.model else None
-    for path in export_run(args.run_dir, models=models, out=args.out, fmt=args.format):
+    calibration = None
+    if args.int8:
+        from ltfed.deploy.export import select_checkpoints
+        from ltfed.pipeline import run_splits
+
+        select_checkpoints(args.run_dir, models)  # a wrong folder or name fails before the data are loaded
+        calibration = run_splits(args.run_dir, progress=not args.no_progress, windowed=False)[1].train
+    for path in export_run(args.run_dir, models=models, out=args.out, fmt=args.format, int8_calibration=calibration):
         print(f"wrote {path}")
     return 0
 
@@ -24,6 +31,9 @@ def register(subparsers) -> None:
     p.add_argument("--format", default="onnx", choices=["onnx"], help="graph format (default onnx)")
     p.add_argument("--out", help="folder for <model>.onnx, or an .onnx file with one --model "
                                  "(default RUN_DIR/export/)")
+    p.add_argument("--int8", action="store_true", help="also write <model>.int8.onnx: INT8 static quantisation "
+                   "calibrated on the run's training episodes (onnxruntime's QDQ, per-channel weights)")
+    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_export)
     register_drive(subparsers)
 
@@ -33,11 +43,17 @@ def cmd_drive(args) -> int:
 
     models = args.model.split(",") if args.model else None
     report = drive_run(args.run_dir, models=models, episodes=args.episodes, backend=args.backend, out=args.out,
-                       animation_frames=args.animation_frames, progress=not args.no_progress)
+                       animation_frames=args.animation_frames, progress=not args.no_progress,
+                       precision=args.precision)
     from ltfed.deploy.drive import drive_table
 
     print(drive_table(report["drivers"]))
     return 0
+
+
+def add_precision(p) -> None:
+    p.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
+                   help="with --backend onnxruntime: the fp32 graph or the INT8 one (`ltfed export --int8`)")
 
 
 def register_drive(subparsers) -> None:
@@ -52,6 +68,7 @@ def register_drive(subparsers) -> None:
     p.add_argument("--episodes", type=int, default=2, help="test episodes to drive (default 2)")
     p.add_argument("--backend", choices=["torch", "onnxruntime"], default="torch",
                    help="torch: the checkpoints; onnxruntime: the graphs `ltfed export` wrote")
+    add_precision(p)
     p.add_argument("--out", help="output folder (default RUN_DIR/drive)")
     p.add_argument("--animation-frames", dest="animation_frames", type=int, default=120,
                    help="frames of the first episode in each GIF (0: no animation; default 120)")

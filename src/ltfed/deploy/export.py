@@ -66,7 +66,7 @@ def step_metadata(model: SteeringModel, config: ModelConfig, extra: dict[str, An
                   "steering": {"shape": [hist], "dtype": "float32", "note": "standardised"},
                   "valid": {"shape": [hist], "dtype": "bool"},
                   "own": {"shape": [hist], "dtype": "bool"}},
-        "inputs": list(STEP_INPUTS), "outputs": list(STEP_OUTPUTS),
+        "inputs": list(STEP_INPUTS), "outputs": list(STEP_OUTPUTS), "precision": "fp32",
         **(extra or {}),
     }
 
@@ -116,8 +116,27 @@ def export_onnx(model: SteeringModel, config: ModelConfig, path: str | Path, *,
 
 
 def export_dir(run_dir: str | Path) -> Path:
-    """Where `ltfed export` writes a run's graphs by default: RUN_DIR/export/<model>.onnx."""
+    """Where `ltfed export` writes a run's graphs by default: RUN_DIR/export/."""
     return Path(run_dir) / "export"
+
+
+def exported_graph(run_dir: str | Path, model: str, precision: str = "fp32") -> Path:
+    """RUN_DIR/export/<model>.onnx (fp32) or <model>.int8.onnx."""
+    if precision not in ("fp32", "int8"):
+        raise ConfigError(f"--precision: unknown precision {precision!r}; valid: ['fp32', 'int8']")
+    return export_dir(run_dir) / (f"{model}.onnx" if precision == "fp32" else f"{model}.{precision}.onnx")
+
+
+def require_exported(run_dir: str | Path, models: list[str], precision: str = "fp32") -> dict[str, Path]:
+    """{model: graph path}; one line naming the first missing graph and the command that writes it."""
+    paths = {m: exported_graph(run_dir, m, precision) for m in models}
+    missing = [str(p) for p in paths.values() if not p.is_file()]
+    if missing:
+        from ltfed.errors import CheckpointError
+
+        hint = " --int8" if precision == "int8" else ""
+        raise CheckpointError(f"{missing[0]} does not exist: export the run first (ltfed export {run_dir}{hint})")
+    return paths
 
 
 def select_checkpoints(run_dir: str | Path, models: list[str] | None = None) -> list[Path]:
@@ -141,8 +160,11 @@ def select_checkpoints(run_dir: str | Path, models: list[str] | None = None) -> 
 
 
 def export_run(run_dir: str | Path, *, models: list[str] | None = None, out: str | Path | None = None,
-               fmt: str = "onnx") -> list[Path]:
-    """Export the run's checkpoints (all, or `models`); `out`: a folder, or an .onnx file for one model."""
+               fmt: str = "onnx", int8_calibration=None) -> list[Path]:
+    """Export the run's checkpoints (all, or `models`); `out`: a folder, or an .onnx file for one model.
+
+    int8_calibration: a `DrivingRecording` (the run's training episodes) to also write each graph in INT8
+    (`ltfed.deploy.quantize`) beside the fp32 one, as <model>.int8.onnx."""
     from ltfed.checkpoint import load_model
 
     if fmt not in FORMATS:
@@ -158,4 +180,9 @@ def export_run(run_dir: str | Path, *, models: list[str] | None = None, out: str
         path = target if target.suffix == ".onnx" else target / f"{stem.name}.onnx"
         written.append(export_onnx(model, config, path, extra={"checkpoint": stem.name,
                                                                 "run_dir": str(Path(run_dir).resolve())}))
+        if int8_calibration is not None:
+            from ltfed.deploy.quantize import calibration_feeds, quantize_int8
+
+            written.append(quantize_int8(path, path.with_name(path.name[: -len(".onnx")] + ".int8.onnx"),
+                                         calibration_feeds(path, int8_calibration)))
     return written

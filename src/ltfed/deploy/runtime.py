@@ -60,16 +60,19 @@ class OnnxStreamingPredictor:
         self.state = {name: np.zeros(spec["shape"], DTYPES[spec["dtype"]])
                       for name, spec in self.metadata["state"].items()}
 
-    def step(self, frame: np.ndarray, previous_steering_rad: float | None = None) -> float:
-        """frame (height, width, 3) uint8 -> predicted steering (rad) for this frame; `previous_steering_rad`:
-        the steering measured at the previous frame (None: closed loop, the model's own prediction stays)."""
+    def feeds(self, frame: np.ndarray, previous_steering_rad: float | None = None) -> dict[str, np.ndarray]:
+        """The graph's inputs for this frame from the current state (what `step` runs; calibration reads it)."""
         frame = np.ascontiguousarray(frame)
         if frame.shape != self.frame_shape or frame.dtype != np.uint8:
             raise ValueError(f"frame: expected uint8 {self.frame_shape} (the exported model's input), "
                              f"got {frame.dtype} {frame.shape}")
-        feeds = {"frame": frame, **self.state,
-                 "measured_previous_rad": np.array([previous_steering_rad or 0.0], np.float32),
-                 "has_measured_previous": np.array([previous_steering_rad is not None])}
-        angle, *state = self.session.run(self._outputs, feeds)
+        return {"frame": frame, **self.state,
+                "measured_previous_rad": np.array([previous_steering_rad or 0.0], np.float32),
+                "has_measured_previous": np.array([previous_steering_rad is not None])}
+
+    def step(self, frame: np.ndarray, previous_steering_rad: float | None = None) -> float:
+        """frame (height, width, 3) uint8 -> predicted steering (rad) for this frame; `previous_steering_rad`:
+        the steering measured at the previous frame (None: closed loop, the model's own prediction stays)."""
+        angle, *state = self.session.run(self._outputs, self.feeds(frame, previous_steering_rad))
         self.state = dict(zip(self.state, state))
         return float(angle[0])
