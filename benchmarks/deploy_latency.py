@@ -1,0 +1,207 @@
+"""Latency of one streaming step at batch 1 on the vehicle's runtimes: PyTorch eager, torch.compile,
+onnxruntime fp32 and INT8, at 1 and 2 threads, for the demo model, the paper-size model and LTTD on
+MobileNetV2 / ViT backbones at the paper's 224x224 input.
+
+Every runtime runs the same step (`ltfed.deploy.step.StreamingStep`: the new uint8 frame and the state in,
+the angle and the next state out), on the same seeded frames with the measured previous angle, timed
+interleaved frame by frame so machine noise hits them alike; warm-up frames are not timed. The ratio of
+each runtime to PyTorch eager at the same thread count is measured in the same run. The INT8 graph is
+calibrated on the benchmark's own random frames: its latency is representative, its accuracy is not (the
+README reports the INT8 RMSE change from `ltfed export --int8` on the demo's real frames). The models are
+untrained (seeded): latency does not depend on the weights.
+
+    python benchmarks/deploy_latency.py [--quick] [--configs demo,paper,mobilenet_v2_224,vit_224]
+                                        [--threads 1,2] [--no-compile] [--device cpu|cuda] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from _common import HISTORY_LEN, percentile_ms, print_table, random_frames, synchronize, write_json
+from ltfed.deploy.step import StreamingStep, initial_state
+from ltfed.models import ModelConfig, build
+from ltfed.models.backbones import BackboneConfig
+from ltfed.models.lttd import LTTDConfig
+
+PAPER_FUSION = LTTDConfig()  # h = 256, R = 32, d_z = 1024 (the library default)
+CONFIGS: dict[str, tuple[str, ModelConfig]] = {
+    "demo": ("LTTD, demo size (compact CNN 48x96, h 128, d_z 256)",
+             ModelConfig(name="lttd", history_len=HISTORY_LEN,
+                         backbone=BackboneConfig(image_height=48, image_width=96),
+                         fusion=replace(PAPER_FUSION, hidden_dim=128, joint_dim=256))),
+    "paper": ("LTTD, paper-size fusion (compact CNN 48x96, h 256, d_z 1024)",
+              ModelConfig(name="lttd", history_len=HISTORY_LEN, backbone=BackboneConfig(image_height=48, image_width=96),
+                          fusion=PAPER_FUSION)),
+    "mobilenet_v2_224": ("LTTD on MobileNetV2 (width 1.0) at 224x224, paper-size fusion",
+                         ModelConfig(name="lttd", history_len=HISTORY_LEN,
+                                     backbone=BackboneConfig(name="mobilenet_v2", image_height=224, image_width=224,
+                                                             mobilenet_width_mult=1.0),
+                                     fusion=PAPER_FUSION)),
+    "vit_224": ("LTTD on a ViT (patch 16, depth 4, width 128) at 224x224, paper-size fusion",
+                ModelConfig(name="lttd", history_len=HISTORY_LEN,
+                            backbone=BackboneConfig(name="vit", image_height=224, image_width=224, vit_patch_size=16),
+                            fusion=PAPER_FUSION)),
+}
+
+
+class TorchRuntime:
+    """The step module called directly (eager) or through torch.compile."""
+
+    def __init__(self, step: torch.nn.Module, model, device: torch.device, compiled: bool) -> None:
+        self.step = torch.compile(step, dynamic=False) if compiled else step
+        self.model, self.device = model, device
+        self.state = initial_state(model, device)
+
+    def __call__(self, frame: np.ndarray, previous: float | None) -> float:
+        with torch.no_grad():
+            frame_t = torch.from_numpy(frame).to(self.device)
+            measured = torch.tensor([previous or 0.0], device=self.device)
+            has = torch.tensor([previous is not None], device=self.device)
+            angle, *state = self.step(frame_t, **self.state, measured_previous_rad=measured,
+                                      has_measured_previous=has)
+            self.state = dict(zip(self.state, state))
+            return float(angle[0])
+
+
+class OnnxRuntime:
+    def __init__(self, path: Path, threads: int, providers: list[str]) -> None:
+        from ltfed.deploy.runtime import OnnxStreamingPredictor
+
+        self.predictor = OnnxStreamingPredictor(path, threads=threads, providers=providers)
+
+    def __call__(self, frame: np.ndarray, previous: float | None) -> float:
+        return self.predictor.step(frame, previous_steering_rad=previous)
+
+
+def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.device, folder: Path,
+                   frames: np.ndarray, steering: np.ndarray) -> tuple[dict, dict]:
+    """{runtime name: callable(frame, previous) -> angle}, and {runtime: setup seconds or why it is missing}."""
+    torch.manual_seed(args.seed)
+    model = build(model_config).eval()
+    model.set_steering_statistics(0.01, 0.1)
+    with torch.no_grad():  # an untrained LTTD is its highway alone (output layer zero): give the fusion a voice
+        torch.nn.init.normal_(model.output[-1].weight, std=0.1)
+    model = model.to(device)
+    step = StreamingStep(model)
+    runtimes, notes = {"torch eager": TorchRuntime(step, model, device, compiled=False)}, {}
+    if not args.no_compile:
+        start = time.perf_counter()
+        try:
+            compiled = TorchRuntime(step, model, device, compiled=True)
+            compiled(frames[0], None)  # compiles here, not in the timed frames
+            runtimes["torch.compile"] = compiled
+            notes["torch.compile"] = f"compiled in {time.perf_counter() - start:.0f} s"
+        except Exception as error:  # no C++ compiler, an unsupported op: report and go on
+            notes["torch.compile"] = f"unavailable: {type(error).__name__}: {str(error).splitlines()[0][:100]}"
+    try:
+        from ltfed.deploy.export import export_onnx
+        from ltfed.deploy.quantize import quantize_int8
+
+        fp32 = folder / "model.onnx"
+        if not fp32.is_file():
+            export_onnx(model.cpu(), model_config, fp32)
+            model.to(device)
+        providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if device.type == "cuda" else \
+            ["CPUExecutionProvider"]
+        runtimes["onnxruntime fp32"] = OnnxRuntime(fp32, threads, providers)
+        int8 = folder / "model.int8.onnx"
+        if not int8.is_file():
+            feeds, calibrator = [], runtimes["onnxruntime fp32"].predictor
+            calibrator.reset()
+            for t in range(min(64, len(frames))):
+                previous = float(steering[t - 1]) if t else None
+                feeds.append(calibrator.feeds(frames[t], previous))
+                calibrator.step(frames[t], previous)
+            quantize_int8(fp32, int8, feeds)
+        runtimes["onnxruntime int8"] = OnnxRuntime(int8, threads, ["CPUExecutionProvider"])
+    except Exception as error:  # the deploy extra is missing, or an export failed
+        notes["onnxruntime"] = f"unavailable: {type(error).__name__}: {str(error).splitlines()[0][:100]}"
+    return runtimes, notes
+
+
+def time_runtimes(runtimes: dict, frames: np.ndarray, steering: np.ndarray, warmup: int,
+                  device: torch.device) -> dict[str, dict]:
+    seconds = {name: [] for name in runtimes}
+    predictions = {name: [] for name in runtimes}
+    for t in range(len(frames)):
+        previous = float(steering[t - 1]) if t else None
+        for name, runtime in runtimes.items():
+            synchronize(device)
+            start = time.perf_counter()
+            angle = runtime(frames[t], previous)
+            synchronize(device)
+            if t >= warmup:
+                seconds[name].append(time.perf_counter() - start)
+                predictions[name].append(angle)
+    reference = np.asarray(predictions["torch eager"])
+    return {name: {"p50_ms": percentile_ms(s, 50), "p90_ms": percentile_ms(s, 90), "frames": len(s),
+                   "max_abs_difference_vs_eager_rad": float(np.abs(np.asarray(predictions[name]) - reference).max())}
+            for name, s in seconds.items()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="fewer frames, 2 threads only (a few minutes)")
+    p.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated, of {list(CONFIGS)}")
+    p.add_argument("--threads", default="1,2", help="comma-separated thread counts (default 1,2)")
+    p.add_argument("--no-compile", action="store_true", help="skip torch.compile (it takes a minute per model)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args()
+    configs = args.configs.split(",")
+    unknown = [c for c in configs if c not in CONFIGS]
+    if unknown:
+        raise SystemExit(f"--configs: unknown {unknown[0]!r}; valid: {list(CONFIGS)}")
+    threads_list = [2] if args.quick else [int(t) for t in args.threads.split(",")]
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available; run with --device cpu")
+    device = torch.device(args.device)
+    warmup, timed_frames = (5, 40) if args.quick else (20, 200)
+    warnings.filterwarnings("ignore")
+    info = {"torch": torch.__version__, "cpu_count": os.cpu_count(), "device": str(device),
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+            "frames_timed": timed_frames, "warmup": warmup}
+    try:
+        import onnxruntime
+
+        info["onnxruntime"] = onnxruntime.__version__
+    except ImportError:
+        pass
+    print("deploy latency: one streaming step, batch 1, history_len 5")
+    print("  " + ", ".join(f"{k}={v}" for k, v in info.items()))
+    results = []
+    with tempfile.TemporaryDirectory() as scratch:
+        for key in configs:
+            title, model_config = CONFIGS[key]
+            height, width = model_config.backbone.image_height, model_config.backbone.image_width
+            frames, steering = random_frames(warmup + timed_frames, height, width, args.seed)
+            folder = Path(scratch) / key
+            folder.mkdir()
+            for threads in threads_list:
+                torch.set_num_threads(threads)
+                runtimes, notes = build_runtimes(model_config, args, threads, device, folder, frames, steering)
+                measured = time_runtimes(runtimes, frames, steering, warmup, device)
+                eager = measured["torch eager"]
+                print(f"\n{title}, {threads} thread(s)" + "".join(f"; {k}: {v}" for k, v in notes.items()))
+                rows = [[name, m["p50_ms"], m["p90_ms"], eager["p50_ms"] / m["p50_ms"],
+                         f"{m['max_abs_difference_vs_eager_rad']:.1e}"] for name, m in measured.items()]
+                print_table(["runtime", "p50 ms", "p90 ms", "speed-up vs eager (p50)", "max |angle - eager| rad"],
+                            rows)
+                results.append({"config": key, "title": title, "threads": threads, "notes": notes,
+                                "runtimes": measured})
+    write_json(args.json, {"benchmark": "deploy_latency", "machine": info, "results": results})
+
+
+if __name__ == "__main__":
+    main()
