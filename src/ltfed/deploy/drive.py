@@ -3,13 +3,16 @@
 Unlike closed-loop *evaluation* (own predictions fed back on recorded frames, while the car follows the
 recording), here the camera renders where the car actually is and the kinematic bicycle integrates the
 model's steering. Choices, named:
-* the model replaces the driver, not the car: its predicted angle is the steering target of the episode's
-  own first-order actuator (the recorded driver's commands pass the same lag), held for one frame interval;
+* the model's angle is the front wheels' angle, held for one frame interval: the label it learned is the
+  actuator's angle at the capture instant (`ltfed.data.world`), not a command. Passing it through the
+  actuator's lag once more would delay it twice: a noise-free pure-pursuit driver sampled at the frame
+  rate keeps its lane when its angle is applied so (mean |offset| 0.006 m at 2 fps, 4 episodes) and
+  leaves it 46 times when the lag is added (at 5 and 10 fps both keep it);
 * the model drives on its own history (`previous_steering_rad=None`: its earlier predictions fill it);
 * a lane departure is the rear axle's centre more than `departure_offset_m` (default half a lane, 1.75 m)
   from the lane centre: the car has crossed into the next lane or onto the shoulder. Then a safety driver
-  intervenes: the car is put back on the lane centre, aligned with the road, wheels straight, and the model
-  starts a new drive (its history cleared);
+  intervenes: the car is put back on the lane centre, aligned with the road, and the model starts a new
+  drive (its history cleared);
 * a mirrored episode is driven mirrored: the model sees the flipped frame, and its angle is negated back.
 
 Metrics per drive (and pooled over the drives of a model): mean and max |lateral offset| from the lane
@@ -87,12 +90,11 @@ def drive_episode(predictor: Predictor, world: WorldConfig, episode: int,
     scene = episode_scene(world, episode)  # a fresh scene: every model sees the same jitter and noise streams
     recorded = simulate_drive(scene.road, scene.speed_mps, scene.steering_lag_s, world, scene.driver_rng)
     substeps, dt = substeps_per_frame(world)
-    lag_gain = 1.0 - math.exp(-dt / scene.steering_lag_s)
     lane = -0.5 * world.lane_width_m
     limit = 0.5 * world.lane_width_m if config.departure_offset_m is None else config.departure_offset_m
     sign = -1.0 if scene.mirrored else 1.0
     end_m = (len(scene.road.x) - 1) * ROAD_DS_M - world.max_range_m - 10.0  # keep the modelled road ahead in view
-    s, e, mu, delta = 0.0, float(recorded.offset[0]), float(recorded.heading_error[0]), 0.0
+    s, e, mu = 0.0, float(recorded.offset[0]), float(recorded.heading_error[0])
     log = DriveLog(episode=int(episode))
     predictor.reset()
     for frame_index in range(world.frames_per_episode):
@@ -106,13 +108,12 @@ def drive_episode(predictor: Predictor, world: WorldConfig, episode: int,
         log.driver_command_rad.append(pure_pursuit_command(scene.road, s, e, mu, world))
         if frame_index < config.keep_frames:
             log.frames.append(frame)
-        target = min(max(angle, -world.max_steering_rad), world.max_steering_rad)
+        wheels = min(max(angle, -world.max_steering_rad), world.max_steering_rad)
         for _ in range(substeps):
-            delta += lag_gain * (target - delta)
-            s, e, mu = bicycle_step(scene.road, s, e, mu, delta, scene.speed_mps, dt, world)
-        if abs(e - lane) > limit:  # intervention: back to the lane centre, a new drive
+            s, e, mu = bicycle_step(scene.road, s, e, mu, wheels, scene.speed_mps, dt, world)
+        if abs(e - lane) > limit:  # intervention: back to the lane centre, aligned with the road, a new drive
             log.departures_at_m.append(s)
-            e, mu, delta = lane, 0.0, 0.0
+            e, mu = lane, 0.0
             predictor.reset()
     return log
 

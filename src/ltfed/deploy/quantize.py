@@ -3,10 +3,13 @@
 Calibration runs the fp32 graph along training drives (the measured history, from each drive's first frame,
 so the empty-history states are among them) and records every step's inputs; onnxruntime's MinMax
 calibrator then fixes the activation ranges. Choices, named: QDQ format, uint8 activations and per-channel
-int8 weights (the pairing onnxruntime's x86 kernels are fastest with); only the image path is quantised
-(the nodes that depend on the frame: the backbone, where the FLOPs are, and what reads its features),
-so the steering arithmetic (the autoregressive highway, the steering embedding, the state) stays fp32:
-quantising the highway's few weights cost the AR 12 % RMSE on a tiny run for no speed. The metadata is the fp32 graph's plus `"precision": "int8"` and the calibration size.
+int8 weights (the pairing onnxruntime's x86 kernels are fastest with); only convolutions and matrix
+products (`QUANTIZED_OPS`, where the FLOPs are) on the image path (the nodes that depend on the frame)
+are quantised. Measured on `ltfed demo`'s LTTD (test RMSE 0.01755 in fp32): every operator type
+onnxruntime quantises by default, on the image path, 0.01964 (+12 %: the element-wise products of the
+joint representation lose most); convolutions, matrix products and Gemm only, 0.01763 (+0.5 %);
+convolutions only, 0.01757. The steering arithmetic (the autoregressive highway, the steering
+embedding, the state) stays fp32: quantising the highway's few weights cost the AR 12 % on a tiny run. The metadata is the fp32 graph's plus `"precision": "int8"` and the calibration size.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from ltfed.deploy.runtime import OnnxStreamingPredictor
 from ltfed.io import atomic_path
 
 PRECISIONS = ("fp32", "int8")
+QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 
 
 def calibration_feeds(fp32_path: str | Path, recording: DrivingRecording, *, episodes: int = 8,
@@ -81,7 +85,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[
         try:
             quantize_static(str(fp32_path), str(tmp), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                            nodes_to_exclude=excluded)
+                            op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=excluded)
         finally:
             root.setLevel(level)
         graph = onnx.load(str(tmp))
