@@ -3,12 +3,12 @@ onnxruntime fp32 and INT8, at 1 and 2 threads, for the demo model, the paper-siz
 MobileNetV2 / ViT backbones at the paper's 224x224 input.
 
 Every runtime runs the same step (`ltfed.deploy.step.StreamingStep`: the new uint8 frame and the state in,
-the angle and the next state out), on the same seeded frames with the measured previous angle, timed
-interleaved frame by frame so machine noise hits them alike; warm-up frames are not timed. The ratio of
-each runtime to PyTorch eager at the same thread count is measured in the same run. The INT8 graph is
-calibrated on the benchmark's own random frames: its latency is representative, its accuracy is not (the
-README reports the INT8 RMSE change from `ltfed export --int8` on the demo's real frames). The models are
-untrained (seeded): latency does not depend on the weights.
+the angle and the next state out), on the same seeded frames with the measured previous angle, one block of
+frames per runtime (PyTorch eager first and again last: the two show the machine's drift); warm-up frames
+are not timed. The ratio of each runtime to PyTorch eager at the same thread count is measured in the same
+run. The INT8 graph is calibrated on the benchmark's own random frames: its latency is representative, its
+accuracy is not (the README reports the INT8 RMSE change from `ltfed export --int8` on the demo's real
+frames). The models are untrained (seeded): latency does not depend on the weights.
 
     python benchmarks/deploy_latency.py [--quick] [--configs demo,paper,mobilenet_v2_224,vit_224]
                                         [--threads 1,2] [--no-compile] [--device cpu|cuda] [--json out.json]
@@ -131,18 +131,28 @@ def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.
 
 def time_runtimes(runtimes: dict, frames: np.ndarray, steering: np.ndarray, warmup: int,
                   device: torch.device) -> dict[str, dict]:
-    seconds = {name: [] for name in runtimes}
-    predictions = {name: [] for name in runtimes}
-    for t in range(len(frames)):
-        previous = float(steering[t - 1]) if t else None
-        for name, runtime in runtimes.items():
+    """Each runtime drives all frames in its own block (eager first and again last, as a drift check):
+    interleaving them frame by frame let the thread pools of one (onnxruntime's spinning workers, torch's
+    OpenMP) steal the cores of the next, which doubled eager's latency at 2 threads."""
+    order = [*runtimes, "torch eager"]
+    seconds, predictions = {}, {}
+    for position, name in enumerate(order):
+        label = name if position < len(runtimes) else "torch eager (again)"
+        runtime = runtimes[name]
+        seconds[label], predictions[label] = [], []
+        if hasattr(runtime, "state"):
+            runtime.state = initial_state(runtime.model, device)
+        elif hasattr(runtime, "predictor"):
+            runtime.predictor.reset()
+        for t in range(len(frames)):
+            previous = float(steering[t - 1]) if t else None
             synchronize(device)
             start = time.perf_counter()
             angle = runtime(frames[t], previous)
             synchronize(device)
             if t >= warmup:
-                seconds[name].append(time.perf_counter() - start)
-                predictions[name].append(angle)
+                seconds[label].append(time.perf_counter() - start)
+                predictions[label].append(angle)
     reference = np.asarray(predictions["torch eager"])
     return {name: {"p50_ms": percentile_ms(s, 50), "p90_ms": percentile_ms(s, 90), "frames": len(s),
                    "max_abs_difference_vs_eager_rad": float(np.abs(np.asarray(predictions[name]) - reference).max())}
