@@ -24,6 +24,7 @@ test: install
 bench: install
 	$(BIN)/python benchmarks/streaming_latency.py
 	$(BIN)/python benchmarks/training_throughput.py
+	$(BIN)/python benchmarks/deploy_latency.py
 
 clean:
 	rm -rf $(VENV) runs .ltfed_cache

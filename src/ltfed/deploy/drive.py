@@ -143,8 +143,8 @@ def drive_table(report: dict[str, Any]) -> str:
     for name, entry in report.items():
         r = entry["summary"]
         lines.append(f"| {name} | {r['km']:.2f} | {r['mean_abs_offset_m']:.3f} | {r['max_abs_offset_m']:.2f} | "
-                     f"{r['departures']} | {r['departures_per_km']:.1f} | {r['mean_distance_to_first_departure_m']:.0f} "
-                     f"| {r['steering_rmse_vs_pursuit_rad']:.4f} |")
+                     f"{r['departures']} | {r['departures_per_km']:.1f} | "
+                     f"{r['mean_distance_to_first_departure_m']:.0f} | {r['steering_rmse_vs_pursuit_rad']:.4f} |")
     return "\n".join(lines)
 
 

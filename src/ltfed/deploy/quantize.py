@@ -9,7 +9,8 @@ are quantised. Measured on `ltfed demo`'s LTTD (test RMSE 0.01755 in fp32): ever
 onnxruntime quantises by default, on the image path, 0.01964 (+12 %: the element-wise products of the
 joint representation lose most); convolutions, matrix products and Gemm only, 0.01763 (+0.5 %);
 convolutions only, 0.01757. The steering arithmetic (the autoregressive highway, the steering
-embedding, the state) stays fp32: quantising the highway's few weights cost the AR 12 % on a tiny run. The metadata is the fp32 graph's plus `"precision": "int8"` and the calibration size.
+embedding, the state) stays fp32: quantising the highway's few weights cost the AR 12 % on a tiny run.
+The metadata is the fp32 graph's plus `"precision": "int8"` and the calibration size.
 """
 
 from __future__ import annotations
