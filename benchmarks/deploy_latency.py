@@ -1,6 +1,6 @@
-"""Latency of one streaming step at batch 1 on the vehicle's runtimes: PyTorch eager, torch.compile,
-onnxruntime fp32 and INT8, at 1 and 2 threads, for the demo model, the paper-size model and LTTD on
-MobileNetV2 / ViT backbones at the paper's 224x224 input.
+"""Latency of one streaming step at batch 1 on the vehicle's runtimes: PyTorch eager (fp32, and bf16 autocast
+where the CPU has AMX), torch.compile, onnxruntime fp32 and INT8, at 1 and 2 threads, for the demo model,
+the paper-size model and LTTD on MobileNetV2 / ViT backbones at the paper's 224x224 input.
 
 Every runtime runs the same step (`ltfed.deploy.step.StreamingStep`: the new uint8 frame and the state in,
 the angle and the next state out), on the same seeded frames with the measured previous angle, one block of
@@ -29,6 +29,7 @@ import torch
 
 from _common import HISTORY_LEN, percentile_ms, print_table, random_frames, synchronize, write_json
 from ltfed.deploy.step import StreamingStep, initial_state
+from ltfed.deploy.streaming import autocast
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BackboneConfig
 from ltfed.models.lttd import LTTDConfig
@@ -54,12 +55,21 @@ CONFIGS: dict[str, tuple[str, ModelConfig]] = {
 }
 
 
+def bf16_is_fast(device: torch.device) -> bool:
+    """bfloat16 matrix units: AMX on the CPU, or a GPU with bf16 support."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    amx = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return bool(amx and amx())
+
+
 class TorchRuntime:
     """The step module called directly (eager) or through torch.compile."""
 
-    def __init__(self, step: torch.nn.Module, model, device: torch.device, compiled: bool) -> None:
+    def __init__(self, step: torch.nn.Module, model, device: torch.device, compiled: bool,
+                 precision: str = "fp32") -> None:
         self.step = torch.compile(step, dynamic=False) if compiled else step
-        self.model, self.device = model, device
+        self.model, self.device, self.precision = model, device, precision
         self.state = initial_state(model, device)
 
     def __call__(self, frame: np.ndarray, previous: float | None) -> float:
@@ -67,9 +77,10 @@ class TorchRuntime:
             frame_t = torch.from_numpy(frame).to(self.device)
             measured = torch.tensor([previous or 0.0], device=self.device)
             has = torch.tensor([previous is not None], device=self.device)
-            angle, *state = self.step(frame_t, **self.state, measured_previous_rad=measured,
-                                      has_measured_previous=has)
-            self.state = dict(zip(self.state, state))
+            with autocast(self.precision, self.device):
+                angle, *state = self.step(frame_t, **self.state, measured_previous_rad=measured,
+                                          has_measured_previous=has)
+            self.state = {name: value.to(self.state[name].dtype) for name, value in zip(self.state, state)}
             return float(angle[0])
 
 
@@ -94,6 +105,10 @@ def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.
     model = model.to(device)
     step = StreamingStep(model)
     runtimes, notes = {"torch eager": TorchRuntime(step, model, device, compiled=False)}, {}
+    if bf16_is_fast(device):
+        runtimes["torch eager bf16"] = TorchRuntime(step, model, device, compiled=False, precision="bf16")
+    else:
+        notes["torch eager bf16"] = "skipped: no fast bf16 on this device (AMX / a bf16 GPU)"
     if not args.no_compile:
         start = time.perf_counter()
         try:

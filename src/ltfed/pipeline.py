@@ -25,7 +25,7 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.data.reference import WINDOWINGS, ReferenceWindowing, apply_windowing
 from ltfed.data.windows import training_targets
 from ltfed.data.world import WorldConfig, load_or_generate_world
-from ltfed.deploy.streaming import StreamingPredictor
+from ltfed.deploy.streaming import StreamingPredictor, autocast
 from ltfed.errors import CheckpointError, ConfigError
 from ltfed.federated.simulator import FederationConfig, read_federation_state
 from ltfed.io import append_jsonl, read_jsonl, write_json, write_text
@@ -265,6 +265,15 @@ def run_splits(run_dir: str | Path, *, progress: bool = True, windowed: bool = T
 
 
 BACKENDS = ("torch", "onnxruntime")
+PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32", "int8")}
+
+
+def check_backend(backend: str, precision: str) -> None:
+    """One line for an unknown backend or a precision the backend does not run."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    if precision not in PRECISIONS[backend]:
+        raise ConfigError(f"--precision: the {backend} backend runs {list(PRECISIONS[backend])}, got {precision!r}")
 
 
 def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", progress: bool = True,
@@ -276,8 +285,7 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
     as on the vehicle."""
     from ltfed.deploy.export import require_exported, select_checkpoints
 
-    if backend not in BACKENDS:
-        raise ConfigError(f"--backend: unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    check_backend(backend, precision)
     run_dir = Path(run_dir)
     stems = select_checkpoints(run_dir, models)  # checks the folder first: nothing is loaded for a wrong one
     if backend == "onnxruntime":
@@ -287,7 +295,8 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
     for stem in stems:
         if backend == "torch":
             model, _, _ = load_model(stem)
-            result: EvalResult = evaluate(model, splits.test, history_mode=history_mode, progress=progress)
+            with autocast(precision):
+                result: EvalResult = evaluate(model, splits.test, history_mode=history_mode, progress=progress)
             rmse, mae, n_samples = result.rmse, result.mae, result.n_samples
         else:
             from ltfed.deploy.runtime import OnnxStreamingPredictor
@@ -297,8 +306,7 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
                                            history_mode=history_mode)
             rmse, mae = pooled_errors(predictions, splits.test.steering_rad)
             n_samples = splits.test.n_frames
-        rows.append({"model": stem.name, "history_mode": history_mode,
-                     "backend": backend if backend == "torch" else f"{backend} {precision}",
+        rows.append({"model": stem.name, "history_mode": history_mode, "backend": f"{backend} {precision}",
                      "rmse": rmse, "mae": mae, "n_samples": n_samples})
     return rows
 
@@ -315,8 +323,7 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     from ltfed.deploy.export import require_exported, select_checkpoints
     from ltfed.plots import plot_lateral_offsets
 
-    if backend not in BACKENDS:
-        raise ConfigError(f"--backend: unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    check_backend(backend, precision)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ConfigError(f"--episodes must be a positive integer, got {episodes!r}")
     run_dir = Path(run_dir)
@@ -334,7 +341,7 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     for stem in stems:
         if backend == "torch":
             model, _, _ = load_model(stem)
-            predictor = StreamingPredictor(model)
+            predictor = StreamingPredictor(model, precision=precision)
         else:
             from ltfed.deploy.runtime import OnnxStreamingPredictor
 
@@ -343,7 +350,7 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
         if progress:
             print(f"drive: {stem.name}: {drive_summary(logs[stem.name])['departures']} departures in "
                   f"{len(chosen)} episode(s)", flush=True)
-    report = {"episodes": chosen, "backend": backend if backend == "torch" else f"{backend} {precision}",
+    report = {"episodes": chosen, "backend": f"{backend} {precision}",
               "departure_offset_m": 0.5 * world.lane_width_m,
               "drivers": drive_report(logs)}
     folder = run_dir / "drive" if out is None else Path(out)

@@ -217,3 +217,12 @@ def test_int8_export_quantises_the_image_path_only_and_is_scored_like_fp32(run_d
     assert int8_scores["steering_ar"] == pytest.approx(fp32_scores["steering_ar"], abs=1e-7)
     assert int8_scores["lttd"] == pytest.approx(fp32_scores["lttd"], rel=0.5)  # close, not equal
     assert int8_scores["lttd"] != fp32_scores["lttd"]
+
+
+def test_each_backend_refuses_a_precision_it_does_not_run(tmp_path):
+    from ltfed.pipeline import evaluate_run
+
+    with pytest.raises(ConfigError, match="the torch backend runs"):
+        evaluate_run(tmp_path, precision="int8")
+    with pytest.raises(ConfigError, match="the onnxruntime backend runs"):
+        evaluate_run(tmp_path, backend="onnxruntime", precision="bf16")

@@ -81,3 +81,16 @@ def test_streaming_puts_the_model_in_eval_mode(model_factory):
     StreamingPredictor(model)
 
     assert not model.training
+
+
+def test_bf16_streaming_stays_close_to_fp32_and_an_unknown_precision_is_refused(model_factory, tiny_recording):
+    from ltfed.errors import ConfigError
+
+    model = model_factory("lttd")
+    fp32 = _stream(StreamingPredictor(model), tiny_recording, ground_truth=True)
+    bf16 = _stream(StreamingPredictor(model, precision="bf16"), tiny_recording, ground_truth=True)
+
+    assert bf16.dtype == np.float32 and not np.array_equal(bf16, fp32)  # it ran in bfloat16 ...
+    np.testing.assert_allclose(bf16, fp32, rtol=0, atol=0.02)  # ... 8 bits of mantissa, not a different model
+    with pytest.raises(ConfigError, match="--precision"):
+        StreamingPredictor(model, precision="fp16")

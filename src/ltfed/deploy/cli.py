@@ -52,8 +52,9 @@ def cmd_drive(args) -> int:
 
 
 def add_precision(p) -> None:
-    p.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
-                   help="with --backend onnxruntime: the fp32 graph or the INT8 one (`ltfed export --int8`)")
+    p.add_argument("--precision", choices=["fp32", "bf16", "int8"], default="fp32",
+                   help="torch: fp32 or bf16 (autocast); onnxruntime: the fp32 graph or the INT8 one "
+                        "(`ltfed export --int8`)")
 
 
 def register_drive(subparsers) -> None:

@@ -8,21 +8,38 @@ each new frame costs one backbone pass plus the fusion head, instead of re-encod
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import torch
 from torch import Tensor
 
 from ltfed.deploy.step import StreamingStep, initial_state
+from ltfed.errors import ConfigError
 from ltfed.models.steering import SteeringModel
+
+TORCH_PRECISIONS = ("fp32", "bf16")
+
+
+def autocast(precision: str, device: torch.device | str = "cpu"):
+    """A context running torch in `precision`: "fp32" (nothing changes) or "bf16" (torch.autocast: matrix
+    products and convolutions in bfloat16, fast on CPUs with AMX and on recent GPUs; the rest stays fp32)."""
+    if precision not in TORCH_PRECISIONS:
+        raise ConfigError(f"--precision: the torch backend runs {list(TORCH_PRECISIONS)}, got {precision!r}")
+    device_type = torch.device(device).type
+    return contextlib.nullcontext() if precision == "fp32" else torch.autocast(device_type, dtype=torch.bfloat16)
 
 
 class StreamingPredictor:
     """Feed frames in time order with `step`; `reset` at the start of each new drive."""
 
-    def __init__(self, model: SteeringModel) -> None:
-        """Puts `model` in eval mode (streaming is inference); buffers live on the model's device."""
+    def __init__(self, model: SteeringModel, *, precision: str = "fp32") -> None:
+        """Puts `model` in eval mode (streaming is inference); buffers live on the model's device;
+        precision "bf16" runs each step under bfloat16 autocast (`autocast`)."""
         self.model = model.eval()
         self.device = model.steering_mean.device
+        autocast(precision, self.device)  # refuses an unknown precision now, not at the first frame
+        self.precision = precision
         self.history_len = model.history_len
         self._step = StreamingStep(model)
         self.reset()
@@ -41,9 +58,11 @@ class StreamingPredictor:
         measured = torch.tensor([0.0 if previous_steering_rad is None else float(previous_steering_rad)],
                                 device=self.device)
         has_measured = torch.tensor([previous_steering_rad is not None], device=self.device)
-        angle, *state = self._step(frame, **self.state, measured_previous_rad=measured,
-                                   has_measured_previous=has_measured)
-        self.state = dict(zip(self.state, state))
+        with autocast(self.precision, self.device):
+            angle, *state = self._step(frame, **self.state, measured_previous_rad=measured,
+                                       has_measured_previous=has_measured)
+        # the state keeps its dtypes (autocast may hand back bfloat16 features)
+        self.state = {name: value.to(self.state[name].dtype) for name, value in zip(self.state, state)}
         return float(angle[0])
 
 

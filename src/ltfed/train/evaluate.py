@@ -65,7 +65,7 @@ def predict(model: SteeringModel, recording: DrivingRecording, *, history_mode: 
         chunk = runs[start:start + runs_per_batch]
         batch = load_runs(recording, chunk, history_len=hist, targets_per_run=targets_per_run,
                           with_images=model.uses_images, features=features)
-        pred = model.forward_batch(batch).numpy()
+        pred = model.forward_batch(batch).float().numpy()  # float(): bfloat16 under autocast
         index = chunk[:, :1] + np.arange(targets_per_run)[None, :]
         keep = batch.target_valid.numpy()
         out[index[keep]] = pred[keep]
@@ -95,7 +95,7 @@ def _predict_closed_loop(model: SteeringModel, recording: DrivingRecording, *, r
             for row, episode_tokens in enumerate(encoded):
                 tokens[row, hist:hist + episode_tokens.shape[0]] = episode_tokens
         own = model.feed_back(tokens, torch.zeros(n, hist), valid)  # standardised, every episode from its start
-        radians = model.to_radians(own).numpy()
+        radians = model.to_radians(own).float().numpy()
         for row, (a, b) in enumerate(group):
             out[a:b] = radians[row, : b - a]
     return out
