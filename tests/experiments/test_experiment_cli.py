@@ -130,3 +130,26 @@ def test_table3_without_the_topology_folder_exits_2_before_training(tmp_path, ca
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and TOPOLOGY_DIR_ENV in err
     assert not (tmp_path / "cells").exists()  # nothing was trained
+
+
+@pytest.mark.slow
+def test_two_jobs_give_the_one_job_table_and_log_each_cell(table2, tmp_path):
+    """Worker processes run the same cells: the table's numbers agree with the one-job run's to the
+    precision thread counts allow, and each cell's output is in its run directory."""
+    args = ["experiment", "table2", "--budget", "tiny", "--out", str(tmp_path / "table2"), "--jobs", "2",
+            "--set", f"data.cache_dir={json.dumps(str(table2.out.parent / 'cache'))}", "--no-progress"]
+    code, stdout = run_cli(args)
+
+    assert code == 0 and "queued for" in stdout and "done:" in stdout
+    one, two = (json.loads((out / "table2.json").read_text()) for out in (table2.out, tmp_path / "table2"))
+    rows_one = {r["cell"]: r for r in one["rows"]}
+    for row in two["rows"]:
+        assert row["rmse_gt"]["mean"] == pytest.approx(rows_one[row["cell"]]["rmse_gt"]["mean"], rel=1e-3), row["cell"]
+    logs = list((tmp_path / "table2" / "cells").glob("*/seed*/log.txt"))
+    assert len(logs) == len(TABLE2.cells) and all("test RMSE" in log.read_text() for log in logs)
+
+
+def test_jobs_must_be_a_positive_integer(tmp_path, capsys):
+    code = main(["experiment", "table2", "--budget", "tiny", "--jobs", "0", "--out", str(tmp_path)])
+
+    assert code == 2 and "--jobs" in capsys.readouterr().err

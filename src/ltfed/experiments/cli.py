@@ -1,4 +1,5 @@
-"""`ltfed experiment NAME [--budget small|medium|full] [--seeds N] [--set KEY=VALUE] [--out DIR] [--data KIND:PATH]`.
+"""`ltfed experiment NAME [--budget small|medium|full] [--seeds N] [--jobs N] [--set KEY=VALUE] [--out DIR]
+[--data KIND:PATH]`.
 
 `register(subparsers)` adds the command to ltfed's parser; errors are `LtfedError`s, which the
 main CLI turns into one line on stderr.
@@ -16,7 +17,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     argv = getattr(args, "argv", None) or ["experiment", args.name]
     run_experiment(args.name, budget=args.budget, seeds=args.seeds, out=args.out, overrides=args.set or [],
-                   data=args.data, progress=not args.no_progress, command="ltfed " + " ".join(argv))
+                   data=args.data, progress=not args.no_progress, command="ltfed " + " ".join(argv), jobs=args.jobs)
     return 0
 
 
@@ -41,5 +42,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", help="experiment folder (default runs/experiments/<name>/<budget>)")
     p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world "
                    "(ltfed-split | udacity | dronet | folder), for every cell")
+    p.add_argument("--jobs", type=int, default=1, help="cells run at once, in worker processes sharing the cores "
+                   "(default 1; each worker's output goes to its run directory's log.txt)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_experiment)

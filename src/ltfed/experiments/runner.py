@@ -232,28 +232,90 @@ def table_row(cell: Cell, cell_runs: list[CellRun], summaries: list[dict[str, An
 # ----------------------------------------------------------------------------- the experiments
 
 
+def _cell_in_worker(cell_run: CellRun, experiment: str, command: str, threads: int) -> tuple[dict[str, Any], str]:
+    """`_run_cell` in a worker process with `threads` torch threads; returns (summary, its printed output)."""
+    import contextlib
+    import io
+
+    import torch
+
+    torch.set_num_threads(threads)
+    output = io.StringIO()
+    with contextlib.redirect_stdout(output):
+        summary = _run_cell(cell_run, experiment=experiment, command=command, progress=False)
+    (cell_run.run_dir / "log.txt").write_text(output.getvalue())
+    return summary, output.getvalue()
+
+
+def _run_parallel(table: Table, todo: list[tuple[int, CellRun]], total: int, *, jobs: int, command: str,
+                  summaries_by_index: dict[int, dict[str, Any]]) -> None:
+    """Run the unfinished cells `jobs` at a time in spawned worker processes (each with cores / jobs torch
+    threads); every world is generated (or read from the cache) here first, so no two workers build one."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing import get_context
+
+    from ltfed.pipeline import load_recording
+
+    seen: set[str] = set()
+    for _, cell_run in todo:
+        key = json.dumps(to_dict(cell_run.run.data), sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            load_recording(cell_run.run.data, progress=False)
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        futures = {}
+        for i, cell_run in todo:
+            print(f"[{i}/{total}] {table.name}: {cell_run.cell.row} / {cell_run.cell.column}, seed {cell_run.seed}: "
+                  f"queued for {cell_run.run_dir}", flush=True)
+            futures[pool.submit(_cell_in_worker, cell_run, table.name, command, threads)] = (i, cell_run)
+        for future in as_completed(futures):
+            i, cell_run = futures[future]
+            summary, _ = future.result()
+            summaries_by_index[i] = summary
+            gt = summary.get("test_ground_truth", {}).get("rmse")
+            print(f"[{i}/{total}] done: {cell_run.cell.row} / {cell_run.cell.column}, seed {cell_run.seed}"
+                  + (f": test RMSE {gt:.4f}" if gt is not None else ""), flush=True)
+
+
 def run_table(table: Table, *, budget: str = "small", seeds: int | None = None, out: str | Path | None = None,
               overrides: Sequence[str] = (), data: str | None = None, progress: bool = True,
-              command: str = "") -> ExperimentResult:
-    """Train (or read back) every cell × seed of `table`; returns the aggregated rows."""
+              command: str = "", jobs: int = 1) -> ExperimentResult:
+    """Train (or read back) every cell × seed of `table`; returns the aggregated rows.
+
+    jobs > 1 runs that many cells at once in worker processes (each with cpu_count / jobs torch threads;
+    a run's numbers can differ from a one-job run's in the last digits, as thread counts change the
+    order of floating-point sums); each worker's output goes to its run directory's log.txt."""
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"--jobs must be a positive integer, got {jobs!r}")
     started = time.perf_counter()
     seeds = BUDGETS[budget].seeds if seeds is None and budget in BUDGETS else seeds
     out_dir = Path(out) if out else default_out_dir(table.name, budget)
     cell_runs = plan(table, budget=budget, seeds=seeds or 1, out=out_dir, overrides=overrides, data=data)
     result = ExperimentResult(table.name, budget, out_dir, rows=[])
-    summaries: dict[str, list[dict[str, Any]]] = {}
     finished = [finished_summary(r) for r in cell_runs]  # a folder of another config fails before any training
+    by_index: dict[int, dict[str, Any]] = {}
+    todo = []
     for i, (cell_run, summary) in enumerate(zip(cell_runs, finished), 1):
         cell = cell_run.cell
         where = f"[{i}/{len(cell_runs)}] {table.name}: {cell.row} / {cell.column}, seed {cell_run.seed}"
-        if summary is None:
-            print(f"{where}: running in {cell_run.run_dir}", flush=True)
-            summary = _run_cell(cell_run, experiment=table.name, command=command, progress=progress)
-            result.ran.append(cell_run.run_dir)
-        else:
+        if summary is not None:
             print(f"{where}: finished before, read from {cell_run.run_dir}", flush=True)
             result.reused.append(cell_run.run_dir)
-        summaries.setdefault(cell_run.cell.id, []).append(summary)
+            by_index[i] = summary
+        elif jobs == 1:
+            print(f"{where}: running in {cell_run.run_dir}", flush=True)
+            by_index[i] = _run_cell(cell_run, experiment=table.name, command=command, progress=progress)
+            result.ran.append(cell_run.run_dir)
+        else:
+            todo.append((i, cell_run))
+    if todo:
+        _run_parallel(table, todo, len(cell_runs), jobs=jobs, command=command, summaries_by_index=by_index)
+        result.ran.extend(cell_run.run_dir for _, cell_run in todo)
+    summaries: dict[str, list[dict[str, Any]]] = {}
+    for i, cell_run in enumerate(cell_runs, 1):
+        summaries.setdefault(cell_run.cell.id, []).append(by_index[i])
     for cell in table.cells:
         runs = [r for r in cell_runs if r.cell.id == cell.id]
         result.rows.append(table_row(cell, runs, summaries[cell.id]))
@@ -299,7 +361,7 @@ def _frame_size(data: DataConfig) -> tuple[int, int]:
 
 def run_experiment(name: str, *, budget: str = "small", seeds: int | None = None, out: str | Path | None = None,
                    overrides: Sequence[str] = (), data: str | None = None, progress: bool = True,
-                   command: str = "") -> ExperimentResult:
+                   command: str = "", jobs: int = 1) -> ExperimentResult:
     """`ltfed experiment NAME`: run (or resume) it and write its table, CSV, JSON and plots."""
     from ltfed.experiments import report
 
@@ -317,7 +379,7 @@ def run_experiment(name: str, *, budget: str = "small", seeds: int | None = None
         report.write_decomposition(result, command=command)
         return result
     result = run_table(TABLES[name], budget=budget, seeds=seeds, out=out, overrides=overrides, data=data,
-                       progress=progress, command=command)
+                       progress=progress, command=command, jobs=jobs)
     report.write_table(TABLES[name], result, command=command)
     return result
 
