@@ -34,7 +34,8 @@ def register(subparsers) -> None:
                         "AR at 2 and 10 fps, CLL and DFL; decomposition: LTTD's parameters vs the full tensor")
     p.add_argument("--budget", default="small", choices=list(BUDGETS), metavar="small|medium|full",
                    help="small: minutes on a CPU (smoke run; small world and networks); medium: 3 seeds, the demo's "
-                        "networks, about 30 minutes for the regimes table on 2 cores; full: the paper-like defaults "
+                        "networks, the regimes table in about 22 minutes on 2 cores with --jobs 2; full: the "
+                        "paper-like defaults "
                         "(default small)")
     p.add_argument("--seeds", type=int, help="seeds per cell (default: 1 for small, 3 for medium and full)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",

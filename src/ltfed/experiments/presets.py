@@ -333,7 +333,7 @@ MEDIUM = Budget(
     # learning to drive on its own predictions is a late phase of training: 8 epochs (README "Closed-loop
     # training, measured")
     per_table={"regimes": {"train.epochs": 8}},
-    note=("`--budget medium` (3 seeds, sized for about 30 minutes per table of the `regimes` size on 2 CPU cores): "
+    note=("`--budget medium` (3 seeds; the `regimes` table takes about 22 minutes on 2 CPU cores with --jobs 2): "
           "a 30 x 240-frame world at 48x96, the demo's networks (h = 128, R = 32, d_z = 256) trained end to end, "
           "4 epochs of data in every scenario, 8 for `regimes` (federated: the rounds that match, 1 local step, "
           "the federated recipe's silo batch and lr)."),
