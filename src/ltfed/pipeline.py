@@ -313,7 +313,7 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
 
 def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes: int = 2, backend: str = "torch",
               out: str | Path | None = None, animation_frames: int = 120, progress: bool = True,
-              precision: str = "fp32") -> dict[str, Any]:
+              precision: str = "fp32", departure_offset_m: float | None = None) -> dict[str, Any]:
     """Closed-loop driving (`ltfed.deploy.drive`) of a run's models on its first `episodes` test episodes of
     the embedded world, beside the recorded driver; writes <out>/drive.json, drive.md, lateral_offset.png
     and <model>.gif (default out: RUN_DIR/drive). Returns the report."""
@@ -332,11 +332,14 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     if run.data.source != "embedded":
         raise ConfigError(f"ltfed drive needs the embedded world: {run_dir} was trained on {run.data.source!r}, "
                           f"where no simulator can render what a model's own steering leads to")
+    world = run.data.world
+    limit = 0.5 * world.lane_width_m if departure_offset_m is None else float(departure_offset_m)
+    if not limit > 0:
+        raise ConfigError(f"--departure-offset must be a positive distance in metres, got {departure_offset_m!r}")
     exported = require_exported(run_dir, [s.name for s in stems], precision) if backend == "onnxruntime" else {}
     _, splits = run_splits(run_dir, progress=progress, windowed=False)
     chosen = splits.test.episode_ids()[:episodes].tolist()
-    world = run.data.world
-    config = DriveConfig(keep_frames=animation_frames)
+    config = DriveConfig(keep_frames=animation_frames, departure_offset_m=limit)
     logs = {DRIVER: [recorded_drive(world, e) for e in chosen]}
     for stem in stems:
         if backend == "torch":
@@ -351,7 +354,7 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
             print(f"drive: {stem.name}: {drive_summary(logs[stem.name])['departures']} departures in "
                   f"{len(chosen)} episode(s)", flush=True)
     report = {"episodes": chosen, "backend": f"{backend} {precision}",
-              "departure_offset_m": 0.5 * world.lane_width_m,
+              "departure_offset_m": limit,
               "drivers": drive_report(logs)}
     folder = run_dir / "drive" if out is None else Path(out)
     write_json(folder / "drive.json", report)

@@ -165,3 +165,22 @@ def test_drive_refuses_a_run_on_recorded_data_and_a_bad_episode_count(tmp_path, 
         drive_run(run)
     with pytest.raises(ConfigError, match="--episodes"):
         drive_run(run, episodes=0)
+
+
+@pytest.mark.slow
+def test_the_departure_threshold_can_be_set_and_is_checked(run_dir, tmp_path):
+    code, _ = _cli("drive", str(run_dir), "--model", "constant", "--episodes", "1", "--animation-frames", "0",
+                   "--departure-offset", "0.5", "--out", str(tmp_path / "tight"), "--no-progress")
+    tight = json.loads((tmp_path / "tight" / "drive.json").read_text())
+    _cli("drive", str(run_dir), "--model", "constant", "--episodes", "1", "--animation-frames", "0",
+         "--out", str(tmp_path / "lane"), "--no-progress")
+    lane = json.loads((tmp_path / "lane" / "drive.json").read_text())
+
+    assert code == 0 and tight["departure_offset_m"] == 0.5 and lane["departure_offset_m"] == 1.75
+    assert (tight["drivers"]["constant"]["summary"]["departures"]
+            >= lane["drivers"]["constant"]["summary"]["departures"])
+    assert tight["drivers"]["constant"]["summary"]["max_abs_offset_m"] <= 0.5 + 1e-9
+    with pytest.raises(ConfigError, match="--departure-offset"):
+        from ltfed.pipeline import drive_run
+
+        drive_run(run_dir, departure_offset_m=-1.0)

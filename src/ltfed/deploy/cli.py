@@ -44,7 +44,7 @@ def cmd_drive(args) -> int:
     models = args.model.split(",") if args.model else None
     report = drive_run(args.run_dir, models=models, episodes=args.episodes, backend=args.backend, out=args.out,
                        animation_frames=args.animation_frames, progress=not args.no_progress,
-                       precision=args.precision)
+                       precision=args.precision, departure_offset_m=args.departure_offset)
     from ltfed.deploy.drive import drive_table
 
     print(drive_table(report["drivers"]))
@@ -70,6 +70,8 @@ def register_drive(subparsers) -> None:
     p.add_argument("--backend", choices=["torch", "onnxruntime"], default="torch",
                    help="torch: the checkpoints; onnxruntime: the graphs `ltfed export` wrote")
     add_precision(p)
+    p.add_argument("--departure-offset", dest="departure_offset", type=float, metavar="METRES",
+                   help="a lane departure is the rear axle this far from the lane centre (default: half a lane)")
     p.add_argument("--out", help="output folder (default RUN_DIR/drive)")
     p.add_argument("--animation-frames", dest="animation_frames", type=int, default=120,
                    help="frames of the first episode in each GIF (0: no animation; default 120)")
