@@ -2,9 +2,10 @@
 where the CPU has AMX), torch.compile, onnxruntime fp32 and INT8, at 1 and 2 threads, for the demo model,
 the paper-size model and LTTD on MobileNetV2 / ViT backbones at the paper's 224x224 input.
 
-Every runtime runs the same step (`ltfed.deploy.step.StreamingStep`: the new uint8 frame and the state in,
-the angle and the next state out), on the same seeded frames with the measured previous angle, one block of
-frames per runtime (PyTorch eager first and again last: the two show the machine's drift); warm-up frames
+Every runtime runs the same step (`ltfed.deploy.step.StreamingStep`: the new uint8 frame and the state in, the
+angle and the next state out; through `StreamingPredictor`, or as the exported graph through
+`OnnxStreamingPredictor`), on the same seeded frames with the measured previous angle, one block of frames per
+runtime (PyTorch eager first and again last: the two show the machine's drift); warm-up frames
 are not timed. The ratio of each runtime to PyTorch eager at the same thread count is measured in the same
 run. The INT8 graph is calibrated on the benchmark's own random frames: its latency is representative, its
 accuracy is not (the README reports the INT8 RMSE change from `ltfed export --int8` on the demo's real
@@ -28,8 +29,6 @@ import numpy as np
 import torch
 
 from _common import HISTORY_LEN, percentile_ms, print_table, random_frames, synchronize, write_json
-from ltfed.deploy.step import StreamingStep, initial_state
-from ltfed.deploy.streaming import autocast
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BackboneConfig
 from ltfed.models.lttd import LTTDConfig
@@ -63,64 +62,36 @@ def bf16_is_fast(device: torch.device) -> bool:
     return bool(amx and amx())
 
 
-class TorchRuntime:
-    """The step module called directly (eager) or through torch.compile."""
-
-    def __init__(self, step: torch.nn.Module, model, device: torch.device, compiled: bool,
-                 precision: str = "fp32") -> None:
-        self.step = torch.compile(step, dynamic=False) if compiled else step
-        self.model, self.device, self.precision = model, device, precision
-        self.state = initial_state(model, device)
-
-    def __call__(self, frame: np.ndarray, previous: float | None) -> float:
-        with torch.no_grad():
-            frame_t = torch.from_numpy(frame).to(self.device)
-            measured = torch.tensor([previous or 0.0], device=self.device)
-            has = torch.tensor([previous is not None], device=self.device)
-            with autocast(self.precision, self.device):
-                angle, *state = self.step(frame_t, **self.state, measured_previous_rad=measured,
-                                          has_measured_previous=has)
-            self.state = {name: value.to(self.state[name].dtype) for name, value in zip(self.state, state)}
-            return float(angle[0])
-
-
-class OnnxRuntime:
-    def __init__(self, path: Path, threads: int, providers: list[str]) -> None:
-        from ltfed.deploy.runtime import OnnxStreamingPredictor
-
-        self.predictor = OnnxStreamingPredictor(path, threads=threads, providers=providers)
-
-    def __call__(self, frame: np.ndarray, previous: float | None) -> float:
-        return self.predictor.step(frame, previous_steering_rad=previous)
-
-
 def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.device, folder: Path,
                    frames: np.ndarray, steering: np.ndarray) -> tuple[dict, dict]:
-    """{runtime name: callable(frame, previous) -> angle}, and {runtime: setup seconds or why it is missing}."""
+    """{runtime name: a predictor with reset() and step(frame, previous_steering_rad)}, and {runtime: setup
+    seconds or why it is missing}."""
+    from ltfed.deploy.streaming import StreamingPredictor
+
     torch.manual_seed(args.seed)
     model = build(model_config).eval()
     model.set_steering_statistics(0.01, 0.1)
     with torch.no_grad():  # an untrained LTTD is its highway alone (output layer zero): give the fusion a voice
         torch.nn.init.normal_(model.output[-1].weight, std=0.1)
     model = model.to(device)
-    step = StreamingStep(model)
-    runtimes, notes = {"torch eager": TorchRuntime(step, model, device, compiled=False)}, {}
+    runtimes, notes = {"torch eager": StreamingPredictor(model)}, {}
     if bf16_is_fast(device):
-        runtimes["torch eager bf16"] = TorchRuntime(step, model, device, compiled=False, precision="bf16")
+        runtimes["torch eager bf16"] = StreamingPredictor(model, precision="bf16")
     else:
         notes["torch eager bf16"] = "skipped: no fast bf16 on this device (AMX / a bf16 GPU)"
     if not args.no_compile:
         start = time.perf_counter()
         try:
-            compiled = TorchRuntime(step, model, device, compiled=True)
-            compiled(frames[0], None)  # compiles here, not in the timed frames
+            compiled = StreamingPredictor(model, compiled=True)
+            compiled.step(frames[0])  # compiles here, not in the timed frames
             runtimes["torch.compile"] = compiled
             notes["torch.compile"] = f"compiled in {time.perf_counter() - start:.0f} s"
         except Exception as error:  # no C++ compiler, an unsupported op: report and go on
             notes["torch.compile"] = f"unavailable: {type(error).__name__}: {str(error).splitlines()[0][:100]}"
     try:
         from ltfed.deploy.export import export_onnx
-        from ltfed.deploy.quantize import quantize_int8
+        from ltfed.deploy.quantize import calibration_feeds, quantize_int8
+        from ltfed.deploy.runtime import OnnxStreamingPredictor
 
         fp32 = folder / "model.onnx"
         if not fp32.is_file():
@@ -128,20 +99,21 @@ def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.
             model.to(device)
         providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if device.type == "cuda" else \
             ["CPUExecutionProvider"]
-        runtimes["onnxruntime fp32"] = OnnxRuntime(fp32, threads, providers)
+        runtimes["onnxruntime fp32"] = OnnxStreamingPredictor(fp32, threads=threads, providers=providers)
         int8 = folder / "model.int8.onnx"
         if not int8.is_file():
-            feeds, calibrator = [], runtimes["onnxruntime fp32"].predictor
-            calibrator.reset()
-            for t in range(min(64, len(frames))):
-                previous = float(steering[t - 1]) if t else None
-                feeds.append(calibrator.feeds(frames[t], previous))
-                calibrator.step(frames[t], previous)
-            quantize_int8(fp32, int8, feeds)
-        runtimes["onnxruntime int8"] = OnnxRuntime(int8, threads, ["CPUExecutionProvider"])
+            quantize_int8(fp32, int8, calibration_feeds(fp32, frames_recording(frames, steering), episodes=1))
+        runtimes["onnxruntime int8"] = OnnxStreamingPredictor(int8, threads=threads)
     except Exception as error:  # the deploy extra is missing, or an export failed
         notes["onnxruntime"] = f"unavailable: {type(error).__name__}: {str(error).splitlines()[0][:100]}"
     return runtimes, notes
+
+
+def frames_recording(frames: np.ndarray, steering: np.ndarray):
+    """The benchmark's frames as one episode (what INT8 calibration reads)."""
+    from ltfed.data.recording import DrivingRecording
+
+    return DrivingRecording(frames=frames, steering_rad=steering, episode=np.zeros(len(frames), np.int64))
 
 
 def time_runtimes(runtimes: dict, frames: np.ndarray, steering: np.ndarray, warmup: int,
@@ -155,15 +127,12 @@ def time_runtimes(runtimes: dict, frames: np.ndarray, steering: np.ndarray, warm
         label = name if position < len(runtimes) else "torch eager (again)"
         runtime = runtimes[name]
         seconds[label], predictions[label] = [], []
-        if hasattr(runtime, "state"):
-            runtime.state = initial_state(runtime.model, device)
-        elif hasattr(runtime, "predictor"):
-            runtime.predictor.reset()
+        runtime.reset()
         for t in range(len(frames)):
             previous = float(steering[t - 1]) if t else None
             synchronize(device)
             start = time.perf_counter()
-            angle = runtime(frames[t], previous)
+            angle = runtime.step(frames[t], previous_steering_rad=previous)
             synchronize(device)
             if t >= warmup:
                 seconds[label].append(time.perf_counter() - start)

@@ -15,3 +15,26 @@ TINY_WORLD = [
     "--set", "data.world.height=16",  # WorldConfig's minimum
     "--set", "data.world.width=32",
 ]
+
+
+def run_cli(*args: str) -> tuple[int, str]:
+    """`ltfed ARGS` in-process -> (exit code, what it printed)."""
+    import contextlib
+    import io
+
+    from ltfed.cli import main
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(list(args))
+    return code, out.getvalue()
+
+
+def train_tiny_run(root, models: str):
+    """One in-process `ltfed train` of `models` (comma-separated) on the tiny world, 1 epoch -> its run
+    directory root/runs/tiny (a few seconds)."""
+    code, _ = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "train.epochs=1", "--set", "train.runs_per_batch=4",
+                      "--set", "train.targets_per_run=8", "--set", f"data.cache_dir={root}/cache",
+                      "--out", str(root / "runs"), "--name", "tiny", "--models", models, "--no-progress")
+    assert code == 0
+    return root / "runs" / "tiny"

@@ -3,18 +3,15 @@ it, departures are counted and corrected; the command line writes the report, pl
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 
 import numpy as np
 import pytest
 
-from ltfed.cli import main
 from ltfed.data.world import WorldConfig, episode_scene, generate_episode, render_view
 from ltfed.deploy.drive import DriveConfig, drive_episode, drive_summary, recorded_drive
 from ltfed.errors import ConfigError
-from tiny import TINY_MODEL
+from tiny import run_cli, train_tiny_run
 
 WORLD = WorldConfig(seed=3, n_episodes=2, frames_per_episode=60, height=24, width=48, fps=5.0)
 
@@ -96,22 +93,11 @@ def test_the_recorded_driver_keeps_its_lane():
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("drive")
-    world = ["--set", "data.world.n_episodes=6", "--set", "data.world.frames_per_episode=40",
-             "--set", "data.world.height=16", "--set", "data.world.width=32"]
-    args = ["train", *world, *TINY_MODEL, "--set", "train.epochs=1", "--set", "train.runs_per_batch=4",
-            "--set", "train.targets_per_run=8", "--set", f"data.cache_dir={root}/cache",
-            "--out", str(root / "runs"), "--name", "tiny", "--models", "lttd,constant", "--no-progress"]
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert main(args) == 0
-    return root / "runs" / "tiny"
+    """A tiny trained run of lttd, constant (a few seconds)."""
+    return train_tiny_run(tmp_path_factory.mktemp("run"), "lttd,constant")
 
 
-def _cli(*args) -> tuple[int, str]:
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        code = main(list(args))
-    return code, out.getvalue()
+_cli = run_cli
 
 
 @pytest.mark.slow

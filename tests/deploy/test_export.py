@@ -3,8 +3,6 @@ history modes, from a drive's first frame; the graph carries what a vehicle need
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import subprocess
 import sys
@@ -22,7 +20,7 @@ from ltfed.deploy.runtime import OnnxStreamingPredictor  # noqa: E402
 from ltfed.deploy.streaming import StreamingPredictor, stream_recording  # noqa: E402
 from ltfed.errors import CheckpointError, ConfigError  # noqa: E402
 from ltfed.models import MODELS  # noqa: E402
-from tiny import TINY_MODEL, TINY_WORLD  # noqa: E402
+from tiny import run_cli, train_tiny_run  # noqa: E402
 
 PARITY_RAD = 1e-5  # the issue's bar: the exported step equals the PyTorch one within 1e-5 rad
 
@@ -133,21 +131,11 @@ def test_export_refuses_a_file_name_that_is_not_onnx(tiny_model_config, model_fa
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    """A tiny trained run of LTTD, the GRU and the AR (about 5 s)."""
-    root = tmp_path_factory.mktemp("export")
-    args = ["train", *TINY_WORLD, *TINY_MODEL, "--set", "train.epochs=1", "--set", "train.runs_per_batch=4",
-            "--set", "train.targets_per_run=8", "--set", f"data.cache_dir={root}/cache",
-            "--out", str(root / "runs"), "--name", "tiny", "--models", "lttd,gru,steering_ar", "--no-progress"]
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert main(args) == 0
-    return root / "runs" / "tiny"
+    """A tiny trained run of lttd, gru, steering_ar (a few seconds)."""
+    return train_tiny_run(tmp_path_factory.mktemp("run"), "lttd,gru,steering_ar")
 
 
-def _cli(*args) -> tuple[int, str]:
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        code = main(list(args))
-    return code, out.getvalue()
+_cli = run_cli
 
 
 def _scores(stdout: str) -> dict[str, float]:

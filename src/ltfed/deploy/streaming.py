@@ -33,15 +33,17 @@ def autocast(precision: str, device: torch.device | str = "cpu"):
 class StreamingPredictor:
     """Feed frames in time order with `step`; `reset` at the start of each new drive."""
 
-    def __init__(self, model: SteeringModel, *, precision: str = "fp32") -> None:
+    def __init__(self, model: SteeringModel, *, precision: str = "fp32", compiled: bool = False) -> None:
         """Puts `model` in eval mode (streaming is inference); buffers live on the model's device;
-        precision "bf16" runs each step under bfloat16 autocast (`autocast`)."""
+        precision "bf16" runs each step under bfloat16 autocast (`autocast`); compiled: the step through
+        `torch.compile` (it compiles at the first frame; needs a C++ compiler on the CPU)."""
         self.model = model.eval()
         self.device = model.steering_mean.device
         autocast(precision, self.device)  # refuses an unknown precision now, not at the first frame
         self.precision = precision
         self.history_len = model.history_len
-        self._step = StreamingStep(model)
+        step = StreamingStep(model)
+        self._step = torch.compile(step, dynamic=False) if compiled else step
         self.reset()
 
     def reset(self) -> None:
