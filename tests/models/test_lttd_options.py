@@ -81,13 +81,18 @@ def test_with_provenance_the_highway_never_extrapolates_the_models_own_predictio
     assert np.abs(lttd.highway.weights.detach().numpy()).sum() > 1.0  # a real extrapolation it is kept from
 
 
-def test_the_fusion_reads_where_each_angle_comes_from(tiny_model_config):
+def _provenance_model_and_inputs(tiny_model_config, batch: int):
+    """A seeded LTTD reading provenance, and random head inputs (tokens, pooled, steering, all slots valid)."""
     torch.manual_seed(0)
     model = build(replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, history_provenance=True))).eval()
     hist = model.history_len
-    tokens = torch.randn(4, model.backbone.n_tokens, model.backbone.out_dim)
-    pooled, steering = torch.randn(4, hist, model.backbone.out_dim), torch.randn(4, hist)
-    valid = torch.ones(4, hist, dtype=torch.bool)
+    tokens = torch.randn(batch, model.backbone.n_tokens, model.backbone.out_dim)
+    pooled, steering = torch.randn(batch, hist, model.backbone.out_dim), torch.randn(batch, hist)
+    return model, tokens, pooled, steering, torch.ones(batch, hist, dtype=torch.bool)
+
+
+def test_the_fusion_reads_where_each_angle_comes_from(tiny_model_config):
+    model, tokens, pooled, steering, valid = _provenance_model_and_inputs(tiny_model_config, 4)
     torch.nn.init.normal_(model.output[-1].weight)  # an untrained output layer is zero: give the fusion a voice
 
     measured = model.fusion(pooled, steering, tokens[:, :1], valid)
@@ -102,12 +107,8 @@ def test_the_fusion_reads_where_each_angle_comes_from(tiny_model_config):
 
 
 def test_with_provenance_measured_and_own_histories_have_their_own_output_layers(tiny_model_config):
-    torch.manual_seed(0)
-    model = build(replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, history_provenance=True))).eval()
+    model, tokens, pooled, steering, valid = _provenance_model_and_inputs(tiny_model_config, 3)
     hist = model.history_len
-    tokens = torch.randn(3, model.backbone.n_tokens, model.backbone.out_dim)
-    pooled, steering = torch.randn(3, hist, model.backbone.out_dim), torch.randn(3, hist)
-    valid = torch.ones(3, hist, dtype=torch.bool)
     half = torch.zeros(3, hist, dtype=torch.bool)
     half[:, hist // 2:] = True
     measured_before = model.head(tokens, pooled, steering, valid, ~valid)
