@@ -276,6 +276,16 @@ def check_backend(backend: str, precision: str) -> None:
         raise ConfigError(f"--precision: the {backend} backend runs {list(PRECISIONS[backend])}, got {precision!r}")
 
 
+def open_predictor(stem: Path, backend: str, precision: str, exported: dict[str, Path]):
+    """The streaming predictor of checkpoint `stem` on `backend`: `StreamingPredictor` (torch, `precision`
+    fp32/bf16) or `OnnxStreamingPredictor` on its exported graph (`exported[stem.name]`)."""
+    if backend == "torch":
+        return StreamingPredictor(load_model(stem)[0], precision=precision)
+    from ltfed.deploy.runtime import OnnxStreamingPredictor
+
+    return OnnxStreamingPredictor(exported[stem.name])
+
+
 def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", progress: bool = True,
                  backend: str = "torch", models: list[str] | None = None, precision: str = "fp32") -> list[dict]:
     """Re-evaluate a run's checkpoints (all, or those named in `models`) on its test split.
@@ -288,8 +298,7 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
     check_backend(backend, precision)
     run_dir = Path(run_dir)
     stems = select_checkpoints(run_dir, models)  # checks the folder first: nothing is loaded for a wrong one
-    if backend == "onnxruntime":
-        exported = require_exported(run_dir, [s.name for s in stems], precision)
+    exported = require_exported(run_dir, [s.name for s in stems], precision) if backend == "onnxruntime" else {}
     run, splits = run_splits(run_dir, progress=progress)
     rows = []
     for stem in stems:
@@ -299,10 +308,9 @@ def evaluate_run(run_dir: str | Path, *, history_mode: str = "ground_truth", pro
                 result: EvalResult = evaluate(model, splits.test, history_mode=history_mode, progress=progress)
             rmse, mae, n_samples = result.rmse, result.mae, result.n_samples
         else:
-            from ltfed.deploy.runtime import OnnxStreamingPredictor
             from ltfed.deploy.streaming import stream_recording
 
-            predictions = stream_recording(OnnxStreamingPredictor(exported[stem.name]), splits.test,
+            predictions = stream_recording(open_predictor(stem, backend, precision, exported), splits.test,
                                            history_mode=history_mode)
             rmse, mae = pooled_errors(predictions, splits.test.steering_rad)
             n_samples = splits.test.n_frames
@@ -342,13 +350,7 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     config = DriveConfig(keep_frames=animation_frames, departure_offset_m=limit)
     logs = {DRIVER: [recorded_drive(world, e) for e in chosen]}
     for stem in stems:
-        if backend == "torch":
-            model, _, _ = load_model(stem)
-            predictor = StreamingPredictor(model, precision=precision)
-        else:
-            from ltfed.deploy.runtime import OnnxStreamingPredictor
-
-            predictor = OnnxStreamingPredictor(exported[stem.name])
+        predictor = open_predictor(stem, backend, precision, exported)
         logs[stem.name] = [drive_episode(predictor, world, e, config) for e in chosen]
         if progress:
             print(f"drive: {stem.name}: {drive_summary(logs[stem.name])['departures']} departures in "
@@ -360,7 +362,7 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     write_json(folder / "drive.json", report)
     table = drive_table(report["drivers"])
     write_text(folder / "drive.md", f"# Closed-loop drives of `{run_dir.name}`\n\nTest episodes {chosen} of the "
-               f"embedded world, {backend} backend; a departure is |lateral offset| > "
+               f"embedded world, {report['backend']} backend; a departure is |lateral offset| > "
                f"{report['departure_offset_m']:.2f} m (then the car is put back on the lane centre).\n\n{table}\n")
     plot_lateral_offsets({name: (runs[0].distance_m, runs[0].lateral_offset_m, runs[0].departures_at_m)
                           for name, runs in logs.items()}, report["departure_offset_m"],

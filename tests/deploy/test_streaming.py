@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ltfed.deploy.streaming import StreamingPredictor
+from ltfed.deploy.streaming import StreamingPredictor, stream_recording
 from ltfed.models import MODELS
 from ltfed.train.evaluate import predict
 
@@ -15,13 +15,7 @@ TOLERANCE = dict(rtol=1e-5, atol=1e-6)
 
 def _stream(stream: StreamingPredictor, recording, *, ground_truth: bool) -> np.ndarray:
     """Drive every episode of `recording` in turn (reset between drives), one prediction per frame."""
-    out = np.zeros(recording.n_frames, dtype=np.float32)
-    for a, b in recording.episode_bounds():
-        stream.reset()
-        for t in range(a, b):
-            previous = float(recording.steering_rad[t - 1]) if (ground_truth and t > a) else None
-            out[t] = stream.step(recording.frames[t], previous_steering_rad=previous)
-    return out
+    return stream_recording(stream, recording, history_mode="ground_truth" if ground_truth else "closed_loop")
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)

@@ -24,6 +24,7 @@ import torch
 
 from ltfed import __version__
 from ltfed.config import to_dict
+from ltfed.deploy.runtime import METADATA_KEY
 from ltfed.deploy.step import STEP_INPUTS, STEP_OUTPUTS, StreamingStep, initial_state, pooled_dim
 from ltfed.errors import ConfigError, LtfedError
 from ltfed.io import atomic_path
@@ -31,7 +32,6 @@ from ltfed.models import ModelConfig, SteeringModel
 
 EXPORT_FORMAT = "ltfed-streaming-step"
 EXPORT_FORMAT_VERSION = 1
-METADATA_KEY = "ltfed"
 # opset 18: what torch's exporter emits natively; onnxruntime >= 1.14 runs it
 ONNX_OPSET = 18
 FORMATS = ("onnx",)
@@ -71,6 +71,19 @@ def step_metadata(model: SteeringModel, config: ModelConfig, extra: dict[str, An
     }
 
 
+def read_step_metadata(graph) -> dict[str, Any]:
+    """The `METADATA_KEY` entry of an ONNX ModelProto, as a dict."""
+    return json.loads(next(p.value for p in graph.metadata_props if p.key == METADATA_KEY))
+
+
+def set_step_metadata(graph, metadata: dict[str, Any]) -> None:
+    """Write (or replace) the `METADATA_KEY` entry of an ONNX ModelProto."""
+    for entry in [p for p in graph.metadata_props if p.key == METADATA_KEY]:
+        graph.metadata_props.remove(entry)
+    entry = graph.metadata_props.add()
+    entry.key, entry.value = METADATA_KEY, json.dumps(metadata)
+
+
 def example_inputs(model: SteeringModel, config: ModelConfig) -> tuple[torch.Tensor, ...]:
     """The step's inputs at a drive's start, in `STEP_INPUTS` order (a black frame, no history)."""
     frame = torch.zeros(config.backbone.image_height, config.backbone.image_width, 3, dtype=torch.uint8)
@@ -107,8 +120,7 @@ def export_onnx(model: SteeringModel, config: ModelConfig, path: str | Path, *,
     if names != list(STEP_INPUTS):  # an unused input (a model that reads no image) must stay an input
         raise ExportError(f"model {config.name!r}: the exported graph's inputs are {names}, "
                           f"expected {list(STEP_INPUTS)}")
-    entry = graph.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, json.dumps(step_metadata(model, config, extra))
+    set_step_metadata(graph, step_metadata(model, config, extra))
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         onnx.save_model(graph, str(tmp))

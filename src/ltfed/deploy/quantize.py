@@ -15,14 +15,13 @@ The metadata is the fp32 graph's plus `"precision": "int8"` and the calibration 
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
 import numpy as np
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.deploy.export import METADATA_KEY, require_deploy_extra
+from ltfed.deploy.export import read_step_metadata, require_deploy_extra, set_step_metadata
 from ltfed.deploy.runtime import OnnxStreamingPredictor
 from ltfed.io import atomic_path
 
@@ -75,8 +74,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[
             return next(self._items, None)
 
     fp32_path, out_path = Path(fp32_path), Path(out_path)
-    metadata = json.loads(OnnxStreamingPredictor(fp32_path).session.get_modelmeta().custom_metadata_map[METADATA_KEY])
-    graph = onnx.load(str(fp32_path)).graph
+    model = onnx.load(str(fp32_path))
+    metadata, graph = read_step_metadata(model), model.graph
     image_path = set(nodes_reading(graph, "frame"))
     excluded = [node.name for node in graph.node if node.name and node.name not in image_path]
     root = logging.getLogger()  # the quantiser logs a pre-processing hint on the root logger
@@ -89,12 +88,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[
                             op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=excluded)
         finally:
             root.setLevel(level)
-        graph = onnx.load(str(tmp))
-        for entry in list(graph.metadata_props):
-            if entry.key == METADATA_KEY:
-                graph.metadata_props.remove(entry)
-        entry = graph.metadata_props.add()
-        entry.key = METADATA_KEY
-        entry.value = json.dumps({**metadata, "precision": "int8", "calibration_steps": len(feeds)})
-        onnx.save_model(graph, str(tmp))
+        quantized = onnx.load(str(tmp))
+        set_step_metadata(quantized, {**metadata, "precision": "int8", "calibration_steps": len(feeds)})
+        onnx.save_model(quantized, str(tmp))
     return out_path

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-METADATA_KEY = "ltfed"  # = ltfed.deploy.export.METADATA_KEY (not imported: that module needs torch)
+METADATA_KEY = "ltfed"  # the graph's metadata entry `ltfed export` writes (defined here: no torch needed)
 DTYPES = {"float32": np.float32, "bool": np.bool_}
 
 

@@ -232,8 +232,8 @@ def table_row(cell: Cell, cell_runs: list[CellRun], summaries: list[dict[str, An
 # ----------------------------------------------------------------------------- the experiments
 
 
-def _cell_in_worker(cell_run: CellRun, experiment: str, command: str, threads: int) -> tuple[dict[str, Any], str]:
-    """`_run_cell` in a worker process with `threads` torch threads; returns (summary, its printed output)."""
+def _cell_in_worker(cell_run: CellRun, experiment: str, command: str, threads: int) -> dict[str, Any]:
+    """`_run_cell` in a worker process with `threads` torch threads; its printed output goes to log.txt."""
     import contextlib
     import io
 
@@ -244,7 +244,7 @@ def _cell_in_worker(cell_run: CellRun, experiment: str, command: str, threads: i
     with contextlib.redirect_stdout(output):
         summary = _run_cell(cell_run, experiment=experiment, command=command, progress=False)
     (cell_run.run_dir / "log.txt").write_text(output.getvalue())
-    return summary, output.getvalue()
+    return summary
 
 
 def _run_parallel(table: Table, todo: list[tuple[int, CellRun]], total: int, *, jobs: int, command: str,
@@ -272,7 +272,7 @@ def _run_parallel(table: Table, todo: list[tuple[int, CellRun]], total: int, *, 
             futures[pool.submit(_cell_in_worker, cell_run, table.name, command, threads)] = (i, cell_run)
         for future in as_completed(futures):
             i, cell_run = futures[future]
-            summary, _ = future.result()
+            summary = future.result()
             summaries_by_index[i] = summary
             gt = summary.get("test_ground_truth", {}).get("rmse")
             print(f"[{i}/{total}] done: {cell_run.cell.row} / {cell_run.cell.column}, seed {cell_run.seed}"
