@@ -17,14 +17,22 @@ warm-up round. Prints ratios measured in this run; asserts nothing.
 Flower (SFL, FedAvg) is a different scenario, so it gets its own like-for-like baseline: the
 simulator's SFL on 2 silos with exactly the Flower run's config (same head, same local steps and
 batches, same rounds), against a loopback deployment of `ltfed.federated.flower` (one insecure
-SuperLink, 2 SuperNodes, `flwr run`; `ltfed.federated.flower.deploy.LoopbackDeployment`). Both
-read the same 2 recordings (seeded random 16 x 32 frames written as `folder:` PNGs) and use the
-frozen backbone's cached features. The Flower round time is the server's wall-clock of a round
-(`seconds` in its metrics.jsonl: sending the model, every SuperNode's ClientApp process training,
-the replies, FedAvg); bytes per client per round is the app's `bytes_per_client` (the model down
-and the trained model up: the whole state dict, frozen backbone included). Medians over the timed
-rounds, after one warm-up round; the last round (which also evaluates) is not timed. `--no-flower`
-skips both SFL rows; they are skipped with a reason when flwr is not importable.
+SuperLink, 2 SuperNodes, `flwr run`; `LoopbackDeployment` of `flower_loopback.py` in this folder),
+twice in the same run: "before", Flower's defaults (the server's `Grid.send_and_receive`, which
+pauses 3 s between pulls, and SuperExecs polling for tasks every 1 s: run config `poll-s = 0`,
+FLWR_SUPEREXEC_TASK_POLL_INTERVAL unset), and "after", what ltfed uses now (push_messages + a
+pull every 0.2 s, FLWR_SUPEREXEC_TASK_POLL_INTERVAL=0.2). Both read the same 2 recordings
+(seeded random 16 x 32 frames written as `folder:` PNGs) and use the frozen backbone's cached
+features. The Flower round time is the server's wall-clock of a round (`seconds` in its
+metrics.jsonl: sending the model, every SuperNode's ClientApp process training, the replies,
+FedAvg); bytes per client per round is the app's `bytes_per_client` (the model down and the
+trained model up: the whole state dict, frozen backbone included). Medians over the timed rounds,
+after one warm-up round; the last round (which also evaluates) is not timed. While each Flower run
+goes, `CpuMonitor` samples the CPU seconds of every process of the deployment (by program:
+flwr-clientapp, flower-superlink, ...), printed per timed round. Then it times what a ClientApp
+process costs before its first message (a fresh Python importing flwr-clientapp's module and
+ltfed's apps, alone and FLOWER_SILOS at once) and prints the floor that remains. `--no-flower`
+skips the SFL rows; they are skipped with a reason when flwr is not importable.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +58,11 @@ from ltfed.data.features import load_or_encode  # noqa: E402
 from ltfed.data.readers import ReaderConfig, read_source  # noqa: E402
 from ltfed.federated.distributed import gossip_bytes, run_dfl_rank, shutdown, silo_buffer  # noqa: E402
 from ltfed.federated.overlays import build_overlay  # noqa: E402
-from ltfed.federated.flower import payload_bytes  # noqa: E402
-from ltfed.federated.simulator import FederationConfig, run_federation, silo_train_config  # noqa: E402
+from ltfed.federated.flower import GRID_POLL_S, POLL_ENV, payload_bytes  # noqa: E402
+from ltfed.federated.config import FederationConfig, MonitorConfig, TransportConfig  # noqa: E402
+from ltfed.federated.rounds import Mixing  # noqa: E402
+from ltfed.federated.silo import silo_train_config  # noqa: E402
+from ltfed.federated.simulator import run_federation  # noqa: E402
 from ltfed.federated.topology import load_topology  # noqa: E402
 from ltfed.models import ModelConfig, build  # noqa: E402
 from ltfed.models.backbones import BackboneConfig  # noqa: E402
@@ -59,6 +71,8 @@ from ltfed.train.loop import TrainConfig  # noqa: E402
 
 SILOS, N_TOKENS, DIM, HISTORY, FRAMES = 4, 19, 64, 5, 80
 FLOWER_SILOS = 2
+POLL_ENV_KEY = "FLWR_SUPEREXEC_TASK_POLL_INTERVAL"
+SUPERNODE_IDLE_PULL_S = 3.0  # flwr 1.42: a SuperNode that found no message sleeps 3 s (not configurable)
 MODEL = ModelConfig(name="lttd", history_len=HISTORY,
                     backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=DIM, frozen=True),
                     fusion=LTTDConfig(hidden_dim=128, joint_dim=256, dropout=0.0))
@@ -75,9 +89,10 @@ def inputs(args: argparse.Namespace, engine: str):
     torch.manual_seed(args.seed)
     template = build(MODEL)
     rounds, distributed = args.rounds + 1, engine == "distributed"  # + one warm-up round
-    fed = FederationConfig(scenario="dfl", rounds=rounds, local_steps=args.local_steps, eval_every=rounds,
-                           engine="loop" if distributed else engine, checkpoint_every=0, seed=args.seed,
-                           timeout_s=120, transport="distributed" if distributed else "simulator")
+    fed = FederationConfig(scenario="dfl", rounds=rounds, local_steps=args.local_steps, seed=args.seed,
+                           engine="loop" if distributed else engine,
+                           monitor=MonitorConfig(eval_every=rounds, checkpoint_every=0),
+                           transport=TransportConfig(kind="distributed" if distributed else "simulator", timeout_s=120))
     train = train_config(args)
     A = torch.from_numpy(build_overlay("ring", load_topology(f"synthetic:{SILOS}")).A)
     return template, silos, features, fed, train, A
@@ -86,7 +101,8 @@ def inputs(args: argparse.Namespace, engine: str):
 def simulator_row(args: argparse.Namespace, engine: str) -> dict:
     template, silos, features, fed, train, A = inputs(args, engine)
     log: list[dict] = []
-    run_federation(template, silos, None, fed, train, consensus=A, features=features, progress=False, log=log.append)
+    run_federation(template, silos, None, fed, train, mixing=Mixing(matrix=A), features=features, progress=False,
+                   log=log.append)
     numel = silo_buffer(template.state_dict())[0].numel()
     return {"transport": f"simulator ({engine} engine, {torch.get_num_threads()} threads)",
             "ms_per_round": float(np.median([e["seconds"] for e in log[1:]]) * 1e3),
@@ -99,7 +115,7 @@ def worker(args: argparse.Namespace) -> None:
     rank = int(os.environ["RANK"])
     template, silos, features, fed, train, A = inputs(args, "distributed")
     log: list[dict] = []
-    result = run_dfl_rank(template, silos[rank], None, fed, train, consensus=A, features=features[rank],
+    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=Mixing(matrix=A), features=features[rank],
                           progress=False, log=log.append)
     if rank == 0:
         args.out.write_text(json.dumps({"seconds": [e["seconds"] for e in log],
@@ -150,11 +166,12 @@ def write_flower_silos(root: Path, seed: int) -> list[str]:
 
 def sfl_run(args: argparse.Namespace, cache: Path):
     """ltfed's RunConfig of the SFL rows: FedAvg over FLOWER_SILOS silos, timed rounds + warm-up + the last."""
-    from ltfed.pipeline import DataConfig, RunConfig
+    from ltfed.data.splits import DataConfig
+    from ltfed.runs import RunConfig
 
     rounds = args.flower_rounds + 2  # + one warm-up round, + the last round (it evaluates: not timed)
-    fed = FederationConfig(scenario="sfl", rounds=rounds, local_steps=args.local_steps, eval_every=rounds,
-                           engine="loop", checkpoint_every=0, seed=args.seed)
+    fed = FederationConfig(scenario="sfl", rounds=rounds, local_steps=args.local_steps, engine="loop", seed=args.seed,
+                           monitor=MonitorConfig(eval_every=rounds, checkpoint_every=0))
     data = DataConfig(source="embedded", reader=ReaderConfig(image_height=16, image_width=32), cache_dir=str(cache))
     return RunConfig(model=MODEL, train=train_config(args), federation=fed, data=data)
 
@@ -174,20 +191,35 @@ def simulator_sfl_row(args: argparse.Namespace, run, sources: list[str]) -> dict
             "bytes_per_silo": float(2 * payload_bytes(template.state_dict())), "measured": False}
 
 
-def flower_row(args: argparse.Namespace, run, sources: list[str], base: Path) -> dict:
-    """The same SFL run on a loopback deployment: insecure SuperLink + FLOWER_SILOS SuperNodes, `flwr run`."""
-    from ltfed.federated.flower.cli import write_app
-    from ltfed.federated.flower.deploy import LoopbackDeployment
+# the two Flower set-ups of one run: today's defaults, and the short polls ltfed now uses
+FLOWER_SETUPS = {
+    "before": {"poll_s": 0.0, "env": {POLL_ENV_KEY: None}, "pack": False,
+               "what": "one array per tensor, send_and_receive (3 s pulls), SuperExec polls every 1 s"},
+    "after": {"poll_s": GRID_POLL_S, "env": {}, "pack": True,
+              "what": f"one array per dtype, push + pull every {GRID_POLL_S:g} s, SuperExec polls every "
+                      f"{POLL_ENV[POLL_ENV_KEY]} s"},
+}
 
+
+def flower_row(args: argparse.Namespace, run, sources: list[str], base: Path, setup: str) -> dict:
+    """The same SFL run on a loopback deployment: insecure SuperLink + FLOWER_SILOS SuperNodes, `flwr run`,
+    with the server's pull interval and the SuperExecs' task poll of FLOWER_SETUPS[setup]."""
+    from flower_loopback import CpuMonitor, LoopbackDeployment
+
+    from ltfed.federated.flower.files import write_app
+
+    base, choice = base / setup, FLOWER_SETUPS[setup]
     out = base / "out"
-    write_app(base / "app", to_dict(run), out=out, silos=FLOWER_SILOS, wait_s=120)
-    deployment = LoopbackDeployment(base / "deployment")
+    write_app(base / "app", to_dict(run), out=out, silos=FLOWER_SILOS, wait_s=120, poll_s=choice["poll_s"],
+              pack=choice["pack"])
+    deployment = LoopbackDeployment(base / "deployment", env=choice["env"])
     try:
         with deployment:
             deployment.start_superlink()
             for i, source in enumerate(sources):
                 deployment.start_supernode(f"node{i}", f'data="{source}" silo={i} cache="{run.data.cache_dir}"')
-            result = deployment.run_app(base / "app", timeout=600)
+            with CpuMonitor(deployment.marker, mark=lambda: rounds_done(out / "metrics.jsonl")) as cpu:
+                result = deployment.run_app(base / "app", timeout=600)
             status = out / "flower_result.json"
             if not status.is_file():
                 tails = "\n".join(f"--- {k}\n{v}" for k, v in deployment.log_tails().items())
@@ -199,30 +231,91 @@ def flower_row(args: argparse.Namespace, run, sources: list[str], base: Path) ->
     if left:
         raise SystemExit(f"Flower processes still alive after the deployment stopped: {left}")
     log = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    return {"transport": f"Flower loopback, {FLOWER_SILOS} SuperNodes (insecure, 1 thread each; server wall time)",
+    first, last = cpu.marks.get(1, {}), cpu.marks.get(len(log) - 1, {})  # after the warm-up, the last timed round
+    return {"transport": f"Flower loopback, {FLOWER_SILOS} SuperNodes, {setup}: {choice['what']}",
             "ms_per_round": float(np.median([e["seconds"] for e in log[1:-1]]) * 1e3),
             "bytes_per_silo": float(np.mean([e["bytes_per_client"] for e in log[1:-1]])), "measured": True,
-            "seconds": [e["seconds"] for e in log]}
+            "seconds": [e["seconds"] for e in log],
+            "cpu_s_per_round": {k: (last[k] - first.get(k, 0.0)) / (len(log) - 2) for k in sorted(last)}
+            if first and last else {}}
 
 
-def sfl_rows(args: argparse.Namespace) -> list[dict]:
-    """[simulator SFL, Flower] on the same 2 silos, or [] with a printed reason."""
+def rounds_done(metrics: Path) -> int:
+    """Lines of the server's metrics.jsonl: one per finished round."""
+    try:
+        return metrics.read_text().count("\n")
+    except FileNotFoundError:
+        return 0
+
+
+def clientapp_start_s(parallel: int, repeats: int = 3) -> float:
+    """Median wall time of `parallel` fresh processes started together, each importing what a ClientApp
+    process imports before its first message (flwr-clientapp's module, ltfed's apps: flwr, torch, ltfed)."""
+    code = "import flwr.supernode.cli, ltfed.federated.flower.app"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        procs = [subprocess.Popen([sys.executable, "-c", code], env=env) for _ in range(parallel)]
+        if any(p.wait() != 0 for p in procs):
+            raise SystemExit(f"{sys.executable} -c {code!r} failed")
+        times.append(time.perf_counter() - started)
+    return float(np.median(times))
+
+
+def sfl_rows(args: argparse.Namespace) -> tuple[list[dict], dict]:
+    """[simulator SFL, Flower before, Flower after] on the same 2 silos and what a ClientApp process costs
+    to start, or ([], {}) with a printed reason."""
     if args.no_flower:
         print("Flower rows: skipped (--no-flower)")
-        return []
+        return [], {}
     try:
         import flwr  # noqa: F401
     except ImportError:
         print("Flower rows: skipped (flwr is not importable: pip install 'ltfed[flower]')")
-        return []
+        return [], {}
     base = Path(tempfile.mkdtemp(prefix="ltfb", dir="/tmp"))  # short: socket paths, readable logs
     try:
         run = sfl_run(args, base / "cache")
         sources = write_flower_silos(base / "data", args.seed)
-        simulator = simulator_sfl_row(args, run, sources)
-        return [simulator, flower_row(args, run, sources, base)]
+        rows = [simulator_sfl_row(args, run, sources)]
+        rows += [flower_row(args, run, sources, base, setup) for setup in FLOWER_SETUPS]
     finally:
         shutil.rmtree(base, ignore_errors=True)
+    start = {"clientapp_start_s_alone": clientapp_start_s(1),
+             f"clientapp_start_s_{FLOWER_SILOS}_at_once": clientapp_start_s(FLOWER_SILOS)}
+    return rows, start
+
+
+def print_flower_floor(sfl: list[dict], start: dict) -> None:
+    """Where a loopback round's time goes: every round's time, the CPU seconds per timed round of each
+    program of the deployment, what a ClientApp process costs to start, and the waits that remain."""
+    simulator, before, after = sfl
+    print("Flower round times (s; the first and the last round are not timed):")
+    for name, row in (("before", before), ("after", after)):
+        print(f"  {name}: {[round(x, 2) for x in row['seconds']]}")
+    cpu_before, cpu_after = before["cpu_s_per_round"], after["cpu_s_per_round"]
+    programs = [k for k in set(cpu_before) | set(cpu_after)  # not the odd `uname` or `file` a process runs
+                if max(cpu_before.get(k, 0.0), cpu_after.get(k, 0.0)) > 0.01]
+    programs.sort(key=lambda k: -cpu_after.get(k, 0.0))
+    total_before, total_after = sum(cpu_before.values()), sum(cpu_after.values())
+    rounds_s = (before["ms_per_round"] / 1e3, after["ms_per_round"] / 1e3)
+    print_table(["CPU s per timed round (all processes of the deployment)", "before", "after"],
+                [[k, cpu_before.get(k, 0.0), cpu_after.get(k, 0.0)] for k in programs]
+                + [["all", total_before, total_after],
+                   [f"cores busy (CPU s / round s; this machine has {os.cpu_count()})", total_before / rounds_s[0],
+                    total_after / rounds_s[1]]])
+    alone, together = start["clientapp_start_s_alone"], start[f"clientapp_start_s_{FLOWER_SILOS}_at_once"]
+    print(f"a ClientApp process before its first message (Python importing flwr-clientapp's module and ltfed's "
+          f"apps: flwr, torch): {alone:.2f} s alone, {together:.2f} s for {FLOWER_SILOS} at once")
+    clientapp = cpu_after.get("flwr-clientapp", 0.0) / FLOWER_SILOS
+    print(f"the floor that remains: {rounds_s[1]:.2f} s per round after (before: {rounds_s[0]:.2f} s; the simulator: "
+          f"{simulator['ms_per_round']:.0f} ms). Waits left in flwr 1.42: each SuperNode's fixed "
+          f"{SUPERNODE_IDLE_PULL_S:g} s idle pull (it pulls right after pushing its reply, finds nothing yet and "
+          "sleeps: this also hides most of the server's 3 s pulls of `before`) and its 0.5 s checks for the "
+          f"ClientApp's reply. The rest is CPU work, {total_after:.1f} CPU s per round: a new ClientApp process per "
+          f"message ({clientapp:.2f} CPU s each, {alone:.2f} s of it starting Python and importing flwr and torch), "
+          "and one RPC per Flower object at every hop (each tensor of the model is its own object)")
 
 
 def main() -> None:
@@ -253,17 +346,21 @@ def main() -> None:
     table = [[f"DFL, {SILOS} silos (ring)", r["transport"], r["ms_per_round"], f"{r['bytes_per_silo']:,.0f}",
               r["measured"], f"{r['ms_per_round'] / base:.2f}x (vs simulator loop, DFL)"] for r in rows]
     print(f"model: {rows[-1]['bytes_per_silo'] / 4:,.0f} floats per silo buffer (parameters + float buffers)")
-    sfl = sfl_rows(args)
+    sfl, start = sfl_rows(args)
     if sfl:
-        sfl_base = sfl[0]["ms_per_round"]
+        sfl_base, before = sfl[0]["ms_per_round"], sfl[1]["ms_per_round"]
         table += [[f"SFL FedAvg, {FLOWER_SILOS} silos", r["transport"], r["ms_per_round"],
                    f"{r['bytes_per_silo']:,.0f}", r["measured"],
-                   f"{r['ms_per_round'] / sfl_base:.2f}x (vs simulator SFL, same config)"] for r in sfl]
-        info["flower_rounds_timed"] = args.flower_rounds
+                   f"{r['ms_per_round'] / sfl_base:.2f}x (vs simulator SFL, same config)"
+                   + (f"; before / after: {before / r['ms_per_round']:.2f}x" if i == 2 else "")]
+                  for i, r in enumerate(sfl)]
+        info.update(flower_rounds_timed=args.flower_rounds, **start)
     info["loadavg_at_end"] = [round(x, 2) for x in os.getloadavg()]
     print_table(["scenario", "transport", "ms/round (p50)", "bytes/silo/round", "measured bytes", "time ratio"],
                 table)
     print(f"  load average at the end: {info['loadavg_at_end']}")
+    if sfl:
+        print_flower_floor(sfl, start)
     write_json(args.json, {"info": info, "rows": rows, "sfl_rows": sfl})
 
 

@@ -30,7 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import print_table, random_feature_silos, write_json  # noqa: E402
 
 from ltfed.federated.algorithms import mix  # noqa: E402
-from ltfed.federated.simulator import ENGINES, BatchStream, federation_steering_statistics  # noqa: E402
+from ltfed.federated.engines import ENGINES  # noqa: E402
+from ltfed.federated.silo import BatchStream, federation_steering_statistics  # noqa: E402
 from ltfed.models import ModelConfig, build  # noqa: E402
 from ltfed.models.backbones import BackboneConfig  # noqa: E402
 from ltfed.models.lttd import LTTDConfig  # noqa: E402

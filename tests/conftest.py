@@ -19,11 +19,16 @@ import numpy as np
 import pytest
 import torch
 
+from tiny import TINY_BUDGET
+
 from ltfed.data.recording import DrivingRecording
+from ltfed.experiments.presets import BUDGETS
 from ltfed.models import ModelConfig, SteeringModel, build
 from ltfed.models.backbones import BackboneConfig
 from ltfed.models.baselines import FullFusionConfig
 from ltfed.models.lttd import LTTDConfig
+
+BUDGETS[TINY_BUDGET.name] = TINY_BUDGET  # `ltfed experiment --budget tiny`: the experiment tests' budget
 
 HEIGHT, WIDTH = 16, 32
 HISTORY_LEN = 3

@@ -191,3 +191,20 @@ def test_demo_trains_decentralised_on_gaia_and_reports_every_model(tmp_path, cap
     drive = json.loads((tmp_path / "runs" / "demo" / "drive" / "drive.json").read_text())
     assert set(drive["drivers"]) == {"recorded driver", *(r["model"] for r in rows)}
     assert "| recorded driver |" in out and "Closed-loop drive" in (tmp_path / "runs" / "demo" / "report.md").read_text()
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["topology", "show", "gaia", "--plot", "{tmp}/ring.png"],
+                                  ["flower", "certs", "{tmp}/certs"]])
+def test_the_light_commands_never_import_torch(argv, tmp_path):
+    """`ltfed --help`, `ltfed topology show` and `ltfed flower certs` answer without loading torch (seconds)."""
+    import shutil
+    import subprocess
+    import sys
+
+    if argv[0] == "flower" and shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    args = [a.format(tmp=tmp_path) for a in argv]
+    code = ("import sys\nfrom ltfed.cli import main\ntry:\n    status = main(sys.argv[1:])\nexcept SystemExit as e:\n"
+            "    status = e.code\nprint('torch' in sys.modules, 'flwr' in sys.modules, status)")
+    result = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
+    assert result.stdout.strip().splitlines()[-1] == "False False 0", result.stdout[-2000:] + result.stderr[-2000:]

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from ltfed.config import apply_overrides, from_dict, load_config, to_dict
 from ltfed.errors import ConfigError
-from ltfed.pipeline import RunConfig
+from ltfed.runs import RunConfig
 from ltfed.train.loop import TrainConfig
 
 
@@ -198,3 +200,42 @@ def test_to_dict_and_from_dict_round_trip_a_full_config():
                                             "model.backbone.weights=w.safetensors"])
 
     assert from_dict(RunConfig, to_dict(run)) == run
+
+
+# ------------------------------------------------------------------------------ moved keys
+
+
+def test_a_key_moved_into_a_section_is_refused_with_its_new_place():
+    with pytest.raises(ConfigError, match=r"federation.timeout_s is now federation.transport.timeout_s"):
+        load_config(RunConfig, overrides=["federation.timeout_s=5"])
+    with pytest.raises(ConfigError, match=r"federation.transport is now federation.transport.kind"):
+        load_config(RunConfig, overrides=["federation.transport=distributed"])
+
+
+def test_a_run_directory_written_before_the_sections_is_read_with_its_keys_moved(tmp_path):
+    from ltfed.runs import read_run_config
+
+    old = to_dict(RunConfig())
+    federation = old["federation"]
+    for section in ("monitor", "transport", "cost"):
+        del federation[section]
+    federation.update(scenario="dfl", transport="distributed", timeout_s=7.0, backend="gloo", eval_every=3,
+                      model_selection="last", checkpoint_every=2, model_bits=64.0, compute_ms=None)
+    (tmp_path / "config.json").write_text(json.dumps(old))
+
+    fed = read_run_config(tmp_path).federation
+
+    assert (fed.transport.kind, fed.transport.timeout_s, fed.transport.backend) == ("distributed", 7.0, "gloo")
+    assert (fed.monitor.eval_every, fed.monitor.model_selection, fed.monitor.checkpoint_every) == (3, "last", 2)
+    assert (fed.cost.model_bits, fed.cost.compute_ms) == (64.0, None)
+
+
+def test_the_algorithm_keys_leave_out_what_never_changes_the_parameters():
+    from ltfed.federated.config import FederationConfig, MonitorConfig, TransportConfig
+
+    base = FederationConfig(scenario="dfl")
+    watched = FederationConfig(scenario="dfl", monitor=MonitorConfig(eval_every=9),
+                               transport=TransportConfig(kind="distributed", timeout_s=1.0))
+
+    assert base.algorithm_keys() == watched.algorithm_keys()
+    assert base.algorithm_keys() != FederationConfig(scenario="dfl", local_steps=2).algorithm_keys()

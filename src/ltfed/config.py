@@ -75,6 +75,10 @@ def from_dict(cls: type[C], values: dict[str, Any], prefix: str = "") -> C:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(values) - set(fields))
+    moved = [k for k in sorted(getattr(cls, "MOVED_KEYS", {})) if k in values and not isinstance(values[k], dict)]
+    if moved:  # a key a class renamed (old name -> "section.key"; the old name may now be a section)
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(f"{where}{moved[0]} is now {where}{cls.MOVED_KEYS[moved[0]]}")
     if unknown:
         where = prefix or "config"
         raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(fields)}")
@@ -87,6 +91,23 @@ def from_dict(cls: type[C], values: dict[str, Any], prefix: str = "") -> C:
         if prefix and not str(error).startswith(prefix):
             raise ConfigError(f"{prefix}: {error}") from None
         raise
+
+
+def rename_moved_keys(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """`values` (a dict for dataclass `cls`, nested) with every key a class lists in `MOVED_KEYS`
+    (old name -> "section.key") moved to its new place: configs written before a rename still load."""
+    out = dict(values)
+    hints = typing.get_type_hints(cls)
+    moves = getattr(cls, "MOVED_KEYS", {})
+    # an old key that became its own section's name first, so its value is moved before the section fills
+    for old, new in sorted(moves.items(), key=lambda item: item[0] != item[1].split(".", 1)[0]):
+        if old in out and not isinstance(out[old], dict):
+            value, (section, key) = out.pop(old), new.split(".", 1)
+            out[section] = {**(out[section] if isinstance(out.get(section), dict) else {}), key: value}
+    for name, value in out.items():
+        if isinstance(value, dict) and name in hints and dataclasses.is_dataclass(hints[name]):
+            out[name] = rename_moved_keys(hints[name], value)
+    return out
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import platform
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,138 +18,19 @@ import numpy as np
 import torch
 
 from ltfed.checkpoint import load_model, save_model
-from ltfed.config import from_dict, to_dict
-from ltfed.data.groups import episode_groups, take_groups
-from ltfed.data.readers import READERS, ReaderConfig, parse_source, read_source
-from ltfed.data.recording import DrivingRecording
-from ltfed.data.reference import WINDOWINGS, ReferenceWindowing, apply_windowing
+from ltfed.config import to_dict
+from ltfed.data.splits import Splits
 from ltfed.data.windows import training_targets
-from ltfed.data.world import WorldConfig, load_or_generate_world
 from ltfed.deploy.streaming import StreamingPredictor, autocast
-from ltfed.errors import CheckpointError, ConfigError
-from ltfed.federated.simulator import FederationConfig, read_federation_state
+from ltfed.errors import ConfigError
+from ltfed.federated.rounds import initial_model
+from ltfed.federated.state import read_federation_state
 from ltfed.io import append_jsonl, read_jsonl, write_json, write_text
-from ltfed.models import ModelConfig, SteeringModel, build
+from ltfed.models import SteeringModel
+from ltfed.runs import RunConfig, load_splits, read_run_config, run_splits
 from ltfed.tensorboard import ScalarWriter
 from ltfed.train.evaluate import HISTORY_MODES, EvalResult, evaluate, pooled_errors
-from ltfed.train.loop import TrainConfig, train_model
-
-DATA_SOURCES = ("embedded", *(f"{kind}:PATH" for kind in READERS))
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """Where frames come from and how episodes are split (whole episodes: no leakage between splits).
-
-    source: "embedded" (the procedural world, `world`) or "KIND:PATH" read with `reader`
-    (`ltfed.data.readers`: ltfed-split, udacity, dronet, folder).
-    windowing: "sequence" (samples inside true sequences) or "reference" (the paper's reference
-    implementation: each split's file lists cut into `reference_windowing.chunk_len`-frame chunks,
-    training on every `train_stride`-th frame; `ltfed.data.reference`), to compare with its numbers.
-    """
-
-    source: str = "embedded"
-    world: WorldConfig = field(default_factory=WorldConfig)
-    reader: ReaderConfig = field(default_factory=ReaderConfig)
-    cache_dir: str = ".ltfed_cache"
-    val_fraction: float = 0.1
-    test_fraction: float = 0.2
-    split_seed: int = 0
-    windowing: str = "sequence"
-    reference_windowing: ReferenceWindowing = field(default_factory=ReferenceWindowing)
-
-    def __post_init__(self) -> None:
-        if self.source != "embedded":
-            parse_source(self.source)  # ConfigError listing the valid kinds
-        if self.windowing not in WINDOWINGS:
-            raise ConfigError(f"data.windowing: unknown {self.windowing!r}; valid: {list(WINDOWINGS)}")
-        if not (0 <= self.val_fraction < 1 and 0 < self.test_fraction < 1 and self.val_fraction + self.test_fraction < 1):
-            raise ConfigError("data.val_fraction and data.test_fraction must be in [0, 1) and sum below 1")
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    name: str = "run"
-    out_dir: str = "runs"
-    models: tuple[str, ...] = ()  # models trained in this run, one after another (empty: model.name)
-    data: DataConfig = field(default_factory=DataConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    federation: FederationConfig = field(default_factory=FederationConfig)
-
-    def __post_init__(self) -> None:
-        trains_lttd = "lttd" in (self.models or (self.model.name,))
-        if trains_lttd and self.model.fusion.history_provenance and self.train.history_rollout_fraction == 0:
-            raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0: "
-                              "a model never trained on its own predictions cannot read them as its own")
-
-
-@dataclass
-class Splits:
-    train: DrivingRecording
-    val: DrivingRecording
-    test: DrivingRecording
-
-
-def load_recording(config: DataConfig, *, progress: bool = True) -> DrivingRecording:
-    """The embedded world, or the recording read from `config.source` (its read report printed:
-    frames skipped by `reader.on_bad_frame = "skip"`, conversions, notes)."""
-    if config.source == "embedded":
-        return load_or_generate_world(config.world, config.cache_dir, progress=progress)
-    recording, report = read_source(config.source, config.reader, config.cache_dir, progress=progress)
-    for line in report.lines():
-        print(f"data: {line}")
-    return recording
-
-
-def split_episodes(recording: DrivingRecording, config: DataConfig) -> Splits:
-    """Whole-episode train/val/test split, fixed by `config.split_seed`.
-
-    A recording whose episodes carry a predefined "split" (ltfed-split data) keeps its test
-    episodes; validation is carved from the train episodes (whole "group"s, per "silo" when
-    the episodes have silo labels, never a silo's last group). Otherwise a random split of whole
-    episodes, or of whole groups when the episodes have "group" labels (real data: side cameras
-    and pieces of one recorded sequence stay together).
-    """
-    ids = recording.episode_ids()
-    infos = [recording.conditions[e] if 0 <= e < len(recording.conditions) else {} for e in ids.tolist()]
-    rng = np.random.default_rng(config.split_seed)
-    if any("split" in info for info in infos):
-        test = [int(e) for e, info in zip(ids, infos) if info.get("split") == "test"]
-        train_ids = np.array([int(e) for e, info in zip(ids, infos) if info.get("split") != "test"], dtype=np.int64)
-        if not test or not len(train_ids):
-            raise ConfigError(f"data: the predefined split holds {len(train_ids)} train and {len(test)} test episodes; "
-                              f"both need at least one")
-        by_silo: dict[Any, list[int]] = {}
-        for e in train_ids.tolist():
-            by_silo.setdefault(recording.conditions[e].get("silo"), []).append(e)
-        silo_groups = {silo: episode_groups(recording, by_silo[silo]) for silo in sorted(by_silo, key=str)}
-        val: list[int] = []
-        for groups in silo_groups.values():
-            val += take_groups(groups, config.val_fraction, rng, minimum=0)[0]
-        if config.val_fraction > 0 and not val:  # small silos: one group from the silo with the most
-            groups = max(silo_groups.values(), key=len)
-            if len(groups) < 2:
-                raise ConfigError("data: cannot carve validation episodes from the train episodes without emptying "
-                                  "a silo (each holds one sequence); set data.val_fraction=0 or add sequences")
-            val = take_groups(groups, config.val_fraction, rng)[0]
-        train = [e for e in train_ids.tolist() if e not in set(val)]
-    elif any("group" in info for info in infos):
-        groups = episode_groups(recording, ids)
-        if len(groups) < (3 if config.val_fraction > 0 else 2):
-            raise ConfigError(f"data: {len(groups)} recorded sequences are too few for a train/val/test split")
-        test, rest = take_groups(groups, config.test_fraction, rng, keep=2 if config.val_fraction > 0 else 1)
-        val, train = take_groups(episode_groups(recording, rest), config.val_fraction, rng)
-    else:
-        order = rng.permutation(ids)
-        n_test = max(1, round(len(ids) * config.test_fraction))
-        n_val = max(1, round(len(ids) * config.val_fraction)) if config.val_fraction > 0 else 0
-        if n_test + n_val >= len(ids):
-            raise ConfigError(f"data: {len(ids)} episodes are too few for a train/val/test split")
-        test, val, train = order[:n_test], order[n_test:n_test + n_val], order[n_test + n_val:]
-    return Splits(train=recording.select_episodes(np.sort(np.asarray(train, dtype=np.int64)), name="train"),
-                  val=recording.select_episodes(np.sort(np.asarray(val, dtype=np.int64)), name="val"),
-                  test=recording.select_episodes(np.sort(np.asarray(test, dtype=np.int64)), name="test"))
+from ltfed.train.loop import train_model
 
 
 def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, frames: int = 60,
@@ -182,8 +63,7 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
     label = label or run.model.name
     if resume and (run_dir / f"{label}.safetensors").is_file():
         return load_model(run_dir / label)[2]["summary"]
-    torch.manual_seed(run.train.seed)
-    model = build(run.model)
+    model = initial_model(run.model, run.train.seed)
     metrics_path = run_dir / "metrics.jsonl"
     board = ScalarWriter(run_dir / "tensorboard" / label)
 
@@ -195,10 +75,10 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
 
     started = time.perf_counter()
     extra: dict[str, Any] = {"scenario": run.federation.scenario}
-    if run.federation.scenario == "cll" or getattr(model, "fitted_in_closed_form", False):
+    if run.federation.scenario == "cll" or model.fitted_in_closed_form:
         result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label)
         extra.update(best_epoch=result.best_epoch, epochs_run=len(result.history))
-        if getattr(model, "fitted_in_closed_form", False):
+        if model.fitted_in_closed_form:
             # least squares needs only the silos' summed X^T X and X^T y: the same fit in every scenario
             extra["scenario"] = "closed form"
     else:
@@ -209,8 +89,8 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         if resume_here:
             done = read_federation_state(state_path)[0]["completed_rounds"]
             keep_log_lines(metrics_path, lambda e: e.get("model") != label or e.get("round", 0) <= done)
-        model, federated = train_federated(model, run, splits, progress=progress, log=log, state_path=state_path,
-                                           resume=resume_here)
+        model, federated = train_federated(model, run.federation, run.train, splits, cache_dir=run.data.cache_dir,
+                                           progress=progress, log=log, state_path=state_path, resume=resume_here)
         extra.update(federated)
     seconds = time.perf_counter() - started
     evaluations = {mode: evaluate(model, splits.test, history_mode=mode, progress=progress) for mode in HISTORY_MODES}
@@ -224,8 +104,7 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         "latency": latency,
         **{f"test_{mode}": evaluations[mode].as_dict() for mode in HISTORY_MODES},
     }
-    if hasattr(model, "parameter_report"):
-        summary["parameter_report"] = model.parameter_report()
+    summary["parameter_report"] = model.parameter_report()
     save_model(model, run.model, run_dir / label, extra={"label": label, "summary": summary})
     np.save(run_dir / f"{label}.test_predictions.npy", evaluations["ground_truth"].predictions_rad)
     return summary
@@ -242,26 +121,6 @@ def prepare_run_dir(run: RunConfig) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "config.json", to_dict(run))
     return run_dir
-
-
-def read_run_config(run_dir: str | Path) -> RunConfig:
-    """The `RunConfig` a run directory was trained with (its config.json)."""
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise CheckpointError(f"{run_dir} is not a run directory (no config.json)")
-    try:
-        return from_dict(RunConfig, json.loads(path.read_text()))
-    except json.JSONDecodeError as error:
-        raise CheckpointError(f"{path}: not valid JSON ({error})") from None
-
-
-def run_splits(run_dir: str | Path, *, progress: bool = True, windowed: bool = True) -> tuple[RunConfig, Splits]:
-    """A run's config and its train/val/test episodes, as it was trained (`windowed`: with its windowing)."""
-    run = read_run_config(run_dir)
-    splits = split_episodes(load_recording(run.data, progress=progress), run.data)
-    if windowed:
-        splits = apply_windowing(splits, run.data.windowing, run.data.reference_windowing)
-    return run, splits
 
 
 BACKENDS = ("torch", "onnxruntime")
@@ -397,16 +256,6 @@ def write_report(run_dir: Path, rows: list[dict[str, Any]], *, command: str, ext
     write_text(run_dir / "report.md", text)
     write_json(run_dir / "results.json", rows)
     return table
-
-
-def load_splits(run: RunConfig, *, progress: bool = True) -> tuple[RunConfig, DrivingRecording, Splits]:
-    """(`run` with the backbone sized to the data's frames, the recording, its windowed episode splits)."""
-    recording = load_recording(run.data, progress=progress)
-    splits = apply_windowing(split_episodes(recording, run.data), run.data.windowing, run.data.reference_windowing)
-    height, width = recording.image_size  # the backbone is built for the data's frame size
-    run = replace(run, model=replace(run.model, backbone=replace(run.model.backbone, image_height=height,
-                                                                   image_width=width)))
-    return run, recording, splits
 
 
 def run_models(run: RunConfig, *, command: str, progress: bool = True, resume: bool = False) -> list[dict[str, Any]]:

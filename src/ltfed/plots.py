@@ -4,26 +4,32 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+from typing import Any
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
-from ltfed.data.recording import DrivingRecording  # noqa: E402
-from ltfed.io import atomic_path, read_jsonl  # noqa: E402
+from ltfed.data.recording import DrivingRecording
+from ltfed.io import atomic_path, read_jsonl
 
 
-def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+def subplots(*grid: int, **options: Any) -> tuple[Figure, Any]:
+    """(figure, axes) like `pyplot.subplots`, on a bare `Figure`: no pyplot state and no GUI backend, so
+    plotting never depends on (or changes) the caller's matplotlib backend."""
+    figure = Figure(figsize=options.pop("figsize", None))
+    return figure, figure.subplots(*grid, **options)
+
+
+def save_png(figure: Figure, path: str | Path, *, dpi: int = 110) -> None:
+    """Write `figure` as a PNG atomically (a temp file, then a rename)."""
+    with atomic_path(Path(path)) as tmp:
+        figure.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
 
 
 def plot_training_curves(metrics_path: Path, out: Path) -> None:
     """Train loss and validation RMSE per epoch, one line per model, from metrics.jsonl."""
     records = read_jsonl(metrics_path)
-    fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig, (ax_loss, ax_val) = subplots(1, 2, figsize=(10, 3.5))
     for model in dict.fromkeys(r["model"] for r in records):
         rows = [r for r in records if r["model"] == model and r.get("epoch", 0) > 0 and "round" not in r]
         if not rows:
@@ -37,13 +43,13 @@ def plot_training_curves(metrics_path: Path, out: Path) -> None:
         ax.grid(alpha=0.3)
         if ax.get_lines():
             ax.legend()
-    _save(fig, out)
+    save_png(fig, out)
 
 
 def plot_test_episode(test: DrivingRecording, predictions: dict[str, np.ndarray], out: Path, episode_rank: int = 0) -> None:
     """True steering and each model's prediction over one test episode."""
     a, b = test.episode_bounds()[episode_rank]
-    fig, ax = plt.subplots(figsize=(10, 3.5))
+    fig, ax = subplots(figsize=(10, 3.5))
     t = np.arange(b - a)
     ax.plot(t, test.steering_rad[a:b], color="black", linewidth=2, label="true")
     for name, pred in predictions.items():
@@ -52,7 +58,7 @@ def plot_test_episode(test: DrivingRecording, predictions: dict[str, np.ndarray]
            title=f"test episode {int(test.episode[a])}: predicted vs true steering")
     ax.grid(alpha=0.3)
     ax.legend(ncol=4)
-    _save(fig, out)
+    save_png(fig, out)
 
 
 def plot_federated_curves(metrics_path: Path, out: Path) -> bool:
@@ -61,7 +67,7 @@ def plot_federated_curves(metrics_path: Path, out: Path) -> bool:
     rounds = [r for r in records if "round" in r and "test_rmse" in r]
     if not rounds:
         return False
-    fig, (ax_time, ax_cons) = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig, (ax_time, ax_cons) = subplots(1, 2, figsize=(10, 3.5))
     for model in dict.fromkeys(r["model"] for r in rounds):
         rows = [r for r in rounds if r["model"] == model]
         ax_time.plot([r["simulated_ms"] / 1e3 for r in rows], [r["test_rmse"] for r in rows], marker="o", label=model)
@@ -72,7 +78,7 @@ def plot_federated_curves(metrics_path: Path, out: Path) -> bool:
     for ax in (ax_time, ax_cons):
         ax.grid(alpha=0.3)
         ax.legend()
-    _save(fig, out)
+    save_png(fig, out)
     return True
 
 
@@ -81,7 +87,7 @@ def plot_lateral_offsets(drives: dict[str, tuple[list[float], list[float], list[
     """Lateral offset from the lane centre against distance, one line per driver.
 
     drives: name -> (distance_m, lateral_offset_m, departures_at_m); limit_m: the departure threshold."""
-    fig, ax = plt.subplots(figsize=(10, 3.5))
+    fig, ax = subplots(figsize=(10, 3.5))
     for name, (distance, offset, departures) in drives.items():
         line, = ax.plot(distance, offset, label=name, lw=1.2 if name != "recorded driver" else 2.0,
                         color="k" if name == "recorded driver" else None)
@@ -93,4 +99,4 @@ def plot_lateral_offsets(drives: dict[str, tuple[list[float], list[float], list[
     ax.set_ylabel("lateral offset (m, + left)")
     ax.set_title(title or "closed-loop drive: lateral offset from the lane centre (x: intervention)")
     ax.legend(fontsize=8, ncol=4)
-    _save(fig, out)
+    save_png(fig, out)

@@ -12,7 +12,7 @@ from ltfed.data.readers import READERS, ReaderConfig, parse_source, read_source
 from ltfed.data.windows import run_indices, tile_runs
 from ltfed.errors import ConfigError, DataError
 from ltfed.federated.partition import partition_episodes
-from ltfed.pipeline import DataConfig, split_episodes
+from ltfed.data.splits import DataConfig, split_episodes
 
 TINY = ReaderConfig(image_height=16, image_width=32, workers=1)
 SKIP = ReaderConfig(image_height=16, image_width=32, workers=1, on_bad_frame="skip")

@@ -21,9 +21,12 @@ from ltfed.data.reference import ReferenceWindowing, apply_windowing, chunk_reco
 from ltfed.data.windows import TARGET_MASK, load_runs, run_indices, tile_runs
 from ltfed.errors import ConfigError
 from ltfed.federated.partition import GIVEN, partition_episodes, resolve_scheme
-from ltfed.federated.simulator import BatchStream, FederationConfig, run_federation
+from ltfed.federated.config import FederationConfig
+from ltfed.federated.silo import BatchStream
+from ltfed.federated.simulator import run_federation
 from ltfed.models import build
-from ltfed.pipeline import DataConfig, RunConfig, split_episodes
+from ltfed.data.splits import DataConfig, split_episodes
+from ltfed.runs import RunConfig
 from ltfed.train.evaluate import evaluate
 from ltfed.train.loop import TrainConfig, epoch_runs, masked_mse, sample_batches
 

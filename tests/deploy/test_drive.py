@@ -137,7 +137,8 @@ def test_driving_on_onnxruntime_matches_driving_on_torch(run_dir, tmp_path):
 
 def test_drive_refuses_a_run_on_recorded_data_and_a_bad_episode_count(tmp_path, capsys):
     from ltfed.config import to_dict
-    from ltfed.pipeline import RunConfig, drive_run
+    from ltfed.pipeline import drive_run
+    from ltfed.runs import RunConfig
 
     run = tmp_path / "real"
     run.mkdir()

@@ -14,7 +14,7 @@ from ltfed.experiments.presets import (BUDGETS, METHODS, TABLE1, TABLE2, TABLE3,
                                        trivial_cells)
 from ltfed.experiments.runner import plan, resolve_cell
 from ltfed.federated.topology import TOPOLOGY_DIR_ENV
-from ltfed.pipeline import split_episodes
+from ltfed.data.splits import split_episodes
 
 TRIVIAL_MODELS = {"constant", "previous_steering", "steering_ar"}
 REFERENCE_TOPOLOGIES = Path("/work/shared/topologies")

@@ -26,15 +26,16 @@ def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.
     from test_simulator import TINY, TRAIN, brightness_world
 
     from ltfed.federated.overlays import build_overlay
-    from ltfed.federated.simulator import FederationConfig
+    from ltfed.federated.config import FederationConfig, MonitorConfig, TransportConfig
     from ltfed.federated.topology import load_topology
     from ltfed.models import build
 
     torch.manual_seed(0)
     template = build(TINY)  # TINY has dropout 0: the transports then agree exactly (see distributed.py)
     silos = brightness_world(world)
-    fed = FederationConfig(scenario="dfl", rounds=ROUNDS, local_steps=LOCAL_STEPS, transport=transport,
-                           timeout_s=timeout_s, engine="loop", checkpoint_every=ROUNDS)
+    fed = FederationConfig(scenario="dfl", rounds=ROUNDS, local_steps=LOCAL_STEPS, engine="loop",
+                           transport=TransportConfig(kind=transport, timeout_s=timeout_s),
+                           monitor=MonitorConfig(checkpoint_every=ROUNDS))
     A = torch.from_numpy(build_overlay("ring", load_topology(f"synthetic:{world}")).A)
     return template, silos, fed, replace(TRAIN, grad_clip=0.5), A
 
@@ -51,6 +52,7 @@ def main() -> int:
     from safetensors.torch import save_file
 
     from ltfed.federated.distributed import run_dfl_rank, shutdown
+    from ltfed.federated.rounds import Mixing
 
     template, silos, fed, train, A = inputs(world, timeout_s=args.timeout)
 
@@ -60,8 +62,7 @@ def main() -> int:
         return A.numpy()
 
     log = []
-    result = run_dfl_rank(template, silos[rank], None, fed, train, consensus=None if args.fail_rank is not None else A,
-                          consensus_sampler=sampler if args.fail_rank is not None else None, progress=False,
+    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=Mixing(matrix=A) if args.fail_rank is None else Mixing(sampler=sampler), progress=False,
                           log=log.append)
     save_file({k: v.contiguous() for k, v in result.silo_state.items()}, str(args.out / f"rank{rank}.safetensors"))
     if rank == 0:

@@ -20,7 +20,10 @@ from safetensors.torch import load_file
 from ltfed.errors import ConfigError
 from ltfed.federated.algorithms import mix, mix_one, stack_states
 from ltfed.federated.distributed import connect, gossip_bytes, load_buffer, neighbours, silo_buffer
-from ltfed.federated.simulator import FederationConfig, read_federation_state, run_federation
+from ltfed.federated.config import FederationConfig, TransportConfig
+from ltfed.federated.rounds import Mixing
+from ltfed.federated.simulator import run_federation
+from ltfed.federated.state import read_federation_state
 
 WORKER = Path(__file__).with_name("dist_worker.py")
 
@@ -69,9 +72,9 @@ def test_mixing_from_received_buffers_equals_mix_on_the_stacked_state(model_fact
 def test_launching_without_torchrun_is_one_clear_error(monkeypatch):
     for name in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"):
         monkeypatch.delenv(name, raising=False)
-    fed = FederationConfig(scenario="dfl", transport="distributed")
+    fed = FederationConfig(scenario="dfl", transport=TransportConfig(kind="distributed"))
     with pytest.raises(ConfigError, match="torchrun"):
-        connect(fed, 4)
+        connect(fed.transport, 4)
 
 
 def test_a_process_count_unlike_the_topology_is_one_clear_error(monkeypatch):
@@ -80,7 +83,7 @@ def test_a_process_count_unlike_the_topology_is_one_clear_error(monkeypatch):
     monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
     monkeypatch.setenv("MASTER_PORT", "1")
     with pytest.raises(ConfigError, match="3 processes .* 4 silos"):
-        connect(FederationConfig(scenario="dfl", transport="distributed"), 4)
+        connect(TransportConfig(kind="distributed"), 4)
 
 
 def test_ltfed_train_with_the_distributed_transport_outside_torchrun_says_how_to_launch(monkeypatch, capsys, tmp_path):
@@ -97,7 +100,7 @@ def test_ltfed_train_with_the_distributed_transport_outside_torchrun_says_how_to
 
 def test_the_distributed_transport_runs_dfl_only():
     with pytest.raises(ConfigError, match="transport"):
-        FederationConfig(scenario="sfl", transport="distributed")
+        FederationConfig(scenario="sfl", transport=TransportConfig(kind="distributed"))
 
 
 # --------------------------------------------------------------------------- real processes
@@ -136,7 +139,7 @@ def test_four_torchrun_ranks_on_a_ring_end_with_the_simulators_silo_parameters(t
 
     template, silos, fed, train, A = inputs(4, transport="simulator")
     state_path = tmp_path / "simulator.safetensors"
-    global_model = run_federation(template, silos, None, fed, train, consensus=A, progress=False,
+    global_model = run_federation(template, silos, None, fed, train, mixing=Mixing(matrix=A), progress=False,
                                   state_path=state_path)
     stacked = {k.removeprefix("model/"): v for k, v in read_federation_state(state_path)[1].items()
                if k.startswith("model/")}
@@ -184,5 +187,5 @@ def test_a_hung_rank_makes_the_others_fail_within_the_timeout(tmp_path):
         _kill_all(out, *procs)
     for rank in (0, 2):
         assert procs[rank].returncode != 0, errors[rank][-2000:]
-        assert "TransportError" in errors[rank] and "federation.timeout_s = 4 s" in errors[rank], errors[rank][-2000:]
+        assert "TransportError" in errors[rank] and "federation.transport.timeout_s = 4 s" in errors[rank], errors[rank][-2000:]
     assert elapsed < 45

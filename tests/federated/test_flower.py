@@ -1,6 +1,7 @@
-"""SFL on Flower: the plain functions, the apps in process (a stand-in Grid) equal to the simulator,
-and one loopback deployment (SuperLink + 2 SuperNodes, TLS, SuperNode authentication) that ends with
-the simulator's global model and refuses an unregistered SuperNode."""
+"""SFL on Flower: the plain functions, the server's pull loop against a stand-in Grid, the apps in
+process (a stand-in Grid) equal to the simulator, and one loopback deployment (SuperLink + 2
+SuperNodes, TLS, SuperNode authentication) that ends with the simulator's global model and refuses
+an unregistered SuperNode."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import os
 import shutil
 import subprocess
 import sys
+import time
+import uuid
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,18 +25,23 @@ from test_simulator import TINY, TRAIN, brightness_world
 from ltfed.config import to_dict
 from ltfed.data.readers import ReaderConfig, read_source
 from ltfed.errors import ConfigError
-from ltfed.federated.algorithms import draw_participation, fedavg_round, stack_states
-from ltfed.federated.flower import (aggregate, optimizer_arrays, optimizer_from_arrays,
+from ltfed.federated.algorithms import draw_participation
+from ltfed.federated.flower import (optimizer_arrays, optimizer_from_arrays,
                                     parse_node_config, pooled_rmse, require_flwr, silo_order, stream_state_config,
                                     stream_state_from_config)
-from ltfed.federated.simulator import FederationConfig, run_federation, silo_train_config
+from ltfed.federated.config import FederationConfig, MonitorConfig
+from ltfed.federated.silo import silo_train_config
+from ltfed.federated.simulator import run_federation
 from ltfed.models import build
-from ltfed.pipeline import DataConfig, RunConfig
+from ltfed.data.splits import DataConfig
+from ltfed.runs import RunConfig
 
 flwr = pytest.importorskip("flwr", reason="Flower is not installed: pip install 'ltfed[flower]'")
-from flwr.app import ArrayRecord, Context, RecordDict  # noqa: E402
+from flwr.app import ArrayRecord, ConfigRecord, Context, Error, Message, RecordDict  # noqa: E402
 
 SILOS, ROUNDS, LOCAL_STEPS = 2, 2, 2
+# benchmarks/flower_loopback.py: the loopback deployment, test and benchmark tooling (not in the package)
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
 # --------------------------------------------------------------------------- shared inputs
@@ -59,7 +67,7 @@ def write_folder(recording, root: Path) -> str:
 def flower_run(cache: Path, **federation) -> RunConfig:
     """SFL of a tiny LTTD (no dropout) with Adam (optimiser state across rounds) and λ drawn per round."""
     fed = FederationConfig(scenario="sfl", rounds=ROUNDS, local_steps=LOCAL_STEPS, engine="loop", participation=0.5,
-                           checkpoint_every=0, **federation)
+                           monitor=MonitorConfig(checkpoint_every=0), **federation)
     data = DataConfig(source="embedded", reader=ReaderConfig(image_height=16, image_width=32), cache_dir=str(cache))
     return RunConfig(model=TINY, train=replace(TRAIN, grad_clip=0.5), federation=fed, data=data)
 
@@ -117,18 +125,6 @@ def test_adam_state_and_the_batch_stream_round_trip_through_records(model_factor
     assert stream_state_from_config(stream_state_config(state, np.zeros((0, 3))))[1].shape == (0, 3)
 
 
-def test_the_aggregate_is_fedavg_round_with_weights_and_participation(model_factory):
-    states = [model_factory("lttd", seed=s).state_dict() for s in range(3)]
-    weights = torch.tensor([10.0, 30.0, 60.0], dtype=torch.float64)
-    participation = torch.tensor([True, False, True])
-    expected = fedavg_round(stack_states(states), weights, participation)
-    got = aggregate(states, weights, participation)
-    for name, value in got.items():
-        assert torch.equal(value, expected[name][0]) and torch.equal(expected[name][0], expected[name][2]), name
-    with pytest.raises(ValueError, match="no silo contributes"):
-        aggregate(states, None, torch.zeros(3, dtype=torch.bool))
-
-
 def test_participation_is_drawn_as_the_simulator_draws_it():
     a, b = np.random.default_rng(7), np.random.default_rng(7)
     for _ in range(5):
@@ -172,7 +168,7 @@ def test_the_generated_app_folder_carries_the_run_config(tmp_path):
         import tomli as tomllib
 
     from ltfed.config import from_dict
-    from ltfed.federated.flower.cli import write_app
+    from ltfed.federated.flower.files import write_app
 
     run = flower_run(tmp_path / "cache")
     path = write_app(tmp_path / "app", to_dict(run), out=tmp_path / "out", silos=2, test_data="folder:/x y/\"q\"")
@@ -180,6 +176,7 @@ def test_the_generated_app_folder_carries_the_run_config(tmp_path):
     config = project["tool"]["flwr"]["app"]["config"]
     assert from_dict(RunConfig, json.loads(config["run"])) == run
     assert config["silos"] == 2 and config["test-data"] == "folder:/x y/\"q\""
+    assert config["poll-s"] == 0.2  # the server pulls the replies every 0.2 s (0: Flower's send_and_receive)
     assert project["tool"]["flwr"]["app"]["components"]["serverapp"] == "ltfed_flower_app:server_app"
 
 
@@ -190,6 +187,7 @@ def test_ltfed_flower_app_writes_the_folder_or_says_what_is_missing(tmp_path, ca
                  "--set", 'federation.scenario="sfl"', "--set", "federation.rounds=4"]) == 0
     text = (tmp_path / "app" / "pyproject.toml").read_text()
     assert "silos = 3" in text and (tmp_path / "app" / "ltfed_flower_app.py").is_file()
+    assert "FLWR_SUPEREXEC_TASK_POLL_INTERVAL=0.2" in capsys.readouterr().out  # the environment to start nodes with
     assert main(["flower", "app", str(tmp_path / "dfl"), "--silos", "3", "--results", str(tmp_path / "out")]) == 2
     assert "federation.scenario=sfl" in capsys.readouterr().err
 
@@ -199,7 +197,7 @@ def test_a_connection_is_added_to_the_flwr_config_not_overwritten(tmp_path):
         import tomllib
     except ImportError:  # Python 3.10
         import tomli as tomllib
-    from ltfed.federated.flower.cli import write_connection
+    from ltfed.federated.flower.files import write_connection
 
     write_connection(tmp_path, "a", "127.0.0.1:1", None)
     write_connection(tmp_path, "b", "10.0.0.1:2", tmp_path / "ca.crt")
@@ -210,29 +208,126 @@ def test_a_connection_is_added_to_the_flwr_config_not_overwritten(tmp_path):
         write_connection(tmp_path, "a", "127.0.0.1:3", None)
 
 
+# --------------------------------------------------------------------------- the server's pull loop
+
+
+class SlowGrid:
+    """A Grid whose node `n` answers from the `answer_at[n]`-th pull of its message on (never when absent
+    from `answer_at`; with an Error for nodes in `fail`); it records the ids asked for in each pull."""
+
+    def __init__(self, answer_at: dict[int, int], fail: tuple[int, ...] = (), unpushed: tuple[int, ...] = (),
+                 nodes_after: int = 0) -> None:
+        self.answer_at, self.fail, self.unpushed, self.nodes_after = answer_at, fail, unpushed, nodes_after
+        self.inbox: dict[str, Message] = {}
+        self.pulls: list[list[str]] = []
+        self.node_queries = 0
+
+    def get_node_ids(self) -> list[int]:
+        self.node_queries += 1
+        return sorted(self.answer_at) if self.node_queries > self.nodes_after else []
+
+    def push_messages(self, messages):
+        ids = []
+        for message in messages:
+            if message.metadata.dst_node_id in self.unpushed:
+                ids.append(None)  # what Flower's Grid returns for a message it could not push
+                continue
+            message.metadata.__dict__["_message_id"] = uuid.uuid4().hex  # as Flower's own grids set it
+            self.inbox[message.metadata.message_id] = message
+            ids.append(message.metadata.message_id)
+        return ids
+
+    def pull_messages(self, message_ids):
+        self.pulls.append(list(message_ids))
+        replies = []
+        for i in message_ids:
+            message = self.inbox[i]
+            node = message.metadata.dst_node_id
+            if len(self.pulls) < self.answer_at.get(node, float("inf")):
+                continue
+            del self.inbox[i]
+            if node in self.fail:
+                replies.append(Message(Error(code=0, reason="the ClientApp raised"), reply_to=message))
+            else:
+                replies.append(Message(RecordDict({"echo": ConfigRecord({"node": node})}), reply_to=message))
+        return replies
+
+    def send_and_receive(self, messages, *, timeout=None):
+        raise AssertionError("poll_s > 0 must not use send_and_receive (it pauses 3 s between pulls)")
+
+
+def test_the_server_pulls_every_poll_s_until_each_node_has_answered(task_identity):
+    from ltfed.federated.flower.app import _exchange, _wait_for_nodes
+
+    grid = SlowGrid({11: 1, 12: 4}, nodes_after=3)
+    started = time.monotonic()
+    assert _wait_for_nodes(grid, 2, timeout=5, poll_s=0.01) == [11, 12]
+    replies = _exchange(grid, {11: RecordDict(), 12: RecordDict()}, "query", 5, "silo query", poll_s=0.01)
+    assert time.monotonic() - started < 1.5  # Flower's send_and_receive would have paused 3 s per pull
+    assert grid.node_queries == 4
+    assert {node: dict(reply["echo"]) for node, reply in replies.items()} == {11: {"node": 11}, 12: {"node": 12}}
+    assert len(grid.pulls) == 4 and len(grid.pulls[0]) == 2
+    assert all(len(ids) == 1 for ids in grid.pulls[1:])  # an answered message is not asked for again
+
+
+def test_a_silent_failed_or_unpushed_node_is_named_in_one_transport_error(task_identity):
+    from ltfed.errors import TransportError
+    from ltfed.federated.flower.app import _exchange, _wait_for_nodes
+
+    contents = {11: RecordDict(), 12: RecordDict()}
+    grid = SlowGrid({11: 2})
+    started = time.monotonic()
+    with pytest.raises(TransportError, match=r"round 3: 1/2 replies; no reply from nodes \[12\] within 0.3 s"):
+        _exchange(grid, contents, "train", 0.3, "round 3", poll_s=0.02)
+    assert 0.3 <= time.monotonic() - started < 2.0
+    assert len(grid.pulls) >= 5 and all(ids == grid.pulls[-1] and len(ids) == 1 for ids in grid.pulls[2:])
+    with pytest.raises(TransportError, match=r"1/2 replies; node 12: the ClientApp raised; no reply from nodes"):
+        _exchange(SlowGrid({11: 1, 12: 1}, fail=(12,)), contents, "train", 5, "round 1", poll_s=0.01)
+    with pytest.raises(TransportError, match=r"messages to nodes \[12\] could not be pushed"):
+        _exchange(SlowGrid({11: 1, 12: 1}, unpushed=(12,)), contents, "train", 5, "round 1", poll_s=0.01)
+    with pytest.raises(TransportError, match="1 of 2 SuperNodes connected within 0.1 s"):
+        _wait_for_nodes(SlowGrid({11: 1}), 2, timeout=0.1, poll_s=0.01)
+
+
 # --------------------------------------------------------------------------- the apps in process
 
 
 class InProcessGrid:
     """Flower's Grid as far as `server_main` uses it: each node's ClientApp called in this process,
-    with a node state that persists across messages (as a SuperNode keeps it)."""
+    with a node state that persists across messages (as a SuperNode keeps it). `calls` counts which
+    of the two ways in was used (send_and_receive, or push_messages + pull_messages)."""
 
     def __init__(self, node_configs: list[dict], run_config: dict) -> None:
         self.contexts = {100 + 7 * i: Context(run_id=1, node_id=100 + 7 * i, node_config=c, state=RecordDict(),
                                               run_config=run_config)
                          for i, c in enumerate(node_configs)}
-        self.bytes = 0
+        self.replies: dict[str, Message] = {}
+        self.calls = {"send_and_receive": 0, "push_messages": 0, "pull_messages": 0}
 
     def get_node_ids(self) -> list[int]:
         return list(self.contexts)[::-1]  # not in silo order: the server sorts by the reported silo id
 
-    def send_and_receive(self, messages, *, timeout=None):
+    def _answer(self, message):
         from ltfed.federated.flower.app import client_app
 
-        replies = []
+        return client_app(message, self.contexts[message.metadata.dst_node_id])
+
+    def send_and_receive(self, messages, *, timeout=None):
+        self.calls["send_and_receive"] += 1
+        return [self._answer(message) for message in messages]
+
+    def push_messages(self, messages):
+        self.calls["push_messages"] += 1
+        ids = []
         for message in messages:
-            replies.append(client_app(message, self.contexts[message.metadata.dst_node_id]))
-        return replies
+            message.metadata.__dict__["_message_id"] = uuid.uuid4().hex  # as Flower's own grids set it
+            self.replies[message.metadata.message_id] = self._answer(message)
+            ids.append(message.metadata.message_id)
+        return ids
+
+    def pull_messages(self, message_ids):
+        self.calls["pull_messages"] += 1
+        return [self.replies.pop(i) for i in message_ids if i in self.replies]
 
 
 @pytest.fixture
@@ -244,24 +339,43 @@ def task_identity(monkeypatch):
         monkeypatch.setattr(TaskIdentity, name, value)
 
 
-@pytest.mark.parametrize("federation", [{"weight_by_data": True}, {"algorithm": "fedprox", "fedprox_mu": 0.5}],
-                         ids=["fedavg-weighted", "fedprox"])
-def test_the_apps_in_process_end_with_the_simulators_global_model(world, tmp_path, task_identity, federation):
+@pytest.mark.parametrize(("federation", "poll_s", "pack"), [({"weight_by_data": True}, 0.2, True),
+                                                             ({"algorithm": "fedprox", "fedprox_mu": 0.5}, 0.0, False)],
+                         ids=["fedavg-weighted-push-pull-packed", "fedprox-send-and-receive-per-tensor"])
+def test_the_apps_in_process_end_with_the_simulators_global_model(world, tmp_path, task_identity, federation,
+                                                                  poll_s, pack):
     from ltfed.checkpoint import load_model
     from ltfed.federated.flower.app import server_main
 
     sources, cache = world
     run = flower_run(cache, **federation)
     run_config = {"run": json.dumps(to_dict(run)), "out": str(tmp_path / "out"), "test-data": sources[0],
-                  "silos": SILOS, "wait-s": 5.0}
+                  "silos": SILOS, "wait-s": 5.0, "poll-s": poll_s, "pack": pack}
     grid = InProcessGrid([{"data": s, "silo": i} for i, s in enumerate(sources)][::-1], run_config)
     server_main(grid, Context(run_id=1, node_id=0, node_config={}, state=RecordDict(), run_config=run_config))
+    exchanges = 2 + ROUNDS  # the silo query, the least-squares moments, the rounds
+    assert grid.calls == ({"send_and_receive": exchanges, "push_messages": 0, "pull_messages": 0} if poll_s == 0
+                          else {"send_and_receive": 0, "push_messages": exchanges, "pull_messages": exchanges})
     model, config, extra = load_model(tmp_path / "out" / run.model.name)
     assert config == run.model and extra["flower"]["silos"] == SILOS
     assert_same_state(model.state_dict(), simulator_model(run, sources).state_dict(), rtol=1e-6, atol=1e-7)
     log = [json.loads(line) for line in (tmp_path / "out" / "metrics.jsonl").read_text().splitlines()]
     assert [e["round"] for e in log] == list(range(1, ROUNDS + 1))
     assert all(e["participants"] == 1 and e["silo_rmse"] > 0 and "test_rmse" in e for e in log)
+
+
+def test_a_packed_model_is_one_array_per_dtype_and_unpacks_to_the_same_state(model_factory):
+    from ltfed.federated.flower import pack_state, unpack_state
+
+    model = model_factory("lttd", seed=1)
+    state = model.state_dict()
+    packed = pack_state(state)
+    assert set(packed) == {str(v.dtype).removeprefix("torch.") for v in state.values()}
+    assert sum(p.numel() for p in packed.values()) == sum(v.numel() for v in state.values())
+    unpacked = unpack_state(packed, model_factory("lttd", seed=2).state_dict())
+    assert list(unpacked) == list(state) and all(torch.equal(unpacked[k], state[k]) for k in state)
+    with pytest.raises(ConfigError, match="different models"):
+        unpack_state({k: v[:-1] for k, v in packed.items()}, state)
 
 
 # --------------------------------------------------------------------------- a loopback deployment
@@ -274,8 +388,10 @@ def test_a_loopback_deployment_with_tls_and_node_auth_ends_with_the_simulators_m
     import tempfile
 
     from ltfed.checkpoint import load_model
-    from ltfed.federated.flower.cli import write_app
-    from ltfed.federated.flower.deploy import LoopbackDeployment, have_tls_tools
+    from ltfed.federated.flower.files import write_app
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    from flower_loopback import LoopbackDeployment, have_tls_tools
 
     if not have_tls_tools():
         pytest.skip("needs openssl and ssh-keygen")

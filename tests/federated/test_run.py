@@ -66,7 +66,7 @@ def test_train_resume_continues_a_killed_run_to_the_uninterrupted_result(tmp_pat
     import ltfed.federated.simulator as simulator
 
     args = ("--scenario", "dfl", "--topology", "synthetic:3", "--rounds", "4", "--local-steps", "2",
-            "--set", "federation.checkpoint_every=2")
+            "--set", "federation.monitor.checkpoint_every=2")
     code, _, reference_dir = train(tmp_path / "reference", *args)
     assert code == 0
 
@@ -99,7 +99,7 @@ def test_train_resume_continues_a_killed_run_to_the_uninterrupted_result(tmp_pat
 def test_eval_of_a_federated_run_scores_each_model_once(tmp_path):
     """The resumable state beside a checkpoint is not mistaken for a model."""
     code, _, run_dir = train(tmp_path, "--scenario", "sfl", "--topology", "synthetic:3", "--rounds", "2",
-                             "--local-steps", "1", "--set", "federation.checkpoint_every=1")
+                             "--local-steps", "1", "--set", "federation.monitor.checkpoint_every=1")
     assert code == 0 and (run_dir / "lttd.federation_state.safetensors").is_file()
     out = io.StringIO()
     with contextlib.redirect_stdout(out):

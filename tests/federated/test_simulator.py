@@ -6,7 +6,10 @@ import torch
 
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError
-from ltfed.federated.simulator import FederationConfig, federation_steering_statistics, run_federation
+from ltfed.federated.config import FederationConfig, MonitorConfig
+from ltfed.federated.rounds import Mixing
+from ltfed.federated.silo import federation_steering_statistics
+from ltfed.federated.simulator import run_federation
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BackboneConfig
 from ltfed.models.lttd import LTTDConfig
@@ -19,6 +22,7 @@ TINY = ModelConfig(
 )
 TRAIN = TrainConfig(optimizer="adam", lr=3e-3, runs_per_batch=4, targets_per_run=8, augment_flip=False,
                     augment_shift_px=0, warmup_steps=0, schedule="constant")
+EVERY_ROUND = MonitorConfig(checkpoint_every=1)  # a resumable state after every round
 
 
 def brightness_world(n_silos: int, episodes: int = 2, frames: int = 30, seed: int = 0) -> list[DrivingRecording]:
@@ -49,7 +53,7 @@ def test_dfl_on_a_complete_overlay_with_uniform_weights_equals_sfl_fedavg():
     sfl = run_federation(build_copy(template), silos, None, FederationConfig(scenario="sfl", **fed), TRAIN,
                          progress=False)
     dfl = run_federation(build_copy(template), silos, None, FederationConfig(scenario="dfl", **fed), TRAIN,
-                         consensus=torch.full((3, 3), 1 / 3), progress=False)
+                         mixing=Mixing(matrix=torch.full((3, 3), 1 / 3)), progress=False)
     for (name, a), b in zip(final_parameters(sfl).items(), final_parameters(dfl).values()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
 
@@ -67,7 +71,7 @@ def test_federation_is_deterministic_and_learns():
     for run in range(2):
         torch.manual_seed(0)
         models.append(run_federation(build(TINY), silos[:2], silos[2], FederationConfig(scenario="dfl", rounds=12,
-                                     local_steps=4), TRAIN, consensus=torch.tensor([[0.5, 0.5], [0.5, 0.5]]),
+                                     local_steps=4), TRAIN, mixing=Mixing(matrix=torch.tensor([[0.5, 0.5], [0.5, 0.5]])),
                                      progress=False, log=logs[run].append))
     for a, b in zip(final_parameters(models[0]).values(), final_parameters(models[1]).values()):
         assert torch.equal(a, b)
@@ -81,7 +85,7 @@ def test_without_mixing_silos_drift_apart():
     log = []
     torch.manual_seed(0)
     run_federation(build(TINY), silos, None, FederationConfig(scenario="dfl", rounds=2, local_steps=2), TRAIN,
-                   consensus=torch.eye(2), progress=False, log=log.append)
+                   mixing=Mixing(matrix=torch.eye(2)), progress=False, log=log.append)
     assert log[-1]["consensus_distance"] > 0
 
 
@@ -166,7 +170,7 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
         fed = FederationConfig(scenario=scenario, algorithm=algorithm, fedprox_mu=0.5, rounds=3, local_steps=2,
                                engine=engine, participation=0.75)
         finals[engine] = final_parameters(run_federation(build_copy(template), silos, None, fed, train,
-                                                         consensus=ring, features=features, progress=False))
+                                                         mixing=Mixing(matrix=ring), features=features, progress=False))
     for name in finals["loop"]:
         torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-5, msg=name)
     initial = final_parameters(template)
@@ -218,13 +222,13 @@ def test_a_killed_run_resumes_to_exactly_the_uninterrupted_parameters(tmp_path, 
     torch.manual_seed(0)
     template = build(FROZEN if engine == "batched" else replace_dropout(TINY))
     features = [encode_recording(template, s) for s in silos] if engine == "batched" else None
-    fed = FederationConfig(scenario=scenario, rounds=5, local_steps=2, checkpoint_every=2, engine=engine,
-                           participation=0.67)
+    fed = FederationConfig(scenario=scenario, rounds=5, local_steps=2, engine=engine, participation=0.67,
+                           monitor=MonitorConfig(checkpoint_every=2))
     ring = torch.tensor([[0.5, 0, 0.5], [0.5, 0.5, 0], [0, 0.5, 0.5]])
 
     def run(state_path, log=None, resume=False):
-        return run_federation(build_copy(template), silos, None, fed, TRAIN, consensus=ring, features=features,
-                              progress=False, log=log, state_path=state_path, resume=resume)
+        return run_federation(build_copy(template), silos, None, fed, TRAIN, mixing=Mixing(matrix=ring),
+                              features=features, progress=False, log=log, state_path=state_path, resume=resume)
 
     uninterrupted = final_parameters(run(tmp_path / "a.safetensors"))
 
@@ -251,19 +255,19 @@ def test_resuming_with_a_different_config_is_refused(tmp_path):
     silos = brightness_world(2)
     torch.manual_seed(0)
     path = tmp_path / "state.safetensors"
-    run_federation(build(TINY), silos, None, FederationConfig(scenario="sfl", rounds=2, checkpoint_every=1), TRAIN,
+    run_federation(build(TINY), silos, None, FederationConfig(scenario="sfl", rounds=2, monitor=EVERY_ROUND), TRAIN,
                    progress=False, state_path=path)
     from ltfed.errors import CheckpointError
 
     with pytest.raises(CheckpointError, match="local_steps"):
         run_federation(build(TINY), silos, None, FederationConfig(scenario="sfl", rounds=3, local_steps=7,
-                                                                  checkpoint_every=1), TRAIN,
+                                                                  monitor=EVERY_ROUND), TRAIN,
                        progress=False, state_path=path, resume=True)
 
 
 def test_batched_engine_gives_the_same_result_whatever_its_pass_size(monkeypatch):
     """Silos are processed SILOS_PER_PASS at a time; splitting 4 silos into passes of 3 + 1 changes nothing."""
-    import ltfed.federated.simulator as simulator
+    import ltfed.federated.engines as engines
     from ltfed.data.features import encode_recording
 
     silos = brightness_world(4)
@@ -273,7 +277,7 @@ def test_batched_engine_gives_the_same_result_whatever_its_pass_size(monkeypatch
     fed = FederationConfig(scenario="sfl", rounds=2, local_steps=2, engine="batched")
     results = []
     for per_pass in (64, 3):
-        monkeypatch.setattr(simulator, "SILOS_PER_PASS", per_pass)
+        monkeypatch.setattr(engines, "SILOS_PER_PASS", per_pass)
         results.append(final_parameters(run_federation(build_copy(template), silos, None, fed, TRAIN,
                                                        features=features, progress=False)))
     for name in results[0]:
@@ -281,7 +285,7 @@ def test_batched_engine_gives_the_same_result_whatever_its_pass_size(monkeypatch
 
 
 def test_silo_training_takes_a_share_of_the_batch_and_a_sqrt_scaled_lr_for_adaptive_optimisers():
-    from ltfed.federated.simulator import silo_train_config
+    from ltfed.federated.silo import silo_train_config
 
     train = TrainConfig(runs_per_batch=16, lr=1e-3)
     silo = silo_train_config(train, FederationConfig(), n_silos=11)
@@ -300,7 +304,7 @@ def test_silo_training_takes_a_share_of_the_batch_and_a_sqrt_scaled_lr_for_adapt
 
 
 def test_rounds_for_epochs_give_the_silos_together_the_centralised_data_budget():
-    from ltfed.federated.simulator import rounds_for_epochs
+    from ltfed.federated.silo import rounds_for_epochs
 
     def silo(episodes: int) -> DrivingRecording:
         n = episodes * 40
@@ -321,12 +325,13 @@ def test_rounds_for_epochs_give_the_silos_together_the_centralised_data_budget()
 
 @pytest.mark.parametrize("selection", ["best_val", "last"])
 def test_the_global_model_is_the_best_validation_round_or_the_last(selection):
-    from ltfed.federated.simulator import BestRound
+    from ltfed.federated.rounds import BestRound
     from ltfed.train.evaluate import evaluate
 
     silos, validation = brightness_world(2), brightness_world(1, seed=5)[0]
     torch.manual_seed(0)
-    fed = FederationConfig(scenario="sfl", rounds=6, local_steps=1, eval_every=2, model_selection=selection)
+    fed = FederationConfig(scenario="sfl", rounds=6, local_steps=1,
+                           monitor=MonitorConfig(eval_every=2, model_selection=selection))
     train = TrainConfig(optimizer="adam", lr=0.05, runs_per_batch=4, targets_per_run=8, augment_flip=False,
                         augment_shift_px=0, warmup_steps=0, schedule="constant",  # a noisy, large lr
                         history_rollout_fraction=0.5)  # closed-loop training: the score mixes both histories
@@ -349,12 +354,12 @@ def test_the_global_model_is_the_best_validation_round_or_the_last(selection):
 
 
 def test_a_resumed_run_selects_the_same_round_as_an_uninterrupted_one(tmp_path):
-    from ltfed.federated.simulator import BestRound
+    from ltfed.federated.rounds import BestRound
 
     silos, validation = brightness_world(2), brightness_world(1, seed=5)[0]
     torch.manual_seed(0)
     template = build(TINY)
-    fed = FederationConfig(scenario="sfl", rounds=5, checkpoint_every=2)
+    fed = FederationConfig(scenario="sfl", rounds=5, monitor=MonitorConfig(checkpoint_every=2))
     train = TrainConfig(optimizer="adam", lr=0.05, runs_per_batch=4, targets_per_run=8, augment_flip=False,
                         augment_shift_px=0, warmup_steps=0, schedule="constant")
 
@@ -381,7 +386,6 @@ def test_a_resumed_run_selects_the_same_round_as_an_uninterrupted_one(tmp_path):
 def test_the_simulator_fits_the_highway_on_the_silos_summed_moments(recording_factory):
     from dataclasses import replace
 
-    from ltfed.federated.simulator import federation_steering_statistics
     from ltfed.train.loop import fit_closed_form
 
     silos = brightness_world(3)

@@ -15,7 +15,7 @@ from ltfed.errors import ConfigError, DataError
 from ltfed.federated.topology import (
     TOPOLOGIES, TOPOLOGY_DIR_ENV, Link, Topology, from_gml, gaia, haversine_km, load_topology, nws, synthetic,
 )
-from ltfed.federated.topology_cli import register
+from ltfed.cli.topology import register
 
 REFERENCE_DIR = Path(__file__).parents[3] / "shared" / "topologies"  # test inputs only, never shipped
 

@@ -58,7 +58,7 @@ def test_lttd_with_the_highway_starts_exactly_at_the_steering_autoregression(tin
 
 def test_provenance_needs_closed_loop_training():
     from ltfed.config import load_config
-    from ltfed.pipeline import RunConfig
+    from ltfed.runs import RunConfig
 
     with pytest.raises(ConfigError, match="train.history_rollout_fraction"):
         load_config(RunConfig, None, ["model.fusion.history_provenance=true"])

@@ -277,7 +277,10 @@ def test_every_trained_model_federates_and_both_engines_agree(tiny_model_config,
     """2 silos, 1 round of DFL on cached features of a frozen backbone: the batched (vmap) engine gives the
     loop engine's parameters for every gradient-trained model (the GRU included)."""
     from ltfed.data.features import encode_recording
-    from ltfed.federated.simulator import FederationConfig, resolve_engine, run_federation
+    from ltfed.federated.config import FederationConfig, MonitorConfig
+    from ltfed.federated.engines import resolve_engine
+    from ltfed.federated.rounds import Mixing
+    from ltfed.federated.simulator import run_federation
 
     silos = [recording_factory([12, 10], seed=s) for s in range(2)]
     train = replace(TRAIN, optimizer="adam", lr=1e-2, augment_flip=False)
@@ -292,9 +295,10 @@ def test_every_trained_model_federates_and_both_engines_agree(tiny_model_config,
         features = [encode_recording(template, s) for s in silos] if template.uses_images else None
         finals = {}
         for engine in ("loop", "batched"):
-            fed = FederationConfig(scenario="dfl", rounds=1, local_steps=2, engine=engine, checkpoint_every=0)
+            fed = FederationConfig(scenario="dfl", rounds=1, local_steps=2, engine=engine,
+                                   monitor=MonitorConfig(checkpoint_every=0))
             model = run_federation(copy.deepcopy(template), silos, silos[1], fed, train,
-                                   consensus=torch.full((2, 2), 0.5), features=features, progress=False)
+                                   mixing=Mixing(matrix=torch.full((2, 2), 0.5)), features=features, progress=False)
             finals[engine] = model.state_dict()
         for key in finals["loop"]:
             torch.testing.assert_close(finals["batched"][key], finals["loop"][key], rtol=1e-4, atol=1e-5,

@@ -13,7 +13,6 @@ Needs the `deploy` extra (`pip install 'ltfed[deploy]'`: onnx, onnxscript for to
 from __future__ import annotations
 
 import io
-import json
 import logging
 import warnings
 from contextlib import redirect_stdout
@@ -24,9 +23,9 @@ import torch
 
 from ltfed import __version__
 from ltfed.config import to_dict
-from ltfed.deploy.runtime import METADATA_KEY
+from ltfed.deploy.graph import ExportError, require_deploy_extra, set_step_metadata
 from ltfed.deploy.step import STEP_INPUTS, STEP_OUTPUTS, StreamingStep, initial_state, pooled_dim
-from ltfed.errors import ConfigError, LtfedError
+from ltfed.errors import ConfigError
 from ltfed.io import atomic_path
 from ltfed.models import ModelConfig, SteeringModel
 
@@ -35,20 +34,6 @@ EXPORT_FORMAT_VERSION = 1
 # opset 18: what torch's exporter emits natively; onnxruntime >= 1.14 runs it
 ONNX_OPSET = 18
 FORMATS = ("onnx",)
-
-
-class ExportError(LtfedError):
-    """A model that cannot be exported, or the export tools are missing."""
-
-
-def require_deploy_extra(*modules: str) -> None:
-    """Fail with one line naming the extra when an export/runtime dependency is missing."""
-    for module in modules:
-        try:
-            __import__(module)
-        except ImportError:
-            raise ExportError(f"{module} is not installed: pip install 'ltfed[deploy]' "
-                              f"(onnx, onnxscript, onnxruntime)") from None
 
 
 def step_metadata(model: SteeringModel, config: ModelConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -69,19 +54,6 @@ def step_metadata(model: SteeringModel, config: ModelConfig, extra: dict[str, An
         "inputs": list(STEP_INPUTS), "outputs": list(STEP_OUTPUTS), "precision": "fp32",
         **(extra or {}),
     }
-
-
-def read_step_metadata(graph) -> dict[str, Any]:
-    """The `METADATA_KEY` entry of an ONNX ModelProto, as a dict."""
-    return json.loads(next(p.value for p in graph.metadata_props if p.key == METADATA_KEY))
-
-
-def set_step_metadata(graph, metadata: dict[str, Any]) -> None:
-    """Write (or replace) the `METADATA_KEY` entry of an ONNX ModelProto."""
-    for entry in [p for p in graph.metadata_props if p.key == METADATA_KEY]:
-        graph.metadata_props.remove(entry)
-    entry = graph.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, json.dumps(metadata)
 
 
 def example_inputs(model: SteeringModel, config: ModelConfig) -> tuple[torch.Tensor, ...]:

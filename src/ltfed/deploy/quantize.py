@@ -5,11 +5,9 @@ so the empty-history states are among them) and records every step's inputs; onn
 calibrator then fixes the activation ranges. Choices, named: QDQ format, uint8 activations and per-channel
 int8 weights (the pairing onnxruntime's x86 kernels are fastest with); only convolutions and matrix
 products (`QUANTIZED_OPS`, where the FLOPs are) on the image path (the nodes that depend on the frame)
-are quantised. Measured on `ltfed demo`'s LTTD (test RMSE 0.01755 in fp32): every operator type
-onnxruntime quantises by default, on the image path, 0.01964 (+12 %: the element-wise products of the
-joint representation lose most); convolutions, matrix products and Gemm only, 0.01763 (+0.5 %);
-convolutions only, 0.01757. The steering arithmetic (the autoregressive highway, the steering
-embedding, the state) stays fp32: quantising the highway's few weights cost the AR 12 % on a tiny run.
+are quantised: quantising every operator type onnxruntime supports costs far more accuracy, most of it
+in the element-wise products of the joint representation (README "On the vehicle" measures both). The
+steering arithmetic (the autoregressive highway, the steering embedding, the state) stays fp32.
 The metadata is the fp32 graph's plus `"precision": "int8"` and the calibration size.
 """
 
@@ -21,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.deploy.export import read_step_metadata, require_deploy_extra, set_step_metadata
+from ltfed.deploy.graph import read_step_metadata, require_deploy_extra, set_step_metadata
 from ltfed.deploy.runtime import OnnxStreamingPredictor
 from ltfed.io import atomic_path
 

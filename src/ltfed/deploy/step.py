@@ -26,7 +26,7 @@ STEP_OUTPUTS = ("steering_rad", *(f"next_{name}" for name in STATE_NAMES))
 
 def pooled_dim(model: SteeringModel) -> int:
     """d of the `pooled` state: the backbone's feature size (1 for a model that reads no image: unused)."""
-    backbone = getattr(model, "backbone", None)
+    backbone = model.image_backbone
     return backbone.out_dim if model.uses_images and backbone is not None else 1
 
 

@@ -6,5 +6,5 @@
 * `runner`: every cell × seed is one `pipeline.run_models` run directory; finished cells are
   skipped on rerun, interrupted ones resume; per-cell mean ± std over the seeds.
 * `report`: the Markdown table, CSV, JSON and PNG plots under `runs/experiments/<name>/<budget>/`.
-* `cli`: the `ltfed experiment` command.
+The `ltfed experiment` command is `ltfed.cli.experiments`.
 """

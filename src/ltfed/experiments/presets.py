@@ -280,8 +280,8 @@ SMALL = Budget(
         "model.fusion.hidden_dim": 64, "model.fusion.slices": 8, "model.fusion.joint_dim": 128,
         # 6 epochs of data in every scenario: federated runs take the rounds that match
         # (federation.rounds = 0) with the federated recipe's silo batch and lr, 1 local step
-        "train.epochs": 6, "federation.rounds": 0, "federation.local_steps": 1, "federation.eval_every": 10,
-        "federation.checkpoint_every": 10,
+        "train.epochs": 6, "federation.rounds": 0, "federation.local_steps": 1, "federation.monitor.eval_every": 10,
+        "federation.monitor.checkpoint_every": 10,
     },
     per_table={
         # Exodus needs >= 79 train episodes: 120 x 40 frames gives 84
@@ -297,28 +297,10 @@ FULL = Budget(
     base={
         # the library defaults: the 100 x 500-frame world at 48x96, the paper's fusion (h = 256, R = 32,
         # d_z = 1024), trainable backbones, 6 epochs
-        "federation.rounds": 100, "federation.local_steps": 5, "federation.eval_every": 5,
+        "federation.rounds": 100, "federation.local_steps": 5, "federation.monitor.eval_every": 5,
     },
     per_table={"table3": {"data.world.n_episodes": 120}},  # >= 79 train episodes for Exodus
     note="`--budget full`: the library's paper-like defaults (h = 256, R = 32, d_z = 1024, trainable backbones).",
-)
-# tests only (not in --help): a tiny world on a 3-node synthetic topology; table2 and decomposition
-TINY = Budget(
-    name="tiny", seeds=1,
-    base={
-        "data.world.n_episodes": 12, "data.world.frames_per_episode": 40,
-        "data.world.height": 16, "data.world.width": 32,
-        "model.history_len": 3, "model.head_hidden_dim": 16,
-        "model.backbone.frozen": True, "model.backbone.embed_dim": 16, "model.backbone.cnn_channels": [8, 8, 16, 16],
-        "model.backbone.resnet_channels": [8, 8, 16], "model.backbone.mobilenet_width_mult": 0.25,
-        "model.fusion.hidden_dim": 32, "model.fusion.slices": 4, "model.fusion.joint_dim": 32,
-        "model.full_fusion.frames_dim": 4, "model.full_fusion.steering_dim": 3, "model.full_fusion.image_dim": 6,
-        "model.full_fusion.joint_dim": 16,
-        "train.epochs": 1, "train.runs_per_batch": 4, "train.targets_per_run": 8,
-        "federation.topology": "synthetic:3", "federation.rounds": 2, "federation.local_steps": 1,
-        "federation.eval_every": 2, "federation.checkpoint_every": 1,
-    },
-    note="`--budget tiny` (tests only): a 12 x 40-frame world on a 3-node synthetic topology.",
 )
 MEDIUM = Budget(
     name="medium", seeds=3,
@@ -327,8 +309,8 @@ MEDIUM = Budget(
         # 21 train episodes (enough for Gaia's 11 silos), 4 epochs of data in every scenario
         "data.world.n_episodes": 30, "data.world.frames_per_episode": 240,
         "model.fusion.hidden_dim": 128, "model.fusion.joint_dim": 256,
-        "train.epochs": 4, "federation.rounds": 0, "federation.local_steps": 1, "federation.eval_every": 10,
-        "federation.checkpoint_every": 10,
+        "train.epochs": 4, "federation.rounds": 0, "federation.local_steps": 1, "federation.monitor.eval_every": 10,
+        "federation.monitor.checkpoint_every": 10,
     },
     # learning to drive on its own predictions is a late phase of training: 8 epochs (README "Closed-loop
     # training, measured")
@@ -338,13 +320,13 @@ MEDIUM = Budget(
           "4 epochs of data in every scenario, 8 for `regimes` (federated: the rounds that match, 1 local step, "
           "the federated recipe's silo batch and lr)."),
 )
-BUDGETS: dict[str, Budget] = {b.name: b for b in (SMALL, MEDIUM, FULL, TINY)}
-PUBLIC_BUDGETS = ("small", "medium", "full")
+# a registry: a project (or the test suite, with its tiny budget) may add its own Budget under its name
+BUDGETS: dict[str, Budget] = {b.name: b for b in (SMALL, MEDIUM, FULL)}
 
 
 def budget_overrides(budget: str, table: str) -> dict[str, Any]:
     """The flat overrides a budget applies to every cell of `table`."""
     if budget not in BUDGETS:
-        raise ConfigError(f"--budget: unknown budget {budget!r}; valid: {list(PUBLIC_BUDGETS)}")
+        raise ConfigError(f"--budget: unknown budget {budget!r}; valid: {list(BUDGETS)}")
     spec = BUDGETS[budget]
     return {**spec.base, **spec.per_table.get(table, {})}

@@ -12,17 +12,14 @@ import io
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ltfed.experiments.presets import (BUDGETS, CLOSED_LOOP_METRICS, DECOMPOSITION_CAPTION, HONESTY,  # noqa: E402
+from ltfed.experiments.presets import (BUDGETS, CLOSED_LOOP_METRICS, DECOMPOSITION_CAPTION, HONESTY,
                                        METRICS, Table)
-from ltfed.experiments.runner import ExperimentResult, aggregate  # noqa: E402
-from ltfed.io import atomic_path, write_json, write_text  # noqa: E402
-from ltfed.pipeline import hardware  # noqa: E402
+from ltfed.experiments.runner import ExperimentResult, aggregate
+from ltfed.io import write_json, write_text
+from ltfed.plots import save_png, subplots
+from ltfed.pipeline import hardware
 
 
 def format_stat(stat: dict[str, Any], digits: int) -> str:
@@ -153,19 +150,13 @@ def table_csv(rows: list[dict[str, Any]]) -> str:
 # ----------------------------------------------------------------------------- plots
 
 
-def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-
-
 def _label(row: dict[str, Any]) -> str:
     return f"{row['row']} / {row['column']}"
 
 
 def plot_rmse(table: Table, rows: list[dict[str, Any]], out: Path) -> None:
     """Test RMSE per cell, ground-truth history and closed loop side by side (error bars: std over seeds)."""
-    fig, ax = plt.subplots(figsize=(8, 0.35 * len(rows) + 1.5))
+    fig, ax = subplots(figsize=(8, 0.35 * len(rows) + 1.5))
     y = np.arange(len(rows))
     for offset, key, name in ((-0.2, "rmse_gt", "ground-truth history"), (0.2, "rmse_cl", "closed loop")):
         means = [r[key]["mean"] or 0.0 for r in rows]
@@ -176,12 +167,12 @@ def plot_rmse(table: Table, rows: list[dict[str, Any]], out: Path) -> None:
     ax.set(xlabel="test RMSE (rad)", title=table.title)
     ax.grid(axis="x", alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    _save(fig, out)
+    save_png(fig, out)
 
 
 def plot_params(table: Table, rows: list[dict[str, Any]], out: Path) -> None:
     """Test RMSE (ground-truth history) against trainable parameters; models without any at x = 1."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = subplots(figsize=(7, 4.5))
     for row in rows:
         x = max(row["params"]["mean"] or 0.0, 1.0)
         y = row["rmse_gt"]["mean"]
@@ -192,7 +183,7 @@ def plot_params(table: Table, rows: list[dict[str, Any]], out: Path) -> None:
     ax.set_xscale("log")
     ax.set(xlabel="trainable parameters (none: plotted at 1)", ylabel="test RMSE (rad)", title=table.title)
     ax.grid(alpha=0.3)
-    _save(fig, out)
+    save_png(fig, out)
 
 
 # ----------------------------------------------------------------------------- decomposition
@@ -235,7 +226,7 @@ def plot_decomposition(rows: list[dict[str, Any]], out: Path) -> None:
     """Decomposed fusion versus full interaction parameters (log scale), and the rate, per (R, d_z, h)."""
     labels = [f"R={r['R']}\nd_z={r['d_z']}\nh={r['h']}" for r in rows]
     x = np.arange(len(rows))
-    fig, (ax_params, ax_rate) = plt.subplots(1, 2, figsize=(16, 4.5))
+    fig, (ax_params, ax_rate) = subplots(1, 2, figsize=(16, 4.5))
     ax_params.bar(x - 0.2, [r["fusion"] for r in rows], width=0.4, label="LTTD fusion")
     ax_params.bar(x + 0.2, [r["full_interaction"] for r in rows], width=0.4, label="full interaction T")
     ax_params.set_yscale("log")
@@ -246,4 +237,4 @@ def plot_decomposition(rows: list[dict[str, Any]], out: Path) -> None:
         ax.set_xticks(x, labels, fontsize=7)
         ax.grid(axis="y", alpha=0.3)
     ax_params.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)
-    _save(fig, out)
+    save_png(fig, out)

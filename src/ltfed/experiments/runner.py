@@ -25,10 +25,12 @@ import numpy as np
 
 from ltfed.config import load_config, to_dict
 from ltfed.errors import ConfigError
-from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, EXPERIMENTS, METHODS, METRICS, TABLES, Cell,
+from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, METHODS, METRICS, Cell,
                                        Table, budget_overrides)
 from ltfed.io import write_json
-from ltfed.pipeline import DataConfig, RunConfig, run_models, split_episodes
+from ltfed.data.splits import DataConfig, load_recording, split_episodes
+from ltfed.pipeline import run_models
+from ltfed.runs import RunConfig
 
 CELL_FILE = "cell.json"
 # LTTD's token layout as the paper describes it (the library defaults read one global image token and the
@@ -255,7 +257,6 @@ def _run_parallel(table: Table, todo: list[tuple[int, CellRun]], total: int, *, 
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from multiprocessing import get_context
 
-    from ltfed.pipeline import load_recording
 
     seen: set[str] = set()
     for _, cell_run in todo:
@@ -359,30 +360,5 @@ def _frame_size(data: DataConfig) -> tuple[int, int]:
     return data.reader.image_height, data.reader.image_width
 
 
-def run_experiment(name: str, *, budget: str = "small", seeds: int | None = None, out: str | Path | None = None,
-                   overrides: Sequence[str] = (), data: str | None = None, progress: bool = True,
-                   command: str = "", jobs: int = 1) -> ExperimentResult:
-    """`ltfed experiment NAME`: run (or resume) it and write its table, CSV, JSON and plots."""
-    from ltfed.experiments import report
-
-    if name not in EXPERIMENTS:
-        raise ConfigError(f"experiment: unknown {name!r}; valid: {list(EXPERIMENTS)}")
-    if budget not in BUDGETS:
-        budget_overrides(budget, name)  # raises, listing the budgets
-    if seeds is not None and seeds < 1:
-        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
-    if name == "decomposition":
-        started = time.perf_counter()
-        out_dir = Path(out) if out else default_out_dir(name, budget)
-        rows = decomposition_rows(overrides=overrides, data=data)
-        result = ExperimentResult(name, budget, out_dir, rows, seconds=time.perf_counter() - started)
-        report.write_decomposition(result, command=command)
-        return result
-    result = run_table(TABLES[name], budget=budget, seeds=seeds, out=out, overrides=overrides, data=data,
-                       progress=progress, command=command, jobs=jobs)
-    report.write_table(TABLES[name], result, command=command)
-    return result
-
-
 __all__ = ["CellRun", "ExperimentResult", "aggregate", "decomposition_rows", "first_difference", "plan",
-           "run_experiment", "run_table", "table_row"]
+           "run_table", "table_row"]

@@ -1,8 +1,9 @@
 """DFL across processes and machines on torch.distributed: one rank per silo, gossip over the overlay.
 
-This module is a transport only. The strategy is the simulator's: the same topology, partition
-and overlay (`ltfed.federated.run`), the same per-silo batch stream, model and optimiser
-(`silo_stream`, `LoopEngine` with one silo), the same learning-rate schedule, and the mixing
+This module is a transport only. The rounds are the round protocol's (`ltfed.federated.rounds`:
+each round's learning rate, consensus matrix A_t and evaluation cadence, the log entry), on the
+same topology, partition and overlay as the simulator (`ltfed.federated.run`), the same per-silo
+batch stream, model and optimiser (`silo_stream`, `LoopEngine` with one silo), and the mixing
 θ_i ← Σ_j A_ij θ_j of `ltfed.federated.algorithms` (`mix_one`, row i of `mix`). What it adds is
 moving tensors:
 
@@ -12,7 +13,7 @@ moving tensors:
   (point-to-point `isend`/`irecv` following A's sparsity), so a silo sends out-degree × P × 4
   bytes per round (one buffer per round on a ring);
 - the steering statistics are an all-reduce of each silo's (count, sum, sum of squares);
-- on evaluation rounds (`federation.eval_every`, and the last round) an all-reduce gives every
+- on evaluation rounds (`federation.monitor.eval_every`, and the last round) an all-reduce gives every
   rank the silos' average (the global model, which rank 0 evaluates and returns) and the
   consensus distance: monitoring traffic, not part of DPASGD, reported separately.
 
@@ -20,7 +21,7 @@ Launch: `torchrun` (or anything that sets RANK, WORLD_SIZE, MASTER_ADDR, MASTER_
 process per silo: the number of processes must equal the topology's node count. Backend gloo
 (CPU); `nccl` when asked for, or with `backend = auto` when every local rank has its own GPU (the
 buffers then travel on that GPU; training stays on the CPU). Every blocking operation is bounded
-by `federation.timeout_s`: a rank that exits, hangs or never joins makes the others raise
+by `federation.transport.timeout_s`: a rank that exits, hangs or never joins makes the others raise
 `TransportError` (a clear one-line error from the CLI), never hang.
 
 Randomness: batches come from each silo's own numpy stream, as in the simulator; the torch RNG
@@ -45,7 +46,7 @@ import re
 import time
 from dataclasses import dataclass, field
 from datetime import timedelta
-from typing import TYPE_CHECKING, Callable, Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -56,14 +57,13 @@ from tqdm.auto import tqdm
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, TransportError
 from ltfed.federated.algorithms import FlatSpec, flatten, mix_one, unflatten
-from ltfed.federated.simulator import (FederationConfig, LoopEngine, round_learning_rate, silo_stream,
-                                       statistics_from_moments, steering_moments)
+from ltfed.federated.config import FederationConfig, TransportConfig
+from ltfed.federated.engines import LoopEngine
+from ltfed.federated.rounds import Mixing, RoundProtocol
+from ltfed.federated.silo import silo_stream, statistics_from_moments, steering_moments
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
 from ltfed.train.loop import TrainConfig, history_design_moments
-
-if TYPE_CHECKING:
-    from ltfed.pipeline import RunConfig
 
 LAUNCH_ENV = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
 
@@ -95,38 +95,38 @@ def resolve_backend(backend: str, local_rank: int) -> str:
     return "nccl" if torch.cuda.is_available() and local_rank < torch.cuda.device_count() else "gloo"
 
 
-def connect(fed: FederationConfig, n_silos: int) -> Peer:
+def connect(transport: TransportConfig, n_silos: int) -> Peer:
     """Join the process group (once per process) and check it has one process per silo.
 
     Raises ConfigError when not launched as a rank or when the process count is not `n_silos`,
-    TransportError when the rendezvous at MASTER_ADDR:MASTER_PORT fails within `fed.timeout_s`.
+    TransportError when the rendezvous at MASTER_ADDR:MASTER_PORT fails within `transport.timeout_s`.
     """
     if dist.is_initialized():
         world, rank, backend = dist.get_world_size(), dist.get_rank(), dist.get_backend()
     else:
         missing = [name for name in LAUNCH_ENV if name not in os.environ]
         if missing:
-            raise ConfigError(f"federation.transport = distributed, but {', '.join(missing)} is not set: launch every "
+            raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch every "
                               f"rank with torchrun (README 'Run a real federation'), or use transport = simulator")
         world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
-        backend = resolve_backend(fed.backend, int(os.environ.get("LOCAL_RANK", "0")))
+        backend = resolve_backend(transport.backend, int(os.environ.get("LOCAL_RANK", "0")))
     if world != n_silos:
         raise ConfigError(f"federation: {world} processes were launched for a topology of {n_silos} silos; start "
                           f"one process per silo ({n_silos} in total over all hosts, e.g. torchrun --nproc-per-node "
                           f"{n_silos} on one host) or pick a topology of {world} nodes")
     if not dist.is_initialized():
         try:
-            dist.init_process_group(backend, timeout=timedelta(seconds=fed.timeout_s))
+            dist.init_process_group(backend, timeout=timedelta(seconds=transport.timeout_s))
         except Exception as error:  # the store raises its own error types (DistStoreError, RuntimeError, ...)
             raise TransportError(
                 f"rank {rank}: could not join the federation at {os.environ['MASTER_ADDR']}:"
-                f"{os.environ['MASTER_PORT']} within federation.timeout_s = {fed.timeout_s:g} s "
+                f"{os.environ['MASTER_PORT']} within federation.transport.timeout_s = {transport.timeout_s:g} s "
                 f"({_first_line(error)}); start all {world} ranks with the same MASTER_ADDR/MASTER_PORT") from None
     device = torch.device("cpu")
     if backend == "nccl":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
-    return Peer(rank, world, backend, device, fed.timeout_s)
+    return Peer(rank, world, backend, device, transport.timeout_s)
 
 
 def shutdown() -> None:
@@ -147,7 +147,7 @@ def _guard(peer: Peer, what: str) -> Iterator[None]:
         yield
     except RuntimeError as error:  # torch.distributed's DistBackendError / DistError are RuntimeErrors
         raise TransportError(f"rank {peer.rank}: {what} failed ({_first_line(error)}): a peer rank exited or did not "
-                             f"answer within federation.timeout_s = {peer.timeout_s:g} s; see the other ranks' "
+                             f"answer within federation.transport.timeout_s = {peer.timeout_s:g} s; see the other ranks' "
                              f"errors") from None
 
 
@@ -217,7 +217,7 @@ def global_average(peer: Peer, state: dict[str, Tensor], what: str) -> tuple[dic
 
 def _fingerprint(fed: FederationConfig, train: TrainConfig, template: SteeringModel) -> int:
     """A 56-bit hash of what every rank must agree on (configs, the model's entries and sizes)."""
-    shared = {k: v for k, v in dataclasses.asdict(fed).items() if k not in ("timeout_s", "backend")}
+    shared = {k: v for k, v in dataclasses.asdict(fed).items() if k != "transport"}
     entries = [(k, list(v.shape)) for k, v in template.state_dict().items()]
     text = json.dumps([shared, dataclasses.asdict(train), entries], sort_keys=True, default=str)
     return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=7).digest(), "big")
@@ -251,30 +251,23 @@ class RankResult:
 
 
 def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingRecording | None,
-                 fed: FederationConfig, train: TrainConfig, *, consensus: Tensor | np.ndarray | None = None,
-                 consensus_sampler: Callable[[int, np.random.Generator], np.ndarray] | None = None,
-                 features: np.ndarray | None = None, test_features: np.ndarray | None = None,
-                 progress: bool = True, log: Callable[[dict], None] | None = None) -> RankResult:
+                 fed: FederationConfig, train: TrainConfig, *, mixing: Mixing, features: np.ndarray | None = None,
+                 test_features: np.ndarray | None = None, progress: bool = True,
+                 log: Callable[[dict], None] | None = None) -> RankResult:
     """This rank's silo of `run_federation`'s DFL, exchanging with the other ranks each round.
 
     silo: this rank's own recording (rank = silo index); test: where given (rank 0), the global
-    model is evaluated on it on evaluation rounds; consensus (S, S) or consensus_sampler(round, rng):
-    as in `run_federation` (rank 0's static A is broadcast, so every rank mixes with the same one;
-    a sampler must give every rank the same A_t from the shared seed, as `Overlay.sample_matrix` does).
-    log(entry) gets the simulator's round entries plus `bytes_sent` (mean payload per silo).
+    model is evaluated on it on evaluation rounds; mixing: as in `run_federation` (rank 0's static
+    A is broadcast, so every rank mixes with the same one; a sampler must give every rank the same
+    A_t from the shared seed, as `Overlay.sample_matrix` does).
+    log(entry) gets the protocol's round entries plus `bytes_sent` (mean payload per silo).
     """
-    if consensus is None and consensus_sampler is None:
-        raise ConfigError("federation: DFL needs a consensus matrix (an overlay)")
-    if fed.rounds < 1:
-        raise ConfigError("run_dfl_rank needs federation.rounds >= 1 (0 is resolved by ltfed.federated.run)")
-    if consensus is not None:
-        n = int(torch.as_tensor(consensus).shape[0])
-    else:
-        n = dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0"))
-    peer = connect(fed, n)
+    n = mixing.matrix.shape[0] if mixing.matrix is not None else (
+        dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
+    protocol = RoundProtocol(fed, train, n, mixing=mixing)  # checks A's shape; its rng: the same on every rank
+    peer = connect(fed.transport, n)
     rank = peer.rank
     torch.manual_seed(_torch_seed(fed.seed, rank))
-    rng = np.random.default_rng(fed.seed)  # the same on every rank: MATCHA's A_t is drawn identically
     moments = all_reduce(peer, torch.tensor(steering_moments(silo), dtype=torch.float64), dist.ReduceOp.SUM,
                          "steering statistics")
     template.set_steering_statistics(*statistics_from_moments(*moments.tolist()))
@@ -283,83 +276,36 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
         summed = all_reduce(peer, torch.cat([gram.flatten(), moment]), dist.ReduceOp.SUM, "least-squares moments")
         template.fit(summed[:gram.numel()].view_as(gram), summed[gram.numel():])
     check_same_run(peer, fed, train, template)
-    static = None
-    if consensus is not None:
-        static = torch.as_tensor(consensus, dtype=torch.float64).clone()
-        if tuple(static.shape) != (n, n):
-            raise ConfigError(f"federation: consensus matrix must be ({n}, {n}), got {tuple(static.shape)}")
+    if mixing.matrix is not None:  # every rank mixes with rank 0's A (the protocol's own copy)
         with _guard(peer, "broadcasting the consensus matrix"):
-            dist.broadcast(static, src=0)
+            dist.broadcast(protocol.mixing.matrix, src=0)
     engine = LoopEngine(template, [silo_stream(silo, train, template, fed.seed, rank, features)], train)
     global_model = copy.deepcopy(template)
     result = RankResult(silo_state={}, global_model=global_model)
-    for round_index in tqdm(range(fed.rounds), desc=f"dfl rounds (rank {rank})", disable=not progress):
+    for round_index in tqdm(range(protocol.rounds), desc=f"dfl rounds (rank {rank})", disable=not progress):
         started = time.perf_counter()
-        what = f"round {round_index + 1}"
-        lr = round_learning_rate(train, fed, round_index)
-        loss = engine.local_steps(fed.local_steps, lr, None)[0]
-        A = static if consensus_sampler is None else torch.as_tensor(consensus_sampler(round_index, rng),
-                                                                     dtype=torch.float64)
-        state = engine.models[0].state_dict()
-        flat, spec = silo_buffer(state)
-        sources, targets = neighbours(A, rank)
+        plan = protocol.plan(round_index)
+        what = f"round {plan.number}"
+        loss = engine.local_steps(fed.local_steps, plan.lr, None)[0]
+        flat, spec = silo_buffer(engine.models[0].state_dict())
+        sources, targets = neighbours(plan.matrix, rank)
         received = exchange(peer, flat, sources, targets, what)
-        engine.models[0].load_state_dict(load_buffer(mix_one({rank: flat, **received}, A[rank]), spec))
+        engine.models[0].load_state_dict(load_buffer(mix_one({rank: flat, **received}, plan.matrix[rank]), spec))
         sent = len(targets) * flat.numel() * flat.element_size()
         result.bytes_sent.append(sent)
         totals = all_reduce(peer, torch.tensor([loss, float(sent)], dtype=torch.float64), dist.ReduceOp.SUM, what)
-        entry = {"round": round_index + 1, "train_loss": float(totals[0]) / n, "lr": lr,
-                 "bytes_sent": float(totals[1]) / n}
-        if (round_index + 1) % fed.eval_every == 0 or round_index + 1 == fed.rounds:
-            average, distance = global_average(peer, engine.models[0].state_dict(), f"{what}: averaging")
+        metrics: dict[str, float] = {"bytes_sent": float(totals[1]) / n}
+        if plan.evaluates:
+            average, metrics["consensus_distance"] = global_average(peer, engine.models[0].state_dict(),
+                                                                    f"{what}: averaging")
             global_model.load_state_dict(average)
-            entry["consensus_distance"] = distance
             if test is not None:
                 evaluation = evaluate(global_model, test, features=test_features)
-                entry.update(test_rmse=evaluation.rmse, test_mae=evaluation.mae)
-        entry["seconds"] = time.perf_counter() - started
+                metrics.update(test_rmse=evaluation.rmse, test_mae=evaluation.mae)
+        entry = protocol.entry(plan, [float(totals[0]) / n], started, **metrics)
         result.round_seconds.append(entry["seconds"])
         if log:
             log(entry)
     result.silo_state = {k: v.detach().clone() for k, v in engine.models[0].state_dict().items()}
     global_model.eval()
     return result
-
-
-# --------------------------------------------------------------------------- the CLI's ranks
-
-
-def run_ranked(run: "RunConfig", *, command: str, progress: bool = True, resume: bool = False) -> int:
-    """`ltfed train --transport distributed` in one torchrun rank: rank 0 runs the whole job and
-    writes the run directory (as a simulator run), the other ranks only train their silo."""
-    from ltfed.pipeline import run_models
-
-    if resume:
-        raise ConfigError("--resume: a distributed run keeps no resumable state; start it again from round 0")
-    rank = launched_rank()
-    if rank is None:
-        connect(run.federation, -1)  # the ConfigError that says how to launch
-    if rank == 0:
-        run_models(run, command=command, progress=progress)
-    else:
-        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
-            run_worker(run)
-    shutdown()  # on success only: after a peer failure the process just exits, nothing left to wait for
-    return 0
-
-
-def run_worker(run: "RunConfig") -> None:
-    """A rank other than 0: the same data, split and models as `run_models`, each DFL-trained on
-    this rank's silo; writes nothing (errors still go to stderr)."""
-    from ltfed.federated.run import train_federated
-    from ltfed.models import build
-    from ltfed.pipeline import load_splits
-
-    run, _, splits = load_splits(run, progress=False)
-    for name in run.models or (run.model.name,):
-        model_run = dataclasses.replace(run, model=dataclasses.replace(run.model, name=name))
-        torch.manual_seed(model_run.train.seed)  # the template initialisation of train_and_evaluate
-        model = build(model_run.model)
-        if getattr(model, "fitted_in_closed_form", False):
-            continue  # rank 0 fits it alone (train_and_evaluate): no rounds to join
-        train_federated(model, model_run, splits, progress=False)

@@ -11,24 +11,24 @@ import copy
 import dataclasses
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
-import torch
 
 from ltfed.data.features import load_or_encode
+from ltfed.data.splits import Splits
 from ltfed.federated.cycle_time import CycleTimeConfig, cycle_time_ms
 from ltfed.federated.overlays import build_overlay
 from ltfed.federated.partition import (GIVEN, partition_episodes, partition_summary, resolve_scheme,
                                        silo_recordings)
-from ltfed.federated.simulator import (BatchStream, BestRound, resolve_engine, rounds_for_epochs, run_federation,
-                                       silo_train_config)
+from ltfed.federated.config import FederationConfig
+from ltfed.federated.engines import resolve_engine
+from ltfed.federated.rounds import BestRound, Mixing
+from ltfed.federated.silo import BatchStream, rounds_for_epochs, silo_train_config
+from ltfed.federated.simulator import run_federation
 from ltfed.federated.topology import load_topology
 from ltfed.models.steering import SteeringModel
 from ltfed.train.loop import TrainConfig, gradient_step, make_optimizer, masked_mse
-
-if TYPE_CHECKING:
-    from ltfed.pipeline import RunConfig, Splits
 
 
 def measure_step_ms(model: SteeringModel, train: TrainConfig, data, features=None, repeats: int = 3) -> float:
@@ -47,21 +47,21 @@ def measure_step_ms(model: SteeringModel, train: TrainConfig, data, features=Non
     return float(np.median(times))
 
 
-def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *, progress: bool = True,
-                    log: Callable[[dict], None] | None = None, state_path: Path | None = None,
-                    resume: bool = False) -> tuple[SteeringModel, dict[str, Any]]:
-    """Train `model` federated per `run.federation` on the training episodes; test on `splits.test`.
+def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainConfig, splits: Splits, *,
+                    cache_dir: str, progress: bool = True, log: Callable[[dict], None] | None = None,
+                    state_path: Path | None = None, resume: bool = False) -> tuple[SteeringModel, dict[str, Any]]:
+    """Train `model` federated per `fed` on `splits.train` (`train`: the centralised recipe, which
+    `silo_train_config` shares out); test on `splits.test`, select on `splits.val`.
 
-    A frozen backbone's features are computed once per silo (cached under data.cache_dir) and
-    the silos train on them; state_path/resume: see `run_federation`."""
-    fed = run.federation
+    A frozen backbone's features are computed once per silo (cached under `cache_dir`) and the
+    silos train on them; state_path/resume: see `run_federation`."""
     topology = load_topology(fed.topology)
-    train = silo_train_config(run.train, fed, topology.n_nodes)  # the silos' batch and lr
+    train = silo_train_config(train, fed, topology.n_nodes)  # the silos' batch and lr
     peer = None
-    if fed.transport == "distributed":  # join first: a wrong process count fails before any data work
+    if fed.transport.kind == "distributed":  # join first: a wrong process count fails before any data work
         from ltfed.federated.distributed import connect, run_dfl_rank
 
-        peer = connect(fed, topology.n_nodes)
+        peer = connect(fed.transport, topology.n_nodes)
     parts = partition_episodes(splits.train, topology.n_nodes, scheme=fed.partition, alpha=fed.dirichlet_alpha,
                                seed=fed.seed)
     silos = silo_recordings(splits.train, parts)
@@ -77,14 +77,14 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
     features = test_features = val_features = None
     validation = splits.val if splits.val.n_frames else None
     if model.uses_images and not model.encodes_while_training:
-        features = [load_or_encode(model, silo, run.data.cache_dir, progress=progress) if peer is None or i == own
+        features = [load_or_encode(model, silo, cache_dir, progress=progress) if peer is None or i == own
                     else None for i, silo in enumerate(silos)]
         if own == 0:
-            test_features = load_or_encode(model, splits.test, run.data.cache_dir, progress=progress)
+            test_features = load_or_encode(model, splits.test, cache_dir, progress=progress)
             if validation is not None and peer is None:
-                val_features = load_or_encode(model, validation, run.data.cache_dir, progress=progress)
-    model_bits = fed.model_bits or 32 * sum(p.numel() for p in model.parameters() if p.requires_grad)
-    step_ms = fed.compute_ms if fed.compute_ms is not None else measure_step_ms(model, train, silos[own],
+                val_features = load_or_encode(model, validation, cache_dir, progress=progress)
+    model_bits = fed.cost.model_bits or 32 * sum(p.numel() for p in model.parameters() if p.requires_grad)
+    step_ms = fed.cost.compute_ms if fed.cost.compute_ms is not None else measure_step_ms(model, train, silos[own],
                                                                                  features[own] if features else None)
     timing = CycleTimeConfig(model_bits=model_bits, compute_ms=step_ms, local_steps=fed.local_steps)
     overlay = build_overlay("star" if fed.scenario == "sfl" else fed.overlay, topology, timing)
@@ -95,15 +95,14 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
         if log:
             log(entry)
 
-    sampler = overlay.sample_matrix if overlay.matchings else None  # MATCHA: A_t drawn every round
-
+    mixing = Mixing.of(overlay) if fed.scenario == "dfl" else None  # MATCHA: A_t drawn every round
     started = time.perf_counter()
     transport: dict[str, Any] = {}
     selection = BestRound()  # filled by the simulator under best_val; empty: the last round's model
     if peer is not None:
         lead = peer.rank == 0  # rank 0 evaluates and logs; state_path/resume: no resumable state yet
         result = run_dfl_rank(model, silos[own], splits.test if lead else None, fed, train,
-                              consensus=torch.from_numpy(overlay.A), consensus_sampler=sampler,
+                              mixing=mixing,
                               features=features[own] if features else None, test_features=test_features,
                               progress=progress and lead, log=log_round if lead else None)
         global_model = result.global_model
@@ -111,7 +110,7 @@ def train_federated(model: SteeringModel, run: "RunConfig", splits: "Splits", *,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
     else:
         global_model = run_federation(model, silos, splits.test, fed, train,
-                                      consensus=torch.from_numpy(overlay.A), consensus_sampler=sampler,
+                                      mixing=mixing,
                                       features=features, test_features=test_features, progress=progress,
                                       log=log_round, state_path=state_path, resume=resume, validation=validation,
                                       validation_features=val_features, selection=selection)

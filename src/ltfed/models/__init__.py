@@ -33,7 +33,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
-from ltfed.errors import ConfigError
+from ltfed.checks import check_at_least, check_choice
 from ltfed.models.backbones import BackboneConfig, build_backbone
 from ltfed.models.baselines import (ConcatMLPModel, ConstantModel, FADNetModel, FullFusionConfig, FullFusionModel,
                                     HistoryGRUModel, PreviousSteeringModel, SingleFrameModel,
@@ -60,12 +60,9 @@ class ModelConfig:
     full_fusion: FullFusionConfig = field(default_factory=FullFusionConfig)
 
     def __post_init__(self) -> None:
-        if self.name not in MODELS:
-            raise ConfigError(f"model.name: unknown model {self.name!r}; valid: {sorted(MODELS)}")
-        if self.history_len < 1:
-            raise ConfigError(f"model.history_len must be >= 1, got {self.history_len}")
-        if self.head_hidden_dim < 1:
-            raise ConfigError(f"model.head_hidden_dim must be >= 1, got {self.head_hidden_dim}")
+        check_choice("model.name", self.name, sorted(MODELS))
+        check_at_least("model.history_len", self.history_len, 1)
+        check_at_least("model.head_hidden_dim", self.head_hidden_dim, 1)
         fixed = FIXED_BACKBONES.get(self.name)
         if fixed is not None and self.backbone.name != fixed:
             object.__setattr__(self, "backbone", replace(self.backbone, name=fixed))

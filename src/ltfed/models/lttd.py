@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from ltfed.checks import check_at_least, check_between, check_choice
 from ltfed.errors import ConfigError
 
 MODALITIES = ("frames", "steering", "image")  # fixed order: M1, M2, M3
@@ -160,33 +161,31 @@ class LTTDConfig:
     # (as Tensor Fusion Networks do), so z also holds the unimodal and bimodal terms.
     affine_joint: bool = True
     # LayerNorm on z before the head: a product of three factors spans orders of magnitude, and
-    # normalising it made training far faster (val RMSE 0.039 -> 0.026 after 2 epochs on the demo world).
+    # normalising it made training far faster on the demo world.
     normalize_joint: bool = True
     # a linear autoregression on the steering history added to the output (`SteeringHighway`, LSTNet's
     # highway): "ar" (fitted in closed form before training, the fusion's output layer starting at zero, so
     # training starts exactly at the autoregression; then trained with the rest) | "ar_fixed" (the same, but
-    # the fit is kept fixed) | "none". Measured with the token layouts below (world seed 0, CLL): 0.0066 ->
-    # 0.0031 at 10 fps, where the autoregression alone gets 0.0031, and 0.0140 -> 0.0142 at 2 fps. It reads
+    # the fit is kept fixed) | "none". It is what lets LTTD match the autoregression where the history
+    # explains most of the variance (10 fps; README "Making LTTD earn its place" measures each choice). It reads
     # the steering history, so an input set without it ("image+frames") has no highway.
     highway: str = "ar"
     # which current-frame tokens form M3: "global" (the global token alone, n3 = 1: a linear map of the whole
     # final feature map, so no spatial detail is lost, and attention runs over the history) | "all" (the
     # backbone's global token and spatial cells, the paper's layout). Attention spread over 19 cells dilutes
-    # the global token; measured (world seed 0, CLL, demo sizes; README "Making LTTD earn its place"):
-    # test RMSE 0.0181 -> 0.0177 at 2 fps, 0.0091 -> 0.0064 at 10 fps, and 20 % faster
+    # the global token (and "global" is 20 % faster; README "Making LTTD earn its place" measures each choice)
     image_tokens: str = "global"
     # how the steering history forms M2: "per_step" (n2 = history_len elements of one angle each) | "vector"
     # (n2 = 1 element holding the whole standardised history and its validity bits, d2 = 2·history_len).
     # Attention mixes the elements of a modality with positive weights that sum to one, so per step the
     # fusion can hardly form a signed combination such as an extrapolation 2·s_{t-1} - s_{t-2}; as one
-    # vector, the embedding MLP forms any such combination directly. Measured with image_tokens = "global"
-    # (as above): 0.0177 -> 0.0140 at 2 fps (the GRU: 0.0142), 0.0064 -> 0.0066 at 10 fps. "per_step" is
+    # vector, the embedding MLP forms any such combination directly (README "Making LTTD earn its place" measures each choice). "per_step" is
     # the paper's layout.
     steering_tokens: str = "vector"
     # the same choice for the previous frames' pooled features M1: "per_step" (n1 = history_len elements of d
     # each) | "vector" (n1 = 1 element: every previous frame's features concatenated, d1 = history_len·d, so
-    # differences between frames, the motion, are one linear map away; measured with the paper's layout
-    # otherwise: 0.0181 -> 0.0142 at 2 fps but 0.0091 -> 0.0088 at 10 fps, and worse closed loop there)
+    # differences between frames, the motion, are one linear map away; it helped at 2 fps with the paper's
+    # layout otherwise, not at 10 fps, where closed loop got worse: README "Making LTTD earn its place" measures each choice)
     frame_tokens: str = "per_step"
     # whether M2 also says, per history slot, where the angle comes from: measured (a recording, the car's
     # steering sensor) or the model's own earlier prediction (closed loop, driving by itself), and the highway
@@ -199,25 +198,18 @@ class LTTDConfig:
     history_provenance: bool = False
 
     def __post_init__(self) -> None:
-        if self.inputs not in INPUT_SETS:
-            raise ConfigError(f"model.fusion.inputs: unknown input set {self.inputs!r}; valid: {sorted(INPUT_SETS)}")
+        check_choice("model.fusion.inputs", self.inputs, sorted(INPUT_SETS))
         for name in ("hidden_dim", "slices", "glimpses", "joint_dim"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"model.fusion.{name} must be >= 1, got {getattr(self, name)}")
+            check_at_least(f"model.fusion.{name}", getattr(self, name), 1)
         if self.hidden_dim % self.slices:
             raise ConfigError(
                 f"model.fusion.hidden_dim ({self.hidden_dim}) must be divisible by model.fusion.slices ({self.slices})"
             )
-        if not 0.0 <= self.dropout < 1.0:
-            raise ConfigError(f"model.fusion.dropout must be in [0, 1), got {self.dropout}")
+        check_between("model.fusion.dropout", self.dropout, 0, 1)
         for name in ("steering_tokens", "frame_tokens"):
-            if getattr(self, name) not in HISTORY_TOKENS:
-                raise ConfigError(f"model.fusion.{name}: unknown {getattr(self, name)!r}; "
-                                  f"valid: {list(HISTORY_TOKENS)}")
-        if self.image_tokens not in IMAGE_TOKENS:
-            raise ConfigError(f"model.fusion.image_tokens: unknown {self.image_tokens!r}; valid: {list(IMAGE_TOKENS)}")
-        if self.highway not in HIGHWAYS:
-            raise ConfigError(f"model.fusion.highway: unknown {self.highway!r}; valid: {list(HIGHWAYS)}")
+            check_choice(f"model.fusion.{name}", getattr(self, name), HISTORY_TOKENS)
+        check_choice("model.fusion.image_tokens", self.image_tokens, IMAGE_TOKENS)
+        check_choice("model.fusion.highway", self.highway, HIGHWAYS)
 
     @property
     def modalities(self) -> tuple[str, ...]:

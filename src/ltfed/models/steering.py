@@ -50,9 +50,14 @@ class SteeringModel(nn.Module):
         gram = XᵀX (history_len + 1, history_len + 1) and moment = Xᵀy (history_len + 1,), sums over
         the training targets (`ltfed.train.loop.history_design_moments`; a federation sums its silos')."""
 
+    @property
+    def image_backbone(self) -> Backbone | None:
+        """The backbone that encodes frames (the submodule `backbone`), or None for a model without one."""
+        return self._modules.get("backbone")
+
     def encode(self, images: Tensor) -> tuple[Tensor, Tensor]:
         """images (N, 3, H, W) -> (tokens (N, n_tokens, d), pooled (N, d)): the model's `backbone`."""
-        backbone = getattr(self, "backbone", None)
+        backbone = self.image_backbone
         if backbone is None:
             raise NotImplementedError(f"{type(self).__name__} does not read images")
         return backbone(images)
@@ -161,11 +166,15 @@ class SteeringModel(nn.Module):
     def encodes_while_training(self) -> bool:
         """True when training must run the backbone (images read through trainable backbone
         parameters); otherwise every frame's features can be computed once and cached."""
-        backbone = getattr(self, "backbone", None)
+        backbone = self.image_backbone
         return self.uses_images and backbone is not None and any(p.requires_grad for p in backbone.parameters())
 
     def count_parameters(self, trainable_only: bool = True) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+    def parameter_report(self) -> dict[str, float]:
+        """Trainable parameters; a model with a decomposed fusion adds its breakdown (LTTD, full fusion)."""
+        return {"trainable": self.count_parameters()}
 
 
 class LTTDModel(SteeringModel):

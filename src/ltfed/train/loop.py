@@ -19,7 +19,8 @@ from tqdm.auto import tqdm
 from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
-from ltfed.errors import ConfigError, DataError
+from ltfed.checks import check_at_least, check_between, check_choice, check_positive
+from ltfed.errors import DataError
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
 
@@ -54,27 +55,23 @@ class TrainConfig:
     history_rollout_fraction: float = 0.0
     # where a rolled-out run's history begins: "recorded" (the run's leading angles and frames, as recorded)
     # or "cold" (none: masked as at an episode's first frame, which is where closed-loop driving starts;
-    # measured, 10 fps, 3 seeds: closed loop 0.0398 -> 0.0323 without provenance)
+    # README "Closed-loop training, measured" compares the two)
     history_rollout_start: str = "cold"
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.optimizer not in OPTIMIZERS:
-            raise ConfigError(f"train.optimizer: unknown {self.optimizer!r}; valid: {list(OPTIMIZERS)}")
-        if self.schedule not in SCHEDULES:
-            raise ConfigError(f"train.schedule: unknown {self.schedule!r}; valid: {list(SCHEDULES)}")
+        check_choice("train.optimizer", self.optimizer, OPTIMIZERS)
+        check_choice("train.schedule", self.schedule, SCHEDULES)
         for name in ("epochs", "runs_per_batch", "targets_per_run"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ConfigError(f"train.lr must be > 0, got {self.lr}")
-        if not 0 <= self.momentum < 1:
-            raise ConfigError(f"train.momentum must be in [0, 1), got {self.momentum}")
-        if not 0 <= self.history_rollout_fraction <= 1:
-            raise ConfigError(f"train.history_rollout_fraction must be in [0, 1], got {self.history_rollout_fraction}")
-        if self.history_rollout_start not in ROLLOUT_STARTS:
-            raise ConfigError(f"train.history_rollout_start: unknown {self.history_rollout_start!r}; "
-                              f"valid: {list(ROLLOUT_STARTS)}")
+            check_at_least(f"train.{name}", getattr(self, name), 1)
+        check_positive("train.lr", self.lr)
+        check_between("train.momentum", self.momentum, 0, 1)
+        check_between("train.weight_decay", self.weight_decay, 0, math.inf)
+        for name in ("warmup_steps", "patience", "augment_shift_px"):
+            check_at_least(f"train.{name}", getattr(self, name), 0)
+        check_between("train.grad_clip", self.grad_clip, 0, math.inf)  # 0: no clipping
+        check_between("train.history_rollout_fraction", self.history_rollout_fraction, 0, 1, include_high=True)
+        check_choice("train.history_rollout_start", self.history_rollout_start, ROLLOUT_STARTS)
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:

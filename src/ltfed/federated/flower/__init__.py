@@ -1,45 +1,54 @@
-"""Server-based FL (SFL) on Flower (`flwr`, Message API): ltfed's strategy, Flower's transport.
+"""Server-based FL (SFL) on Flower (`flwr`, Message API): ltfed's round protocol, Flower's transport.
 
-Like `ltfed.federated.distributed`, this package only moves tensors; the strategy is the
-simulator's (`run_federation`, scenario sfl):
+Like `ltfed.federated.distributed`, this package only moves tensors; the rounds are the round
+protocol's (`ltfed.federated.rounds`), as in the simulator's SFL:
 
 - the server (`app.server_app`) first asks every SuperNode for its silo id and its steering
   moments (count, sum, sum of squares: `steering_moments`), sets the federation's statistics on
-  the template (built with `torch.manual_seed(train.seed)`, as `train_and_evaluate` does), then
-  runs `federation.rounds` rounds: every silo gets the global model and trains `local_steps`
-  steps, the server draws the participation λ_i exactly as the simulator does
-  (`ltfed.federated.algorithms.draw_participation`, one `default_rng(federation.seed)`) and aggregates with
-  `fedavg_round` (optional data-size weights: `federation.weight_by_data`). Non-participating
-  silos also train (their optimiser and batch stream advance), as in the simulator; they only
-  have no influence on the aggregate. It evaluates the global model on a held-out set it holds
-  (`test-data` in the run config), writes `metrics.jsonl`, and saves the final model as ltfed's
-  checkpoint (`<out>/<model>.safetensors` + `.json`).
+  the initial model (`initial_model`, as every transport builds it), then runs
+  `federation.rounds` rounds: `RoundProtocol.plan` gives each round's learning rate, evaluation
+  and participation λ (drawn exactly as the simulator draws it, from one
+  `default_rng(federation.seed)`); every silo gets the global model and trains `local_steps`
+  steps; `RoundProtocol.combine` aggregates the replies (`fedavg_round`, optional data-size
+  weights: `federation.weight_by_data`). Non-participating silos also train (their optimiser and
+  batch stream advance), as in the simulator; they only have no influence on the aggregate. It
+  evaluates the global model on a held-out set it holds (`test-data` in the run config), writes
+  `metrics.jsonl`, and saves the final model as ltfed's checkpoint (`<out>/<model>.safetensors` +
+  `.json`).
 - a client (`app.client_app`) trains silo `silo` (node config `data=KIND:PATH silo=ID`) with
-  the simulator's `silo_stream`, `silo_train_config` and optimiser (`LoopEngine` with one silo).
-  A ClientApp is a fresh process per message, so the optimiser state and the batch stream's
-  state travel in the node's `context.state` (kept by the SuperNode across rounds).
+  the simulator's `silo_stream`, `silo_train_config` and optimiser (`LoopEngine` with one silo),
+  FedProx's anchor from `RoundProtocol.proximal`. A ClientApp is a fresh process per message, so
+  the optimiser state and the batch stream's state travel in the node's `context.state` (kept by
+  the SuperNode across rounds).
 
-This module holds the plain functions (no flwr import); `ltfed.federated.flower.app` holds the
-Flower apps and `ltfed.federated.flower.cli` the `ltfed flower` helpers.
+This module holds the plain functions (no flwr, no torch import); `app` holds the Flower apps,
+`files` the files a deployment needs, and `ltfed.cli.flower` the `ltfed flower` command.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from torch import Tensor
 
 from ltfed.errors import ConfigError
-from ltfed.federated.algorithms import fedavg_round, stack_states, unstack_state
+
+if TYPE_CHECKING:  # the plain functions below need no torch: `ltfed flower certs` stays light
+    from torch import Tensor
 
 FLWR_VERSION = "1.42.0"
 # what every Flower process of a run needs in its environment: no telemetry, no update check,
 # no dependency install at run time (the SuperLink would otherwise `uv sync` torch)
 QUIET_ENV = {"FLWR_TELEMETRY_ENABLED": "0", "FLWR_DISABLE_UPDATE_CHECK": "1",
              "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1"}
+# and the SuperExec's task poll: the one the SuperLink (ServerApp) and each SuperNode (ClientApps)
+# start inherits it and polls every 1 s by default. 0.2 s: about 11% of a core for an idle loopback
+# deployment (one SuperLink, two SuperNodes) against 35% at 0.05 s, measured on 2 cores
+POLL_ENV = {"FLWR_SUPEREXEC_TASK_POLL_INTERVAL": "0.2"}
+# the server's pause between pulls of the replies (run config `poll-s`; 0: Flower's send_and_receive, 3 s)
+GRID_POLL_S = 0.2
 
 
 def require_flwr() -> Any:
@@ -50,12 +59,6 @@ def require_flwr() -> Any:
         raise ConfigError("Flower is not installed: pip install 'ltfed[flower]' "
                           f"(flwr=={FLWR_VERSION})") from None
     return flwr
-
-
-def aggregate(states: list[dict[str, Tensor]], weights: Tensor | None, participation: Tensor) -> dict[str, Tensor]:
-    """The new global model from every silo's trained state (in silo order): `fedavg_round`'s row
-    (every silo receives the same one)."""
-    return unstack_state(fedavg_round(stack_states(states), weights, participation), 0)
 
 
 def pooled_rmse(squared_error_sums: list[float], counts: list[float]) -> float:
@@ -111,3 +114,34 @@ def silo_order(silo_ids: list[int]) -> list[int]:
 def payload_bytes(state: dict[str, Tensor]) -> int:
     """Bytes of a state dict's tensors: what one model costs on the wire, framing aside."""
     return sum(v.numel() * v.element_size() for v in state.values())
+
+
+def pack_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """A state dict as one flat array per dtype (`{"float32": (P,), "int64": (Q,)}`, entries in the
+    state dict's order): Flower sends every array of a record as its own object, with its own RPCs
+    at each hop, so a model of 54 tensors costs 54 objects a message; packed it costs one or two."""
+    import torch
+
+    groups: dict[str, list[Tensor]] = {}
+    for value in state.values():
+        groups.setdefault(str(value.dtype).removeprefix("torch."), []).append(value.detach().reshape(-1))
+    return {dtype: torch.cat(parts) for dtype, parts in groups.items()}
+
+
+def unpack_state(packed: dict[str, Tensor], like: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Inverse of `pack_state`, given a state dict `like` of the same model (names, shapes, dtypes)."""
+    needed: dict[str, int] = {}
+    for value in like.values():
+        dtype = str(value.dtype).removeprefix("torch.")
+        needed[dtype] = needed.get(dtype, 0) + value.numel()
+    sizes = {dtype: int(array.numel()) for dtype, array in packed.items()}
+    if sizes != needed:
+        raise ConfigError(f"flower: the packed model holds {sizes} elements per dtype, this node's model {needed}: "
+                          f"the nodes run different models")
+    offsets = dict.fromkeys(packed, 0)
+    out = {}
+    for name, value in like.items():
+        dtype = str(value.dtype).removeprefix("torch.")
+        start, offsets[dtype] = offsets[dtype], offsets[dtype] + value.numel()
+        out[name] = packed[dtype][start:offsets[dtype]].view(value.shape).clone()
+    return out

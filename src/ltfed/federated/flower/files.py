@@ -1,14 +1,7 @@
-"""`ltfed flower ...`: the files a Flower deployment needs, written without the internet.
-
-    ltfed flower app DIR --config run.json --silos N --results RESULTS [--test-data KIND:PATH] [--set k=v]
-        the Flower app folder for `flwr run DIR <connection>`: pyproject.toml (run config baked in)
-        and a two-line module re-exporting `ltfed.federated.flower.app`'s apps
-    ltfed flower certs DIR [--name HOST ...]
-        a CA and a SuperLink certificate for TLS (openssl): ca.crt, server.pem, server.key
-    ltfed flower keys DIR N
-        N SuperNode key pairs (ssh-keygen, ECDSA P-384): DIR/node<i> and DIR/node<i>.pub
-    ltfed flower connection FLWR_HOME NAME ADDRESS --ca ca.crt
-        the `flwr` CLI's connection to a SuperLink ($FLWR_HOME/config.toml)
+"""The files a Flower deployment needs, written without the internet: the app folder for `flwr run`
+(`write_app`), TLS certificates (`make_certificates`), SuperNode keys (`make_node_key`), the flwr
+CLI's connection (`write_connection`), and the environment every Flower process needs (`flower_env`).
+`ltfed flower ...` (`ltfed.cli.flower`) runs them.
 
 The app folder is generated (not shipped as package data): the run config it bakes in is the
 run's, and the app code itself is this installed package, which every node must have.
@@ -22,8 +15,15 @@ import subprocess
 from pathlib import Path
 
 from ltfed.errors import ConfigError
+from ltfed.federated.flower import GRID_POLL_S, POLL_ENV, QUIET_ENV
 
 APP_MODULE = "ltfed_flower_app"
+
+
+def flower_env() -> str:
+    """The `export ...` line for every Flower process of a run: QUIET_ENV (no telemetry, update check or
+    dependency install) and POLL_ENV (the SuperExecs poll for tasks every 0.2 s instead of 1 s)."""
+    return "export " + " ".join(f"{k}={v}" for k, v in {**QUIET_ENV, **POLL_ENV}.items())
 
 
 def _toml_string(text: str) -> str:
@@ -31,8 +31,12 @@ def _toml_string(text: str) -> str:
 
 
 def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data: str = "",
-              wait_s: float = 300.0) -> Path:
-    """Write the Flower app folder; returns its pyproject.toml."""
+              wait_s: float = 300.0, poll_s: float = GRID_POLL_S, pack: bool = True) -> Path:
+    """Write the Flower app folder; returns its pyproject.toml. `poll_s`: the server's pause between pulls
+    of the replies (0: Flower's `send_and_receive`, 3 s); `pack`: the model travels as one array per dtype
+    (False: one per tensor)."""
+    if not poll_s >= 0:
+        raise ConfigError(f"flower: poll_s = {poll_s}: set seconds >= 0 (0: Flower's send_and_receive)")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{APP_MODULE}.py").write_text(
@@ -41,7 +45,8 @@ def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data:
         "server_app = _app.server_app  # plain assignments: `flwr run` finds them by reading this file\n"
         "client_app = _app.client_app\n")
     config = {"run": json.dumps(run_json, sort_keys=True), "out": str(Path(out).resolve()),
-              "test-data": test_data, "silos": int(silos), "wait-s": float(wait_s)}
+              "test-data": test_data, "silos": int(silos), "wait-s": float(wait_s), "poll-s": float(poll_s),
+              "pack": bool(pack)}
     lines = [
         "[build-system]", 'requires = ["hatchling"]', 'build-backend = "hatchling.build"', "",
         "[project]", 'name = "ltfed-flower-app"', 'version = "1.0.0"',
@@ -118,57 +123,3 @@ def write_connection(flwr_home: Path, name: str, address: str, root_certificates
     else:
         path.write_text(path.read_text().rstrip("\n") + "\n\n" + section)
     return path
-
-
-# --------------------------------------------------------------------------- argparse
-
-
-def cmd_flower(args) -> int:
-    if args.flower_command == "app":
-        from ltfed.cli import _run_config
-        from ltfed.config import to_dict
-
-        run = _run_config(args)
-        if run.federation.scenario != "sfl" or run.federation.rounds < 1:
-            raise ConfigError("ltfed flower app: set federation.scenario=sfl and federation.rounds >= 1 "
-                              "(--set federation.scenario='\"sfl\"' --set federation.rounds=10)")
-        path = write_app(Path(args.dir), to_dict(run), out=Path(args.results), silos=args.silos,
-                         test_data=args.test_data or "", wait_s=args.wait)
-        print(f"wrote {path}; run it with: flwr run {args.dir} <connection> --stream")
-    elif args.flower_command == "certs":
-        paths = make_certificates(Path(args.dir), tuple(args.name), tuple(args.ip))
-        print("wrote " + ", ".join(str(p) for p in paths.values()))
-    elif args.flower_command == "keys":
-        for i in range(args.n):
-            print(f"wrote {make_node_key(Path(args.dir) / f'node{i}')}")
-    elif args.flower_command == "connection":
-        print(f"wrote {write_connection(Path(args.flwr_home), args.name, args.address, args.ca)}")
-    return 0
-
-
-def register(subparsers) -> None:
-    """`ltfed flower {app,certs,keys,connection}`."""
-    p = subparsers.add_parser("flower", help="files for SFL on Flower: the app folder, TLS certificates, node keys",
-                              description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="flower_command", required=True)
-    app = sub.add_parser("app", help="write the Flower app folder for `flwr run`")
-    app.add_argument("dir")
-    app.add_argument("--config", help="a run config (JSON or TOML) as for ltfed train")
-    app.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
-    app.add_argument("--silos", type=int, required=True, help="SuperNodes (vehicles) to wait for")
-    app.add_argument("--results", required=True, help="the server's output folder (metrics, final checkpoint)")
-    app.add_argument("--test-data", help="KIND:PATH of the server's held-out set")
-    app.add_argument("--wait", type=float, default=300.0, help="seconds to wait for nodes and each round")
-    certs = sub.add_parser("certs", help="a CA and a SuperLink certificate (openssl)")
-    certs.add_argument("dir")
-    certs.add_argument("--name", action="append", default=["localhost"], help="DNS name of the SuperLink")
-    certs.add_argument("--ip", action="append", default=["127.0.0.1"], help="IP address of the SuperLink")
-    keys = sub.add_parser("keys", help="SuperNode key pairs (ssh-keygen, ECDSA P-384)")
-    keys.add_argument("dir")
-    keys.add_argument("n", type=int)
-    conn = sub.add_parser("connection", help="the flwr CLI's connection file ($FLWR_HOME/config.toml)")
-    conn.add_argument("flwr_home")
-    conn.add_argument("name")
-    conn.add_argument("address", help="HOST:PORT of the SuperLink")
-    conn.add_argument("--ca", help="the CA certificate (TLS); without it the connection is insecure")
-    p.set_defaults(func=cmd_flower)

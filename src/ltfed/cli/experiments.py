@@ -8,13 +8,44 @@ main CLI turns into one line on stderr.
 from __future__ import annotations
 
 import argparse
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
 
-from ltfed.experiments.presets import BUDGETS, EXPERIMENTS
+from ltfed.errors import ConfigError
+from ltfed.experiments.presets import BUDGETS, EXPERIMENTS, TABLES, budget_overrides
+
+if TYPE_CHECKING:
+    from ltfed.experiments.runner import ExperimentResult
+
+
+def run_experiment(name: str, *, budget: str = "small", seeds: int | None = None, out: str | Path | None = None,
+                   overrides: Sequence[str] = (), data: str | None = None, progress: bool = True,
+                   command: str = "", jobs: int = 1) -> ExperimentResult:
+    """`ltfed experiment NAME`: run (or resume) it and write its table, CSV, JSON and plots."""
+    if name not in EXPERIMENTS:
+        raise ConfigError(f"experiment: unknown {name!r}; valid: {list(EXPERIMENTS)}")
+    if budget not in BUDGETS:
+        budget_overrides(budget, name)  # raises, listing the budgets
+    if seeds is not None and seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    from ltfed.experiments import report
+    from ltfed.experiments.runner import ExperimentResult, decomposition_rows, default_out_dir, run_table
+
+    if name == "decomposition":
+        started = time.perf_counter()
+        out_dir = Path(out) if out else default_out_dir(name, budget)
+        rows = decomposition_rows(overrides=overrides, data=data)
+        result = ExperimentResult(name, budget, out_dir, rows, seconds=time.perf_counter() - started)
+        report.write_decomposition(result, command=command)
+        return result
+    result = run_table(TABLES[name], budget=budget, seeds=seeds, out=out, overrides=overrides, data=data,
+                       progress=progress, command=command, jobs=jobs)
+    report.write_table(TABLES[name], result, command=command)
+    return result
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from ltfed.experiments.runner import run_experiment
-
     argv = getattr(args, "argv", None) or ["experiment", args.name]
     run_experiment(args.name, budget=args.budget, seeds=args.seeds, out=args.out, overrides=args.set or [],
                    data=args.data, progress=not args.no_progress, command="ltfed " + " ".join(argv), jobs=args.jobs)

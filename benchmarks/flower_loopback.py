@@ -1,5 +1,7 @@
 """A Flower deployment on loopback (one SuperLink, N SuperNodes, `flwr run`) as a context manager:
-what the end-to-end test and `benchmarks/distributed_rounds.py` start, and stop every process of.
+what the end-to-end test (tests/federated/test_flower.py) and `distributed_rounds.py` start, and
+stop every process of. Test and benchmark tooling, not library code (it scans /proc and SIGKILLs):
+the benchmarks import it from this folder, the test puts this folder on sys.path.
 
     with LoopbackDeployment(base, tls=True, node_auth=True) as deployment:
         deployment.start_superlink()
@@ -9,8 +11,11 @@ what the end-to-end test and `benchmarks/distributed_rounds.py` start, and stop 
 
 Every process it starts (and the ones those start in their own sessions: flower-superexec,
 flwr-serverapp, flwr-clientapp) inherits an environment marker unique to the deployment; on exit
-every live process carrying it is killed (a process group would miss them). No flwr import here:
-the Flower executables are taken from the directory of this Python interpreter.
+every live process carrying it is killed (a process group would miss them). Every process also
+gets ltfed's QUIET_ENV and POLL_ENV (SuperExecs polling every 0.2 s); `env={"KEY": None}` removes
+a key (e.g. FLWR_SUPEREXEC_TASK_POLL_INTERVAL, for Flower's default of 1 s). No flwr import here:
+the Flower executables are taken from the directory of this Python interpreter. `CpuMonitor`
+samples the CPU time of a deployment's processes (where a loopback round's time goes).
 """
 
 from __future__ import annotations
@@ -21,12 +26,14 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 from ltfed.errors import TransportError
-from ltfed.federated.flower import QUIET_ENV
+from ltfed.federated.flower import POLL_ENV, QUIET_ENV
 
 MARK = "LTFED_FLOWER_DEPLOYMENT"  # the environment variable every process of a deployment inherits
 
@@ -55,7 +62,8 @@ def marked_pids(marker: str) -> list[int]:
 class LoopbackDeployment:
     """SuperLink + SuperNodes on 127.0.0.1 under folder `base` (logs, certificates, keys, database,
     FLWR_HOME). `tls`: a CA and a server certificate (openssl), SuperNodes check it; `node_auth`
-    (needs tls): the SuperLink admits only registered SuperNode keys. `env`: extra environment."""
+    (needs tls): the SuperLink admits only registered SuperNode keys. `env`: extra environment
+    (a value None removes the key)."""
 
     def __init__(self, base: Path, *, tls: bool = False, node_auth: bool = False, env: dict | None = None,
                  connection: str = "local") -> None:
@@ -64,8 +72,9 @@ class LoopbackDeployment:
         self.base, self.tls, self.node_auth, self.connection = Path(base), tls, node_auth, connection
         self.marker = uuid.uuid4().hex
         self.bin = Path(sys.executable).parent  # the SuperLink and SuperNodes start flower-superexec & co from PATH
-        self.env = {**os.environ, **QUIET_ENV, "FLWR_HOME": str(self.base / "home"), MARK: self.marker,
-                    "OMP_NUM_THREADS": "1", **(env or {})}
+        merged = {**os.environ, **QUIET_ENV, **POLL_ENV, "FLWR_HOME": str(self.base / "home"), MARK: self.marker,
+                  "OMP_NUM_THREADS": "1", **(env or {})}
+        self.env = {k: v for k, v in merged.items() if v is not None}
         self.env["PATH"] = os.pathsep.join([str(self.bin), self.env.get("PATH", "")])
         self.port = 0
         self.certs: dict[str, Path] | None = None
@@ -75,7 +84,7 @@ class LoopbackDeployment:
     # ------------------------------------------------------------------ lifetime
 
     def __enter__(self) -> LoopbackDeployment:
-        from ltfed.federated.flower.cli import make_certificates, write_connection
+        from ltfed.federated.flower.files import make_certificates, write_connection
 
         self.base.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
@@ -148,7 +157,7 @@ class LoopbackDeployment:
 
     def make_node_key(self, name: str) -> Path:
         """A SuperNode key pair under base/keys; returns the public key (register it with `register`)."""
-        from ltfed.federated.flower.cli import make_node_key
+        from ltfed.federated.flower.files import make_node_key
 
         return make_node_key(self.base / "keys" / name)
 
@@ -178,3 +187,65 @@ class LoopbackDeployment:
 
 def have_tls_tools() -> bool:
     return bool(shutil.which("openssl") and shutil.which("ssh-keygen"))
+
+
+def program(pid: int) -> str:
+    """The program a process runs: `flwr-clientapp` for `python .../flwr-clientapp ...`."""
+    args = (Path("/proc") / str(pid) / "cmdline").read_bytes().split(b"\0")
+    name = Path(args[0].decode()).name  # "" for a zombie
+    return Path(args[1].decode()).name if name.startswith("python") and len(args) > 1 and args[1] else name
+
+
+class CpuMonitor:
+    """CPU seconds (user + system) of a deployment's processes by program, sampled from /proc every
+    `interval_s` in a thread (a process that exits keeps its last sample: under interval_s of its
+    time is missed). Whenever `mark()`'s value changes, the totals are kept in `marks[value]`."""
+
+    def __init__(self, marker: str, *, mark: Callable[[], object] = lambda: None, interval_s: float = 0.1) -> None:
+        self.marker, self.mark, self.interval_s = marker, mark, interval_s
+        self.cpu: dict[int, tuple[str, float]] = {}
+        self.marks: dict[object, dict[str, float]] = {}
+        self._checked: set[int] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> CpuMonitor:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+
+    def totals(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for name, seconds in self.cpu.values():
+            out[name] = out.get(name, 0.0) + seconds
+        return out
+
+    def _sample(self) -> None:
+        needle, tick = f"{MARK}={self.marker}".encode(), os.sysconf("SC_CLK_TCK")
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            pid = int(entry.name)
+            try:
+                if pid not in self.cpu:
+                    if pid in self._checked:  # read each new process's environment once
+                        continue
+                    self._checked.add(pid)
+                    if needle not in (entry / "environ").read_bytes().split(b"\0"):
+                        continue
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                name = program(pid) or self.cpu.get(pid, ("?",))[0]  # an exited (zombie) process has no cmdline
+                self.cpu[pid] = (name, (int(fields[11]) + int(fields[12])) / tick)  # utime + stime
+            except (OSError, IndexError):
+                continue
+        key = self.mark()
+        if key not in self.marks:
+            self.marks[key] = self.totals()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            self._sample()

@@ -7,9 +7,11 @@ import json
 import sys
 from pathlib import Path
 
-from ltfed.config import load_config, to_dict
+from ltfed.cli.common import run_config_from_args
 from ltfed.errors import LtfedError
-from ltfed.pipeline import RunConfig, run_models
+
+# Nothing here imports torch at module level: `ltfed --help`, `ltfed topology show` and `ltfed flower
+# certs` stay fast; each command imports what it runs.
 
 DEMO_CONFIG = {
     # ~19k frames: small enough that the whole demo runs in a few minutes on 2 CPU cores
@@ -18,41 +20,20 @@ DEMO_CONFIG = {
     "model": {"fusion": {"hidden_dim": 128, "joint_dim": 256}},
     "train": {"epochs": 4},
     # decentralised: DPASGD over a ring of the 11 Gaia regions, 1 local step per round, as many
-    # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.simulator.silo_train_config);
+    # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.silo.silo_train_config);
     # the global model is scored on the validation (selection) and test episodes every 30 of the 150 rounds
-    "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1, "eval_every": 30},
+    "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1,
+                   "monitor": {"eval_every": 30}},
 }
 # LTTD, the simple temporal heads (GRU, concat-MLP), a single-frame CNN on the same backbone, and the
 # trivial baselines every table shows
 DEMO_MODELS = ("lttd", "gru", "concat_mlp", "single_frame", "steering_ar", "previous_steering", "constant")
 # held-out episodes every demo model drives in closed loop (about 5 s per model and episode)
 DEMO_DRIVE_EPISODES = 1
-# `ltfed train --<key>` is a shortcut for --set federation.<key>=...
-FEDERATION_FLAGS = ("scenario", "topology", "overlay", "rounds", "local_steps", "transport")
-
-
-def _run_config(args, base=None):
-
-    overrides = list(args.set or [])
-    for key in FEDERATION_FLAGS:
-        value = getattr(args, key, None)
-        if value is not None:
-            overrides.append(f"federation.{key}={json.dumps(value)}")
-    if getattr(args, "data", None):
-        overrides.append(f"data.source={json.dumps(args.data)}")
-    if getattr(args, "windowing", None):
-        overrides.append(f"data.windowing={json.dumps(args.windowing)}")
-    if getattr(args, "name", None):
-        overrides.append(f"name={json.dumps(args.name)}")
-    if getattr(args, "out", None):
-        overrides.append(f"out_dir={json.dumps(args.out)}")
-    if getattr(args, "models", None):
-        overrides.append(f"models={json.dumps(args.models.split(','))}")
-    return load_config(RunConfig, getattr(args, "config", None), overrides, base=base)
-
-
 def cmd_demo(args) -> int:
-    run = _run_config(args, base={"name": "demo", "models": list(DEMO_MODELS), **DEMO_CONFIG})
+    from ltfed.pipeline import run_models
+
+    run = run_config_from_args(args, base={"name": "demo", "models": list(DEMO_MODELS), **DEMO_CONFIG})
     run_models(run, command="ltfed demo", progress=not args.no_progress)
     if run.data.source == "embedded":  # then every model drives the car through a held-out episode
         from ltfed.deploy.drive import drive_table
@@ -79,10 +60,15 @@ def cmd_train(args) -> int:
         config_path = Path(args.resume) / "config.json"
         if not config_path.is_file():
             raise CheckpointError(f"cannot resume {args.resume}: it holds no config.json")
-        base = json.loads(config_path.read_text())
-    run = _run_config(args, base=base)
-    if run.federation.transport == "distributed":  # one torchrun rank per silo; rank 0 writes the run directory
-        from ltfed.federated.distributed import run_ranked
+        from ltfed.config import to_dict
+        from ltfed.runs import read_run_config
+
+        base = to_dict(read_run_config(args.resume))
+    run = run_config_from_args(args, base=base)
+    from ltfed.pipeline import run_models
+
+    if run.federation.transport.kind == "distributed":  # one torchrun rank per silo; rank 0 writes the run directory
+        from ltfed.launch import run_ranked
 
         return run_ranked(run, command="ltfed " + " ".join(args.argv), progress=not args.no_progress,
                           resume=bool(args.resume))
@@ -104,11 +90,12 @@ def cmd_eval(args) -> int:
 
 
 def cmd_params(args) -> int:
+    from ltfed.config import to_dict
     from ltfed.models import build
 
-    run = _run_config(args)
+    run = run_config_from_args(args)
     model = build(run.model)
-    report = model.parameter_report() if hasattr(model, "parameter_report") else {"trainable": model.count_parameters()}
+    report = model.parameter_report()
     print(json.dumps({"model": to_dict(run.model), **report}, indent=2))
     return 0
 
@@ -157,20 +144,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="comma-separated checkpoint names to evaluate (default: every one)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
-    from ltfed.deploy.cli import add_precision, register as register_deploy
+    from ltfed.cli.deploy import add_precision, register as register_deploy
 
     add_precision(p)
     register_deploy(sub)
-    from ltfed.federated.topology_cli import register as register_topology
+    from ltfed.cli.topology import register as register_topology
 
     register_topology(sub)
-    from ltfed.data.cli import register as register_data
+    from ltfed.cli.data import register as register_data
 
     register_data(sub)
-    from ltfed.experiments.cli import register as register_experiment
+    from ltfed.cli.experiments import register as register_experiment
 
     register_experiment(sub)
-    from ltfed.federated.flower.cli import register as register_flower
+    from ltfed.cli.flower import register as register_flower
 
     register_flower(sub)
     p = sub.add_parser("params", help="trainable parameters versus the fully parameterised interaction")

@@ -11,7 +11,7 @@ def cmd_export(args) -> int:
     calibration = None
     if args.int8:
         from ltfed.deploy.export import select_checkpoints
-        from ltfed.pipeline import run_splits
+        from ltfed.runs import run_splits
 
         select_checkpoints(args.run_dir, models)  # a wrong folder or name fails before the data are loaded
         calibration = run_splits(args.run_dir, progress=not args.no_progress, windowed=False)[1].train

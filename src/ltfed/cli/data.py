@@ -120,10 +120,7 @@ def format_inspect(info: dict[str, Any]) -> str:
 
 def plot_group(recording: DrivingRecording, ids: list[int], title: str, path: Path, *, tiles: int = 16) -> None:
     """A PNG: a contact sheet of `tiles` frames spread over the episodes, and the steering histogram."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ltfed.plots import save_png, subplots
 
     bounds = dict(zip(recording.episode_ids().tolist(), recording.episode_bounds()))
     index = np.concatenate([np.arange(*bounds[e]) for e in ids])
@@ -135,7 +132,7 @@ def plot_group(recording: DrivingRecording, ids: list[int], title: str, path: Pa
     for k, i in enumerate(picks):
         r, c = divmod(k, cols)
         sheet[r * (h + 2):r * (h + 2) + h, c * (w + 2):c * (w + 2) + w] = recording.frames[i]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [1.6, 1]})
+    fig, (left, right) = subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [1.6, 1]})
     left.imshow(sheet)
     left.set_axis_off()
     left.set_title(f"{title}: {len(picks)} of {len(index)} frames")
@@ -143,9 +140,7 @@ def plot_group(recording: DrivingRecording, ids: list[int], title: str, path: Pa
     right.set_xlabel("steering (rad)")
     right.set_ylabel("frames")
     right.set_title("steering")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    save_png(fig, path, dpi=100)
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:

@@ -17,7 +17,6 @@ from ltfed.errors import ConfigError
 from ltfed.federated.cycle_time import DEFAULT_COMPUTE_MS, DEFAULT_MODEL_BITS, CycleTimeConfig, cycle_time_ms
 from ltfed.federated.overlays import OVERLAYS, Overlay, build_overlay
 from ltfed.federated.topology import TOPOLOGY_DIR_ENV, Topology, load_topology
-from ltfed.io import atomic_path
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -113,16 +112,13 @@ def format_report(report: dict[str, Any]) -> str:
 def plot_overlay(topology: Topology, overlay: Overlay, path: str | Path, *, title: str = "") -> None:
     """A PNG map: underlay links in grey, overlay edges (arrows when directed) in colour; nodes at
     (lon, lat) when known, else a spring layout of the underlay."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ltfed.plots import save_png, subplots
 
     if topology.coords is not None:
         pos = np.array([(lon, lat) for lat, lon in topology.coords])
     else:
         pos = spring_layout(topology.n_nodes, [(l.u, l.v) for l in topology.links])
-    fig, ax = plt.subplots(figsize=(9, 6))
+    fig, ax = subplots(figsize=(9, 6))
     for link in topology.links:
         ax.plot(*pos[[link.u, link.v]].T, color="0.85", linewidth=0.6, zorder=1)
     for i, j in overlay.edges:
@@ -143,9 +139,7 @@ def plot_overlay(topology: Topology, overlay: Overlay, path: str | Path, *, titl
     else:
         ax.set_axis_off()
     ax.set_title(title or f"{topology.name}: {overlay.name}")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_png(fig, path)
 
 
 # --- the command ------------------------------------------------------------------------------

@@ -1,0 +1,135 @@
+"""`FederationConfig`: how silos train together (the `[federation]` section of a run's config).
+
+`ltfed.train.loop.TrainConfig` still sets the optimiser, learning rate and batch shape; each
+silo's share of it is `ltfed.federated.silo.silo_train_config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from ltfed.checks import check_at_least, check_between, check_choice, check_positive
+from ltfed.errors import ConfigError
+from ltfed.federated.partition import GIVEN, PARTITION_SCHEMES
+
+SCENARIOS = ("cll", "sfl", "dfl")
+LR_SCALINGS = ("auto", "none")
+TRANSPORTS = ("simulator", "distributed")
+SFL_ALGORITHMS = ("fedavg", "fedprox")
+MODEL_SELECTIONS = ("best_val", "last")
+ENGINES = ("auto", "loop", "batched")
+BACKENDS = ("auto", "gloo", "nccl")
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """`federation.monitor.*`: what a run watches, keeps and returns. Changing it never changes what a
+    silo trains, so a resumed run may change it."""
+
+    eval_every: int = 1  # rounds between evaluations of the global model (validation and test)
+    # which global model a run returns: "best_val" (the evaluated round with the lowest validation RMSE,
+    # pooled over the validation episodes; in a real federation each silo scores its own and reports
+    # sums) | "last" (the final round's)
+    model_selection: str = "best_val"
+    checkpoint_every: int = 5  # rounds between resumable states (0: none)
+
+    def __post_init__(self) -> None:
+        check_at_least("federation.monitor.eval_every", self.eval_every, 1)
+        check_choice("federation.monitor.model_selection", self.model_selection, MODEL_SELECTIONS)
+        check_at_least("federation.monitor.checkpoint_every", self.checkpoint_every, 0, note="(0: none)")
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """`federation.transport.*`: where the rounds run and how parameters travel. Every transport runs
+    the same rounds (`ltfed.federated.rounds`), so this never changes the result."""
+
+    # simulator (every silo in this process) | distributed (DFL, one torchrun rank per silo,
+    # ltfed.federated.distributed); SFL on Flower has its own apps (ltfed.federated.flower)
+    kind: str = "simulator"
+    timeout_s: float = 300.0  # distributed: the bound on every exchange and on joining
+    backend: str = "auto"  # distributed: auto (gloo; nccl with a GPU per rank) | gloo | nccl
+
+    def __post_init__(self) -> None:
+        check_choice("federation.transport.kind", self.kind, TRANSPORTS)
+        check_positive("federation.transport.timeout_s", self.timeout_s, unit="seconds")
+        check_choice("federation.transport.backend", self.backend, BACKENDS)
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """`federation.cost.*`: the inputs of the cycle-time model (Marfoq et al.; `ltfed.federated.cycle_time`).
+    None: the model's real size, and a local step timed on this machine."""
+
+    model_bits: float | None = None
+    compute_ms: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.model_bits is not None:
+            check_positive("federation.cost.model_bits", self.model_bits)
+        if self.compute_ms is not None:
+            check_between("federation.cost.compute_ms", self.compute_ms, 0, float("inf"))
+
+
+@dataclass(frozen=True)
+class FederationConfig:
+    """How silos train together. `train` (TrainConfig) still sets the optimiser, lr and batch shape.
+
+    The top-level keys are the algorithm: they decide the parameters a run ends with. What does not
+    (`monitor`, `transport`, `cost`) sits in its own section."""
+
+    # old flat keys -> their section (a run directory written before the sections is read as before)
+    MOVED_KEYS: ClassVar[dict[str, str]] = {
+        "eval_every": "monitor.eval_every", "model_selection": "monitor.model_selection",
+        "checkpoint_every": "monitor.checkpoint_every", "timeout_s": "transport.timeout_s",
+        "backend": "transport.backend", "model_bits": "cost.model_bits", "compute_ms": "cost.compute_ms",
+        "transport": "transport.kind"}
+
+    scenario: str = "cll"  # cll (centralised: ltfed.train.loop) | sfl (server) | dfl (decentralised gossip)
+    algorithm: str = "fedavg"  # sfl: fedavg | fedprox
+    topology: str = "gaia"  # a name, a .gml path or synthetic:N (ltfed.federated.topology)
+    overlay: str = "ring"  # dfl: ring | mst | mbst | matcha | complete | star
+    rounds: int = 0  # communication rounds (0: the data budget of train.epochs, see `rounds_for_epochs`)
+    # u: optimiser steps per silo between aggregations. On the demo world fewer, staler mixes cost more
+    # accuracy than the extra communication rounds cost time (README "Federated learning" measures u)
+    local_steps: int = 1
+    # a silo's local batch, in runs (0: ceil(train.runs_per_batch / silos), so that all silos'
+    # batches together are about the centralised batch); see `silo_train_config`
+    silo_runs_per_batch: int = 0
+    lr_scaling: str = "auto"  # auto: silo lr = train.lr * sqrt(train batch / silo batch) for rmsprop/adam | none
+    partition: str = "condition"  # condition (non-IID, the paper's) | iid | dirichlet | given (the data's silos)
+    dirichlet_alpha: float = 0.5
+    participation: float = 1.0  # sfl: fraction of silos with λ_i = 1 each round (at least one)
+    fedprox_mu: float = 0.01
+    weight_by_data: bool = False  # sfl: weight silos by their number of frames (the paper: equal)
+    # loop (the reference) | batched (vmap over silos; frozen backbone) | auto: the same parameters either
+    # way (tested), but each keeps its own resumable optimiser state
+    engine: str = "auto"
+    seed: int = 0
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+
+    def __post_init__(self) -> None:
+        check_choice("federation.scenario", self.scenario, SCENARIOS)
+        check_choice("federation.algorithm", self.algorithm, SFL_ALGORITHMS)
+        check_choice("federation.partition", self.partition, PARTITION_SCHEMES + (GIVEN,))
+        check_at_least("federation.rounds", self.rounds, 0, note="(0: from train.epochs)")
+        check_at_least("federation.local_steps", self.local_steps, 1)
+        check_at_least("federation.silo_runs_per_batch", self.silo_runs_per_batch, 0, note="(0: automatic)")
+        check_choice("federation.lr_scaling", self.lr_scaling, LR_SCALINGS)
+        check_choice("federation.engine", self.engine, ENGINES)
+        check_between("federation.participation", self.participation, 0, 1, include_low=False, include_high=True)
+        check_positive("federation.dirichlet_alpha", self.dirichlet_alpha)
+        check_at_least("federation.fedprox_mu", self.fedprox_mu, 0)
+        if self.transport.kind == "distributed" and self.scenario != "dfl":
+            raise ConfigError(f"federation.transport.kind = distributed runs DFL only, not {self.scenario!r}: set "
+                              "federation.scenario = dfl, or federation.transport.kind = simulator")
+
+    def algorithm_keys(self) -> dict[str, Any]:
+        """The config without its `monitor`, `transport` and `cost` sections, as JSON-able values: what
+        every silo (rank, resumed run) must agree on."""
+        values = dataclasses.asdict(self)
+        return {k: v for k, v in values.items() if k not in ("monitor", "transport", "cost")}

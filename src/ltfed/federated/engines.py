@@ -1,0 +1,241 @@
+"""The engines that run every silo's local steps in one process (the simulator's; one-silo
+`LoopEngine`s are also what a torch.distributed rank or a Flower ClientApp runs).
+
+`LoopEngine` is the readable reference: one module and one torch.optim optimiser per silo.
+`BatchedEngine` stacks all silos' parameters `(silos, ...)`, runs one vmap-ped forward/backward
+and element-wise optimisers over the stacked tensors; a test shows both end with the same
+parameters. Both satisfy `Engine`.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Protocol
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call, grad_and_value, vmap
+
+from ltfed.data.windows import RunBatch
+from ltfed.errors import ConfigError
+from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, fedprox_penalty,
+                                        stack_states, unstack_state)
+from ltfed.federated.config import FederationConfig
+from ltfed.federated.rounds import Proximal
+from ltfed.federated.silo import BatchStream
+from ltfed.models.steering import SteeringModel
+from ltfed.train.loop import TrainConfig, gradient_step, make_optimizer, masked_mse
+
+
+class Engine(Protocol):
+    """What the round protocol needs from an engine: local steps, and every silo's state stacked."""
+
+    def local_steps(self, steps: int, lr: float, prox: Proximal | None) -> list[float]:
+        """`steps` optimiser steps on every silo at learning rate `lr`; each silo's mean loss."""
+
+    def stacked_state(self) -> StackedState:
+        """Every silo's state dict stacked: name -> (silos, *shape)."""
+
+    def load_stacked(self, stacked: StackedState) -> None:
+        """Set every silo's state from a stacked one (after aggregation or mixing)."""
+
+    def optimizer_state(self) -> dict[str, Tensor]:
+        """Every silo's optimiser state as flat tensors (saved with the resumable state)."""
+
+    def load_optimizer_state(self, flat: dict[str, Tensor]) -> None:
+        """Inverse of `optimizer_state`."""
+
+
+class LoopEngine:
+    """Reference engine: one module and one torch.optim optimiser per silo, stepped in a Python loop."""
+
+    def __init__(self, template: SteeringModel, streams: list[BatchStream], train: TrainConfig) -> None:
+        self.models = [copy.deepcopy(template) for _ in streams]
+        self.optimizers = [make_optimizer(train, [p for p in m.parameters() if p.requires_grad]) for m in self.models]
+        self.streams = streams
+        self.grad_clip = train.grad_clip
+
+    def local_steps(self, steps: int, lr: float, prox: Proximal | None) -> list[float]:
+        """`steps` optimiser steps on every silo; each silo's mean loss."""
+        return [self._silo_steps(i, steps, lr, prox) for i in range(len(self.models))]
+
+    def _silo_steps(self, silo: int, steps: int, lr: float, prox: Proximal | None) -> float:
+        model, optimizer = self.models[silo], self.optimizers[silo]
+        model.train()
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        params = [p for p in model.parameters() if p.requires_grad]
+        losses = []
+        for _ in range(steps):
+            loss = masked_mse(model, next(self.streams[silo]))
+            objective = loss
+            if prox is not None:
+                own = {k: v for k, v in model.named_parameters() if v.requires_grad}
+                objective = loss + fedprox_penalty(own, {k: prox.anchor[k] for k in own}, prox.mu)
+            gradient_step(optimizer, objective, params, self.grad_clip)
+            losses.append(loss.item())
+        return float(np.mean(losses))
+
+    def stacked_state(self) -> StackedState:
+        return stack_states([m.state_dict() for m in self.models])
+
+    def optimizer_state(self) -> dict[str, Tensor]:
+        """Every silo's torch.optim state as flat tensors `silo<i>/<param>/<key>`."""
+        flat = {}
+        for i, optimizer in enumerate(self.optimizers):
+            for index, entries in optimizer.state_dict()["state"].items():
+                for key, value in entries.items():
+                    flat[f"silo{i}/{index}/{key}"] = torch.as_tensor(value).clone()
+        return flat
+
+    def load_optimizer_state(self, flat: dict[str, Tensor]) -> None:
+        for i, optimizer in enumerate(self.optimizers):
+            state: dict[int, dict[str, Tensor]] = {}
+            for name, value in flat.items():
+                silo, index, key = name.split("/")
+                if silo == f"silo{i}":
+                    state.setdefault(int(index), {})[key] = value
+            optimizer.load_state_dict({"state": state, "param_groups": optimizer.state_dict()["param_groups"]})
+
+    def load_stacked(self, stacked: StackedState) -> None:
+        for i, model in enumerate(self.models):
+            model.load_state_dict(unstack_state(stacked, i))
+
+
+class _LossOnTokens(nn.Module):
+    """forward(tokens, steering, valid, target_mask, rollout) -> the model's masked MSE: what vmap
+    differentiates per silo."""
+
+    def __init__(self, model: SteeringModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor, target_mask: Tensor,
+                rollout: Tensor | None) -> Tensor:
+        return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens, target_mask,
+                                               rollout))
+
+
+SILOS_PER_PASS = 64  # silos in one vmap pass (more only grows the working set beyond the caches)
+
+
+class BatchedEngine:
+    """All silos at once: parameters stacked (S, ...), one `vmap`-ped forward/backward per step over
+    every silo's batch, element-wise optimisers over the stacked tensors (exactly one optimiser per silo).
+
+    It trains on cached backbone features (or on steering alone), so the backbone must be frozen:
+    batch statistics of a trainable BatchNorm would depend on how padding is batched. Everything
+    not trained (the frozen backbone, buffers) is therefore the same in every silo and is kept
+    once, shared by all silos (`vmap` in_dims None), not copied S times.
+    """
+
+    def __init__(self, template: SteeringModel, streams: list[BatchStream], train: TrainConfig) -> None:
+        if template.encodes_while_training:
+            raise ConfigError("federation.engine = batched trains on cached features: set model.backbone.frozen = "
+                              "true, or use federation.engine = loop")
+        self.module = _LossOnTokens(copy.deepcopy(template)).train()
+        n = len(streams)
+        state = self.module.state_dict()
+        trainable = {f"model.{k}" for k, p in template.named_parameters() if p.requires_grad}
+        self.params = {k: v.detach().unsqueeze(0).repeat(n, *[1] * v.dim()) for k, v in state.items() if k in trainable}
+        self.shared = {k: v.detach().clone() for k, v in state.items() if k not in trainable}
+        self.n_silos = n
+        self.keys = list(state)
+        self.streams = streams
+        self.grad_clip = train.grad_clip
+        self.optimizer = _stacked_optimizer(train)
+        self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
+        self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0 if self.rollout else None),
+                          randomness="different")
+
+    def _chunked_grad(self, tokens: Tensor, steering: Tensor, valid: Tensor, targets: Tensor,
+                      rollout: Tensor | None) -> tuple[dict[str, Tensor], Tensor]:
+        """Per-silo gradients and losses, `SILOS_PER_PASS` silos per vmap pass: the working set stays
+        bounded, so the cost of a round grows linearly with the number of silos."""
+        n = steering.shape[0]
+        grads, losses = [], []
+        for start in range(0, n, SILOS_PER_PASS):
+            part = slice(start, start + SILOS_PER_PASS)
+            g, loss = self._grad({k: v[part] for k, v in self.params.items()},
+                                 self.shared, tokens[part], steering[part], valid[part], targets[part],
+                                 None if rollout is None else rollout[part])
+            grads.append(g)
+            losses.append(loss)
+        if len(grads) == 1:
+            return grads[0], losses[0]
+        return {k: torch.cat([g[k] for g in grads]) for k in grads[0]}, torch.cat(losses)
+
+    def _loss(self, params, shared, tokens, steering, valid, targets, rollout):
+        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, rollout))
+
+    def local_steps(self, steps: int, lr: float, prox: Proximal | None) -> list[float]:
+        self.optimizer.lr = lr
+        losses = []
+        for _ in range(steps):
+            batches = [next(stream) for stream in self.streams]
+            tokens = torch.stack([b.tokens for b in batches]) if batches[0].tokens is not None else None
+            steering = torch.stack([b.steering_rad for b in batches])
+            valid = torch.stack([b.valid for b in batches])
+            targets = torch.stack([b.target_valid for b in batches])  # honours each silo's target mask
+            rollout = torch.stack([b.rollout for b in batches]) if self.rollout else None
+            if tokens is None:  # a model that reads no frames: vmap needs a tensor, any will do
+                tokens = torch.zeros(len(batches), 1)
+            grads, loss = self._chunked_grad(tokens, steering, valid, targets, rollout)
+            if prox is not None:
+                for k in grads:
+                    grads[k] = grads[k] + prox.mu * (self.params[k] - prox.anchor[k.removeprefix("model.")])
+            if self.grad_clip > 0:
+                _clip_per_silo(grads, self.grad_clip)
+            self.optimizer.step(self.params, grads)
+            losses.append(loss)
+        return torch.stack(losses).mean(dim=0).tolist()
+
+    def optimizer_state(self) -> dict[str, Tensor]:
+        return self.optimizer.state_dict()
+
+    def load_optimizer_state(self, flat: dict[str, Tensor]) -> None:
+        self.optimizer.load_state_dict(flat)
+
+    def stacked_state(self) -> StackedState:
+        """name -> (S, *shape); the shared entries as broadcast views (no copies)."""
+        def stacked(k: str) -> Tensor:
+            if k in self.params:
+                return self.params[k]
+            return self.shared[k].unsqueeze(0).expand(self.n_silos, *self.shared[k].shape)
+
+        return {k.removeprefix("model."): stacked(k) for k in self.keys}
+
+    def load_stacked(self, stacked: StackedState) -> None:
+        """Load the trained entries; the shared ones are equal in every silo and stay as they are."""
+        for k in self.params:
+            self.params[k].copy_(stacked[k.removeprefix("model.")])
+
+
+def _stacked_optimizer(train: TrainConfig):
+    # the same hyper-parameters as make_optimizer's torch.optim optimisers
+    if train.optimizer == "rmsprop":
+        return StackedRMSprop(lr=train.lr, alpha=0.99, eps=1e-8, momentum=train.momentum,
+                              weight_decay=train.weight_decay)
+    if train.optimizer == "sgd":
+        return StackedSGD(lr=train.lr, momentum=train.momentum, weight_decay=train.weight_decay)
+    return StackedAdam(lr=train.lr, weight_decay=train.weight_decay)
+
+
+def _clip_per_silo(grads: dict[str, Tensor], max_norm: float) -> None:
+    """torch.nn.utils.clip_grad_norm_ applied to each silo's gradients separately, in place."""
+    first = next(iter(grads.values()))
+    squared = sum(g.double().pow(2).reshape(g.shape[0], -1).sum(dim=1) for g in grads.values())
+    coef = (max_norm / (squared.sqrt() + 1e-6)).clamp(max=1.0).to(first.dtype)
+    for g in grads.values():
+        g.mul_(coef.view(-1, *[1] * (g.dim() - 1)))
+
+
+ENGINES = {"loop": LoopEngine, "batched": BatchedEngine}
+
+
+def resolve_engine(fed: FederationConfig, model: SteeringModel) -> str:
+    """`auto`: batched where it applies (frozen backbone or no images), else the loop engine."""
+    if fed.engine != "auto":
+        return fed.engine
+    return "loop" if model.encodes_while_training else "batched"

@@ -1,0 +1,178 @@
+"""The round protocol: what happens in a federated round, written once for every transport.
+
+Per round `RoundProtocol.plan` says the learning rate, who takes part (SFL: the participation
+λ drawn from the federation's one rng), which consensus matrix DFL mixes with (the overlay's A,
+or this round's A_t for a time-varying overlay), and whether the global model is evaluated;
+`proximal` gives FedProx's anchor, `combine` applies the aggregation to the silos' stacked
+states (SFL `fedavg_round`, DFL `mix`: the pure functions of `ltfed.federated.algorithms`), and
+`entry` builds the round's log line. `initial_model` is the one initialisation every silo
+starts from.
+
+The transports only move tensors and call this module: the in-process simulator
+(`ltfed.federated.simulator`, every silo's state stacked), torch.distributed
+(`ltfed.federated.distributed`, one silo per rank: it mixes its own row of `plan.matrix`) and
+Flower (`ltfed.federated.flower.app`: the server combines the replies).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ltfed.errors import ConfigError
+from ltfed.federated.algorithms import StackedState, draw_participation, fedavg_round, mix
+from ltfed.federated.config import FederationConfig
+from ltfed.models import ModelConfig, SteeringModel, build
+from ltfed.train.loop import TrainConfig, learning_rate_factor
+
+if TYPE_CHECKING:
+    from ltfed.federated.overlays import Overlay
+
+
+def initial_model(config: ModelConfig, seed: int) -> SteeringModel:
+    """The model every silo starts from (one initialisation, as in FedAvg and DPASGD): built right
+    after `torch.manual_seed(seed)` (`train.seed`), so every transport and process builds the same."""
+    torch.manual_seed(seed)
+    return build(config)
+
+
+def round_learning_rate(train: TrainConfig, fed: FederationConfig, round_index: int) -> float:
+    """The learning rate of round `round_index` (0-based): the schedule over rounds × local steps."""
+    return train.lr * learning_rate_factor(train, round_index * fed.local_steps, fed.rounds * fed.local_steps)
+
+
+@dataclass(frozen=True)
+class Proximal:
+    """FedProx's proximal term (μ/2)·||θ − anchor||² on a silo's local loss: `anchor` is the global
+    model's parameters (name -> tensor) at the start of the round."""
+
+    anchor: dict[str, Tensor]
+    mu: float
+
+
+@dataclass(frozen=True)
+class Mixing:
+    """The overlay as DFL mixes with it: a fixed consensus matrix `matrix` (S, S), or `sampler(round,
+    rng) -> A_t` for a time-varying overlay (MATCHA draws its matchings every round)."""
+
+    matrix: Tensor | None = None
+    sampler: Callable[[int, np.random.Generator], np.ndarray] | None = None
+
+    def __post_init__(self) -> None:
+        if (self.matrix is None) == (self.sampler is None):
+            raise ConfigError("Mixing takes a consensus matrix or a per-round sampler, exactly one")
+        if self.matrix is not None:
+            object.__setattr__(self, "matrix", torch.as_tensor(self.matrix, dtype=torch.float64).clone())
+
+    @classmethod
+    def of(cls, overlay: "Overlay") -> "Mixing":
+        """An overlay's mixing: its per-round draw when it has matchings (MATCHA), else its A."""
+        if overlay.matchings:
+            return cls(sampler=overlay.sample_matrix)
+        return cls(matrix=torch.from_numpy(overlay.A))
+
+    def for_round(self, round_index: int, rng: np.random.Generator) -> Tensor:
+        """A_t (S, S) float64 of round `round_index` (a sampler draws from `rng`)."""
+        if self.sampler is None:
+            return self.matrix
+        return torch.as_tensor(self.sampler(round_index, rng), dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class RoundPlan:
+    """What round `index` (0-based; logged as `number` = index + 1) does."""
+
+    index: int
+    lr: float
+    evaluates: bool  # the global model is scored (validation, test) after this round
+    participation: Tensor | None = None  # SFL: λ (S,), the silos whose models the server averages
+    matrix: Tensor | None = None  # DFL: A_t (S, S) float64, the consensus matrix mixed with
+
+    @property
+    def number(self) -> int:
+        return self.index + 1
+
+
+class RoundProtocol:
+    """The rounds of one federated run (SFL or DFL), for `n_silos` silos.
+
+    mixing: DFL's overlay (required for DFL); weights: SFL's per-silo aggregation weights (None:
+    equal, the paper's). All randomness of the protocol (participation, A_t) comes from one
+    `default_rng(fed.seed)`, `rng`, drawn in round order: every transport draws the same, and a
+    resumed run restores it (`ltfed.federated.state`).
+    """
+
+    def __init__(self, fed: FederationConfig, train: TrainConfig, n_silos: int, *, mixing: Mixing | None = None,
+                 weights: Tensor | None = None) -> None:
+        if fed.scenario not in ("sfl", "dfl"):
+            raise ConfigError(f"a federated round runs sfl or dfl, not {fed.scenario!r} "
+                              f"(CLL: ltfed.train.loop.train_model)")
+        if fed.scenario == "dfl" and mixing is None:
+            raise ConfigError("federation: DFL needs a consensus matrix (an overlay)")
+        if fed.rounds < 1:
+            raise ConfigError("federation.rounds must be >= 1 here (0 is resolved from train.epochs by "
+                              "ltfed.federated.run: rounds_for_epochs)")
+        if mixing is not None and mixing.matrix is not None and tuple(mixing.matrix.shape) != (n_silos, n_silos):
+            raise ConfigError(f"federation: the consensus matrix must be ({n_silos}, {n_silos}) for {n_silos} silos, "
+                              f"got {tuple(mixing.matrix.shape)}")
+        self.fed, self.train, self.n_silos = fed, train, n_silos
+        self.mixing, self.weights = mixing, weights
+        self.rng = np.random.default_rng(fed.seed)
+
+    @property
+    def rounds(self) -> int:
+        return self.fed.rounds
+
+    def plan(self, round_index: int) -> RoundPlan:
+        """Round `round_index`'s plan; draws this round's randomness from `rng` (call once per round, in order)."""
+        fed = self.fed
+        evaluates = (round_index + 1) % fed.monitor.eval_every == 0 or round_index + 1 == fed.rounds
+        lr = round_learning_rate(self.train, fed, round_index)
+        if fed.scenario == "sfl":
+            return RoundPlan(round_index, lr, evaluates,
+                             participation=draw_participation(self.rng, self.n_silos, fed.participation))
+        return RoundPlan(round_index, lr, evaluates, matrix=self.mixing.for_round(round_index, self.rng))
+
+    def proximal(self, global_model: nn.Module) -> Proximal | None:
+        """FedProx's anchor for this round (a copy of the global parameters), or None (FedAvg, DFL)."""
+        if self.fed.scenario != "sfl" or self.fed.algorithm != "fedprox":
+            return None
+        return Proximal({k: v.detach().clone() for k, v in global_model.named_parameters()}, self.fed.fedprox_mu)
+
+    def combine(self, stacked: StackedState, plan: RoundPlan) -> StackedState:
+        """The aggregation of the silos' trained states `(S, ...)`: SFL's weighted average of the
+        participants (every silo receives it), or DFL's mixing θ_i ← Σ_j A_ij θ_j."""
+        if plan.participation is not None:
+            return fedavg_round(stacked, self.weights, plan.participation)
+        return mix(stacked, plan.matrix)
+
+    def saves_state(self, completed_rounds: int) -> bool:
+        """Whether the resumable state is written after `completed_rounds` rounds."""
+        every = self.fed.monitor.checkpoint_every
+        return every > 0 and (completed_rounds % every == 0 or completed_rounds == self.fed.rounds)
+
+    @staticmethod
+    def entry(plan: RoundPlan, losses: list[float], started: float, **metrics: Any) -> dict[str, Any]:
+        """The round's log line: round number, lr, the silos' mean training loss, `metrics`, and the
+        seconds since `started` (a `time.perf_counter()`)."""
+        return {"round": plan.number, "lr": plan.lr, "train_loss": float(np.mean(losses)), **metrics,
+                "seconds": time.perf_counter() - started}
+
+
+class BestRound:
+    """The global model of the evaluated round with the lowest validation score so far (ties: the earlier;
+    the score is `ltfed.train.loop.validation_scores`'s `val_score`, kept as `val_rmse`)."""
+
+    def __init__(self) -> None:
+        self.round, self.val_rmse, self.state = 0, math.inf, None
+
+    def offer(self, round_number: int, val_score: float, model: nn.Module) -> None:
+        if val_score < self.val_rmse:  # a NaN never wins
+            self.round, self.val_rmse = round_number, float(val_score)
+            self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
