@@ -315,7 +315,8 @@ def print_flower_floor(sfl: list[dict], start: dict) -> None:
           "sleeps: this also hides most of the server's 3 s pulls of `before`) and its 0.5 s checks for the "
           f"ClientApp's reply. The rest is CPU work, {total_after:.1f} CPU s per round: a new ClientApp process per "
           f"message ({clientapp:.2f} CPU s each, {alone:.2f} s of it starting Python and importing flwr and torch), "
-          "and one RPC per Flower object at every hop (each tensor of the model is its own object)")
+          "and one RPC per Flower object at every hop (after: one object per dtype of the packed model; "
+          "before: one per tensor)")
 
 
 def main() -> None:

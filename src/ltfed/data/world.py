@@ -63,12 +63,9 @@ class WorldConfig:
     segment (lengths, radii, angles).
 
     Why `fps` = 2: the car covers 2.5-5 m between frames, about the driver's 4 m look-ahead, so
-    each frame shows a new stretch of road the steering history cannot extrapolate. Measured on
-    the default world, the held-out RMSE of a linear predictor on the previous 5 steering angles
-    is 0.49 x std(steering) at 2 fps but 0.25 at 3 fps, 0.11 at 5 fps and 0.04 at 10 fps (where
-    steering is so smooth the history alone predicts it); adding the current frame's geometry
-    (curvature ahead, lateral offset, heading error) cuts that RMSE to 0.35 x at 2 fps.
-    The 5-frame history then spans 2.5 s, over which the lag and driver-noise state (invisible
+    each frame shows a new stretch of road the steering history cannot extrapolate, while at 10 fps
+    steering is so smooth the history alone predicts it (README "Making LTTD earn its place"
+    gives the linear fit's RMSE per frame rate). The 5-frame history then spans 2.5 s, over which the lag and driver-noise state (invisible
     in a single frame) still matter.
     """
 

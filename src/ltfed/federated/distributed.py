@@ -106,8 +106,8 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
     else:
         missing = [name for name in LAUNCH_ENV if name not in os.environ]
         if missing:
-            raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch every "
-                              f"rank with torchrun (README 'Run a real federation'), or use transport = simulator")
+            raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch "
+                              f"every rank with torchrun (README 'Run a real federation'), or use kind = simulator")
         world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
         backend = resolve_backend(transport.backend, int(os.environ.get("LOCAL_RANK", "0")))
     if world != n_silos:
@@ -147,8 +147,8 @@ def _guard(peer: Peer, what: str) -> Iterator[None]:
         yield
     except RuntimeError as error:  # torch.distributed's DistBackendError / DistError are RuntimeErrors
         raise TransportError(f"rank {peer.rank}: {what} failed ({_first_line(error)}): a peer rank exited or did not "
-                             f"answer within federation.transport.timeout_s = {peer.timeout_s:g} s; see the other ranks' "
-                             f"errors") from None
+                             f"answer within federation.transport.timeout_s = {peer.timeout_s:g} s; see the other "
+                             f"ranks' errors") from None
 
 
 # --------------------------------------------------------------------------- plain functions
