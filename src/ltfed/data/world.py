@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from ltfed.checks import check_at_least, check_between, check_positive
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, DataError
 
@@ -138,7 +139,7 @@ def _normalise(value: Any, default: Any) -> Any:
 
 
 def _fail(field: str, message: str) -> None:
-    raise ConfigError(f"WorldConfig.{field}: {message}")
+    raise ConfigError(f"data.world.{field}: {message}")
 
 
 def validate_config(config: WorldConfig) -> None:
@@ -148,8 +149,7 @@ def validate_config(config: WorldConfig) -> None:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int):
             _fail(name, f"must be an integer, got {value!r}")
-        if value < low:
-            _fail(name, f"must be >= {low}, got {value}")
+        check_at_least(f"data.world.{name}", value, low)
     positive = [
         "fps", "lane_width_m", "max_lateral_accel_mps2", "dash_length_m", "dash_gap_m", "wheelbase_m",
         "max_steering_rad", "lookahead_m", "driver_noise_tau_s", "sim_dt_s", "camera_height_m",
@@ -161,10 +161,9 @@ def validate_config(config: WorldConfig) -> None:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             _fail(name, f"must be a finite number, got {value!r}")
-        if name in positive and value <= 0:
-            _fail(name, f"must be > 0, got {value}")
-        if value < 0:
-            _fail(name, f"must be >= 0, got {value}")
+        if name in positive:
+            check_positive(f"data.world.{name}", value)
+        check_at_least(f"data.world.{name}", value, 0)
     ranges = {
         "straight_length_m": 0.0, "curve_radius_m": 1e-9, "curve_angle_deg": 1e-9,
         "transition_length_m": 0.0, "speed_mps": 1e-9, "steering_lag_s": 1e-9,
@@ -176,14 +175,11 @@ def validate_config(config: WorldConfig) -> None:
             _fail(name, f"must be a (low, high) pair of numbers, got {value!r}")
         if value[0] < low or value[1] < value[0]:
             _fail(name, f"needs {low} <= low <= high, got {value!r}")
-    if config.mirrored_fraction > 1:
-        _fail("mirrored_fraction", f"must be in [0, 1], got {config.mirrored_fraction}")
+    check_between("data.world.mirrored_fraction", config.mirrored_fraction, 0, 1, include_high=True)
     if config.fps * config.sim_dt_s > 1.0:
         _fail("sim_dt_s", f"must not exceed the frame interval 1/fps = {1 / config.fps:.4g} s")
-    if config.horizontal_fov_deg >= 170:
-        _fail("horizontal_fov_deg", f"must be < 170, got {config.horizontal_fov_deg}")
-    if config.camera_pitch_deg >= 45:
-        _fail("camera_pitch_deg", f"must be < 45, got {config.camera_pitch_deg}")
+    check_between("data.world.horizontal_fov_deg", config.horizontal_fov_deg, 0, 170, include_low=False)
+    check_between("data.world.camera_pitch_deg", config.camera_pitch_deg, 0, 45)
     for name, allowed in (("times_of_day", TIMES_OF_DAY), ("weathers", WEATHERS)):
         value = getattr(config, name)
         if not isinstance(value, tuple) or not value or any(v not in allowed for v in value):

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ltfed.checks import check_at_least, check_between, check_positive
 from ltfed.errors import ConfigError, DataError
 
 if TYPE_CHECKING:  # overlays.py imports this module; only the type is needed here
@@ -95,16 +96,13 @@ class CycleTimeConfig:
 
     def __post_init__(self) -> None:
         for field in ("model_bits", "access_up_bps", "access_down_bps"):
-            value = getattr(self, field)
-            if not (math.isfinite(value) and value > 0):
-                raise ConfigError(f"cycle time: {field} must be a positive number, got {value}")
-        if self.core_capacity_bps is not None and not (math.isfinite(self.core_capacity_bps)
-                                                       and self.core_capacity_bps > 0):
-            raise ConfigError(f"cycle time: core_capacity_bps must be positive or None, got {self.core_capacity_bps}")
-        if not (math.isfinite(self.compute_ms) and self.compute_ms >= 0):
-            raise ConfigError(f"cycle time: compute_ms must be >= 0, got {self.compute_ms}")
-        if int(self.local_steps) != self.local_steps or self.local_steps < 1:
+            check_positive(f"cycle time: {field}", getattr(self, field))
+        if self.core_capacity_bps is not None:
+            check_positive("cycle time: core_capacity_bps", self.core_capacity_bps)
+        check_between("cycle time: compute_ms", self.compute_ms, 0, math.inf)
+        if int(self.local_steps) != self.local_steps:
             raise ConfigError(f"cycle time: local_steps must be an integer >= 1, got {self.local_steps}")
+        check_at_least("cycle time: local_steps", self.local_steps, 1)
 
     @property
     def local_ms(self) -> float:
