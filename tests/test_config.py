@@ -239,3 +239,14 @@ def test_the_algorithm_keys_leave_out_what_never_changes_the_parameters():
 
     assert base.algorithm_keys() == watched.algorithm_keys()
     assert base.algorithm_keys() != FederationConfig(scenario="dfl", local_steps=2).algorithm_keys()
+
+
+@pytest.mark.parametrize("name", ["../../x", "/abs", "", ".", "..", "a/b", "a\\b", " padded"])
+def test_a_run_name_must_be_one_folder_inside_out_dir(name):
+    with pytest.raises(ConfigError, match="is not a run name"):
+        RunConfig(name=name)
+
+
+def test_every_model_name_is_checked_before_anything_runs():
+    with pytest.raises(ConfigError, match=r"models: unknown 'nope'; valid: \["):
+        load_config(RunConfig, overrides=["models=['lttd', 'nope']"])

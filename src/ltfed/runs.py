@@ -7,12 +7,13 @@ import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from ltfed.checks import check_choice
 from ltfed.config import from_dict, rename_moved_keys
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig, Splits, load_recording, split_episodes, windowed_splits
 from ltfed.errors import CheckpointError, ConfigError
 from ltfed.federated.config import FederationConfig
-from ltfed.models import ModelConfig
+from ltfed.models import MODELS, ModelConfig
 from ltfed.train.loop import TrainConfig
 
 
@@ -27,11 +28,21 @@ class RunConfig:
     federation: FederationConfig = field(default_factory=FederationConfig)
 
     def __post_init__(self) -> None:
+        check_run_name(self.name)
+        for name in self.models:  # every name before anything is trained or written
+            check_choice("models", name, sorted(MODELS))
         trains_lttd = "lttd" in (self.models or (self.model.name,))
         if trains_lttd and self.model.fusion.history_provenance and self.train.history_rollout_fraction == 0:
             raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0: "
                               "a model never trained on its own predictions cannot read them as its own")
 
+
+
+def check_run_name(name: str) -> None:
+    """A run's name is one folder inside `out_dir`: not empty, not "." or "..", no path separator."""
+    if not name or name in (".", "..") or any(c in name for c in "/\\\0") or name != name.strip():
+        raise ConfigError(f"name: {name!r} is not a run name: use one folder name inside out_dir (letters, digits, "
+                          f"'-', '_', '.'; no path separators, not '.' or '..')")
 
 
 def read_run_config(run_dir: str | Path) -> RunConfig:
