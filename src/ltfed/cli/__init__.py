@@ -54,12 +54,7 @@ def cmd_demo(args) -> int:
 
 def cmd_train(args) -> int:
     base = None
-    if args.resume:
-        from ltfed.errors import CheckpointError
-
-        config_path = Path(args.resume) / "config.json"
-        if not config_path.is_file():
-            raise CheckpointError(f"cannot resume {args.resume}: it holds no config.json")
+    if args.resume:  # read_run_config: one CheckpointError for a folder without (valid) config.json
         from ltfed.config import to_dict
         from ltfed.runs import read_run_config
 

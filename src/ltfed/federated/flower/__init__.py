@@ -116,6 +116,10 @@ def payload_bytes(state: dict[str, Tensor]) -> int:
     return sum(v.numel() * v.element_size() for v in state.values())
 
 
+def _dtype_name(tensor: Tensor) -> str:
+    return str(tensor.dtype).removeprefix("torch.")  # "float32", "int64": the packed arrays' keys
+
+
 def pack_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
     """A state dict as one flat array per dtype (`{"float32": (P,), "int64": (Q,)}`, entries in the
     state dict's order): Flower sends every array of a record as its own object, with its own RPCs
@@ -124,7 +128,7 @@ def pack_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
 
     groups: dict[str, list[Tensor]] = {}
     for value in state.values():
-        groups.setdefault(str(value.dtype).removeprefix("torch."), []).append(value.detach().reshape(-1))
+        groups.setdefault(_dtype_name(value), []).append(value.detach().reshape(-1))
     return {dtype: torch.cat(parts) for dtype, parts in groups.items()}
 
 
@@ -132,7 +136,7 @@ def unpack_state(packed: dict[str, Tensor], like: dict[str, Tensor]) -> dict[str
     """Inverse of `pack_state`, given a state dict `like` of the same model (names, shapes, dtypes)."""
     needed: dict[str, int] = {}
     for value in like.values():
-        dtype = str(value.dtype).removeprefix("torch.")
+        dtype = _dtype_name(value)
         needed[dtype] = needed.get(dtype, 0) + value.numel()
     sizes = {dtype: int(array.numel()) for dtype, array in packed.items()}
     if sizes != needed:
@@ -141,7 +145,7 @@ def unpack_state(packed: dict[str, Tensor], like: dict[str, Tensor]) -> dict[str
     offsets = dict.fromkeys(packed, 0)
     out = {}
     for name, value in like.items():
-        dtype = str(value.dtype).removeprefix("torch.")
+        dtype = _dtype_name(value)
         start, offsets[dtype] = offsets[dtype], offsets[dtype] + value.numel()
-        out[name] = packed[dtype][start:offsets[dtype]].view(value.shape).clone()
+        out[name] = packed[dtype][start:offsets[dtype]].view(value.shape)  # views: the caller loads or stacks them
     return out
