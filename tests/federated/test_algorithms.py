@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load, save
@@ -16,11 +16,13 @@ from ltfed.federated.algorithms import (
     broadcast,
     consensus_distance,
     dpasgd_should_mix,
+    draw_availability,
     fedavg,
     fedavg_round,
     fedprox_gradient,
     fedprox_penalty,
     flatten,
+    mask_consensus,
     mix,
     stack_states,
     unflatten,
@@ -332,3 +334,111 @@ def test_adam_counts_steps_per_parameter_like_torch():
         theirs.step()
     for k in start:
         torch.testing.assert_close(stacked[k][0], reference[k].detach())
+
+
+# --- who takes part: availability and the consensus matrix over the present silos ---------------
+
+def random_consensus(n: int, seed: int) -> torch.Tensor:
+    """A row-stochastic (n, n) float64 matrix with a positive diagonal and some zero weights."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.rand(n, n, generator=g, dtype=torch.float64) * (torch.rand(n, n, generator=g) < 0.5)
+    A += torch.eye(n, dtype=torch.float64)
+    return A / A.sum(dim=1, keepdim=True)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_mask_consensus_is_row_stochastic_over_the_present_and_identity_for_the_absent(seed):
+    A = random_consensus(7, seed)
+    present = torch.from_numpy(np.random.default_rng(seed).random(7) < 0.6)
+    masked = mask_consensus(A, present)
+    torch.testing.assert_close(masked.sum(dim=1), torch.ones(7, dtype=torch.float64))
+    assert (masked >= 0).all()
+    for i in range(7):
+        if not present[i]:
+            assert torch.equal(masked[i], torch.eye(7, dtype=torch.float64)[i])  # keeps its model
+        else:
+            assert (masked[i, ~present] == 0).all()  # nobody mixes an absent silo's model
+            if (A[i, ~present] == 0).all():
+                assert torch.equal(masked[i], A[i])  # lost no neighbour: its row, bit for bit
+            elif (masked[i, present] != 0).sum() > 1:  # renormalised over the present in-neighbours
+                kept = A[i] * present
+                torch.testing.assert_close(masked[i], kept / kept.sum())
+
+
+def test_mask_consensus_on_a_ring_by_hand():
+    A = ring_matrix(4).double()  # silo i mixes itself and i-1, half each
+    masked = mask_consensus(A, torch.tensor([True, False, True, True]))
+    expected = torch.tensor([[0.5, 0, 0, 0.5],  # silo 0's in-neighbour 3 is present: unchanged
+                             [0, 1, 0, 0],      # absent: keeps its model
+                             [0, 0, 1, 0],      # its only in-neighbour (1) is absent: alone, keeps its own
+                             [0, 0, 0.5, 0.5]], dtype=torch.float64)
+    assert torch.equal(masked, expected)
+
+
+def test_mask_consensus_with_every_silo_present_is_A_bit_for_bit():
+    A = random_consensus(5, 0)
+    assert torch.equal(mask_consensus(A, torch.ones(5, dtype=torch.bool)), A)
+    assert torch.equal(mix(random_stacked(5), mask_consensus(A, torch.ones(5, dtype=torch.bool)))["w"],
+                       mix(random_stacked(5), A)["w"])
+
+
+def test_mask_consensus_of_the_star_average_is_the_average_of_the_present():
+    J = torch.full((4, 4), 0.25, dtype=torch.float64)
+    present = torch.tensor([True, True, False, True])
+    stacked = random_stacked(4)
+    mixed = mix(stacked, mask_consensus(J, present))
+    torch.testing.assert_close(mixed["b"][0], stacked["b"][present].mean(dim=0))
+    assert torch.equal(mixed["b"][2], stacked["b"][2])
+
+
+def test_mask_consensus_refuses_mismatched_shapes():
+    with pytest.raises(ValueError, match="present"):
+        mask_consensus(torch.eye(3), torch.ones(4, dtype=torch.bool))
+
+
+def test_availability_is_one_draw_of_independent_silos_and_no_draw_when_everyone_is_up():
+    rng = np.random.default_rng(5)
+    up = draw_availability(rng, 6, 0.7)
+    assert torch.equal(up, torch.from_numpy(np.random.default_rng(5).random(6) < 0.7))
+    untouched = np.random.default_rng(5)
+    assert draw_availability(untouched, 6, 1.0).all()
+    assert untouched.random() == np.random.default_rng(5).random()  # nothing was drawn
+    many = torch.stack([draw_availability(rng, 100, 0.3) for _ in range(50)]).double().mean()
+    assert abs(float(many) - 0.3) < 0.03
+    with pytest.raises(ValueError, match=r"\(0, 1\]"):
+        draw_availability(rng, 3, 0.0)
+
+
+@pytest.mark.parametrize("stacked_cls, torch_cls, kwargs", OPTIMIZER_CASES,
+                         ids=[f"{c.__name__}-{i}" for i, (c, _, _) in enumerate(OPTIMIZER_CASES)])
+def test_a_silo_absent_from_a_step_is_a_silo_whose_own_optimiser_was_not_called(stacked_cls, torch_cls, kwargs):
+    """Masked stacked steps = torch.optim per silo, stepped only when the silo is active (its own
+    momentum, moments and Adam's bias-correction clock)."""
+    active = torch.tensor([[1, 0, 1], [0, 0, 1], [1, 1, 1], [1, 0, 0], [0, 1, 1], [1, 1, 0]], dtype=torch.bool)
+    start = {k: v.float() for k, v in random_stacked(n_silos=3).items()}
+    stacked = {k: v.clone() for k, v in start.items()}
+    opt = stacked_cls(**kwargs)
+    for step in range(len(active)):
+        opt.step(stacked, quadratic_grads(stacked, step), active[step])
+    for silo in range(3):
+        params = {k: v[silo].clone().requires_grad_() for k, v in start.items()}
+        reference = torch_cls(list(params.values()), **kwargs)
+        for step in range(len(active)):
+            if not active[step, silo]:
+                continue
+            grads = quadratic_grads({k: v.detach() for k, v in params.items()}, step)
+            for k, p in params.items():
+                p.grad = grads[k]
+            reference.step()
+        for k in start:
+            torch.testing.assert_close(stacked[k][silo], params[k].detach(), rtol=1e-5, atol=1e-6, msg=f"{silo} {k}")
+
+
+def test_an_all_active_mask_steps_exactly_like_no_mask():
+    params = {k: v.float() for k, v in random_stacked(n_silos=3).items()}
+    masked = {k: v.clone() for k, v in params.items()}
+    plain, with_mask = StackedAdam(lr=0.01), StackedAdam(lr=0.01)
+    for step in range(3):
+        plain.step(params, quadratic_grads(params, step))
+        with_mask.step(masked, quadratic_grads(masked, step), torch.ones(3, dtype=torch.bool))
+    assert all(torch.equal(params[k], masked[k]) for k in params)

@@ -11,6 +11,8 @@ in-process simulator, Flower, torch.distributed) only move tensors and never app
   `fedprox_penalty`);
 - decentralised FL (DFL): `mix` (gossip θ_i ← Σ_j A_ij θ_j) and `dpasgd_should_mix`, the
   schedule of DPASGD (`eq:skipbatch_DFL`); `consensus_distance` measures how far silos disagree;
+- who takes part in a round: `draw_availability` (each silo up independently) and
+  `mask_consensus` (A restricted to the silos present: absent rows e_i, present rows renormalised);
 - `StackedSGD`, `StackedAdam`, `StackedRMSprop`: element-wise optimisers over stacked tensors,
   exactly one torch.optim optimiser (defaults: no nesterov/amsgrad/centered) per silo.
 
@@ -202,6 +204,16 @@ def draw_participation(rng: np.random.Generator, n_silos: int, fraction: float) 
     return participation
 
 
+def draw_availability(rng: np.random.Generator, n_silos: int, probability: float) -> Tensor:
+    """up (n_silos,) bool: each silo is up independently with `probability`, from ONE `rng.random(n_silos)`
+    draw; at probability 1 nothing is drawn, so a run where every silo is always up draws what it drew before."""
+    if not 0 < probability <= 1:
+        raise ValueError(f"availability probability must be in (0, 1], got {probability}")
+    if probability == 1:
+        return torch.ones(n_silos, dtype=torch.bool)
+    return torch.from_numpy(rng.random(n_silos) < probability)
+
+
 def fedavg_round(stacked: StackedState, weights: Tensor | None = None,
                  participation: Tensor | None = None) -> StackedState:
     """One server round: aggregate with `fedavg`, then send the global model to EVERY silo.
@@ -258,6 +270,33 @@ def mix(stacked: StackedState, A: Tensor) -> StackedState:
     if tuple(A.shape) != (n, n):
         raise ValueError(f"consensus matrix must have shape ({n}, {n}) for {n} silos, got {tuple(A.shape)}")
     return unflatten(A.to(dtype=flat.dtype, device=flat.device) @ flat, spec)
+
+
+def mask_consensus(A: Tensor, present: Tensor) -> Tensor:
+    """A (S, S) restricted to the silos `present` (S,) bool this round, float64 (S, S).
+
+    An absent silo neither sends nor mixes: its row is e_i (it keeps its model) and no present row
+    weighs it. A present silo's row is renormalised over its present in-neighbours and itself
+    (a row that lost no weight is A's row, bit for bit); a present silo with no present in-neighbour
+    (or whose present weights do not sum to a positive number) keeps its own model, row e_i. With
+    every silo present this is A itself. For a non-negative A the result is row-stochastic.
+    """
+    A = torch.as_tensor(A, dtype=torch.float64)
+    present = torch.as_tensor(present, dtype=torch.bool)
+    n = A.shape[0]
+    if tuple(A.shape) != (n, n) or tuple(present.shape) != (n,):
+        raise ValueError(f"mask_consensus needs A (S, S) and present (S,), got {tuple(A.shape)} and "
+                         f"{tuple(present.shape)}")
+    if bool(present.all()):
+        return A
+    keep = present[:, None] & present[None, :]  # (S, S): weight of j in i's row kept iff both are present
+    masked = torch.where(keep, A, torch.zeros_like(A))
+    lost = ((A != 0) & ~keep).any(dim=1)  # (S,) rows that lost a weight
+    total = masked.sum(dim=1, keepdim=True)  # (S, 1)
+    others = ((masked != 0) & ~torch.eye(n, dtype=torch.bool)).any(dim=1)  # a present in-neighbour is left
+    renormalised = torch.where(lost[:, None], masked / torch.where(total > 0, total, torch.ones_like(total)), A)
+    alone = ~present | ~others | (total.squeeze(1) <= 0)
+    return torch.where(alone[:, None], torch.eye(n, dtype=torch.float64), renormalised)
 
 
 def mix_one(buffers: dict[int, Tensor], weights: Tensor) -> Tensor:
@@ -343,15 +382,35 @@ class StackedOptimizer:
         # L2 weight decay folded into the gradient, as torch.optim's SGD/Adam/RMSprop do.
         return grad.add(param, alpha=self.weight_decay) if self.weight_decay else grad
 
-    def step(self, params: dict[str, Tensor], grads: dict[str, Tensor | None]) -> None:
-        """Update `params` (`(S, *shape)` each) in place from `grads`; a missing/None grad is skipped."""
+    def step(self, params: dict[str, Tensor], grads: dict[str, Tensor | None], active: Tensor | None = None) -> None:
+        """Update `params` (`(S, *shape)` each) in place from `grads`; a missing/None grad is skipped.
+
+        active: `(S,)` bool, the silos that take this step (None: all). The others' parameters and
+        optimiser state are left exactly as they were, as if their own optimiser had not been called.
+        """
         self.n_steps += 1
+        active = None if active is None else torch.as_tensor(active, dtype=torch.bool)
+        idle = None if active is None or bool(active.all()) else ~active
+        if idle is not None:
+            for store in self.state.values():  # a counter saved shared by all silos (older states): one per silo
+                for name, value in store.items():
+                    if value.dim() == 0 and name in params:
+                        store[name] = value.repeat(params[name].shape[0])
+            kept_params = {name: param[idle].clone() for name, param in params.items()}
+            kept_state = {kind: {name: value[idle].clone() for name, value in store.items()}
+                          for kind, store in self.state.items()}
         with torch.no_grad():
             for name, param in params.items():
                 grad = grads.get(name)
                 if grad is None:
                     continue
                 self._update(name, param, self._decayed(param, grad.detach()))
+            if idle is not None:  # the idle silos' rows back; a buffer created by this step starts at 0 for them
+                for name, param in params.items():
+                    param[idle] = kept_params[name]
+                for kind, store in self.state.items():
+                    for name, value in store.items():
+                        value[idle] = kept_state[kind][name] if name in kept_state[kind] else 0
 
     def _update(self, name: str, param: Tensor, grad: Tensor) -> None:
         raise NotImplementedError
@@ -411,7 +470,7 @@ class StackedAdam(StackedOptimizer):
     m ← β₁ m + (1−β₁) g;  v ← β₂ v + (1−β₂) g²;  θ ← θ − lr/(1−β₁ᵗ) · m / (√v/√(1−β₂ᵗ) + ε)
     """
 
-    buffers = ("exp_avg", "exp_avg_sq", "step")  # step: per parameter, as torch.optim.Adam counts
+    buffers = ("exp_avg", "exp_avg_sq", "step")  # step (S,): per parameter and silo, as torch.optim.Adam counts
 
     def __init__(self, lr: float | Tensor = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8, weight_decay: float = 0.0) -> None:
@@ -425,10 +484,27 @@ class StackedAdam(StackedOptimizer):
         exp_avg_sq = self._buffer("exp_avg_sq", name, param)
         exp_avg.lerp_(grad, 1 - beta1)
         exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        t = int(self.state["step"].setdefault(name, torch.tensor(0, dtype=torch.int64)).add_(1))
-        step_size = self._lr_for(param) / (1 - beta1 ** t)
-        denom = (exp_avg_sq.sqrt() / (1 - beta2 ** t) ** 0.5).add_(self.eps)
+        steps = self._silo_steps(name, param.shape[0]).add_(1)  # (S,)
+        if bool((steps == steps[0]).all()):  # every silo on the same clock: plain floats, as torch.optim
+            t = int(steps[0])
+            step_size = self._lr_for(param) / (1 - beta1 ** t)
+            denom = (exp_avg_sq.sqrt() / (1 - beta2 ** t) ** 0.5).add_(self.eps)
+        else:  # silos that skipped steps (absent from rounds) correct with their own t
+            shape = (-1, *[1] * (param.dim() - 1))
+            bias1 = torch.tensor([1 - beta1 ** int(t) for t in steps], dtype=torch.float64).reshape(shape)
+            bias2 = torch.tensor([(1 - beta2 ** int(t)) ** 0.5 for t in steps], dtype=torch.float64).reshape(shape)
+            step_size = (self._lr_for(param) / bias1).to(param.dtype)
+            denom = (exp_avg_sq.sqrt() / bias2.to(param.dtype)).add_(self.eps)
         param.sub_(step_size * exp_avg / denom)
+
+    def _silo_steps(self, name: str, n_silos: int) -> Tensor:
+        """The (S,) step counter of parameter `name` (a state saved with one shared counter is spread to S)."""
+        store = self.state["step"]
+        if name not in store:
+            store[name] = torch.zeros(n_silos, dtype=torch.int64)
+        elif store[name].dim() == 0:
+            store[name] = store[name].repeat(n_silos)
+        return store[name]
 
 
 class StackedRMSprop(StackedOptimizer):
