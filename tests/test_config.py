@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from ltfed.config import apply_overrides, from_dict, load_config, to_dict
+from ltfed.config import apply_overrides, differences, from_dict, load_config, to_dict
 from ltfed.errors import ConfigError
 from ltfed.runs import RunConfig
 from ltfed.train.loop import TrainConfig
@@ -250,3 +250,11 @@ def test_a_run_name_must_be_one_folder_inside_out_dir(name):
 def test_every_model_name_is_checked_before_anything_runs():
     with pytest.raises(ConfigError, match=r"models: unknown 'nope'; valid: \["):
         load_config(RunConfig, overrides=["models=['lttd', 'nope']"])
+
+
+def test_differences_name_every_changed_leaf_and_nothing_else():
+    old = {"a": {"b": 1, "c": 2}, "d": [1, 2]}
+    assert differences(old, {"a": {"b": 1, "c": 3}, "d": [1, 2]}) == ["a.c: 2 -> 3"]
+    assert differences(old, {"a": {"b": 5, "c": 2}, "d": [2]}) == ["a.b: 1 -> 5", "d: [1, 2] -> [2]"]
+    assert differences(old, json.loads(json.dumps(old))) == []
+    assert differences({"a": 1}, {}) == ["a: 1 -> null"]

@@ -23,3 +23,11 @@ class CheckpointError(LtfedError):
 
 class TransportError(LtfedError):
     """A federation peer that cannot be reached: a rank exited, hung past the timeout, or never joined."""
+
+
+class RunFolderError(LtfedError):
+    """A run folder that another process is writing, that already holds a run, or that cannot be resumed."""
+
+
+class TrainingDiverged(LtfedError):
+    """The training loss became NaN or infinite: nothing of that model is saved."""

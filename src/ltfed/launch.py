@@ -19,15 +19,16 @@ from ltfed.pipeline import run_models
 from ltfed.runs import RunConfig, load_splits
 
 
-def run_ranked(run: RunConfig, *, command: str, progress: bool = True, resume: bool = False) -> int:
-    """This process's part of the run: rank 0 the whole job, the others their silo's training."""
-    if resume:
+def run_ranked(run: RunConfig, *, command: str, progress: bool = True, existing: str = "new") -> int:
+    """This process's part of the run: rank 0 the whole job (`existing` as in `run_models`), the others
+    their silo's training."""
+    if existing == "resume":
         raise ConfigError("--resume: a distributed run keeps no resumable state; start it again from round 0")
     rank = launched_rank()
     if rank is None:
         connect(run.federation.transport, -1)  # the ConfigError that says how to launch
     if rank == 0:
-        run_models(run, command=command, progress=progress)
+        run_models(run, command=command, progress=progress, existing=existing)
     else:
         with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
             run_worker(run)

@@ -22,12 +22,13 @@ from ltfed.config import to_dict
 from ltfed.data.splits import Splits
 from ltfed.data.windows import training_targets
 from ltfed.deploy.streaming import StreamingPredictor, autocast
-from ltfed.errors import ConfigError
+from ltfed.errors import ConfigError, RunFolderError
 from ltfed.federated.rounds import initial_model
 from ltfed.federated.state import read_federation_state
 from ltfed.io import append_jsonl, read_jsonl, write_json, write_text
 from ltfed.models import SteeringModel
-from ltfed.runs import RunConfig, load_splits, read_run_config, run_splits
+from ltfed.runfolder import RunFolder, describe
+from ltfed.runs import RunConfig, load_splits, read_run_config, resume_changes, run_splits
 from ltfed.tensorboard import ScalarWriter
 from ltfed.train.evaluate import HISTORY_MODES, EvalResult, evaluate, pooled_errors
 from ltfed.train.loop import train_model
@@ -114,13 +115,6 @@ def keep_log_lines(path: Path, keep) -> None:
     """Rewrite a JSONL log (atomically) with only the records for which keep(record) is true."""
     if path.is_file():
         write_text(path, "".join(json.dumps(r) + "\n" for r in read_jsonl(path) if keep(r)))
-
-
-def prepare_run_dir(run: RunConfig) -> Path:
-    run_dir = Path(run.out_dir) / run.name
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_json(run_dir / "config.json", to_dict(run))
-    return run_dir
 
 
 BACKENDS = ("torch", "onnxruntime")
@@ -249,34 +243,67 @@ def results_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def write_report(run_dir: Path, rows: list[dict[str, Any]], *, command: str, extra: str = "") -> str:
-    table = results_table(rows)
-    text = (f"# ltfed run `{run_dir.name}`\n\nCommand: `{command}`  \nHardware: {hardware()}\n\n"
+def write_report(run_dir: Path, rows: list[dict[str, Any]], *, command: str, extra: str = "",
+                 error: BaseException | None = None) -> str:
+    """report.md (and, for a finished run, results.json: its presence means the run finished); a failed
+    run's report says so first, with the error and the models finished before it."""
+    table = results_table(rows) if rows else "(no model finished)"
+    status = "finished" if error is None else (
+        "interrupted" if isinstance(error, KeyboardInterrupt) else f"**failed**: {error}")
+    text = (f"# ltfed run `{run_dir.name}`\n\nStatus: {status}  \nCommand: `{command}`  \nHardware: {hardware()}\n\n"
             f"Test split: held-out episodes; RMSE/MAE pooled over every test frame (radians).\n\n{table}\n{extra}")
     write_text(run_dir / "report.md", text)
-    write_json(run_dir / "results.json", rows)
+    if error is None:
+        write_json(run_dir / "results.json", rows)
     return table
 
 
-def run_models(run: RunConfig, *, command: str, progress: bool = True, resume: bool = False) -> list[dict[str, Any]]:
+def run_models(run: RunConfig, *, command: str, progress: bool = True, existing: str = "new") -> list[dict[str, Any]]:
     """The whole job: data, split, every model of `run.models` trained and evaluated, plots and
-    report under `<run.out_dir>/<run.name>/`; returns the summary rows (and prints the table)."""
+    report under `<run.out_dir>/<run.name>/`; returns the summary rows (and prints the table).
+
+    existing: what to do with a run already in that folder: "new" refuses it, "overwrite" replaces it,
+    "resume" continues it (finished models are kept, federated ones go on from their saved round; the
+    config may differ only in `ltfed.runs.RESUMABLE_KEYS`). The folder is locked for the whole job
+    (`ltfed.runfolder`) and nothing in it is written before the data has loaded."""
+    started = time.perf_counter()
+    run_dir = Path(run.out_dir) / run.name
+    with RunFolder.open(run_dir, command=command, mode=existing) as folder:
+        resume = existing == "resume" and folder.holds_run
+        if resume:
+            changed = resume_changes(read_run_config(run_dir), run)
+            if changed:
+                raise RunFolderError(f"--resume {run_dir}: a resumed run continues the same training, but this one "
+                                     f"changes {'; '.join(changed)}: start a new run (another --name) to change it")
+            print(f"resuming {run_dir}: {describe(folder.previous)}")
+        run, recording, splits = load_splits(run, progress=progress)
+        folder.start(to_dict(run))
+        if not resume:
+            (run_dir / "metrics.jsonl").unlink(missing_ok=True)
+        rows: list[dict[str, Any]] = []
+        try:
+            table, extra = _train_every_model(run, recording, splits, run_dir, rows, command=command,
+                                              progress=progress, resume=resume)
+        except BaseException as error:
+            write_report(run_dir, rows, command=command, error=error)
+            raise
+        folder.finish()
+    print(f"\n{table}\n{extra}\nwrote {run_dir}/ in {time.perf_counter() - started:.0f} s")
+    return rows
+
+
+def _train_every_model(run: RunConfig, recording, splits: Splits, run_dir: Path, rows: list[dict[str, Any]], *,
+                       command: str, progress: bool, resume: bool) -> tuple[str, str]:
+    """`run_models`' work inside the locked folder; appends each model's summary to `rows` as it finishes."""
     from ltfed.plots import plot_federated_curves, plot_test_episode, plot_training_curves
 
-    started = time.perf_counter()
-    run_dir = prepare_run_dir(run)
-    if not resume:
-        (run_dir / "metrics.jsonl").unlink(missing_ok=True)
-    run, recording, splits = load_splits(run, progress=progress)
     if run.data.windowing == "reference":
         ref, targets = run.data.reference_windowing, training_targets(splits.train)
         print(f"data: reference windowing: train/val/test cut into {splits.train.n_episodes}/{splits.val.n_episodes}/"
               f"{splits.test.n_episodes} chunks of up to {ref.chunk_len} frames; training targets one frame in "
               f"{ref.train_stride} ({int(targets.sum())} of {splits.train.n_frames} train frames)")
-    write_json(run_dir / "config.json", to_dict(run))
     print(f"data: {recording.n_frames} frames in {recording.n_episodes} episodes "
           f"(train {splits.train.n_episodes}, val {splits.val.n_episodes}, test {splits.test.n_episodes} episodes)")
-    rows = []
     for name in run.models or (run.model.name,):
         model_run = replace(run, model=replace(run.model, name=name))
         rows.append(train_and_evaluate(model_run, splits, run_dir, label=name, progress=progress, resume=resume))
@@ -292,6 +319,4 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, resume: b
         rep = lttd["parameter_report"]
         extra = (f"\nLTTD fusion: {rep['fusion']:,} parameters versus {rep['full_interaction']:,} for the fully "
                  f"parameterised interaction T (decomposition rate {rep['decomposition_rate']:,.0f}x).\n")
-    table = write_report(run_dir, rows, command=command, extra=extra)
-    print(f"\n{table}\n{extra}\nwrote {run_dir}/ in {time.perf_counter() - started:.0f} s")
-    return rows
+    return write_report(run_dir, rows, command=command, extra=extra), extra

@@ -1,5 +1,6 @@
 """A run's configuration (`RunConfig`: data, model, train, federation), read back from its folder
-(`read_run_config`), and the data it trains on (`load_splits`, `run_splits`)."""
+(`read_run_config`), what a resume may change of it (`resume_changes`), and the data it trains on
+(`load_splits`, `run_splits`)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ltfed.checks import check_choice
-from ltfed.config import from_dict, rename_moved_keys
+from ltfed.config import differences, from_dict, rename_moved_keys, to_dict
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig, Splits, load_recording, split_episodes, windowed_splits
 from ltfed.errors import CheckpointError, ConfigError
@@ -51,10 +52,36 @@ def read_run_config(run_dir: str | Path) -> RunConfig:
     if not path.is_file():
         raise CheckpointError(f"{run_dir} is not a run directory (no config.json)")
     try:
-        values = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
+        values = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError) as error:
         raise CheckpointError(f"{path}: not valid JSON ({error})") from None
-    return from_dict(RunConfig, rename_moved_keys(RunConfig, values))  # older runs' keys in today's places
+    if not isinstance(values, dict):
+        raise CheckpointError(f"{path}: expected a JSON object of config sections, got {type(values).__name__}")
+    try:
+        return from_dict(RunConfig, rename_moved_keys(RunConfig, values))  # older runs' keys in today's places
+    except ConfigError as error:
+        raise CheckpointError(f"{path}: {error}") from None
+
+
+# What a resumed run may change: where it is written, which models it trains, how long and how it
+# federates (rounds, transport), how often it saves, where its cache lives. Everything else would
+# change the training half-way through. The backbone's frame size is derived from the data.
+RESUMABLE_KEYS = ("name", "out_dir", "models", "federation.rounds", "federation.transport",
+                  "federation.monitor.checkpoint_every", "data.cache_dir", "model.backbone.image_height",
+                  "model.backbone.image_width")
+
+
+def resume_changes(stored: RunConfig | dict, new: RunConfig) -> list[str]:
+    """'key: old -> new' for every key `new` changes from the `stored` run that a resume may not change."""
+    old = stored if isinstance(stored, dict) else to_dict(stored)
+    return [line for line in differences(old, to_dict(new))
+            if not any(line.startswith((f"{key}:", f"{key}.")) for key in RESUMABLE_KEYS)]
+
+
+def in_folder(run: RunConfig, folder: str | Path) -> RunConfig:
+    """`run` written to `folder` itself (out_dir its parent, name its last part): a resume in place."""
+    folder = Path(folder).resolve()
+    return replace(run, out_dir=str(folder.parent), name=folder.name)
 
 
 def load_splits(run: RunConfig, *, progress: bool = True) -> tuple[RunConfig, DrivingRecording, Splits]:

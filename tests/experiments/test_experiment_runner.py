@@ -11,7 +11,7 @@ from ltfed.errors import ConfigError
 from ltfed.experiments.presets import TABLE2, Cell
 from ltfed.experiments.report import cell_text, format_stat, markdown_table
 from ltfed.experiments.runner import (PAPER_LAYOUT, CellRun, aggregate, decomposition_rows, finished_summary,
-                                      first_difference, plan, record_cell, table_row)
+                                      plan, record_cell, table_row)
 from ltfed.models import ModelConfig, build
 from ltfed.models.lttd import LTTDConfig
 
@@ -60,11 +60,6 @@ def test_closed_loop_of_a_model_that_reads_no_steering_prints_as_equal(tmp_path)
     assert row["reads_steering"] is False
     assert cell_text(row, "rmse_cl") == "=" and cell_text(row, "rmse_gt") == "0.0100"
     assert format_stat(aggregate([]), 4) == "-"
-
-
-def test_first_difference_names_the_first_differing_field():
-    assert first_difference({"a": {"b": 1, "c": 2}}, {"a": {"b": 1, "c": 3}}) == "a.c: 2 -> 3"
-    assert first_difference({"a": [1, 2]}, {"a": [1, 2]}) is None
 
 
 def test_a_run_directory_of_another_config_is_refused_naming_the_field(tmp_path):

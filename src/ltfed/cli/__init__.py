@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from ltfed.cli.common import run_config_from_args
-from ltfed.errors import LtfedError
+from ltfed.errors import ConfigError, LtfedError
 
 # Nothing here imports torch at module level: `ltfed --help`, `ltfed topology show` and `ltfed flower
 # certs` stay fast; each command imports what it runs.
@@ -34,7 +34,7 @@ def cmd_demo(args) -> int:
     from ltfed.pipeline import run_models
 
     run = run_config_from_args(args, base={"name": "demo", "models": list(DEMO_MODELS), **DEMO_CONFIG})
-    run_models(run, command="ltfed demo", progress=not args.no_progress)
+    run_models(run, command="ltfed demo", progress=not args.no_progress, existing=existing(args))
     if run.data.source == "embedded":  # then every model drives the car through a held-out episode
         from ltfed.deploy.drive import drive_table
         from ltfed.io import write_text
@@ -52,22 +52,33 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def existing(args) -> str:
+    """What a run does with a run already in its folder (`run_models`' `existing`)."""
+    return "resume" if getattr(args, "resume", None) else "overwrite" if args.overwrite else "new"
+
+
 def cmd_train(args) -> int:
     base = None
     if args.resume:  # read_run_config: one CheckpointError for a folder without (valid) config.json
         from ltfed.config import to_dict
         from ltfed.runs import read_run_config
 
+        if args.name or args.out or args.overwrite:
+            raise ConfigError("--resume RUN_DIR continues RUN_DIR in place: drop --name, --out and --overwrite")
         base = to_dict(read_run_config(args.resume))
     run = run_config_from_args(args, base=base)
+    if args.resume:
+        from ltfed.runs import in_folder
+
+        run = in_folder(run, args.resume)
     from ltfed.pipeline import run_models
 
+    command = "ltfed " + " ".join(args.argv)
     if run.federation.transport.kind == "distributed":  # one torchrun rank per silo; rank 0 writes the run directory
         from ltfed.launch import run_ranked
 
-        return run_ranked(run, command="ltfed " + " ".join(args.argv), progress=not args.no_progress,
-                          resume=bool(args.resume))
-    run_models(run, command="ltfed " + " ".join(args.argv), progress=not args.no_progress, resume=bool(args.resume))
+        return run_ranked(run, command=command, progress=not args.no_progress, existing=existing(args))
+    run_models(run, command=command, progress=not args.no_progress, existing=existing(args))
     return 0
 
 
@@ -107,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--name", help="run name: outputs go to <out>/<name>/")
             p.add_argument("--out", help="output folder (default runs)")
             p.add_argument("--no-progress", action="store_true", help="no progress bars")
+            p.add_argument("--overwrite", action="store_true", help="replace the run already in <out>/<name>/ "
+                           "(without it such a run is never touched)")
 
     p = sub.add_parser("demo", help="embedded world -> train LTTD and baselines -> table and report")
     common(p)

@@ -7,7 +7,7 @@ Layout under the experiment folder `out` (default `runs/experiments/<name>/<budg
     <name>.md .csv .json .png  the table (`ltfed.experiments.report`)
 
 A run directory with `results.json` is finished and is read back, not re-run; one without is
-resumed by `run_models(resume=True)` (finished models are kept, federated ones continue from
+resumed by `run_models(existing="resume")` (finished models are kept, federated ones continue from
 their last saved round). A run directory whose `cell.json` holds another config is an error,
 so a table never mixes settings.
 """
@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ltfed.config import load_config, to_dict
+from ltfed.config import differences, load_config, to_dict
 from ltfed.errors import ConfigError
 from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, METHODS, METRICS, Cell,
                                        Table, budget_overrides)
@@ -147,17 +147,6 @@ def _comparable(run: RunConfig) -> dict[str, Any]:
     return values
 
 
-def first_difference(old: Any, new: Any, where: str = "") -> str | None:
-    """'key.sub: old -> new' for the first differing leaf of two JSON values, or None if equal."""
-    if isinstance(old, dict) and isinstance(new, dict):
-        for key in sorted(set(old) | set(new)):
-            found = first_difference(old.get(key), new.get(key), f"{where}.{key}" if where else key)
-            if found:
-                return found
-        return None
-    return None if old == new else f"{where}: {json.dumps(old)} -> {json.dumps(new)}"
-
-
 def finished_summary(cell_run: CellRun) -> dict[str, Any] | None:
     """The summary of a finished run (None if it has not finished); ConfigError if its directory holds
     a run of another config."""
@@ -165,9 +154,9 @@ def finished_summary(cell_run: CellRun) -> dict[str, Any] | None:
     cell_path = run_dir / CELL_FILE
     if cell_path.is_file():
         stored = json.loads(cell_path.read_text())["config"]
-        diff = first_difference(stored, json.loads(json.dumps(_comparable(cell_run.run))))
+        diff = differences(stored, json.loads(json.dumps(_comparable(cell_run.run))))
         if diff:
-            raise ConfigError(f"{run_dir} was run with another config ({diff}); pass --out to write the "
+            raise ConfigError(f"{run_dir} was run with another config ({diff[0]}); pass --out to write the "
                               f"experiment elsewhere, or delete that folder to re-run it")
     results = run_dir / RESULTS_FILE
     if not (cell_path.is_file() and results.is_file()):
@@ -185,7 +174,7 @@ def record_cell(cell_run: CellRun, experiment: str) -> None:
 def _run_cell(cell_run: CellRun, *, experiment: str, command: str, progress: bool) -> dict[str, Any]:
     cell_run.run_dir.mkdir(parents=True, exist_ok=True)
     record_cell(cell_run, experiment)
-    return run_models(cell_run.run, command=command, progress=progress, resume=True)[0]
+    return run_models(cell_run.run, command=command, progress=progress, existing="resume")[0]
 
 
 # ----------------------------------------------------------------------------- aggregation
@@ -360,5 +349,5 @@ def _frame_size(data: DataConfig) -> tuple[int, int]:
     return data.reader.image_height, data.reader.image_width
 
 
-__all__ = ["CellRun", "ExperimentResult", "aggregate", "decomposition_rows", "first_difference", "plan",
+__all__ = ["CellRun", "ExperimentResult", "aggregate", "decomposition_rows", "plan",
            "run_table", "table_row"]

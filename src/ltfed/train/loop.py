@@ -20,7 +20,7 @@ from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
 from ltfed.checks import check_at_least, check_between, check_choice, check_positive
-from ltfed.errors import DataError
+from ltfed.errors import DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
 
@@ -199,6 +199,13 @@ def validation_scores(model: SteeringModel, validation: DrivingRecording, config
     return {**scores, "val_closed_loop_rmse": closed, "val_score": score}
 
 
+def check_finite_loss(loss: float, where: str, lr: float) -> None:
+    """TrainingDiverged (one line, and nothing of the model is saved) once the loss is NaN or infinite."""
+    if not math.isfinite(loss):
+        raise TrainingDiverged(f"{where}: the training loss is {loss} at lr {lr:g}: training diverged (lower "
+                               f"train.lr, or set train.grad_clip); nothing of this model was saved")
+
+
 def train_model(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None,
                 config: TrainConfig, *, progress: bool = True, log: Callable[[dict], None] | None = None,
                 label: str = "train") -> TrainResult:
@@ -237,8 +244,9 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * learning_rate_factor(config, step, total_steps)
             loss = masked_mse(model, batch)
-            gradient_step(optimizer, loss, parameters, config.grad_clip)
             losses.append(loss.item())
+            check_finite_loss(losses[-1], f"{label}: epoch {epoch + 1}, step {step + 1}", group["lr"])
+            gradient_step(optimizer, loss, parameters, config.grad_clip)
             step += 1
             if len(losses) % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-10:]):.4f}")
