@@ -150,3 +150,13 @@ def test_a_garbage_config_json_is_one_line_naming_the_file(run_dir, capsys, garb
     assert run_cli(*argv, "--no-progress")[0] == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(run_dir / "config.json") in err
+
+
+def test_export_and_drive_refuse_a_folder_a_run_is_still_writing(run_dir, capsys):
+    with RunFolder.open(run_dir, command="ltfed train --resume (still running)", mode="resume"):
+        assert run_cli("drive", str(run_dir), "--episodes", "1", "--no-progress")[0] == 2
+        assert "(still running)" in capsys.readouterr().err
+        assert run_cli("export", str(run_dir))[0] == 2
+        assert "(still running)" in capsys.readouterr().err
+    assert not (run_dir / "drive").exists() and not (run_dir / "export").exists()
+    assert run_cli("drive", str(run_dir), "--episodes", "1", "--animation-frames", "0", "--no-progress")[0] == 0

@@ -7,7 +7,8 @@ the run ended.
                          "running" in a folder whose lock nobody holds means the run was killed
 
 `RunFolder.open` takes the lock and checks the folder against what the caller means to do (`mode`):
-"new" refuses a folder that already holds a run, "overwrite" replaces it, "resume" continues it.
+"new" refuses a folder that already holds a run, "overwrite" replaces it, "resume" continues it, "add"
+writes beside a finished run (`ltfed export`, `ltfed drive`) and touches neither its config nor its status.
 Nothing inside the folder is written until `start` (after the config is valid and the data loaded),
 so a run that fails early leaves an existing run as it was and no new folder behind.
 
@@ -26,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ltfed.errors import RunFolderError
+from ltfed.errors import CheckpointError, RunFolderError
 from ltfed.io import write_json
 
 try:
@@ -38,7 +39,7 @@ except ImportError:  # pragma: no cover - Windows
 LOCK_FILE = ".lock"
 STATUS_FILE = "status.json"
 CONFIG_FILE = "config.json"
-MODES = ("new", "overwrite", "resume")
+MODES = ("new", "overwrite", "resume", "add")
 
 
 def _now() -> str:
@@ -111,6 +112,8 @@ class RunFolder:
         path = Path(path)
         if path.exists() and not path.is_dir():
             raise RunFolderError(f"{path} is a file, not a run folder: choose another --name or --out")
+        if mode == "add" and not (path / CONFIG_FILE).is_file():
+            raise CheckpointError(f"{path} is not a run directory (no config.json)")
         created = not path.exists()
         path.mkdir(parents=True, exist_ok=True)
         lock = path / LOCK_FILE

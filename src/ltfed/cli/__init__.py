@@ -30,24 +30,29 @@ DEMO_CONFIG = {
 DEMO_MODELS = ("lttd", "gru", "concat_mlp", "single_frame", "steering_ar", "previous_steering", "constant")
 # held-out episodes every demo model drives in closed loop (about 5 s per model and episode)
 DEMO_DRIVE_EPISODES = 1
+
+
 def cmd_demo(args) -> int:
     from ltfed.pipeline import run_models
 
     run = run_config_from_args(args, base={"name": "demo", "models": list(DEMO_MODELS), **DEMO_CONFIG})
     run_models(run, command="ltfed demo", progress=not args.no_progress, existing=existing(args))
     if run.data.source == "embedded":  # then every model drives the car through a held-out episode
+        from ltfed.cli.common import writing_beside
         from ltfed.deploy.drive import drive_table
         from ltfed.io import write_text
         from ltfed.pipeline import drive_run
 
         run_dir = Path(run.out_dir) / run.name
-        report = drive_run(run_dir, episodes=DEMO_DRIVE_EPISODES, progress=False)
-        table = drive_table(report["drivers"])
-        section = (f"\n## Closed-loop drive (`ltfed drive {run_dir} --episodes {DEMO_DRIVE_EPISODES}`)\n\n"
-                   f"Each model steers the car through test episode {report['episodes']}: the camera renders where "
-                   f"the car is; a departure (|lateral offset| > {report['departure_offset_m']:.2f} m) puts it back "
-                   f"on the lane centre. Plot: drive/lateral_offset.png; animations: drive/<model>.gif.\n\n{table}\n")
-        write_text(run_dir / "report.md", (run_dir / "report.md").read_text() + section)
+        with writing_beside(str(run_dir), args):
+            report = drive_run(run_dir, episodes=DEMO_DRIVE_EPISODES, progress=False)
+            table = drive_table(report["drivers"])
+            section = (f"\n## Closed-loop drive (`ltfed drive {run_dir} --episodes {DEMO_DRIVE_EPISODES}`)\n\n"
+                       f"Each model steers the car through test episode {report['episodes']}: the camera renders "
+                       f"where the car is; a departure (|lateral offset| > {report['departure_offset_m']:.2f} m) "
+                       f"puts it back on the lane centre. Plot: drive/lateral_offset.png; animations: "
+                       f"drive/<model>.gif.\n\n{table}\n")
+            write_text(run_dir / "report.md", (run_dir / "report.md").read_text() + section)
         print(f"\nclosed-loop drive, test episode {report['episodes']}:\n{table}\nwrote {run_dir}/drive/")
     return 0
 

@@ -14,6 +14,14 @@ FEDERATION_FLAGS = {"scenario": "scenario", "topology": "topology", "overlay": "
                     "local_steps": "local_steps", "transport": "transport.kind"}
 
 
+def writing_beside(run_dir: str, args: argparse.Namespace):
+    """The lock on a finished run's folder while a command adds its outputs there (export, drive): a run
+    still writing it, or a second such command, is refused naming the holder."""
+    from ltfed.runfolder import RunFolder
+
+    return RunFolder.open(run_dir, command="ltfed " + " ".join(args.argv), mode="add")
+
+
 def run_config_from_args(args: argparse.Namespace, base: dict | None = None) -> RunConfig:
     """The run's config from defaults, `base`, --config, --set and the shortcut flags (--scenario, --data, ...)."""
     from ltfed.config import load_config

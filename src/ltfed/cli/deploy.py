@@ -5,18 +5,21 @@ from __future__ import annotations
 
 
 def cmd_export(args) -> int:
+    from ltfed.cli.common import writing_beside
     from ltfed.deploy.export import export_run
 
     models = args.model.split(",") if args.model else None
     calibration = None
-    if args.int8:
-        from ltfed.deploy.export import select_checkpoints
-        from ltfed.runs import run_splits
+    with writing_beside(args.run_dir, args):
+        if args.int8:
+            from ltfed.deploy.export import select_checkpoints
+            from ltfed.runs import run_splits
 
-        select_checkpoints(args.run_dir, models)  # a wrong folder or name fails before the data are loaded
-        calibration = run_splits(args.run_dir, progress=not args.no_progress, windowed=False)[1].train
-    for path in export_run(args.run_dir, models=models, out=args.out, fmt=args.format, int8_calibration=calibration):
-        print(f"wrote {path}")
+            select_checkpoints(args.run_dir, models)  # a wrong folder or name fails before the data are loaded
+            calibration = run_splits(args.run_dir, progress=not args.no_progress, windowed=False)[1].train
+        for path in export_run(args.run_dir, models=models, out=args.out, fmt=args.format,
+                               int8_calibration=calibration):
+            print(f"wrote {path}")
     return 0
 
 
@@ -39,12 +42,14 @@ def register(subparsers) -> None:
 
 
 def cmd_drive(args) -> int:
+    from ltfed.cli.common import writing_beside
     from ltfed.pipeline import drive_run
 
     models = args.model.split(",") if args.model else None
-    report = drive_run(args.run_dir, models=models, episodes=args.episodes, backend=args.backend, out=args.out,
-                       animation_frames=args.animation_frames, progress=not args.no_progress,
-                       precision=args.precision, departure_offset_m=args.departure_offset)
+    with writing_beside(args.run_dir, args):
+        report = drive_run(args.run_dir, models=models, episodes=args.episodes, backend=args.backend, out=args.out,
+                           animation_frames=args.animation_frames, progress=not args.no_progress,
+                           precision=args.precision, departure_offset_m=args.departure_offset)
     from ltfed.deploy.drive import drive_table
 
     print(drive_table(report["drivers"]))
