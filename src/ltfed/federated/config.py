@@ -74,18 +74,54 @@ class CostConfig:
 
 
 @dataclass(frozen=True)
+class AvailabilityConfig:
+    """`federation.availability.*`: which silos take part in a round: those up (a probability, or a trace
+    of who is up when) that also finish before the round's deadline (stragglers: per-silo compute times
+    in the cycle-time model, `ltfed.federated.cycle_time.Stragglers`). An absent silo, in DFL, neither
+    trains nor mixes (it keeps its model; present silos renormalise their row of A over the present
+    in-neighbours); in SFL the server averages only who answered. It decides the parameters a run ends
+    with, so it is part of `algorithm_keys`. The defaults (every silo, every round) draw nothing: a run
+    ends with exactly the parameters it had before this section existed."""
+
+    probability: float = 1.0  # each silo is up in each round independently with this probability
+    # a CSV of who is up when: one line per round, one 0/1 column per silo ("1,0,1,...", '#' comments);
+    # a run longer than the trace starts it again from its first line. Set it or `probability`, not both
+    trace: str = ""
+    deadline_ms: float = 0.0  # the round's deadline: a silo whose computation + upload ends later is dropped (0: none)
+    # sigma of the lognormal factor exp(sigma z), z ~ N(0, 1) drawn per silo and round, on the compute time (0: fixed)
+    compute_spread: float = 0.0
+    # one local step per silo in ms, e.g. as measured on each site (empty: federation.cost.compute_ms for all)
+    silo_compute_ms: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        check_between("federation.availability.probability", self.probability, 0, 1, include_low=False,
+                      include_high=True)
+        if self.trace and self.probability != 1:
+            raise ConfigError("federation.availability: set trace (who is up when) or probability, not both")
+        check_between("federation.availability.deadline_ms", self.deadline_ms, 0, float("inf"))
+        check_between("federation.availability.compute_spread", self.compute_spread, 0, float("inf"))
+        for i, ms in enumerate(self.silo_compute_ms):
+            check_positive(f"federation.availability.silo_compute_ms[{i}]", ms, unit="ms")
+
+    @property
+    def drops_silos(self) -> bool:
+        """Whether some silo may be absent from a round."""
+        return self.probability < 1 or bool(self.trace) or self.deadline_ms > 0
+
+
+@dataclass(frozen=True)
 class FederationConfig:
     """How silos train together. `train` (TrainConfig) still sets the optimiser, lr and batch shape.
 
-    The top-level keys are the algorithm: they decide the parameters a run ends with. What does not
-    (`monitor`, `transport`, `cost`) sits in its own section."""
+    The top-level keys are the algorithm: they decide the parameters a run ends with, as does who takes
+    part (`availability`). What does not (`monitor`, `transport`, `cost`) sits in its own section."""
 
     # old flat keys -> their section (a run directory written before the sections is read as before)
     MOVED_KEYS: ClassVar[dict[str, str]] = {
         "eval_every": "monitor.eval_every", "model_selection": "monitor.model_selection",
         "checkpoint_every": "monitor.checkpoint_every", "timeout_s": "transport.timeout_s",
         "backend": "transport.backend", "model_bits": "cost.model_bits", "compute_ms": "cost.compute_ms",
-        "transport": "transport.kind"}
+        "transport": "transport.kind", "availability": "availability.probability"}
 
     scenario: str = "cll"  # cll (centralised: ltfed.train.loop) | sfl (server) | dfl (decentralised gossip)
     algorithm: str = "fedavg"  # sfl: fedavg | fedprox
@@ -101,8 +137,10 @@ class FederationConfig:
     lr_scaling: str = "auto"  # auto: silo lr = train.lr * sqrt(train batch / silo batch) for rmsprop/adam | none
     partition: str = "condition"  # condition (non-IID, the paper's) | iid | dirichlet | given (the data's silos)
     dirichlet_alpha: float = 0.5
-    participation: float = 1.0  # sfl: fraction of silos with λ_i = 1 each round (at least one)
-    fedprox_mu: float = 0.01
+    # fraction of silos with λ_i = 1 each round (at least one, drawn without replacement). sfl: the server
+    # averages them; dfl: the others are absent that round, exactly as silos `availability` finds down
+    participation: float = 1.0
+    fedprox_mu: float = 0.01  # sfl with algorithm = fedprox (DFL has no global model to anchor to: refused)
     weight_by_data: bool = False  # sfl: weight silos by their number of frames (the paper: equal)
     # loop (the reference) | batched (vmap over silos; frozen backbone) | auto: the same parameters either
     # way (tested), but each keeps its own resumable optimiser state
@@ -111,6 +149,7 @@ class FederationConfig:
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     transport: TransportConfig = field(default_factory=TransportConfig)
     cost: CostConfig = field(default_factory=CostConfig)
+    availability: AvailabilityConfig = field(default_factory=AvailabilityConfig)
 
     def __post_init__(self) -> None:
         check_choice("federation.scenario", self.scenario, SCENARIOS)
@@ -127,6 +166,18 @@ class FederationConfig:
         if self.transport.kind == "distributed" and self.scenario != "dfl":
             raise ConfigError(f"federation.transport.kind = distributed runs DFL only, not {self.scenario!r}: set "
                               "federation.scenario = dfl, or federation.transport.kind = simulator")
+        if self.scenario == "dfl" and self.algorithm == "fedprox":
+            raise ConfigError("federation.algorithm = fedprox is SFL's (a proximal term towards the server's model); "
+                              "DFL has no global model to anchor to: set federation.algorithm = fedavg, or "
+                              "federation.scenario = sfl")
+        absent = self.availability.drops_silos or self.participation < 1
+        if self.transport.kind == "distributed" and absent:
+            raise ConfigError("federation: absent silos (availability or participation < 1) run on "
+                              "federation.transport.kind = simulator only (a torchrun rank does not skip a round yet)")
+        if self.availability.deadline_ms > 0 and self.cost.compute_ms is None and not self.availability.silo_compute_ms:
+            raise ConfigError("federation.availability.deadline_ms drops silos by their compute time: set "
+                              "federation.cost.compute_ms or federation.availability.silo_compute_ms, so that a run "
+                              "does not depend on this machine's timing")
 
     def algorithm_keys(self) -> dict[str, Any]:
         """The config without its `monitor`, `transport` and `cost` sections, as JSON-able values: what
