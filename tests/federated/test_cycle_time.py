@@ -9,8 +9,8 @@ import pytest
 
 from ltfed.errors import ConfigError, DataError
 from ltfed.federated.cycle_time import (
-    CycleTimeConfig, arc_delays_ms, cycle_time_ms, latency_ms, matcha_round_times_ms, max_cycle_mean,
-    path_bandwidth_bps,
+    CycleTimeConfig, Stragglers, arc_delays_ms, cycle_time_ms, latency_ms, matcha_round_times_ms, max_cycle_mean,
+    path_bandwidth_bps, silo_link_ms,
 )
 from ltfed.federated.overlays import OVERLAYS, build_overlay
 from ltfed.federated.topology import Link, Topology, gaia, synthetic
@@ -166,3 +166,51 @@ def test_bad_configs_are_config_errors():
             CycleTimeConfig(**bad)
     with pytest.raises(ConfigError, match="nodes"):
         cycle_time_ms(gaia(), build_overlay("ring", synthetic(5)), CycleTimeConfig())
+
+
+# --- stragglers and a round deadline ---------------------------------------------------------------
+
+def test_a_silos_link_time_is_its_slowest_out_arc_without_computation():
+    config = CycleTimeConfig(model_bits=32e6, compute_ms=10.0)
+    net = triangle()
+    ring = build_overlay("ring", net, config)  # a directed tour: each silo sends to the next one
+    assert sorted(ring.arcs()) == [(0, 1), (1, 2), (2, 0)]
+    # 4 ms + 0.0085 ms/km d + 32 ms (the model over the path's 1 Gbit/s; the 10 Gbit/s access is faster)
+    np.testing.assert_allclose(silo_link_ms(net, ring, config),
+                               [4 + 0.0085 * 100 + 32, 4 + 0.0085 * 200 + 32, 4 + 0.0085 * 250 + 32])
+
+
+def test_a_star_leafs_link_time_is_its_upload_to_the_server():
+    config = CycleTimeConfig(model_bits=32e6, compute_ms=10.0, access_down_bps=1e9, access_up_bps=1e9)
+    net = triangle()
+    star = build_overlay("star", net, config)  # server 1; two uploads share its 1 Gbit/s downlink: 64 ms
+    np.testing.assert_allclose(silo_link_ms(net, star, config), [4 + 0.0085 * 100 + 64, 0.0, 4 + 0.0085 * 200 + 64])
+
+
+def test_without_spread_a_silo_arrives_after_its_own_steps_and_link_and_nothing_is_drawn():
+    model = Stragglers(step_ms=np.array([10.0, 30.0]), link_ms=np.array([1.0, 2.0]), local_steps=3, deadline_ms=50.0)
+    rng = np.random.default_rng(0)
+    arrivals = model.arrivals_ms(rng)
+    np.testing.assert_allclose(arrivals, [31.0, 92.0])
+    assert rng.random() == np.random.default_rng(0).random()
+    assert model.round_ms(arrivals) == 50.0  # silo 1 is late: the round waits the whole deadline
+    assert model.round_ms(np.array([31.0, 40.0])) == 40.0  # all on time: until the last arrival
+
+
+def test_the_compute_spread_is_a_lognormal_factor_per_silo_and_round():
+    model = Stragglers(step_ms=np.full(4, 10.0), link_ms=np.zeros(4), local_steps=1, deadline_ms=1e9, spread=0.5)
+    rng = np.random.default_rng(3)
+    draws = np.stack([model.arrivals_ms(rng) for _ in range(4000)])  # (rounds, silos)
+    expected = 10.0 * np.exp(0.5 * np.random.default_rng(3).standard_normal(4))
+    np.testing.assert_allclose(draws[0], expected)
+    assert abs(np.median(draws) - 10.0) < 0.3  # median: the silo's step time
+    assert abs(np.log(draws / 10.0).std() - 0.5) < 0.02
+
+
+def test_bad_straggler_inputs_are_config_errors():
+    with pytest.raises(ConfigError, match="one step and one link time per silo"):
+        Stragglers(step_ms=np.ones(3), link_ms=np.ones(2), local_steps=1, deadline_ms=10.0)
+    with pytest.raises(ConfigError, match="step times must be finite and > 0"):
+        Stragglers(step_ms=np.array([1.0, 0.0]), link_ms=np.ones(2), local_steps=1, deadline_ms=10.0)
+    with pytest.raises(ConfigError, match="deadline_ms must be > 0"):
+        Stragglers(step_ms=np.ones(2), link_ms=np.ones(2), local_steps=1, deadline_ms=0.0)

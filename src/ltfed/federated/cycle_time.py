@@ -21,6 +21,13 @@ T_c + max_i up(i -> server) + max_i down(server -> i), with the server's in- and
 
 MATCHA activates a random subgraph each round; its round lasts T_c plus the slowest active arc (with
 degrees counted in that round's subgraph), and its cycle time is the mean over sampled rounds.
+
+Stragglers and a round deadline (`Stragglers`). Silos compute at their own pace: silo i's T_c,i is
+local_steps x its step time (one per silo, e.g. measured) x a lognormal factor exp(sigma z) drawn per
+silo and round; its model then travels `silo_link_ms` (its slowest out-arc's delay without T_c; for
+a star, the upload to the server). Under a deadline the rounds are synchronous: a silo whose model
+has not arrived by the deadline is dropped from that round, and the round lasts until the last
+on-time model arrived, or the whole deadline when someone was dropped.
 """
 
 from __future__ import annotations
@@ -208,3 +215,61 @@ def cycle_time_ms(topology: Topology, overlay: Overlay, config: CycleTimeConfig,
             raise ConfigError(f"cycle time: rounds must be >= 1, got {rounds}")
         return float(matcha_round_times_ms(topology, overlay, config, rounds=rounds, seed=seed).mean())
     return static_cycle_time_ms(topology, overlay.arcs(), config)
+
+
+# --- stragglers and a round deadline ---------------------------------------------------------
+
+def silo_link_ms(topology: Topology, overlay: Overlay, config: CycleTimeConfig) -> np.ndarray:
+    """(n,) per silo, how long its model travels after its computation: its slowest out-arc's delay
+    without T_c (a star's leaf: its upload to the server; the server: 0). MATCHA counts every arc of its
+    base graph with the degrees of all matchings together: an upper bound on any one round."""
+    arcs = [(i, overlay.server) for i in range(overlay.n_nodes) if i != overlay.server] \
+        if overlay.server is not None else overlay.arcs()
+    delays = arc_delays_ms(topology, arcs, config) - config.local_ms
+    np.fill_diagonal(delays, 0.0)
+    return np.nanmax(np.where(np.isnan(delays), 0.0, delays), axis=1)
+
+
+@dataclass(frozen=True)
+class Stragglers:
+    """Per-silo round times under a deadline (see the module docstring).
+
+    step_ms (S,): one local step of each silo (ms); link_ms (S,): `silo_link_ms`; spread: sigma of the
+    lognormal factor on each silo's compute time (0: none, nothing is drawn); deadline_ms: the round's.
+    """
+
+    step_ms: np.ndarray
+    link_ms: np.ndarray
+    local_steps: int
+    deadline_ms: float
+    spread: float = 0.0
+
+    def __post_init__(self) -> None:
+        step, link = np.asarray(self.step_ms, dtype=np.float64), np.asarray(self.link_ms, dtype=np.float64)
+        if step.ndim != 1 or step.shape != link.shape:
+            raise ConfigError(f"stragglers: one step and one link time per silo, got {step.shape} and {link.shape}")
+        if not (np.isfinite(step).all() and (step > 0).all() and np.isfinite(link).all() and (link >= 0).all()):
+            raise ConfigError("stragglers: step times must be finite and > 0 ms, link times finite and >= 0 ms")
+        check_positive("federation.availability.deadline_ms", self.deadline_ms, unit="ms")
+        check_between("federation.availability.compute_spread", self.spread, 0, math.inf)
+        object.__setattr__(self, "step_ms", step)
+        object.__setattr__(self, "link_ms", link)
+
+    @property
+    def n_silos(self) -> int:
+        return len(self.step_ms)
+
+    def arrivals_ms(self, rng: np.random.Generator) -> np.ndarray:
+        """(S,) when each silo's model of this round arrives: T_c,i + link_ms[i]; draws S normals from
+        `rng` when spread > 0 (in silo order), nothing otherwise."""
+        compute = self.local_steps * self.step_ms
+        if self.spread > 0:
+            compute = compute * np.exp(self.spread * rng.standard_normal(self.n_silos))
+        return compute + self.link_ms
+
+    def round_ms(self, arrivals_ms: np.ndarray) -> float:
+        """The round's length: the last on-time arrival, or the deadline when a silo was late."""
+        on_time = arrivals_ms <= self.deadline_ms
+        if not on_time.all():
+            return float(self.deadline_ms)
+        return float(arrivals_ms.max())
