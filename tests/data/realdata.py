@@ -2,7 +2,7 @@
 
 Frame j of episode k is a uniform image whose red channel is `red(j)` and green channel
 `green(k)`, and its steering is `angle(k, j)`: a test can check that frames, steering and order
-stay aligned after reading.
+stay aligned after reading. `one_line_error` is the check every bad-input test makes of a message.
 """
 
 from __future__ import annotations
@@ -29,6 +29,15 @@ def green(k: int) -> int:
 
 def angle(k: int, j: int) -> float:
     return round(0.01 * j - 0.1 * k, 6)
+
+
+def one_line_error(excinfo, *needles: str) -> str:
+    """The message of a raised error, checked to be one line holding every needle."""
+    message = str(excinfo.value)
+    assert "\n" not in message
+    for needle in needles:
+        assert needle in message, (needle, message)
+    return message
 
 
 def write_image(path: Path, k: int, j: int, *, size: tuple[int, int] = SOURCE_SIZE, mode: str = "RGB") -> Path:

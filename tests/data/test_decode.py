@@ -10,6 +10,7 @@ import realdata as rd
 
 import ltfed.data.readers.decode as decode
 from ltfed.data.readers import ReaderConfig, read_source
+from ltfed.errors import DataError
 
 TINY = ReaderConfig(image_height=16, image_width=32, workers=2)
 
@@ -111,3 +112,40 @@ def test_bad_frames_are_remembered_by_the_cache(tmp_path, count_decodes):
     _, first = read_source(f"folder:{root}", config, tmp_path / "cache")
     _, second = read_source(f"folder:{root}", config, tmp_path / "cache")
     assert first.skipped == second.skipped == 1 and second.decoded == 0 and len(count_decodes) == 6
+
+
+@pytest.mark.parametrize("name", ["frames.npy", "meta.json"])
+def test_a_truncated_cache_file_is_refused_naming_the_cache_folder(tmp_path, name):
+    root = rd.folder_dataset(tmp_path / "d", episodes=1, frames=6)
+    read_source(f"folder:{root}", TINY, tmp_path / "cache")
+    cache = next((tmp_path / "cache").glob("frames-*"))
+    data = (cache / name).read_bytes()
+    (cache / name).write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError) as excinfo:
+        read_source(f"folder:{root}", TINY, tmp_path / "cache")
+    rd.one_line_error(excinfo, f"{cache}: unreadable frame cache", "delete the folder to rebuild it")
+
+
+def test_an_unreadable_chunk_record_of_an_interrupted_build_is_decoded_again(tmp_path, monkeypatch):
+    monkeypatch.setattr(decode, "CHUNK_FRAMES", 4)
+    root = rd.folder_dataset(tmp_path / "d", episodes=2, frames=5)
+    real = decode.decode_frame
+    calls = []
+
+    def dies_at_the_fifth(path, *args):
+        calls.append(path)
+        if len(calls) == 5:
+            raise Interrupted
+        return real(path, *args)
+
+    monkeypatch.setattr(decode, "decode_frame", dies_at_the_fifth)
+    with pytest.raises(Interrupted):
+        read_source(f"folder:{root}", TINY, tmp_path / "cache")
+    record = next((tmp_path / "cache").glob("frames-*/chunks/0.json"))
+    record.write_text('{"sizes": [[40, 3')  # cut short by a full disk
+    calls.clear()
+    monkeypatch.setattr(decode, "decode_frame", lambda path, *args: (calls.append(path), real(path, *args))[1])
+    resumed, report = read_source(f"folder:{root}", TINY, tmp_path / "cache")
+    assert len(calls) == report.decoded == 10
+    fresh, _ = read_source(f"folder:{root}", TINY, tmp_path / "fresh")
+    np.testing.assert_array_equal(resumed.frames, fresh.frames)

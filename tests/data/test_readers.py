@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import realdata as rd
+from realdata import one_line_error
 
 from ltfed.data.readers import READERS, ReaderConfig, parse_source, read_source
 from ltfed.data.windows import run_indices, tile_runs
@@ -20,14 +21,6 @@ SKIP = ReaderConfig(image_height=16, image_width=32, workers=1, on_bad_frame="sk
 
 def read(source: str, tmp_path: Path, config: ReaderConfig = TINY):
     return read_source(source, config, tmp_path / "cache")
-
-
-def one_line_error(excinfo, *needles: str) -> str:
-    message = str(excinfo.value)
-    assert "\n" not in message
-    for needle in needles:
-        assert needle in message, (needle, message)
-    return message
 
 
 # ------------------------------------------------------------------------------ sources and config
@@ -47,7 +40,8 @@ def test_an_unknown_source_is_a_config_error_listing_the_kinds(source):
 
 def test_data_config_keeps_embedded_and_accepts_reader_options():
     assert DataConfig().source == "embedded"
-    assert DataConfig(source="folder:/x", reader=ReaderConfig(image_height=66, image_width=200)).reader.image_width == 200
+    reader = ReaderConfig(image_height=66, image_width=200)
+    assert DataConfig(source="folder:/x", reader=reader).reader.image_width == 200
     with pytest.raises(ConfigError, match="on_bad_frame"):
         ReaderConfig(on_bad_frame="ignore")
     with pytest.raises(ConfigError, match="crop"):

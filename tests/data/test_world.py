@@ -10,7 +10,7 @@ import pytest
 
 from ltfed.data import world as world_module
 from ltfed.data.world import WorldConfig, generate_world, load_or_generate_world, world_cache_key
-from ltfed.errors import ConfigError
+from ltfed.errors import ConfigError, DataError
 
 SMALL = WorldConfig(seed=1, n_episodes=4, frames_per_episode=200)
 HISTORY = 5
@@ -253,3 +253,15 @@ def test_bad_config_raises_config_error_naming_the_field(field, value):
 def test_bad_worker_count_raises_config_error():
     with pytest.raises(ConfigError, match="workers"):
         generate_world(TINY, workers=0)
+
+
+@pytest.mark.parametrize("name", ["frames.npy", "steering_rad.npy", "episode.npy", "meta.json"])
+def test_a_truncated_cache_file_is_refused_naming_the_cache_folder(tmp_path: Path, name):
+    load_or_generate_world(TINY, tmp_path)
+    folder = tmp_path / f"world-{world_cache_key(TINY)}"
+    data = (folder / name).read_bytes()
+    (folder / name).write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError) as excinfo:
+        load_or_generate_world(TINY, tmp_path)
+    message = str(excinfo.value)
+    assert "\n" not in message and f"{folder}: unreadable world cache" in message and "delete the directory" in message

@@ -6,8 +6,13 @@ each module's docstring gives its exact layout. `read_source(source, config, cac
 the frames, applies the bad-frame policy, decodes and resizes every image once into a
 memory-mapped cache (`decode.py`) and returns the `DrivingRecording` plus a `ReadReport`.
 
-Bad input. Problems with a whole file (a missing .npz key, mismatched lengths, an empty silo, a
-path escaping the data root, an unreadable CSV) always stop with one `DataError`. Problems with
+Bad input. Problems with a whole file or path always stop with one `DataError` naming it: a
+data path that is a file where a folder is expected (or a folder where a label file is), a
+missing .npz key, a truncated or corrupt .npz, mismatched lengths, an empty silo, a CSV that is
+not UTF-8 or has a row shorter than its header, a file or folder name that is not UTF-8 (rename
+it: names go into caches, reports and JSON as UTF-8 text), a path escaping the data root, and a
+symbolic link under the root that resolves outside it (links that stay inside are followed).
+Label files may start with a UTF-8 byte-order mark. Problems with
 one frame (image missing, corrupt or truncated, a size different from the rest of its sequence,
 NaN/inf steering, a timestamp that does not increase) stop with one `DataError` naming the file
 when `on_bad_frame = "error"` (the default); with `"skip"` the frame is dropped, its sequence is
@@ -30,7 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ltfed.data.readers import decode, dronet, folder, lttd_split, udacity
-from ltfed.data.readers.base import EpisodeSpec, Listing, ReaderConfig, cut
+from ltfed.data.readers.base import EpisodeSpec, Listing, ReaderConfig, check_links, check_name, cut
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, DataError
 
@@ -124,6 +129,10 @@ def list_source(source: str, config: ReaderConfig, *, bad: _Bad | None = None) -
     under the policy; nothing is decoded."""
     kind, path, option = parse_source(source)
     listing = READERS[kind](path, config, option)
+    for spec in listing.episodes:
+        for name in spec.files:
+            check_name(name)
+    check_links(listing.root, (name for spec in listing.episodes for name in spec.files))
     listing.episodes = _reshape(listing.episodes, config)
     bad = bad or _Bad(config.on_bad_frame)
     for spec in listing.episodes:

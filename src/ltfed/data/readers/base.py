@@ -8,12 +8,14 @@ and builds the `DrivingRecording`.
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -188,7 +190,135 @@ def parse_float(text: str, where: str) -> float:
         raise DataError(f"{where}: {text!r} is not a number; fix the value") from None
 
 
-def require_dir(path: Path, kind: str) -> Path:
+def require_dir(path: Path, kind: str, hint: str) -> Path:
+    """`path` when it is a folder; DataError naming KIND:PATH when it is missing or a file (hint: what to point at)."""
     if not path.exists():
-        raise DataError(f"{kind}:{path}: no such file or folder; check the path")
+        raise DataError(f"{kind}:{shown(path)}: no such file or folder; check the path")
+    if not path.is_dir():
+        raise DataError(f"{kind}:{shown(path)}: is a file, not a folder; point at {hint}")
     return path
+
+
+def require_file(path: Path) -> Path:
+    """`path` when it is not a folder; DataError naming it when a folder stands where a data file should be."""
+    if path.is_dir():
+        raise DataError(f"{shown(path)}: is a folder, but ltfed reads a file by this name; "
+                        f"replace the folder with the file")
+    return path
+
+
+def shown(path: str | Path) -> str:
+    """`path` as printable text: bytes that are not UTF-8 appear as \\xNN."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def _is_utf8(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def check_name(path: str | Path) -> None:
+    """DataError naming the first file or folder name on `path` that is not UTF-8.
+
+    Python keeps such bytes as surrogate escapes; they cannot be written to the cache key, a
+    report or a JSON file, so ltfed refuses them up front."""
+    text = str(path)
+    if text.isascii() or _is_utf8(text):
+        return
+    bad = next(part for part in Path(text).parts if not _is_utf8(part))
+    raise DataError(f"{shown(text)}: the name '{shown(bad)}' is not valid UTF-8; rename it "
+                    f"(ltfed reads every file and folder name as UTF-8)")
+
+
+def _within(path: str, base: str) -> bool:
+    return path == base or path.startswith(base.rstrip(os.sep) + os.sep)
+
+
+def check_links(root: Path, paths: Iterable[str | Path]) -> None:
+    """DataError naming the first symbolic link (a file or a folder on the way to it) under `root`
+    that resolves outside the data root, and its target. Links that stay inside are followed."""
+    base = os.path.abspath(root)
+    real_base = os.path.realpath(base)
+    checked = {base}
+    for path in paths:
+        path = os.path.abspath(path)
+        if not _within(path, base):
+            raise DataError(f"{shown(path)}: is outside the data root {shown(base)}; every file must lie inside it")
+        if path == base:
+            continue
+        chain = []
+        folder = os.path.dirname(path)
+        while folder not in checked:  # stops at base at the latest
+            chain.append(folder)
+            folder = os.path.dirname(folder)
+        for step in [*reversed(chain), path]:
+            if os.path.islink(step):
+                target = os.path.realpath(step)
+                if not _within(target, real_base):
+                    raise DataError(f"{shown(step)}: is a symbolic link to {shown(target)}, outside the data root "
+                                    f"{shown(real_base)}; copy the target into the root or remove the link")
+        checked.update(chain)
+
+
+def find_files(root: Path, names: tuple[str, ...]) -> list[Path]:
+    """Every entry called one of `names` in `root` and its subfolders, sorted. Links to folders are
+    not entered; DataError when one leads outside the root."""
+    found = []
+    for folder, dirs, files in os.walk(root):
+        links = [d for d in dirs if os.path.islink(os.path.join(folder, d))]
+        check_links(root, [os.path.join(folder, d) for d in links])
+        found += [Path(folder, name) for name in dirs + files if name in names]
+        dirs[:] = [d for d in dirs if d not in links]
+    return sorted(found)
+
+
+def read_text(path: Path, root: Path) -> str:
+    """The text of a label file under `root`: UTF-8 with or without a byte-order mark.
+
+    DataError naming the file when it is a folder, a link out of the root, unreadable or not UTF-8."""
+    check_links(root, [path])
+    require_file(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DataError(f"{shown(path)}: cannot be read ({exc.strerror}); check that it is readable") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise DataError(f"{shown(path)} line {line}: byte 0x{data[exc.start]:02x} is not UTF-8; "
+                        f"save the file as UTF-8") from None
+
+
+def csv_rows(path: Path, text: str) -> list[tuple[int, list[str]]]:
+    """(line number, cells) of every row of CSV `text` (read from `path`) that is not blank."""
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows = []
+    try:
+        for cells in reader:
+            if any(c.strip() for c in cells):
+                rows.append((reader.line_num, cells))
+    except csv.Error as exc:
+        raise DataError(f"{shown(path)} line {reader.line_num}: not valid CSV ({exc}); fix the row") from None
+    return rows
+
+
+def csv_records(path: Path, rows: list[tuple[int, list[str]]], required: tuple[str, ...],
+                layout: str) -> tuple[list[str], list[tuple[int, dict[str, str]]]]:
+    """(header, [(line, {column: cell}), ...]) of CSV rows whose first row is the header (names and
+    cells stripped). DataError when a `required` column is missing or a row is shorter than the header."""
+    header = [c.strip() for c in rows[0][1]] if rows else []
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise DataError(f"{shown(path)}: header must be {layout}, got {','.join(header) or 'none'} "
+                        f"(missing {','.join(missing)})")
+    records = []
+    for line, cells in rows[1:]:
+        if len(cells) < len(header):
+            raise DataError(f"{shown(path)} line {line}: has {len(cells)} of the header's {len(header)} columns "
+                            f"({','.join(header)}); complete the row or remove it")
+        records.append((line, {k: v.strip() for k, v in zip(header, cells)}))
+    return header, records

@@ -46,7 +46,8 @@ class DecodeInfo:
     path: Path
 
 
-def decode_frame(path: str, height: int, width: int, crop: tuple[int, int, int, int]) -> tuple[np.ndarray, tuple[int, int], str]:
+def decode_frame(path: str, height: int, width: int,
+                 crop: tuple[int, int, int, int]) -> tuple[np.ndarray, tuple[int, int], str]:
     """One image file -> ((height, width, 3) uint8 RGB, source (width, height), source mode).
 
     crop (top, bottom, left, right) is cut in source pixels before the bilinear resize. JPEGs are
@@ -128,8 +129,8 @@ def decode_cached(files: list[str], height: int, width: int, crop: tuple[int, in
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         for c in range(n_chunks):
             record = chunks_dir / f"{c}.json"
-            if record.is_file():
-                done = json.loads(record.read_text())
+            done = _chunk_record(record)
+            if done is not None:
                 errors.update({int(k): v for k, v in done["errors"].items()})
                 continue
             a, b = c * CHUNK_FRAMES, min(n, (c + 1) * CHUNK_FRAMES)
@@ -167,6 +168,15 @@ def decode_cached(files: list[str], height: int, width: int, crop: tuple[int, in
     return out, info
 
 
+def _chunk_record(record: Path) -> dict | None:
+    """A finished chunk's record; None when it is absent or unreadable (the chunk is decoded again)."""
+    try:
+        done = json.loads(record.read_text())
+    except (OSError, ValueError):
+        return None
+    return done if isinstance(done, dict) and {"sizes", "modes", "errors"} <= done.keys() else None
+
+
 def _open_partial(partial: Path, shape: tuple[int, ...], chunks_dir: Path) -> np.ndarray:
     """The partial frames file of a build in progress, or a new one (then no chunk counts as done)."""
     if partial.is_file():
@@ -187,8 +197,11 @@ def _open_complete(folder: Path, n: int, height: int, width: int) -> tuple[np.nd
         frames = np.load(folder / "frames.npy", mmap_mode="r")
     except (OSError, ValueError) as exc:
         raise DataError(f"{folder}: unreadable frame cache ({exc}); delete the folder to rebuild it") from exc
-    if frames.shape != (n, height, width, 3) or len(meta.get("sizes", ())) != n:
+    try:
+        info = DecodeInfo(sizes=np.asarray(meta["sizes"], dtype=np.int32).reshape(n, 2), modes=list(meta["modes"]),
+                          errors={int(k): v for k, v in meta["errors"].items()}, decoded=0, path=folder)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        info = None
+    if info is None or frames.shape != (n, height, width, 3) or len(info.modes) != n:
         raise DataError(f"{folder}: frame cache does not match its file list; delete the folder to rebuild it")
-    info = DecodeInfo(sizes=np.asarray(meta["sizes"], dtype=np.int32).reshape(n, 2), modes=list(meta["modes"]),
-                      errors={int(k): v for k, v in meta["errors"].items()}, decoded=0, path=folder)
     return frames, info

@@ -19,17 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ltfed.data.readers.base import IMAGE_SUFFIXES, EpisodeSpec, Listing, ReaderConfig, cut, gap_breaks, parse_float, require_dir
+from ltfed.data.readers.base import (IMAGE_SUFFIXES, EpisodeSpec, Listing, ReaderConfig, cut, gap_breaks, parse_float,
+                                     read_text, require_dir)
 from ltfed.errors import DataError
 
 _FIRST_NUMBER = re.compile(r"\d+")
 
 
-def read_steering(path: Path) -> np.ndarray:
-    """(n,) float64: the first column of every data row of a sync_steering.txt."""
+def read_steering(path: Path, root: Path) -> np.ndarray:
+    """(n,) float64: the first column of every data row of a sync_steering.txt under the data root."""
     values: list[float] = []
     seen_row = False
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, root).splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -52,7 +53,7 @@ def _image_key(name: str) -> tuple[int, str]:
 def read_experiment(folder: Path, root: Path, config: ReaderConfig) -> list[EpisodeSpec]:
     images = sorted((p.name for p in (folder / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
                     key=_image_key)
-    steering = read_steering(folder / "sync_steering.txt")
+    steering = read_steering(folder / "sync_steering.txt", root)
     if len(images) != len(steering):
         raise DataError(f"{folder}: {len(images)} images but {len(steering)} steering values in sync_steering.txt; "
                         f"every image needs exactly one row")
@@ -70,14 +71,15 @@ def read_experiment(folder: Path, root: Path, config: ReaderConfig) -> list[Epis
 
 
 def read(path: Path, config: ReaderConfig, option: str) -> Listing:
-    require_dir(path, "dronet")
+    require_dir(path, "dronet", "a folder of experiment folders (each with images/ and sync_steering.txt) or at one "
+                                "experiment folder")
     if (path / "images").is_dir():
         experiments, root = [path], path.parent
     else:
         experiments, root = sorted(p for p in path.iterdir() if (p / "images").is_dir()), path
     notes, episodes = [], []
     for folder in experiments:
-        if (folder / "sync_steering.txt").is_file():
+        if (folder / "sync_steering.txt").exists():
             episodes += read_experiment(folder, root, config)
         elif (folder / "labels.txt").is_file():
             notes.append(f"{folder}: a collision experiment (labels.txt, no sync_steering.txt): skipped")

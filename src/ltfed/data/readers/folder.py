@@ -13,13 +13,13 @@ unless meta.json says otherwise. PATH may also be a single episode folder.
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
 import numpy as np
 
-from ltfed.data.readers.base import EpisodeSpec, Listing, ReaderConfig, cut, gap_breaks, inside, parse_float, require_dir
+from ltfed.data.readers.base import (EpisodeSpec, Listing, ReaderConfig, csv_records, csv_rows, cut, find_files,
+                                     gap_breaks, inside, parse_float, read_text, require_dir)
 from ltfed.errors import DataError
 
 CSV_NAME = "steering.csv"
@@ -27,13 +27,8 @@ CSV_NAME = "steering.csv"
 
 def read_episode(folder: Path, root: Path, config: ReaderConfig) -> list[EpisodeSpec]:
     csv_path = folder / CSV_NAME
-    with open(csv_path, newline="") as handle:
-        reader = csv.DictReader(handle)
-        columns = [c.strip() for c in (reader.fieldnames or [])]
-        if "frame" not in columns or "steering" not in columns:
-            raise DataError(f"{csv_path}: header must be frame,steering[,timestamp], got {','.join(columns) or 'none'}")
-        rows = [(line, {k.strip(): (v or "").strip() for k, v in r.items() if k}) for line, r in
-                enumerate(reader, start=2)]
+    columns, rows = csv_records(csv_path, csv_rows(csv_path, read_text(csv_path, root)), ("frame", "steering"),
+                                "frame,steering[,timestamp]")
     if not rows:
         raise DataError(f"{csv_path}: no rows; an episode needs at least one frame")
     files = [inside(folder, r["frame"], f"{csv_path} line {line}") for line, r in rows]
@@ -51,9 +46,9 @@ def read_episode(folder: Path, root: Path, config: ReaderConfig) -> list[Episode
     name = str(folder.relative_to(root)).replace("\\", "/") if folder != root else folder.name
     info = {"condition": name, "source": str(csv_path), "episode": name}
     meta = folder / "meta.json"
-    if meta.is_file():
+    if meta.exists():
         try:
-            extra = json.loads(meta.read_text())
+            extra = json.loads(read_text(meta, root))
         except json.JSONDecodeError as exc:
             raise DataError(f"{meta}: not valid JSON ({exc})") from None
         if not isinstance(extra, dict):
@@ -71,12 +66,12 @@ def read_episode(folder: Path, root: Path, config: ReaderConfig) -> list[Episode
 
 
 def read(path: Path, config: ReaderConfig, option: str) -> Listing:
-    require_dir(path, "folder")
+    require_dir(path, "folder", f"a folder of episode folders (each with a {CSV_NAME}) or at one episode folder")
     if (path / CSV_NAME).is_file():
         folders, root = [path], path.parent
     else:
         root = path
-        folders = sorted(p.parent for p in path.rglob(CSV_NAME))
+        folders = [p.parent for p in find_files(path, (CSV_NAME,))]
         if not folders:
             raise DataError(f"folder:{path}: no episode folder with a {CSV_NAME}; see the README's 'Bring your data'")
     episodes = []

@@ -20,7 +20,6 @@ split never separates them), with steering +correction (left) / -correction (rig
 
 from __future__ import annotations
 
-import csv
 import datetime as dt
 import os
 import re
@@ -28,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ltfed.data.readers.base import EpisodeSpec, Listing, ReaderConfig, cut, gap_breaks, inside, parse_float, require_dir
+from ltfed.data.readers.base import (EpisodeSpec, Listing, ReaderConfig, csv_records, csv_rows, cut, find_files,
+                                     gap_breaks, inside, parse_float, read_text, require_dir)
 from ltfed.errors import DataError
 
 INTERPOLATED_COLUMNS = ("timestamp", "frame_id", "filename", "angle")
@@ -54,14 +54,11 @@ def _episodes(csv_path: Path, root: Path, camera: str, files: list[str], steerin
     return pieces
 
 
-def read_interpolated(csv_path: Path, root: Path, config: ReaderConfig) -> list[EpisodeSpec]:
-    with open(csv_path, newline="") as handle:
-        reader = csv.DictReader(handle)
-        missing = [c for c in INTERPOLATED_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise DataError(f"{csv_path}: missing column(s) {missing}; interpolated.csv needs "
-                            f"{list(INTERPOLATED_COLUMNS)}")
-        rows = list(enumerate(reader, start=2))
+def read_interpolated(csv_path: Path, root: Path, config: ReaderConfig,
+                      rows: list[tuple[int, list[str]]]) -> list[EpisodeSpec]:
+    """The episodes of one interpolated.csv (its CSV `rows`, header first)."""
+    _, rows = csv_records(csv_path, rows, INTERPOLATED_COLUMNS, f"index,timestamp,width,height,frame_id,filename,"
+                          f"angle,... (at least {','.join(INTERPOLATED_COLUMNS)})")
     out = []
     for camera in config.udacity_cameras:
         chosen = [(line, r) for line, r in rows if r["frame_id"] == CAMERA_IDS[camera]]
@@ -107,9 +104,9 @@ def _sim_time(name: str) -> float | None:
         return None
 
 
-def read_driving_log(csv_path: Path, root: Path, config: ReaderConfig) -> list[EpisodeSpec]:
-    with open(csv_path, newline="") as handle:
-        rows = [(line, r) for line, r in enumerate(csv.reader(handle), start=1) if r and any(c.strip() for c in r)]
+def read_driving_log(csv_path: Path, root: Path, config: ReaderConfig,
+                     rows: list[tuple[int, list[str]]]) -> list[EpisodeSpec]:
+    """The episodes of one simulator driving_log.csv (its CSV `rows`)."""
     if rows and rows[0][1][0].strip() == "center":
         rows = rows[1:]  # the sample data's header line
     for line, r in rows:
@@ -136,20 +133,19 @@ def read_driving_log(csv_path: Path, root: Path, config: ReaderConfig) -> list[E
 
 
 def read(path: Path, config: ReaderConfig, option: str) -> Listing:
-    require_dir(path, "udacity")
-    if path.is_file():
+    if path.is_file() and path.suffix.lower() == ".csv":
         root, csvs = path.parent, [path]
     else:
+        require_dir(path, "udacity", "interpolated.csv, driving_log.csv or a folder holding them (in any subfolder)")
         root = path
-        csvs = sorted(list(path.rglob("interpolated.csv")) + list(path.rglob("driving_log.csv")))
+        csvs = find_files(path, ("interpolated.csv", "driving_log.csv"))
         if not csvs:
             raise DataError(f"udacity:{path}: no interpolated.csv or driving_log.csv in it or its subfolders")
     episodes: list[EpisodeSpec] = []
     for csv_path in csvs:
-        with open(csv_path, newline="") as handle:
-            first = handle.readline()
-        if "frame_id" in first:
-            episodes += read_interpolated(csv_path, root, config)
+        rows = csv_rows(csv_path, read_text(csv_path, root))
+        if rows and "frame_id" in (c.strip() for c in rows[0][1]):
+            episodes += read_interpolated(csv_path, root, config, rows)
         else:
-            episodes += read_driving_log(csv_path, root, config)
+            episodes += read_driving_log(csv_path, root, config, rows)
     return Listing(root=root, episodes=episodes)
