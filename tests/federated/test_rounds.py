@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from ltfed.errors import ConfigError
-from ltfed.federated.algorithms import draw_participation, fedavg_round, mix
-from ltfed.federated.config import FederationConfig, MonitorConfig
-from ltfed.federated.rounds import Mixing, RoundProtocol, initial_model, round_learning_rate
+from ltfed.errors import ConfigError, DataError
+from ltfed.federated.algorithms import draw_participation, fedavg, fedavg_round, mask_consensus, mix
+from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, MonitorConfig
+from ltfed.federated.cycle_time import Stragglers
+from ltfed.federated.rounds import Mixing, RoundProtocol, initial_model, read_availability_trace, round_learning_rate
 from ltfed.models import ModelConfig
 from ltfed.train.loop import TrainConfig
 
@@ -76,15 +77,16 @@ def test_fedprox_anchors_a_copy_of_the_global_parameters_and_fedavg_and_dfl_have
         model.weight.add_(1.0)
     assert term.mu == 0.1 and not torch.equal(term.anchor["weight"], model.weight)
     assert RoundProtocol(FederationConfig(scenario="sfl", rounds=1), TRAIN, 2).proximal(model) is None
-    dfl = RoundProtocol(FederationConfig(scenario="dfl", algorithm="fedprox", rounds=1), TRAIN, 3,
-                        mixing=Mixing(matrix=RING))
+    dfl = RoundProtocol(FederationConfig(scenario="dfl", rounds=1), TRAIN, 3, mixing=Mixing(matrix=RING))
     assert dfl.proximal(model) is None
 
 
 def test_the_resumable_state_is_saved_every_checkpoint_every_rounds_and_after_the_last():
-    protocol = RoundProtocol(FederationConfig(scenario="sfl", rounds=7, monitor=MonitorConfig(checkpoint_every=3)), TRAIN, 2)
+    protocol = RoundProtocol(FederationConfig(scenario="sfl", rounds=7, monitor=MonitorConfig(checkpoint_every=3)),
+                             TRAIN, 2)
     assert [n for n in range(1, 8) if protocol.saves_state(n)] == [3, 6, 7]
-    never = RoundProtocol(FederationConfig(scenario="sfl", rounds=7, monitor=MonitorConfig(checkpoint_every=0)), TRAIN, 2)
+    never = RoundProtocol(FederationConfig(scenario="sfl", rounds=7, monitor=MonitorConfig(checkpoint_every=0)),
+                          TRAIN, 2)
     assert not any(never.saves_state(n) for n in range(1, 8))
 
 
@@ -123,3 +125,141 @@ def test_every_transport_starts_from_the_same_initial_model():
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     c = initial_model(config, 6)
     assert any(not torch.equal(x, y) for x, y in zip(a.state_dict().values(), c.state_dict().values()))
+
+
+# --- who takes part: availability, participation in DFL, stragglers ------------------------------
+
+def test_without_dropouts_a_plan_draws_exactly_what_it_drew_before():
+    sfl = RoundProtocol(FederationConfig(scenario="sfl", rounds=3, participation=0.5, seed=2), TRAIN, 3)
+    rng = np.random.default_rng(2)
+    for r in range(3):
+        plan = sfl.plan(r)
+        chosen = draw_participation(rng, 3, 0.5)
+        assert torch.equal(plan.participation, chosen) and torch.equal(plan.present, chosen)
+        assert plan.trains is None and plan.round_ms is None
+    assert sfl.rng.random() == rng.random()  # λ only: nothing else was drawn
+    dfl = RoundProtocol(FederationConfig(scenario="dfl", rounds=3, seed=2), TRAIN, 3, mixing=Mixing(matrix=RING))
+    plans = [dfl.plan(r) for r in range(3)]
+    assert all(p.present is None and p.trains is None and torch.equal(p.matrix, RING.double()) for p in plans)
+    assert dfl.rng.random() == np.random.default_rng(2).random()  # DFL with a static A draws nothing at all
+
+
+def test_sfl_averages_who_answered_lambda_and_up_drawn_in_that_order():
+    fed = FederationConfig(scenario="sfl", rounds=4, participation=0.5, seed=7,
+                           availability=AvailabilityConfig(probability=0.6))
+    protocol = RoundProtocol(fed, TRAIN, 6)
+    rng = np.random.default_rng(7)
+    for r in range(4):
+        plan = protocol.plan(r)
+        chosen = draw_participation(rng, 6, 0.5)
+        up = torch.from_numpy(rng.random(6) < 0.6)
+        assert torch.equal(plan.participation, chosen & up) and torch.equal(plan.present, chosen & up)
+        assert plan.trains is None  # every silo trains; the absent ones' updates never reach the server
+
+
+def test_dfl_mixes_over_the_present_and_the_absent_do_not_train():
+    fed = FederationConfig(scenario="dfl", rounds=5, seed=3, availability=AvailabilityConfig(probability=0.5))
+    protocol = RoundProtocol(fed, TRAIN, 3, mixing=Mixing(matrix=RING))
+    rng = np.random.default_rng(3)
+    for r in range(5):
+        plan = protocol.plan(r)
+        up = torch.from_numpy(rng.random(3) < 0.5)
+        assert torch.equal(plan.present, up) and torch.equal(plan.trains, up)
+        assert torch.equal(plan.matrix, mask_consensus(RING, up)) and plan.participation is None
+
+
+def test_dfl_participation_draws_exactly_k_present_silos_every_round():
+    fed = FederationConfig(scenario="dfl", rounds=6, participation=0.5, seed=1)
+    protocol = RoundProtocol(fed, TRAIN, 4, mixing=Mixing(matrix=torch.full((4, 4), 0.25)))
+    rng = np.random.default_rng(1)
+    for r in range(6):
+        plan = protocol.plan(r)
+        chosen = draw_participation(rng, 4, 0.5)
+        assert torch.equal(plan.present, chosen) and int(plan.present.sum()) == 2
+        assert torch.equal(plan.matrix, mask_consensus(torch.full((4, 4), 0.25), chosen))
+
+
+def test_a_trace_says_who_is_up_in_each_round_and_repeats(tmp_path):
+    trace = tmp_path / "up.csv"
+    trace.write_text("# who is up: one line per round\n1,1,0\n\n0 1 1  # spaces work too\n")
+    assert read_availability_trace(trace, 3).tolist() == [[True, True, False], [False, True, True]]
+    fed = FederationConfig(scenario="dfl", rounds=3, availability=AvailabilityConfig(trace=str(trace)))
+    protocol = RoundProtocol(fed, TRAIN, 3, mixing=Mixing(matrix=RING))
+    assert [protocol.plan(r).present.tolist() for r in range(3)] == [[True, True, False], [False, True, True],
+                                                                     [True, True, False]]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("1,1\n", r"line 1: expected 3 values 0 or 1"),
+    ("1,1,1\n1,2,1\n", r"line 2: expected 3 values"),
+    ("# nothing\n", "no rounds"),
+])
+def test_a_bad_trace_is_one_data_error_naming_the_file_and_line(tmp_path, text, message):
+    trace = tmp_path / "up.csv"
+    trace.write_text(text)
+    with pytest.raises(DataError, match=message) as error:
+        read_availability_trace(trace, 3)
+    assert str(trace) in str(error.value)
+
+
+def test_a_missing_trace_names_the_file(tmp_path):
+    fed = FederationConfig(scenario="sfl", rounds=1, availability=AvailabilityConfig(trace=str(tmp_path / "no.csv")))
+    with pytest.raises(DataError, match="no.csv is not a file"):
+        RoundProtocol(fed, TRAIN, 3)
+
+
+def stragglers(deadline_ms: float, spread: float = 0.0) -> Stragglers:
+    return Stragglers(step_ms=np.array([10.0, 20.0, 40.0]), link_ms=np.array([5.0, 5.0, 5.0]), local_steps=2,
+                      deadline_ms=deadline_ms, spread=spread)
+
+
+def test_a_silo_whose_model_arrives_after_the_deadline_is_dropped_from_the_round():
+    fed = FederationConfig(scenario="dfl", rounds=2, availability=AvailabilityConfig(deadline_ms=50.0),
+                           cost=CostConfig(compute_ms=10.0))
+    protocol = RoundProtocol(fed, TRAIN, 3, mixing=Mixing(matrix=RING), stragglers=stragglers(50.0))
+    plan = protocol.plan(0)  # arrivals 2*10+5 = 25, 45, 85 ms
+    assert plan.present.tolist() == [True, True, False] and plan.round_ms == 50.0
+    assert torch.equal(plan.matrix, mask_consensus(RING, plan.present))
+    relaxed = RoundProtocol(fed, TRAIN, 3, mixing=Mixing(matrix=RING), stragglers=stragglers(100.0))
+    plan = relaxed.plan(0)
+    assert plan.present.all() and plan.round_ms == 85.0  # nobody late: the round ends with the last arrival
+    assert torch.equal(plan.matrix, RING.double())
+
+
+def test_a_deadline_needs_the_silos_round_times():
+    fed = FederationConfig(scenario="sfl", rounds=1, availability=AvailabilityConfig(deadline_ms=50.0),
+                           cost=CostConfig(compute_ms=10.0))
+    with pytest.raises(ConfigError, match="round times"):
+        RoundProtocol(fed, TRAIN, 3)
+    with pytest.raises(ConfigError, match="3 silo compute times for 4 silos"):
+        RoundProtocol(fed, TRAIN, 4, stragglers=stragglers(50.0))
+
+
+def test_sfl_with_nobody_answering_keeps_the_global_model():
+    fed = FederationConfig(scenario="sfl", rounds=1, availability=AvailabilityConfig(probability=1e-9))
+    protocol = RoundProtocol(fed, TRAIN, 3)
+    plan = protocol.plan(0)
+    assert not plan.participation.any()
+    previous = {"w": torch.ones(4), "b": torch.zeros(())}
+    combined = protocol.combine(stacked(), plan, previous=previous)
+    assert all(torch.equal(combined["w"][i], previous["w"]) for i in range(3))
+    with pytest.raises(ValueError, match="no silo answered"):
+        protocol.combine(stacked(), plan)
+
+
+def test_combine_with_absent_silos_averages_the_present_only():
+    state = stacked()
+    fed = FederationConfig(scenario="sfl", rounds=1, availability=AvailabilityConfig(probability=0.5), seed=4)
+    protocol = RoundProtocol(fed, TRAIN, 3)
+    plan = protocol.plan(0)
+    assert 0 < int(plan.participation.sum()) < 3  # seed 4: some silos up, some not
+    combined = protocol.combine(state, plan)
+    assert torch.equal(combined["w"][0], fedavg(state, participation=plan.participation)["w"])
+
+
+def test_the_log_entry_counts_the_present_and_averages_the_loss_of_those_that_trained():
+    fed = FederationConfig(scenario="dfl", rounds=1, availability=AvailabilityConfig(deadline_ms=50.0),
+                           cost=CostConfig(compute_ms=10.0))
+    protocol = RoundProtocol(fed, TRAIN, 3, mixing=Mixing(matrix=RING), stragglers=stragglers(50.0))
+    entry = protocol.entry(protocol.plan(0), [1.0, 3.0, float("nan")], 0.0)
+    assert entry["present"] == 2 and entry["round_ms"] == 50.0 and entry["train_loss"] == 2.0

@@ -106,3 +106,40 @@ def test_eval_of_a_federated_run_scores_each_model_once(tmp_path):
         assert main(["eval", str(run_dir), "--no-progress"]) == 0
     lines = [line for line in out.getvalue().splitlines() if "RMSE" in line]
     assert len(lines) == 1 and lines[0].startswith("lttd:")
+
+
+def test_the_stragglers_of_a_run_are_its_silos_step_times_and_links_on_the_overlay():
+    import numpy as np
+
+    from ltfed.errors import ConfigError
+    from ltfed.federated.config import AvailabilityConfig, FederationConfig
+    from ltfed.federated.cycle_time import CycleTimeConfig, silo_link_ms
+    from ltfed.federated.overlays import build_overlay
+    from ltfed.federated.run import silo_stragglers
+    from ltfed.federated.topology import load_topology
+
+    topology, timing = load_topology("synthetic:4"), CycleTimeConfig(compute_ms=7.0, local_steps=2)
+    overlay = build_overlay("ring", topology, timing)
+    fed = FederationConfig(scenario="dfl", local_steps=2,
+                           availability=AvailabilityConfig(deadline_ms=90.0, silo_compute_ms=(1.0, 2.0, 3.0, 4.0)))
+    model = silo_stragglers(fed, topology, overlay, timing)
+    assert model.step_ms.tolist() == [1.0, 2.0, 3.0, 4.0] and model.deadline_ms == 90.0 and model.local_steps == 2
+    np.testing.assert_array_equal(model.link_ms, silo_link_ms(topology, overlay, timing))
+    assert silo_stragglers(FederationConfig(scenario="dfl"), topology, overlay, timing) is None
+    wrong = FederationConfig(scenario="dfl", availability=AvailabilityConfig(deadline_ms=9.0, silo_compute_ms=(1.0,)))
+    with pytest.raises(ConfigError, match="one step time per silo, 4 for"):
+        silo_stragglers(wrong, topology, overlay, timing)
+
+
+@pytest.mark.slow
+def test_a_run_with_a_deadline_logs_who_took_part_and_each_rounds_length(tmp_path):
+    code, _, run_dir = train(tmp_path, "--scenario", "dfl", "--topology", "synthetic:4", "--rounds", "4",
+                             "--set", "federation.availability.deadline_ms=40",
+                             "--set", "federation.cost.compute_ms=20",
+                             "--set", "federation.availability.compute_spread=0.5",
+                             "--set", "federation.availability.probability=0.8")
+    assert code == 0
+    rounds = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert all(0 <= r["present"] <= 4 and 0 < r["round_ms"] <= 40 for r in rounds)
+    assert rounds[-1]["simulated_ms"] == pytest.approx(sum(r["round_ms"] for r in rounds))
+    assert min(r["present"] for r in rounds) < 4  # a 20 ms step x lognormal(0.5) misses 40 ms now and then

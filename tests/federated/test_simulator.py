@@ -6,7 +6,8 @@ import torch
 
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError
-from ltfed.federated.config import FederationConfig, MonitorConfig
+from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, MonitorConfig
+from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.rounds import Mixing
 from ltfed.federated.silo import federation_steering_statistics
 from ltfed.federated.simulator import run_federation
@@ -71,7 +72,8 @@ def test_federation_is_deterministic_and_learns():
     for run in range(2):
         torch.manual_seed(0)
         models.append(run_federation(build(TINY), silos[:2], silos[2], FederationConfig(scenario="dfl", rounds=12,
-                                     local_steps=4), TRAIN, mixing=Mixing(matrix=torch.tensor([[0.5, 0.5], [0.5, 0.5]])),
+                                     local_steps=4), TRAIN,
+                                     mixing=Mixing(matrix=torch.tensor([[0.5, 0.5], [0.5, 0.5]])),
                                      progress=False, log=logs[run].append))
     for a, b in zip(final_parameters(models[0]).values(), final_parameters(models[1]).values()):
         assert torch.equal(a, b)
@@ -164,7 +166,8 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
     features = [encode_recording(template, s) for s in silos]
     ring = torch.tensor([[0.5, 0, 0, 0.5], [0.5, 0.5, 0, 0], [0, 0.5, 0.5, 0], [0, 0, 0.5, 0.5]])
     lr = 0.05 if optimizer == "sgd" else TRAIN.lr
-    train = replace(TRAIN, optimizer=optimizer, momentum=momentum, lr=lr, grad_clip=0.05)  # small: clipping is exercised
+    train = replace(TRAIN, optimizer=optimizer, momentum=momentum, lr=lr,
+                    grad_clip=0.05)  # small: clipping is exercised
     finals = {}
     for engine in ("loop", "batched"):
         fed = FederationConfig(scenario=scenario, algorithm=algorithm, fedprox_mu=0.5, rounds=3, local_steps=2,
@@ -399,3 +402,135 @@ def test_the_simulator_fits_the_highway_on_the_silos_summed_moments(recording_fa
     fit_closed_form(reference, silos)
     torch.testing.assert_close(model.highway.weights, reference.highway.weights)
     torch.testing.assert_close(model.highway.bias, reference.highway.bias)
+
+
+# --- silos that drop out and lag -----------------------------------------------------------------------
+
+RING3 = torch.tensor([[0.5, 0, 0.5], [0.5, 0.5, 0], [0, 0.5, 0.5]])
+
+
+@pytest.mark.parametrize("scenario", ["dfl", "sfl"])
+def test_every_silo_always_up_ends_bit_identical_to_a_run_without_availability(tmp_path, scenario):
+    """An all-ones trace, and a deadline every silo meets, go through the availability code paths
+    (present sets, the masked consensus matrix, masked engine steps) and change no bit."""
+    silos = brightness_world(3)
+    torch.manual_seed(0)
+    template = build(replace_dropout(TINY))
+    trace = tmp_path / "up.csv"
+    trace.write_text("1,1,1\n")
+    timed = Stragglers(step_ms=np.full(3, 5.0), link_ms=np.ones(3), local_steps=2, deadline_ms=1e6, spread=0.3)
+    runs = {}
+    for name, availability, stragglers in [("plain", AvailabilityConfig(), None),
+                                           ("trace", AvailabilityConfig(trace=str(trace)), None),
+                                           ("deadline", AvailabilityConfig(deadline_ms=1e6), timed)]:
+        fed = FederationConfig(scenario=scenario, rounds=3, local_steps=2, availability=availability,
+                               cost=CostConfig(compute_ms=5.0))
+        log = []
+        runs[name] = final_parameters(run_federation(build_copy(template), silos, None, fed, TRAIN,
+                                                     mixing=Mixing(matrix=RING3), progress=False, log=log.append,
+                                                     stragglers=stragglers))
+        assert "present" not in log[0] if name == "plain" else log[0]["present"] == 3
+    for name in ("trace", "deadline"):
+        assert all(torch.equal(runs[name][k], runs["plain"][k]) for k in runs["plain"]), name
+
+
+@pytest.mark.parametrize("scenario", ["dfl", "sfl"])
+def test_a_round_nobody_takes_part_in_leaves_every_model_as_it_was(tmp_path, scenario):
+    silos = brightness_world(3)
+    torch.manual_seed(0)
+    template = build(TINY)
+    trace = tmp_path / "down.csv"
+    trace.write_text("0,0,0\n")
+    fed = FederationConfig(scenario=scenario, rounds=2, local_steps=2,
+                           availability=AvailabilityConfig(trace=str(trace)))
+    log = []
+    final = final_parameters(run_federation(template, silos, None, fed, TRAIN, mixing=Mixing(matrix=RING3),
+                                            progress=False, log=log.append))
+    start = final_parameters(template)  # the initial model (steering statistics, the highway's fit) every silo held
+    for k in start:  # the global model is the silos' average: (θ + θ + θ)/3 is θ up to float rounding
+        torch.testing.assert_close(final[k], start[k], rtol=1e-6, atol=1e-7, msg=k)
+    assert [e["present"] for e in log] == [0, 0]
+
+
+@pytest.mark.parametrize("engine", ["loop", "batched"])
+def test_an_absent_silo_neither_trains_nor_draws_a_batch(engine):
+    from ltfed.data.features import encode_recording
+    from ltfed.federated.engines import ENGINES
+    from ltfed.federated.silo import silo_stream
+
+    silos = brightness_world(3)
+    torch.manual_seed(0)
+    template = build(FROZEN)
+    features = [encode_recording(template, s) for s in silos]
+    streams = [silo_stream(s, TRAIN, template, 0, i, features[i]) for i, s in enumerate(silos)]
+    runner = ENGINES[engine](template, streams, TRAIN)
+    runner.local_steps(1, TRAIN.lr, None)  # every silo has optimiser state
+    before, optimiser = runner.stacked_state(), runner.optimizer_state()
+    before = {k: v.clone() for k, v in before.items()}
+    stream_state = streams[1].state()
+    losses = runner.local_steps(2, TRAIN.lr, None, torch.tensor([True, False, True]))
+    after, optimiser_after = runner.stacked_state(), runner.optimizer_state()
+    assert np.isnan(losses[1]) and not np.isnan(losses[0]) and not np.isnan(losses[2])
+    trained = [k for k, v in template.named_parameters() if v.requires_grad]
+    assert all(torch.equal(after[k][1], before[k][1]) for k in before)
+    assert any(not torch.equal(after[k][0], before[k][0]) for k in trained)
+    assert streams[1].state()[1].tolist() == stream_state[1].tolist()
+    assert streams[1].state()[0] == stream_state[0]
+    if engine == "batched":
+        assert all(torch.equal(optimiser_after[k][1], optimiser[k][1]) for k in optimiser if optimiser[k].dim())
+    else:
+        assert all(torch.equal(optimiser_after[k], optimiser[k]) for k in optimiser if k.startswith("silo1/"))
+
+
+@pytest.mark.parametrize("optimizer, momentum", [("rmsprop", 0.0), ("adam", 0.0), ("sgd", 0.9)])
+@pytest.mark.parametrize("scenario", ["dfl", "sfl"])
+def test_batched_engine_equals_the_loop_with_silos_absent(scenario, optimizer, momentum):
+    from dataclasses import replace
+
+    from ltfed.data.features import encode_recording
+
+    silos = brightness_world(4)
+    torch.manual_seed(0)
+    template = build(FROZEN)
+    features = [encode_recording(template, s) for s in silos]
+    ring = torch.tensor([[0.5, 0, 0, 0.5], [0.5, 0.5, 0, 0], [0, 0.5, 0.5, 0], [0, 0, 0.5, 0.5]])
+    train = replace(TRAIN, optimizer=optimizer, momentum=momentum, lr=0.05 if optimizer == "sgd" else TRAIN.lr)
+    finals, logs = {}, {}
+    for engine in ("loop", "batched"):
+        fed = FederationConfig(scenario=scenario, rounds=4, local_steps=2, engine=engine, seed=1,
+                               availability=AvailabilityConfig(probability=0.5))
+        logs[engine] = []
+        finals[engine] = final_parameters(run_federation(build_copy(template), silos, None, fed, train,
+                                                         mixing=Mixing(matrix=ring), features=features, progress=False,
+                                                         log=logs[engine].append))
+    present = [e["present"] for e in logs["loop"]]
+    assert present == [e["present"] for e in logs["batched"]] and min(present) < 4  # seed 1: someone is absent
+    for name in finals["loop"]:
+        torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize("engine, scenario", [("batched", "dfl"), ("loop", "sfl")])
+def test_a_killed_run_with_absent_silos_resumes_to_exactly_the_uninterrupted_parameters(tmp_path, engine, scenario):
+    from ltfed.data.features import encode_recording
+
+    silos = brightness_world(3)
+    torch.manual_seed(0)
+    template = build(FROZEN if engine == "batched" else replace_dropout(TINY))
+    features = [encode_recording(template, s) for s in silos] if engine == "batched" else None
+    fed = FederationConfig(scenario=scenario, rounds=5, local_steps=2, engine=engine,
+                           availability=AvailabilityConfig(probability=0.6), monitor=MonitorConfig(checkpoint_every=2))
+
+    def run(state_path, log=None, resume=False):
+        return run_federation(build_copy(template), silos, None, fed, TRAIN, mixing=Mixing(matrix=RING3),
+                              features=features, progress=False, log=log, state_path=state_path, resume=resume)
+
+    uninterrupted = final_parameters(run(tmp_path / "a.safetensors"))
+
+    def kill_after_round_3(entry):
+        if entry["round"] == 3:
+            raise Killed
+
+    with pytest.raises(Killed):
+        run(tmp_path / "b.safetensors", log=kill_after_round_3)
+    resumed = final_parameters(run(tmp_path / "b.safetensors", resume=True))
+    assert all(torch.equal(resumed[k], uninterrupted[k]) for k in uninterrupted)

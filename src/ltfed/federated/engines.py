@@ -31,8 +31,10 @@ from ltfed.train.loop import TrainConfig, gradient_step, make_optimizer, masked_
 class Engine(Protocol):
     """What the round protocol needs from an engine: local steps, and every silo's state stacked."""
 
-    def local_steps(self, steps: int, lr: float, prox: Proximal | None) -> list[float]:
-        """`steps` optimiser steps on every silo at learning rate `lr`; each silo's mean loss."""
+    def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
+        """`steps` optimiser steps on every silo at learning rate `lr`; each silo's mean loss.
+        active: (S,) bool, the silos that train (None: all); the others' parameters, optimiser state
+        and batch stream stay exactly as they are, and their loss is NaN."""
 
     def stacked_state(self) -> StackedState:
         """Every silo's state dict stacked: name -> (silos, *shape)."""
@@ -56,9 +58,10 @@ class LoopEngine:
         self.streams = streams
         self.grad_clip = train.grad_clip
 
-    def local_steps(self, steps: int, lr: float, prox: Proximal | None) -> list[float]:
-        """`steps` optimiser steps on every silo; each silo's mean loss."""
-        return [self._silo_steps(i, steps, lr, prox) for i in range(len(self.models))]
+    def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
+        """`steps` optimiser steps on every (active) silo; each silo's mean loss (NaN: did not train)."""
+        return [self._silo_steps(i, steps, lr, prox) if active is None or bool(active[i]) else float("nan")
+                for i in range(len(self.models))]
 
     def _silo_steps(self, silo: int, steps: int, lr: float, prox: Proximal | None) -> float:
         model, optimizer = self.models[silo], self.optimizers[silo]
@@ -169,11 +172,19 @@ class BatchedEngine:
     def _loss(self, params, shared, tokens, steering, valid, targets, rollout):
         return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, rollout))
 
-    def local_steps(self, steps: int, lr: float, prox: Proximal | None) -> list[float]:
+    def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
+        """`steps` steps of every (active) silo in one vmap pass each. An inactive silo's slot is
+        computed on an active silo's batch (the stacked shapes stay fixed) and its step undone by the
+        optimiser (`StackedOptimizer.step(active=)`); its own stream is not drawn from."""
+        if active is not None and not bool(active.any()):
+            return [float("nan")] * self.n_silos
+        training = [active is None or bool(active[i]) for i in range(self.n_silos)]
+        stand_in = training.index(True)
         self.optimizer.lr = lr
         losses = []
         for _ in range(steps):
-            batches = [next(stream) for stream in self.streams]
+            drawn = {i: next(stream) for i, stream in enumerate(self.streams) if training[i]}
+            batches = [drawn.get(i, drawn[stand_in]) for i in range(self.n_silos)]
             tokens = torch.stack([b.tokens for b in batches]) if batches[0].tokens is not None else None
             steering = torch.stack([b.steering_rad for b in batches])
             valid = torch.stack([b.valid for b in batches])
@@ -187,9 +198,10 @@ class BatchedEngine:
                     grads[k] = grads[k] + prox.mu * (self.params[k] - prox.anchor[k.removeprefix("model.")])
             if self.grad_clip > 0:
                 _clip_per_silo(grads, self.grad_clip)
-            self.optimizer.step(self.params, grads)
+            self.optimizer.step(self.params, grads, active)
             losses.append(loss)
-        return torch.stack(losses).mean(dim=0).tolist()
+        mean = torch.stack(losses).mean(dim=0).tolist()
+        return [v if training[i] else float("nan") for i, v in enumerate(mean)]
 
     def optimizer_state(self) -> dict[str, Tensor]:
         return self.optimizer.state_dict()

@@ -1,8 +1,10 @@
 """The round protocol: what happens in a federated round, written once for every transport.
 
-Per round `RoundProtocol.plan` says the learning rate, who takes part (SFL: the participation
-λ drawn from the federation's one rng), which consensus matrix DFL mixes with (the overlay's A,
-or this round's A_t for a time-varying overlay), and whether the global model is evaluated;
+Per round `RoundProtocol.plan` says the learning rate, who takes part (`present`: the participation
+λ, the silos up (`federation.availability`: a probability or a trace) and on time (a deadline over
+the stragglers' compute times), all drawn from the federation's one rng), which consensus matrix DFL
+mixes with (the overlay's A, or this round's A_t for a time-varying overlay, restricted to the
+present silos by `mask_consensus`), and whether the global model is evaluated;
 `proximal` gives FedProx's anchor, `combine` applies the aggregation to the silos' stacked
 states (SFL `fedavg_round`, DFL `mix`: the pure functions of `ltfed.federated.algorithms`), and
 `entry` builds the round's log line. `initial_model` is the one initialisation every silo
@@ -19,15 +21,18 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ltfed.errors import ConfigError
-from ltfed.federated.algorithms import StackedState, draw_participation, fedavg_round, mix
+from ltfed.errors import ConfigError, DataError
+from ltfed.federated.algorithms import (StackedState, broadcast, draw_availability, draw_participation, fedavg_round,
+                                        mask_consensus, mix)
 from ltfed.federated.config import FederationConfig
+from ltfed.federated.cycle_time import Stragglers
 from ltfed.models import ModelConfig, SteeringModel, build
 from ltfed.train.loop import TrainConfig, learning_rate_factor
 
@@ -84,6 +89,30 @@ class Mixing:
         return torch.as_tensor(self.sampler(round_index, rng), dtype=torch.float64)
 
 
+def read_availability_trace(path: str | Path, n_silos: int) -> np.ndarray:
+    """Who is up when, from a CSV: one line per round, one 0/1 column per silo (commas or spaces; blank
+    lines and '#' comments skipped). Returns (rounds, n_silos) bool; DataError naming the file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"federation.availability.trace: {path} is not a file")
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise DataError(f"federation.availability.trace {path}: cannot read it ({error})") from None
+    rows = []
+    for number, line in enumerate(lines, start=1):
+        text = line.split("#", 1)[0].replace(",", " ").split()
+        if not text:
+            continue
+        if len(text) != n_silos or any(v not in ("0", "1") for v in text):
+            raise DataError(f"federation.availability.trace {path}, line {number}: expected {n_silos} values 0 or 1 "
+                            f"(one per silo), got {line.strip()!r}")
+        rows.append([v == "1" for v in text])
+    if not rows:
+        raise DataError(f"federation.availability.trace {path}: no rounds in it (one line of 0/1 per round)")
+    return np.asarray(rows, dtype=bool)
+
+
 @dataclass(frozen=True)
 class RoundPlan:
     """What round `index` (0-based; logged as `number` = index + 1) does."""
@@ -91,25 +120,37 @@ class RoundPlan:
     index: int
     lr: float
     evaluates: bool  # the global model is scored (validation, test) after this round
-    participation: Tensor | None = None  # SFL: λ (S,), the silos whose models the server averages
-    matrix: Tensor | None = None  # DFL: A_t (S, S) float64, the consensus matrix mixed with
+    # SFL: λ ∩ present (S,), the silos whose models the server averages (who answered)
+    participation: Tensor | None = None
+    matrix: Tensor | None = None  # DFL: A_t (S, S) float64 over the present silos, the consensus matrix mixed with
+    present: Tensor | None = None  # (S,) bool: the silos taking part (λ, up, on time); None: every silo
+    round_ms: float | None = None  # under a deadline: this round's simulated length (ms)
 
     @property
     def number(self) -> int:
         return self.index + 1
+
+    @property
+    def trains(self) -> Tensor | None:
+        """(S,) bool: the silos that run local steps (None: all). DFL: the present ones; an absent silo
+        keeps its model. SFL: all (an absent silo's update just never reaches the server, as on Flower)."""
+        return self.present if self.matrix is not None else None
 
 
 class RoundProtocol:
     """The rounds of one federated run (SFL or DFL), for `n_silos` silos.
 
     mixing: DFL's overlay (required for DFL); weights: SFL's per-silo aggregation weights (None:
-    equal, the paper's). All randomness of the protocol (participation, A_t) comes from one
-    `default_rng(fed.seed)`, `rng`, drawn in round order: every transport draws the same, and a
-    resumed run restores it (`ltfed.federated.state`).
+    equal, the paper's); stragglers: the per-silo round times a deadline (`fed.availability.deadline_ms`)
+    is checked against (required with one). All randomness of the protocol comes from one
+    `default_rng(fed.seed)`, `rng`, drawn in round order and, within a round, in a fixed order: SFL's λ
+    (DFL's only when participation < 1), DFL's A_t (MATCHA), who is up (probability < 1), the stragglers'
+    compute times (spread > 0). Every transport draws the same, a resumed run restores it
+    (`ltfed.federated.state`), and with the defaults nothing new is drawn.
     """
 
     def __init__(self, fed: FederationConfig, train: TrainConfig, n_silos: int, *, mixing: Mixing | None = None,
-                 weights: Tensor | None = None) -> None:
+                 weights: Tensor | None = None, stragglers: Stragglers | None = None) -> None:
         if fed.scenario not in ("sfl", "dfl"):
             raise ConfigError(f"a federated round runs sfl or dfl, not {fed.scenario!r} "
                               f"(CLL: ltfed.train.loop.train_model)")
@@ -121,8 +162,16 @@ class RoundProtocol:
         if mixing is not None and mixing.matrix is not None and tuple(mixing.matrix.shape) != (n_silos, n_silos):
             raise ConfigError(f"federation: the consensus matrix must be ({n_silos}, {n_silos}) for {n_silos} silos, "
                               f"got {tuple(mixing.matrix.shape)}")
+        availability = fed.availability
+        if availability.deadline_ms > 0 and stragglers is None:
+            raise ConfigError("federation.availability.deadline_ms needs the silos' round times (Stragglers; "
+                              "ltfed.federated.run builds them from the cycle-time model)")
+        if stragglers is not None and stragglers.n_silos != n_silos:
+            raise ConfigError(f"federation.availability: {stragglers.n_silos} silo compute times for {n_silos} silos")
         self.fed, self.train, self.n_silos = fed, train, n_silos
         self.mixing, self.weights = mixing, weights
+        self.stragglers = stragglers if availability.deadline_ms > 0 else None
+        self.trace = read_availability_trace(availability.trace, n_silos) if availability.trace else None
         self.rng = np.random.default_rng(fed.seed)
 
     @property
@@ -135,9 +184,39 @@ class RoundProtocol:
         evaluates = (round_index + 1) % fed.monitor.eval_every == 0 or round_index + 1 == fed.rounds
         lr = round_learning_rate(self.train, fed, round_index)
         if fed.scenario == "sfl":
-            return RoundPlan(round_index, lr, evaluates,
-                             participation=draw_participation(self.rng, self.n_silos, fed.participation))
-        return RoundPlan(round_index, lr, evaluates, matrix=self.mixing.for_round(round_index, self.rng))
+            chosen = draw_participation(self.rng, self.n_silos, fed.participation)
+            present, round_ms = self._present(round_index, chosen)
+            answered = chosen if present is None else present
+            return RoundPlan(round_index, lr, evaluates, participation=answered, present=present, round_ms=round_ms)
+        chosen = draw_participation(self.rng, self.n_silos, fed.participation) if fed.participation < 1 else None
+        matrix = self.mixing.for_round(round_index, self.rng)
+        present, round_ms = self._present(round_index, chosen)
+        if present is not None:
+            matrix = mask_consensus(matrix, present)
+        return RoundPlan(round_index, lr, evaluates, matrix=matrix, present=present, round_ms=round_ms)
+
+    @property
+    def drops_silos(self) -> bool:
+        """Whether a silo may be absent from a round (participation < 1, availability, a deadline)."""
+        return self.fed.participation < 1 or self.fed.availability.drops_silos
+
+    def _present(self, round_index: int, chosen: Tensor | None) -> tuple[Tensor | None, float | None]:
+        """(present (S,) bool or None when no silo can be absent, the round's length under a deadline):
+        `chosen` (λ) ∩ up (drawn, or the trace's line) ∩ on time."""
+        if not self.drops_silos:
+            return None, None
+        availability = self.fed.availability
+        present = torch.ones(self.n_silos, dtype=torch.bool) if chosen is None else chosen.clone()
+        if self.trace is not None:
+            present &= torch.from_numpy(self.trace[round_index % len(self.trace)].copy())
+        else:
+            present &= draw_availability(self.rng, self.n_silos, availability.probability)
+        round_ms = None
+        if self.stragglers is not None:
+            arrivals = self.stragglers.arrivals_ms(self.rng)
+            present &= torch.from_numpy(arrivals <= self.stragglers.deadline_ms)
+            round_ms = self.stragglers.round_ms(arrivals)
+        return present, round_ms
 
     def proximal(self, global_model: nn.Module) -> Proximal | None:
         """FedProx's anchor for this round (a copy of the global parameters), or None (FedAvg, DFL)."""
@@ -145,10 +224,19 @@ class RoundProtocol:
             return None
         return Proximal({k: v.detach().clone() for k, v in global_model.named_parameters()}, self.fed.fedprox_mu)
 
-    def combine(self, stacked: StackedState, plan: RoundPlan) -> StackedState:
-        """The aggregation of the silos' trained states `(S, ...)`: SFL's weighted average of the
-        participants (every silo receives it), or DFL's mixing θ_i ← Σ_j A_ij θ_j."""
+    def combine(self, stacked: StackedState, plan: RoundPlan,
+                previous: dict[str, Tensor] | None = None) -> StackedState:
+        """The aggregation of the silos' trained states `(S, ...)`: SFL's weighted average of the silos
+        that answered (every silo receives it), or DFL's mixing θ_i ← Σ_j A_ij θ_j with A over the present.
+
+        previous: SFL's global model at the start of the round (name -> tensor): what every silo gets
+        when nobody answered (required then; a ValueError says so)."""
         if plan.participation is not None:
+            if not bool(plan.participation.any()):
+                if previous is None:
+                    raise ValueError(f"round {plan.number}: no silo answered, and combine was not given the global "
+                                     "model the round started from (previous=)")
+                return broadcast(previous, len(plan.participation))
             return fedavg_round(stacked, self.weights, plan.participation)
         return mix(stacked, plan.matrix)
 
@@ -159,10 +247,16 @@ class RoundProtocol:
 
     @staticmethod
     def entry(plan: RoundPlan, losses: list[float], started: float, **metrics: Any) -> dict[str, Any]:
-        """The round's log line: round number, lr, the silos' mean training loss, `metrics`, and the
-        seconds since `started` (a `time.perf_counter()`)."""
-        return {"round": plan.number, "lr": plan.lr, "train_loss": float(np.mean(losses)), **metrics,
-                "seconds": time.perf_counter() - started}
+        """The round's log line: round number, lr, the mean training loss of the silos that trained (a
+        silo that did not reports NaN), `metrics`, and the seconds since `started` (a `time.perf_counter()`).
+        When silos may be absent: `present`, how many took part; under a deadline `round_ms`."""
+        trained = [v for v in losses if not math.isnan(v)]
+        entry = {"round": plan.number, "lr": plan.lr, "train_loss": float(np.mean(trained)) if trained else math.nan}
+        if plan.present is not None:
+            entry["present"] = int(plan.present.sum())
+        if plan.round_ms is not None:
+            entry["round_ms"] = plan.round_ms
+        return {**entry, **metrics, "seconds": time.perf_counter() - started}
 
 
 class BestRound:

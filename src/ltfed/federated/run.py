@@ -2,7 +2,8 @@
 
 Per round the log holds the silos' training loss, the global model's test RMSE/MAE, the
 consensus distance and the simulated wall-clock (cycle time × rounds, Marfoq et al.'s model
-with the model's real size and a measured local step time).
+with the model's real size and a measured local step time; under `federation.availability.deadline_ms`
+the sum of the rounds' own lengths, `round_ms`, since the run (re)started).
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from typing import Any, Callable
 import numpy as np
 
 from ltfed.data.features import load_or_encode
+from ltfed.errors import ConfigError
 from ltfed.data.splits import Splits
-from ltfed.federated.cycle_time import CycleTimeConfig, cycle_time_ms
+from ltfed.federated.cycle_time import CycleTimeConfig, Stragglers, cycle_time_ms, silo_link_ms
 from ltfed.federated.overlays import build_overlay
 from ltfed.federated.partition import (GIVEN, partition_episodes, partition_summary, resolve_scheme,
                                        silo_recordings)
@@ -45,6 +47,22 @@ def measure_step_ms(model: SteeringModel, train: TrainConfig, data, features=Non
         if i:  # the first step warms up
             times.append((time.perf_counter() - start) * 1e3)
     return float(np.median(times))
+
+
+def silo_stragglers(fed: FederationConfig, topology, overlay, timing: CycleTimeConfig) -> Stragglers | None:
+    """The silos' round times a deadline drops stragglers by (None without `federation.availability.deadline_ms`):
+    each silo's step time (`availability.silo_compute_ms`, else `timing.compute_ms` for all) and its
+    `silo_link_ms` on `overlay`."""
+    availability = fed.availability
+    if availability.deadline_ms <= 0:
+        return None
+    n = topology.n_nodes
+    if availability.silo_compute_ms and len(availability.silo_compute_ms) != n:
+        raise ConfigError(f"federation.availability.silo_compute_ms: one step time per silo, {n} for "
+                          f"{topology.name}, got {len(availability.silo_compute_ms)}")
+    step_ms = np.asarray(availability.silo_compute_ms or [timing.compute_ms] * n, dtype=np.float64)
+    return Stragglers(step_ms=step_ms, link_ms=silo_link_ms(topology, overlay, timing), local_steps=fed.local_steps,
+                      deadline_ms=availability.deadline_ms, spread=availability.compute_spread)
 
 
 def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainConfig, splits: Splits, *,
@@ -89,9 +107,15 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     timing = CycleTimeConfig(model_bits=model_bits, compute_ms=step_ms, local_steps=fed.local_steps)
     overlay = build_overlay("star" if fed.scenario == "sfl" else fed.overlay, topology, timing)
     cycle_ms = cycle_time_ms(topology, overlay, timing, seed=fed.seed)
+    stragglers = silo_stragglers(fed, topology, overlay, timing)
+    elapsed_ms = [0.0]  # under a deadline: the rounds' own lengths, summed since this (re)start
 
     def log_round(entry: dict) -> None:
-        entry["simulated_ms"] = cycle_ms * entry["round"]
+        if "round_ms" in entry:
+            elapsed_ms[0] += entry["round_ms"]
+            entry["simulated_ms"] = elapsed_ms[0]
+        else:
+            entry["simulated_ms"] = cycle_ms * entry["round"]
         if log:
             log(entry)
 
@@ -113,7 +137,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                                       mixing=mixing,
                                       features=features, test_features=test_features, progress=progress,
                                       log=log_round, state_path=state_path, resume=resume, validation=validation,
-                                      validation_features=val_features, selection=selection)
+                                      validation_features=val_features, selection=selection, stragglers=stragglers)
     chosen = selection.state is not None
     selected = {"model_selection": "best_val" if chosen else "last",
                 "selected_round": selection.round if chosen else fed.rounds,

@@ -2,9 +2,9 @@
 stacked states.
 
 A round is `local_steps` optimiser steps on every silo's own data (an `Engine`), then the
-protocol's aggregation (`ltfed.federated.rounds`): SFL averages the participating silos
-(FedProx adds the proximal term to the local loss), DFL mixes every silo with its overlay
-neighbours (DPASGD `eq:skipbatch_DFL`). The evaluated global model is the silos' average
+protocol's aggregation (`ltfed.federated.rounds`): SFL averages the silos that answered (λ, up and
+on time; FedProx adds the proximal term to the local loss), DFL mixes every present silo with its
+present overlay neighbours (DPASGD `eq:skipbatch_DFL`; an absent silo neither trains nor mixes). The evaluated global model is the silos' average
 (`eq:aggr_model`). This module only moves state between the engine and the protocol, and saves
 the resumable state (`ltfed.federated.state`).
 """
@@ -24,6 +24,7 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.errors import CheckpointError
 from ltfed.federated.algorithms import consensus_distance, fedavg
 from ltfed.federated.config import FederationConfig
+from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.engines import ENGINES, resolve_engine
 from ltfed.federated.rounds import BestRound, Mixing, RoundProtocol
 from ltfed.federated.silo import federation_steering_statistics, silo_stream
@@ -38,7 +39,8 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
                    features: list[np.ndarray] | None = None, test_features: np.ndarray | None = None,
                    progress: bool = True, log: Callable[[dict], None] | None = None, state_path: Path | None = None,
                    resume: bool = False, validation: DrivingRecording | None = None,
-                   validation_features: np.ndarray | None = None, selection: BestRound | None = None) -> SteeringModel:
+                   validation_features: np.ndarray | None = None, selection: BestRound | None = None,
+                   stragglers: Stragglers | None = None) -> SteeringModel:
     """Train `template`'s architecture across `silo_data`; returns the global model (the silos' average):
     with `validation` and `fed.monitor.model_selection = "best_val"`, that of the evaluated round (every
     `fed.monitor.eval_every` rounds and the last) with the lowest validation RMSE, else the last round's.
@@ -51,9 +53,11 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     resume: continue from it, ending with exactly the parameters of an uninterrupted run.
     validation_features: cached backbone tokens of `validation`, as `test_features`;
     selection: a `BestRound` to fill (the selected round and its validation RMSE) under "best_val".
+    stragglers: the silos' round times, for `fed.availability.deadline_ms` (`ltfed.federated.run` builds them).
+    Silos absent from a round (`RoundPlan.present`) do not train in DFL and are not averaged in SFL.
     """
     weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
-    protocol = RoundProtocol(fed, train, len(silo_data), mixing=mixing, weights=weights)
+    protocol = RoundProtocol(fed, train, len(silo_data), mixing=mixing, weights=weights, stragglers=stragglers)
     torch.manual_seed(fed.seed)
     template.set_steering_statistics(*federation_steering_statistics(silo_data))
     fit_closed_form(template, silo_data)  # from the silos' summed least-squares moments
@@ -74,8 +78,8 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
                             disable=not progress, initial=start_round, total=protocol.rounds):
         started = time.perf_counter()
         plan = protocol.plan(round_index)
-        losses = engine.local_steps(fed.local_steps, plan.lr, protocol.proximal(global_model))
-        stacked = protocol.combine(engine.stacked_state(), plan)
+        losses = engine.local_steps(fed.local_steps, plan.lr, protocol.proximal(global_model), plan.trains)
+        stacked = protocol.combine(engine.stacked_state(), plan, previous=global_model.state_dict())
         engine.load_stacked(stacked)
         global_model.load_state_dict(fedavg(stacked))
         entry = protocol.entry(plan, losses, started, silo_train_loss=[float(v) for v in losses],
