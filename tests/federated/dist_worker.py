@@ -62,8 +62,8 @@ def main() -> int:
         return A.numpy()
 
     log = []
-    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=Mixing(matrix=A) if args.fail_rank is None else Mixing(sampler=sampler), progress=False,
-                          log=log.append)
+    mixing = Mixing(matrix=A) if args.fail_rank is None else Mixing(sampler=sampler)
+    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=mixing, progress=False, log=log.append)
     save_file({k: v.contiguous() for k, v in result.silo_state.items()}, str(args.out / f"rank{rank}.safetensors"))
     if rank == 0:
         save_file({k: v.contiguous() for k, v in result.global_model.state_dict().items()},

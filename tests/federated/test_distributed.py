@@ -187,5 +187,6 @@ def test_a_hung_rank_makes_the_others_fail_within_the_timeout(tmp_path):
         _kill_all(out, *procs)
     for rank in (0, 2):
         assert procs[rank].returncode != 0, errors[rank][-2000:]
-        assert "TransportError" in errors[rank] and "federation.transport.timeout_s = 4 s" in errors[rank], errors[rank][-2000:]
+        assert "TransportError" in errors[rank], errors[rank][-2000:]
+        assert "federation.transport.timeout_s = 4 s" in errors[rank], errors[rank][-2000:]
     assert elapsed < 45

@@ -79,7 +79,8 @@ def partition_episodes(recording: DrivingRecording, n_silos: int, *, scheme: str
     scheme, a non-positive `alpha`, or an `n_silos` outside 1..n_episodes.
     """
     if scheme not in PARTITION_SCHEMES and scheme != GIVEN:
-        raise ConfigError(f"unknown partition scheme {scheme!r}; valid schemes: {', '.join(PARTITION_SCHEMES + (GIVEN,))}")
+        raise ConfigError(f"unknown partition scheme {scheme!r}; valid schemes: "
+                          f"{', '.join(PARTITION_SCHEMES + (GIVEN,))}")
     if resolve_scheme(recording, scheme) == GIVEN:
         return _given(recording, given_silos(recording), n_silos)
     episodes = recording.episode_ids()
