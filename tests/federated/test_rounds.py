@@ -204,8 +204,9 @@ def test_a_bad_trace_is_one_data_error_naming_the_file_and_line(tmp_path, text, 
 
 def test_a_missing_trace_names_the_file(tmp_path):
     fed = FederationConfig(scenario="sfl", rounds=1, availability=AvailabilityConfig(trace=str(tmp_path / "no.csv")))
+    protocol = RoundProtocol(fed, TRAIN, 3)  # a Flower client builds one for FedProx's anchor, without the file
     with pytest.raises(DataError, match="no.csv is not a file"):
-        RoundProtocol(fed, TRAIN, 3)
+        protocol.plan(0)
 
 
 def stragglers(deadline_ms: float, spread: float = 0.0) -> Stragglers:

@@ -534,3 +534,31 @@ def test_a_killed_run_with_absent_silos_resumes_to_exactly_the_uninterrupted_par
         run(tmp_path / "b.safetensors", log=kill_after_round_3)
     resumed = final_parameters(run(tmp_path / "b.safetensors", resume=True))
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in uninterrupted)
+
+
+def test_a_state_saved_before_availability_existed_resumes_and_a_changed_availability_is_refused(tmp_path):
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from ltfed.errors import CheckpointError
+
+    silos = brightness_world(2)
+    torch.manual_seed(0)
+    path = tmp_path / "state.safetensors"
+    fed = FederationConfig(scenario="sfl", rounds=2, monitor=EVERY_ROUND)
+    run_federation(build(TINY), silos, None, fed, TRAIN, progress=False, state_path=path)
+    with safe_open(str(path), framework="pt") as handle:
+        meta, tensors = json.loads(handle.metadata()["ltfed"]), {k: handle.get_tensor(k) for k in handle.keys()}
+    del meta["federation"]["availability"]  # as written before the section existed
+    save_file(tensors, str(path), metadata={"ltfed": json.dumps(meta)})
+    longer = FederationConfig(scenario="sfl", rounds=3, monitor=EVERY_ROUND)
+    rounds = []
+    run_federation(build(TINY), silos, None, longer, TRAIN, progress=False, state_path=path, resume=True,
+                   log=lambda e: rounds.append(e["round"]))
+    assert rounds == [3]
+    dropping = FederationConfig(scenario="sfl", rounds=4, monitor=EVERY_ROUND,
+                                availability=AvailabilityConfig(probability=0.5))
+    with pytest.raises(CheckpointError, match="availability"):
+        run_federation(build(TINY), silos, None, dropping, TRAIN, progress=False, state_path=path, resume=True)

@@ -171,7 +171,7 @@ class RoundProtocol:
         self.fed, self.train, self.n_silos = fed, train, n_silos
         self.mixing, self.weights = mixing, weights
         self.stragglers = stragglers if availability.deadline_ms > 0 else None
-        self.trace = read_availability_trace(availability.trace, n_silos) if availability.trace else None
+        self._trace: np.ndarray | None = None  # read on the first plan: a Flower client never plans, nor needs the file
         self.rng = np.random.default_rng(fed.seed)
 
     @property
@@ -207,8 +207,10 @@ class RoundProtocol:
             return None, None
         availability = self.fed.availability
         present = torch.ones(self.n_silos, dtype=torch.bool) if chosen is None else chosen.clone()
-        if self.trace is not None:
-            present &= torch.from_numpy(self.trace[round_index % len(self.trace)].copy())
+        if availability.trace:
+            if self._trace is None:
+                self._trace = read_availability_trace(availability.trace, self.n_silos)
+            present &= torch.from_numpy(self._trace[round_index % len(self._trace)].copy())
         else:
             present &= draw_availability(self.rng, self.n_silos, availability.probability)
         round_ms = None

@@ -25,7 +25,7 @@ from ltfed.federated.partition import (GIVEN, partition_episodes, partition_summ
                                        silo_recordings)
 from ltfed.federated.config import FederationConfig
 from ltfed.federated.engines import resolve_engine
-from ltfed.federated.rounds import BestRound, Mixing
+from ltfed.federated.rounds import BestRound, Mixing, read_availability_trace
 from ltfed.federated.silo import BatchStream, rounds_for_epochs, silo_train_config
 from ltfed.federated.simulator import run_federation
 from ltfed.federated.topology import load_topology
@@ -74,6 +74,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     A frozen backbone's features are computed once per silo (cached under `cache_dir`) and the
     silos train on them; state_path/resume: see `run_federation`."""
     topology = load_topology(fed.topology)
+    if fed.availability.trace:  # a bad trace fails before any data work
+        read_availability_trace(fed.availability.trace, topology.n_nodes)
     train = silo_train_config(train, fed, topology.n_nodes)  # the silos' batch and lr
     peer = None
     if fed.transport.kind == "distributed":  # join first: a wrong process count fails before any data work

@@ -4,9 +4,9 @@ stacked states.
 A round is `local_steps` optimiser steps on every silo's own data (an `Engine`), then the
 protocol's aggregation (`ltfed.federated.rounds`): SFL averages the silos that answered (λ, up and
 on time; FedProx adds the proximal term to the local loss), DFL mixes every present silo with its
-present overlay neighbours (DPASGD `eq:skipbatch_DFL`; an absent silo neither trains nor mixes). The evaluated global model is the silos' average
-(`eq:aggr_model`). This module only moves state between the engine and the protocol, and saves
-the resumable state (`ltfed.federated.state`).
+present overlay neighbours (DPASGD `eq:skipbatch_DFL`; an absent silo neither trains nor mixes).
+The evaluated global model is the silos' average (`eq:aggr_model`). This module only moves state
+between the engine and the protocol, and saves the resumable state (`ltfed.federated.state`).
 """
 
 from __future__ import annotations

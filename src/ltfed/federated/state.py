@@ -64,7 +64,9 @@ def restore_federation_state(path: Path, engine: Engine, rng: np.random.Generato
     CheckpointError when it was saved under a federation config that differs in `resumable_view`."""
     meta, tensors = read_federation_state(path)
     current = json.loads(json.dumps(resumable_view(fed)))
-    saved = {k: v for k, v in meta["federation"].items() if k in current}  # older states also hold the sections
+    defaults = json.loads(json.dumps(resumable_view(FederationConfig())))
+    # older states also hold the sections, and lack keys added since (e.g. availability): those had their default
+    saved = {k: meta["federation"].get(k, defaults.get(k)) for k in current}
     if saved != current:
         changed = sorted(k for k in current if saved.get(k) != current[k])
         raise CheckpointError(f"{path}: saved with a different federation config (changed: {changed})")
