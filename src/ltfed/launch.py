@@ -16,6 +16,7 @@ from ltfed.federated.distributed import connect, launched_rank, shutdown
 from ltfed.federated.rounds import initial_model
 from ltfed.federated.run import train_federated
 from ltfed.pipeline import run_models
+from ltfed.resources import check_fits
 from ltfed.runs import RunConfig, load_splits
 
 
@@ -24,6 +25,7 @@ def run_ranked(run: RunConfig, *, command: str, progress: bool = True, existing:
     their silo's training."""
     if existing == "resume":
         raise ConfigError("--resume: a distributed run keeps no resumable state; start it again from round 0")
+    check_fits(run)  # every rank, before any joins: a run that cannot work stops them all at once
     rank = launched_rank()
     if rank is None:
         connect(run.federation.transport, -1)  # the ConfigError that says how to launch

@@ -27,6 +27,7 @@ from ltfed.federated.rounds import initial_model
 from ltfed.federated.state import read_federation_state
 from ltfed.io import append_jsonl, read_jsonl, write_json, write_text
 from ltfed.models import SteeringModel
+from ltfed.resources import check_fits
 from ltfed.runfolder import RunFolder, describe
 from ltfed.runs import RunConfig, load_splits, read_run_config, resume_changes, run_splits
 from ltfed.tensorboard import ScalarWriter
@@ -268,6 +269,7 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, existing:
     (`ltfed.runfolder`) and nothing in it is written before the data has loaded."""
     started = time.perf_counter()
     run_dir = Path(run.out_dir) / run.name
+    check_fits(run)  # before the folder is locked: a run that cannot work touches nothing
     with RunFolder.open(run_dir, command=command, mode=existing) as folder:
         resume = existing == "resume" and folder.holds_run
         if resume:
@@ -277,6 +279,7 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, existing:
                                      f"changes {'; '.join(changed)}: start a new run (another --name) to change it")
             print(f"resuming {run_dir}: {describe(folder.previous)}")
         run, recording, splits = load_splits(run, progress=progress)
+        check_fits(run, splits)
         folder.start(to_dict(run))
         if not resume:
             (run_dir / "metrics.jsonl").unlink(missing_ok=True)

@@ -28,8 +28,9 @@ from ltfed.errors import ConfigError
 from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, METHODS, METRICS, Cell,
                                        Table, budget_overrides)
 from ltfed.io import write_json
-from ltfed.data.splits import DataConfig, load_recording, split_episodes
+from ltfed.data.splits import DataConfig, load_recording
 from ltfed.pipeline import run_models
+from ltfed.resources import check_fits
 from ltfed.runs import RunConfig
 
 CELL_FILE = "cell.json"
@@ -116,24 +117,13 @@ def plan(table: Table, *, budget: str, seeds: int, out: Path, overrides: Sequenc
 
 
 def check_feasible(run: RunConfig, cell: Cell) -> None:
-    """Fail before training anything: the topology must load (Exodus needs $LTFED_TOPOLOGY_DIR) and, on
-    the embedded world, the split must leave at least one train episode per silo."""
-    if run.federation.scenario == "cll":
-        return
-    from ltfed.data.recording import DrivingRecording
-    from ltfed.federated.topology import load_topology
-
-    topology = load_topology(run.federation.topology)
-    if run.data.source != "embedded":
-        return  # the real recording's size is known only once it is read
-    n = run.data.world.n_episodes
-    # the same split as the run's, on a stand-in recording with one 1x1 frame per episode
-    stand_in = DrivingRecording(frames=np.zeros((n, 1, 1, 3), dtype=np.uint8), steering_rad=np.zeros(n, np.float32),
-                                episode=np.arange(n, dtype=np.int64), conditions=[{} for _ in range(n)])
-    n_train = split_episodes(stand_in, run.data).train.n_episodes
-    if n_train < topology.n_nodes:
-        raise ConfigError(f"data.world.n_episodes: {n} episodes leave {n_train} train episodes, fewer than the "
-                          f"{topology.n_nodes} silos of {topology.name} (cell {cell.row!r} / {cell.column!r})")
+    """Fail before training anything: the topology must load (Exodus needs $LTFED_TOPOLOGY_DIR) and the
+    run must fit the machine (`ltfed.resources.check_fits`: on the embedded world, one train episode per
+    silo at least)."""
+    try:
+        check_fits(run)
+    except ConfigError as error:
+        raise ConfigError(f"{error} (cell {cell.row!r} / {cell.column!r})") from None
 
 
 # ----------------------------------------------------------------------------- resume bookkeeping

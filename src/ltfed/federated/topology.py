@@ -480,6 +480,20 @@ def exodus() -> Topology:
 TOPOLOGIES: dict[str, Callable[[], Topology]] = {"gaia": gaia, "nws": nws, "exodus": exodus}
 
 
+def _synthetic_spec(spec: str) -> tuple[int, int]:
+    """(N, SEED) of `synthetic:N[:SEED]`."""
+    parts = spec.split(":")[1:]
+    if not 1 <= len(parts) <= 2 or not all(p.strip().isdigit() for p in parts):
+        raise ConfigError(f"bad synthetic topology {spec!r}: write synthetic:N or synthetic:N:SEED")
+    return int(parts[0]), int(parts[1]) if len(parts) == 2 else 0
+
+
+def topology_size(name_or_path: str) -> int:
+    """The number of sites `load_topology(name_or_path)` has, without drawing a synthetic graph."""
+    spec = str(name_or_path).strip()
+    return _synthetic_spec(spec)[0] if spec.startswith("synthetic:") else load_topology(spec).n_nodes
+
+
 def load_topology(name_or_path: str) -> Topology:
     """A registered name, a path to a `.gml` file, `synthetic:N[:SEED]`, or `<name>` for a
     `<name>.gml` in $LTFED_TOPOLOGY_DIR."""
@@ -487,10 +501,7 @@ def load_topology(name_or_path: str) -> Topology:
     if spec in TOPOLOGIES:
         return TOPOLOGIES[spec]()
     if spec.startswith("synthetic:"):
-        parts = spec.split(":")[1:]
-        if not 1 <= len(parts) <= 2 or not all(p.strip().isdigit() for p in parts):
-            raise ConfigError(f"bad synthetic topology {spec!r}: write synthetic:N or synthetic:N:SEED")
-        return synthetic(int(parts[0]), int(parts[1]) if len(parts) == 2 else 0)
+        return synthetic(*_synthetic_spec(spec))
     if spec.lower().endswith(".gml") or Path(spec).is_file():
         if not Path(spec).is_file():
             raise ConfigError(f"topology file {spec} does not exist")
