@@ -1,6 +1,6 @@
 """One rank of the 4-process DFL equivalence test (and of the rank-failure test): run as a script.
 
-`python dist_worker.py OUT [--fail-rank R]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
+`python dist_worker.py OUT [--fail-rank R] [--other-data-rank R]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
 MASTER_PORT set): trains this rank's silo of `inputs(world)` and writes `OUT/rank<R>.safetensors`
 (its silo's final state), rank 0 also `OUT/global.safetensors` and `OUT/log.json`. The first thing
 it writes is `OUT/pid<R>`, so the test can kill every process it started, whatever happens.
@@ -45,6 +45,7 @@ def main() -> int:
     parser.add_argument("out", type=Path)
     parser.add_argument("--fail-rank", type=int, default=None, help="this rank hangs in round 2")
     parser.add_argument("--timeout", type=float, default=30.0)
+    parser.add_argument("--other-data-rank", type=int, default=None, help="this rank claims to read other data")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
@@ -63,7 +64,9 @@ def main() -> int:
 
     log = []
     mixing = Mixing(matrix=A) if args.fail_rank is None else Mixing(sampler=sampler)
-    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=mixing, progress=False, log=log.append)
+    data_key = "other data" if rank == args.other_data_rank else "the data"
+    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=mixing, progress=False, log=log.append,
+                          data_key=data_key)
     save_file({k: v.contiguous() for k, v in result.silo_state.items()}, str(args.out / f"rank{rank}.safetensors"))
     if rank == 0:
         save_file({k: v.contiguous() for k, v in result.global_model.state_dict().items()},

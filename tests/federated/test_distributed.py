@@ -163,6 +163,21 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def test_ranks_reading_different_data_all_stop_with_one_line_before_training(tmp_path):
+    out = tmp_path / "ranks"
+    out.mkdir()
+    launcher = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+                                 "3", str(WORKER), str(out), "--other-data-rank", "2"], env=_env(),
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        output, _ = launcher.communicate(timeout=90)
+    finally:
+        _kill_all(out, launcher)
+    assert launcher.returncode != 0
+    assert "the ranks read different data" in output, output[-3000:]
+    assert not list(out.glob("rank*.safetensors"))  # nobody trained
+
+
 def test_a_hung_rank_makes_the_others_fail_within_the_timeout(tmp_path):
     """Rank 1 of 3 hangs in round 2: ranks 0 and 2 exit non-zero with a TransportError naming the
     timeout, a few seconds after it, instead of waiting for ever."""

@@ -49,6 +49,21 @@ class DrivingRecording:
         """(height, width) of every frame."""
         return int(self.frames.shape[1]), int(self.frames.shape[2])
 
+    def content_key(self, sampled_frames: int = 64) -> str:
+        """A short hash of what the recording holds: its shape, every steering angle and episode id, and
+        `sampled_frames` frames spread evenly over it (not every frame: cheap at any size). Equal for the
+        same data read from anywhere (paths are not part of it)."""
+        import hashlib
+
+        digest = hashlib.blake2b(digest_size=8)
+        digest.update(repr(self.frames.shape).encode())
+        digest.update(np.ascontiguousarray(self.steering_rad, dtype=np.float32).tobytes())
+        digest.update(np.ascontiguousarray(self.episode, dtype=np.int64).tobytes())
+        if self.n_frames:
+            for i in np.unique(np.linspace(0, self.n_frames - 1, sampled_frames).astype(np.int64)):
+                digest.update(np.ascontiguousarray(self.frames[i]).tobytes())
+        return digest.hexdigest()
+
     def episode_bounds(self) -> list[tuple[int, int]]:
         """[(start, stop), ...] frame ranges of the episodes, in storage order."""
         if self.n_frames == 0:

@@ -215,21 +215,31 @@ def global_average(peer: Peer, state: dict[str, Tensor], what: str) -> tuple[dic
     return load_buffer(mean, FlatSpec(spec.fields, kept, spec.names)), distance
 
 
-def _fingerprint(fed: FederationConfig, train: TrainConfig, template: SteeringModel) -> int:
-    """A 56-bit hash of what every rank must agree on (configs, the model's entries and sizes)."""
-    shared = {k: v for k, v in dataclasses.asdict(fed).items() if k != "transport"}
-    entries = [(k, list(v.shape)) for k, v in template.state_dict().items()]
-    text = json.dumps([shared, dataclasses.asdict(train), entries], sort_keys=True, default=str)
+def _fingerprint(value: object) -> int:
+    """A 56-bit hash of a JSON-able value."""
+    text = json.dumps(value, sort_keys=True, default=str)
     return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=7).digest(), "big")
 
 
-def check_same_run(peer: Peer, fed: FederationConfig, train: TrainConfig, template: SteeringModel) -> None:
-    """ConfigError on every rank unless all ranks run the same federation, train and model config."""
-    mine = _fingerprint(fed, train, template)
-    extremes = all_reduce(peer, torch.tensor([mine, -mine], dtype=torch.int64), dist.ReduceOp.MAX, "config check")
-    if int(extremes[0]) != mine or int(extremes[1]) != -mine:
+def _agree(peer: Peer, value: object, what: str) -> bool:
+    """Whether every rank holds the same `value` (one all-reduce of its hash's maximum and minimum)."""
+    mine = _fingerprint(value)
+    extremes = all_reduce(peer, torch.tensor([mine, -mine], dtype=torch.int64), dist.ReduceOp.MAX, what)
+    return int(extremes[0]) == mine and int(extremes[1]) == -mine
+
+
+def check_same_run(peer: Peer, fed: FederationConfig, train: TrainConfig, template: SteeringModel,
+                   data_key: str = "") -> None:
+    """ConfigError on every rank unless all ranks run the same federation, train and model config
+    and read the same data (`data_key`: `DrivingRecording.content_key` of the training split)."""
+    shared = {k: v for k, v in dataclasses.asdict(fed).items() if k != "transport"}
+    entries = [(k, list(v.shape)) for k, v in template.state_dict().items()]
+    if not _agree(peer, [shared, dataclasses.asdict(train), entries], "config check"):
         raise ConfigError("federation: the ranks were started with different configs (federation, train or model): "
                           "start every rank with the same command and config file")
+    if not _agree(peer, data_key, "data check"):
+        raise ConfigError("data: the ranks read different data (their training splits differ: another data.source "
+                          "content, data.world.seed or data.split_seed): give every rank the same data and config")
 
 
 def _torch_seed(seed: int, rank: int) -> int:
@@ -253,7 +263,7 @@ class RankResult:
 def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingRecording | None,
                  fed: FederationConfig, train: TrainConfig, *, mixing: Mixing, features: np.ndarray | None = None,
                  test_features: np.ndarray | None = None, progress: bool = True,
-                 log: Callable[[dict], None] | None = None) -> RankResult:
+                 log: Callable[[dict], None] | None = None, data_key: str = "") -> RankResult:
     """This rank's silo of `run_federation`'s DFL, exchanging with the other ranks each round.
 
     silo: this rank's own recording (rank = silo index); test: where given (rank 0), the global
@@ -261,6 +271,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     A is broadcast, so every rank mixes with the same one; a sampler must give every rank the same
     A_t from the shared seed, as `Overlay.sample_matrix` does).
     log(entry) gets the protocol's round entries plus `bytes_sent` (mean payload per silo).
+    data_key: the training split's `content_key`, which every rank must share.
     """
     n = mixing.matrix.shape[0] if mixing.matrix is not None else (
         dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
@@ -275,7 +286,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
         gram, moment = history_design_moments(template, silo)
         summed = all_reduce(peer, torch.cat([gram.flatten(), moment]), dist.ReduceOp.SUM, "least-squares moments")
         template.fit(summed[:gram.numel()].view_as(gram), summed[gram.numel():])
-    check_same_run(peer, fed, train, template)
+    check_same_run(peer, fed, train, template, data_key)
     if mixing.matrix is not None:  # every rank mixes with rank 0's A (the protocol's own copy)
         with _guard(peer, "broadcasting the consensus matrix"):
             dist.broadcast(protocol.mixing.matrix, src=0)

@@ -130,7 +130,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
         result = run_dfl_rank(model, silos[own], splits.test if lead else None, fed, train,
                               mixing=mixing,
                               features=features[own] if features else None, test_features=test_features,
-                              progress=progress and lead, log=log_round if lead else None)
+                              progress=progress and lead, log=log_round if lead else None,
+                              data_key=splits.train.content_key())
         global_model = result.global_model
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
