@@ -63,9 +63,16 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
     federation state continues from it (its log lines after that state are dropped first).
     """
     label = label or run.model.name
-    if resume and (run_dir / f"{label}.safetensors").is_file():
-        return load_model(run_dir / label)[2]["summary"]
     model = initial_model(run.model, run.train.seed)
+    finished = resume and (run_dir / f"{label}.safetensors").is_file()
+    if resume and joins_ranks(run, model):  # the other ranks cannot see this folder: they hear it from rank 0
+        from ltfed.federated.distributed import rank0_says
+        from ltfed.federated.topology import topology_size
+
+        finished = rank0_says(run.federation.transport, topology_size(run.federation.topology), finished,
+                              f"resume: whether {label} finished")
+    if finished:
+        return load_model(run_dir / label)[2]["summary"]
     metrics_path = run_dir / "metrics.jsonl"
     board = ScalarWriter(run_dir / "tensorboard" / label)
 
@@ -86,13 +93,18 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
     else:
         from ltfed.federated.run import train_federated  # imports the whole federated layer: only when used
 
-        state_path = run_dir / f"{label}.federation_state.safetensors"
-        resume_here = resume and state_path.is_file()
-        if resume_here:
-            done = read_federation_state(state_path)[0]["completed_rounds"]
+        state_path = federation_state_path(run_dir, label)
+        distributed = run.federation.transport.kind == "distributed"  # its ranks' states: `rank_states_dir`
+
+        def keep_rounds_until(done: int) -> None:
             keep_log_lines(metrics_path, lambda e: e.get("model") != label or e.get("round", 0) <= done)
+
+        resume_here = resume and (distributed or state_path.is_file())
+        if resume_here and not distributed:
+            keep_rounds_until(read_federation_state(state_path)[0]["completed_rounds"])
         model, federated = train_federated(model, run.federation, run.train, splits, cache_dir=run.data.cache_dir,
-                                           progress=progress, log=log, state_path=state_path, resume=resume_here)
+                                           progress=progress, log=log, state_path=state_path, resume=resume_here,
+                                           on_start=keep_rounds_until)
         extra.update(federated)
     seconds = time.perf_counter() - started
     evaluations = {mode: evaluate(model, splits.test, history_mode=mode, progress=progress) for mode in HISTORY_MODES}
@@ -110,6 +122,19 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
     save_model(model, run.model, run_dir / label, extra={"label": label, "summary": summary})
     np.save(run_dir / f"{label}.test_predictions.npy", evaluations["ground_truth"].predictions_rad)
     return summary
+
+
+def federation_state_path(run_dir: Path, label: str) -> Path:
+    """Where model `label`'s resumable federation state lives in its run folder."""
+    from ltfed.federated.run import STATE_SUFFIX
+
+    return Path(run_dir) / f"{label}{STATE_SUFFIX}"
+
+
+def joins_ranks(run: RunConfig, model: SteeringModel) -> bool:
+    """Whether training `model` in `run` is a torch.distributed job every rank takes part in (a model fitted
+    in closed form is fitted by rank 0 alone)."""
+    return run.federation.transport.kind == "distributed" and not model.fitted_in_closed_form
 
 
 def keep_log_lines(path: Path, keep) -> None:

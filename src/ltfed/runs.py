@@ -46,11 +46,11 @@ def check_run_name(name: str) -> None:
                           f"'-', '_', '.'; no path separators, not '.' or '..')")
 
 
-def read_run_config(run_dir: str | Path) -> RunConfig:
+def read_run_config(run_dir: str | Path, file_name: str = "config.json") -> RunConfig:
     """The `RunConfig` a run directory was trained with (its config.json)."""
-    path = Path(run_dir) / "config.json"
+    path = Path(run_dir) / file_name
     if not path.is_file():
-        raise CheckpointError(f"{run_dir} is not a run directory (no config.json)")
+        raise CheckpointError(f"{run_dir} is not a run directory (no {file_name})")
     try:
         values = json.loads(path.read_bytes())
     except (ValueError, UnicodeDecodeError) as error:

@@ -1,6 +1,7 @@
 """One rank of the 4-process DFL equivalence test (and of the rank-failure test): run as a script.
 
-`python dist_worker.py OUT [--fail-rank R] [--other-data-rank R]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
+`python dist_worker.py OUT [--fail-rank R] [--other-data-rank R] [--state DIR [--resume]] [--kill-rank R
+--kill-after-round N]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
 MASTER_PORT set): trains this rank's silo of `inputs(world)` and writes `OUT/rank<R>.safetensors`
 (its silo's final state), rank 0 also `OUT/global.safetensors` and `OUT/log.json`. The first thing
 it writes is `OUT/pid<R>`, so the test can kill every process it started, whatever happens.
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from dataclasses import replace
@@ -21,7 +23,8 @@ import torch
 ROUNDS, LOCAL_STEPS = 2, 2
 
 
-def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.0):
+def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.0, rounds: int = ROUNDS,
+           checkpoint_every: int = ROUNDS):
     """(template, silos, fed, train, A): a tiny LTTD without dropout on a `world`-node ring."""
     from test_simulator import TINY, TRAIN, brightness_world
 
@@ -33,9 +36,9 @@ def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.
     torch.manual_seed(0)
     template = build(TINY)  # TINY has dropout 0: the transports then agree exactly (see distributed.py)
     silos = brightness_world(world)
-    fed = FederationConfig(scenario="dfl", rounds=ROUNDS, local_steps=LOCAL_STEPS, engine="loop",
+    fed = FederationConfig(scenario="dfl", rounds=rounds, local_steps=LOCAL_STEPS, engine="loop",
                            transport=TransportConfig(kind=transport, timeout_s=timeout_s),
-                           monitor=MonitorConfig(checkpoint_every=ROUNDS))
+                           monitor=MonitorConfig(checkpoint_every=checkpoint_every))
     A = torch.from_numpy(build_overlay("ring", load_topology(f"synthetic:{world}")).A)
     return template, silos, fed, replace(TRAIN, grad_clip=0.5), A
 
@@ -46,6 +49,12 @@ def main() -> int:
     parser.add_argument("--fail-rank", type=int, default=None, help="this rank hangs in round 2")
     parser.add_argument("--timeout", type=float, default=30.0)
     parser.add_argument("--other-data-rank", type=int, default=None, help="this rank claims to read other data")
+    parser.add_argument("--rounds", type=int, default=ROUNDS)
+    parser.add_argument("--checkpoint-every", type=int, default=ROUNDS)
+    parser.add_argument("--state", type=Path, default=None, help="save (and --resume from) rank states here")
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--kill-rank", type=int, default=None, help="this rank SIGKILLs itself ...")
+    parser.add_argument("--kill-after-round", type=int, default=None, help="... once it has logged this round")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
@@ -55,7 +64,8 @@ def main() -> int:
     from ltfed.federated.distributed import run_dfl_rank, shutdown
     from ltfed.federated.rounds import Mixing
 
-    template, silos, fed, train, A = inputs(world, timeout_s=args.timeout)
+    template, silos, fed, train, A = inputs(world, timeout_s=args.timeout, rounds=args.rounds,
+                                            checkpoint_every=args.checkpoint_every)
 
     def sampler(round_index, rng):  # the static ring through the time-varying path; a hang on demand
         if rank == args.fail_rank and round_index == 1:
@@ -63,10 +73,15 @@ def main() -> int:
         return A.numpy()
 
     log = []
+
+    def record(entry):
+        log.append(entry)
+        if rank == args.kill_rank and entry["round"] == args.kill_after_round:
+            os.kill(os.getpid(), signal.SIGKILL)
     mixing = Mixing(matrix=A) if args.fail_rank is None else Mixing(sampler=sampler)
     data_key = "other data" if rank == args.other_data_rank else "the data"
-    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=mixing, progress=False, log=log.append,
-                          data_key=data_key)
+    result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=mixing, progress=False, log=record,
+                          data_key=data_key, state_dir=args.state, label="lttd", resume=args.resume)
     save_file({k: v.contiguous() for k, v in result.silo_state.items()}, str(args.out / f"rank{rank}.safetensors"))
     if rank == 0:
         save_file({k: v.contiguous() for k, v in result.global_model.state_dict().items()},

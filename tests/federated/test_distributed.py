@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -19,7 +20,7 @@ from safetensors.torch import load_file
 
 from ltfed.errors import ConfigError
 from ltfed.federated.algorithms import mix, mix_one, stack_states
-from ltfed.federated.distributed import connect, gossip_bytes, load_buffer, neighbours, silo_buffer
+from ltfed.federated.distributed import connect, gossip_bytes, load_buffer, neighbours, saved_rounds, silo_buffer
 from ltfed.federated.config import FederationConfig, TransportConfig
 from ltfed.federated.rounds import Mixing
 from ltfed.federated.simulator import run_federation
@@ -163,6 +164,43 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _torchrun(out: Path, n: int, *worker_args: str) -> tuple[int, str]:
+    """`torchrun --standalone --nproc-per-node n dist_worker.py out ...` -> (exit code, its output)."""
+    out.mkdir(parents=True, exist_ok=True)
+    launcher = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+                                 str(n), str(WORKER), str(out), *worker_args], env=_env(), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        output, _ = launcher.communicate(timeout=120)
+    finally:
+        _kill_all(out, launcher)
+    return launcher.returncode, output
+
+
+@pytest.mark.slow
+def test_kill_9_of_a_rank_then_resume_ends_bit_identical_to_an_uninterrupted_run(tmp_path):
+    """3 ranks, 4 rounds, states every 2: rank 1 SIGKILLs itself after logging round 3; the relaunch with
+    --resume restores round 2 on every rank and ends with exactly the uninterrupted run's parameters."""
+    run = ("--rounds", "4", "--checkpoint-every", "2", "--timeout", "10")
+    code, output = _torchrun(tmp_path / "reference", 3, *run, "--state", str(tmp_path / "reference-state"))
+    assert code == 0, output[-3000:]
+    state = tmp_path / "state"
+    code, output = _torchrun(tmp_path / "killed", 3, *run, "--state", str(state), "--kill-rank", "1",
+                             "--kill-after-round", "3")
+    assert code != 0
+    assert {saved_rounds(state, "lttd", rank)[-1] for rank in range(3)} == {2}  # nobody got past round 3
+    code, output = _torchrun(tmp_path / "resumed", 3, *run, "--state", str(state), "--resume")
+    assert code == 0, output[-3000:]
+    for rank in range(3):
+        reference = load_file(str(tmp_path / "reference" / f"rank{rank}.safetensors"))
+        resumed = load_file(str(tmp_path / "resumed" / f"rank{rank}.safetensors"))
+        assert reference.keys() == resumed.keys()
+        for name in reference:
+            assert torch.equal(reference[name], resumed[name]), f"rank {rank}: {name}"
+    assert [e["round"] for e in json.loads((tmp_path / "resumed" / "log.json").read_text())] == [3, 4]
+    assert saved_rounds(state, "lttd", 0) == [2, 4]  # the newest two are kept
+
+
 def test_ranks_reading_different_data_all_stop_with_one_line_before_training(tmp_path):
     out = tmp_path / "ranks"
     out.mkdir()
@@ -205,3 +243,50 @@ def test_a_hung_rank_makes_the_others_fail_within_the_timeout(tmp_path):
         assert "TransportError" in errors[rank], errors[rank][-2000:]
         assert "federation.transport.timeout_s = 4 s" in errors[rank], errors[rank][-2000:]
     assert elapsed < 45
+
+
+def _ltfed_ranks(cwd: Path, n: int, *args: str) -> tuple[int, str]:
+    """`torchrun --standalone --nproc-per-node n -m ltfed.cli ARGS` in `cwd` -> (exit code, its output)."""
+    launcher = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+                                 str(n), "-m", "ltfed.cli", *args], cwd=cwd, env=_env(), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        output, _ = launcher.communicate(timeout=240)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    return launcher.returncode, output
+
+
+@pytest.mark.slow
+def test_ltfed_train_resume_on_torchrun_continues_from_the_ranks_states_to_the_same_model(tmp_path):
+    """A finished 3-rank run made into one killed after round 2 (its round-4 states, checkpoint and results
+    removed, as a kill after the round-2 save leaves them): `ltfed train --resume` under torchrun ends
+    with the uninterrupted run's parameters exactly, and its log holds each round once."""
+    from tiny import TINY_MODEL, TINY_WORLD
+
+    args = ["train", *TINY_WORLD, *TINY_MODEL, "--set", "data.world.n_episodes=10", "--set", "model.fusion.dropout=0",
+            "--set", "train.runs_per_batch=2", "--set", "train.targets_per_run=8", "--set", "data.cache_dir=cache",
+            "--scenario", "dfl", "--transport", "distributed", "--topology", "synthetic:3", "--rounds", "4",
+            "--set", "federation.monitor.checkpoint_every=2", "--set", "federation.transport.timeout_s=30",
+            "--models", "lttd", "--name", "fed", "--no-progress"]
+    code, output = _ltfed_ranks(tmp_path, 3, *args)
+    assert code == 0, output[-3000:]
+    reference, run_dir = tmp_path / "runs" / "fed", tmp_path / "killed" / "fed"
+    shutil.copytree(reference, run_dir)
+    for path in [run_dir / "lttd.safetensors", run_dir / "results.json", *run_dir.glob("ranks/*.round4.*")]:
+        path.unlink()
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    (run_dir / "metrics.jsonl").write_text("\n".join(lines[:3]) + "\n")  # rounds 1, 2 and 3 had been logged
+
+    code, output = _ltfed_ranks(tmp_path, 3, "train", "--resume", str(run_dir), "--no-progress")
+    assert code == 0, output[-3000:]
+    expected, resumed = load_file(str(reference / "lttd.safetensors")), load_file(str(run_dir / "lttd.safetensors"))
+    assert expected.keys() == resumed.keys()
+    for name in expected:
+        assert torch.equal(expected[name], resumed[name]), name
+    after = (run_dir / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["round"] for line in after] == [1, 2, 3, 4]
+    assert after[:2] == lines[:2]  # rounds 1 and 2 were not trained again (a restart would log them anew)
+    assert sorted(p.name for p in (run_dir / "ranks").glob("config.rank*.json")) == ["config.rank1.json",
+                                                                                    "config.rank2.json"]

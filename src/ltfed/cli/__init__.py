@@ -66,11 +66,11 @@ def cmd_train(args) -> int:
     base = None
     if args.resume:  # read_run_config: one CheckpointError for a folder without (valid) config.json
         from ltfed.config import to_dict
-        from ltfed.runs import read_run_config
+        from ltfed.launch import read_resumed_config
 
         if args.name or args.out or args.overwrite:
             raise ConfigError("--resume RUN_DIR continues RUN_DIR in place: drop --name, --out and --overwrite")
-        base = to_dict(read_run_config(args.resume))
+        base = to_dict(read_resumed_config(args.resume))
     run = run_config_from_args(args, base=base)
     if args.resume:
         from ltfed.runs import in_folder

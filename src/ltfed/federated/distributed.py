@@ -29,9 +29,12 @@ Randomness: batches come from each silo's own numpy stream, as in the simulator;
 one global torch RNG in silo order, so the two transports end with identical parameters only
 without dropout (`model.fusion.dropout = 0`; the equivalence test uses that).
 
-Limits: one silo per process (no groups of silos per rank); no resumable state (a killed
-distributed run restarts from round 0); every rank reads the same `data.source` and keeps its
-own silo of the partition.
+Resume: every `federation.monitor.checkpoint_every` rounds each rank saves its own state (its newest
+two are kept); `run_dfl_rank(resume=True)` has the ranks agree on the newest round all of them
+saved and continue from it, to the parameters of an uninterrupted run.
+
+Limits: one silo per process (no groups of silos per rank); every rank reads the same `data.source`
+(checked: `DrivingRecording.content_key`) and keeps its own silo of the partition.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import re
 import time
 from dataclasses import dataclass, field
 from datetime import timedelta
+from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
@@ -55,12 +59,13 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.errors import ConfigError, TransportError
+from ltfed.errors import CheckpointError, ConfigError, TransportError
 from ltfed.federated.algorithms import FlatSpec, flatten, mix_one, unflatten
 from ltfed.federated.config import FederationConfig, TransportConfig
 from ltfed.federated.engines import LoopEngine
 from ltfed.federated.rounds import Mixing, RoundProtocol
 from ltfed.federated.silo import silo_stream, statistics_from_moments, steering_moments
+from ltfed.federated.state import restore_federation_state, save_federation_state
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
 from ltfed.train.loop import TrainConfig, history_design_moments
@@ -246,6 +251,41 @@ def _torch_seed(seed: int, rank: int) -> int:
     return int(np.random.SeedSequence([seed, rank]).generate_state(1)[0])
 
 
+# --------------------------------------------------------------------------- resumable state
+
+# Each rank keeps its newest two states: a rank killed while saving, or one checkpoint ahead of a peer
+# that was killed first, still shares a round with every other rank.
+RANK_STATES_KEPT = 2
+
+
+def rank_state_path(folder: Path, label: str, rank: int, completed_rounds: int) -> Path:
+    """Where rank `rank` saves its state after `completed_rounds` rounds of model `label`."""
+    return Path(folder) / f"{label}.rank{rank}.round{completed_rounds}.safetensors"
+
+
+def saved_rounds(folder: Path, label: str, rank: int) -> list[int]:
+    """The rounds after which rank `rank` saved a state of `label` in `folder` (ascending)."""
+    pattern = re.compile(rf"{re.escape(label)}\.rank{rank}\.round(\d+)\.safetensors")
+    found = (pattern.fullmatch(p.name) for p in Path(folder).glob(f"{label}.rank{rank}.round*.safetensors"))
+    return sorted(int(m.group(1)) for m in found if m)
+
+
+def agreed_round(peer: Peer, folder: Path, label: str) -> int:
+    """The newest round every rank saved a state after (0: some rank has none): the minimum over the
+    ranks of each one's newest saved round."""
+    newest = max(saved_rounds(folder, label, peer.rank), default=0)
+    return -int(all_reduce(peer, torch.tensor([-newest], dtype=torch.int64), dist.ReduceOp.MAX,
+                           "resume: agreeing on the round")[0])
+
+
+def rank0_says(transport: TransportConfig, n_silos: int, flag: bool, what: str) -> bool:
+    """Rank 0's `flag` on every rank (e.g. "this model finished before the run was killed": the other
+    ranks, maybe on other machines, cannot see rank 0's run folder)."""
+    peer = connect(transport, n_silos)
+    value = torch.tensor([int(flag) if peer.rank == 0 else 0], dtype=torch.int64)
+    return bool(all_reduce(peer, value, dist.ReduceOp.SUM, what)[0])
+
+
 # --------------------------------------------------------------------------- one rank's rounds
 
 
@@ -263,7 +303,9 @@ class RankResult:
 def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingRecording | None,
                  fed: FederationConfig, train: TrainConfig, *, mixing: Mixing, features: np.ndarray | None = None,
                  test_features: np.ndarray | None = None, progress: bool = True,
-                 log: Callable[[dict], None] | None = None, data_key: str = "") -> RankResult:
+                 log: Callable[[dict], None] | None = None, data_key: str = "", state_dir: Path | None = None,
+                 label: str = "model", resume: bool = False,
+                 on_start: Callable[[int], None] | None = None) -> RankResult:
     """This rank's silo of `run_federation`'s DFL, exchanging with the other ranks each round.
 
     silo: this rank's own recording (rank = silo index); test: where given (rank 0), the global
@@ -272,6 +314,12 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     A_t from the shared seed, as `Overlay.sample_matrix` does).
     log(entry) gets the protocol's round entries plus `bytes_sent` (mean payload per silo).
     data_key: the training split's `content_key`, which every rank must share.
+    state_dir: every `federation.monitor.checkpoint_every` rounds this rank saves its whole state there
+    (`rank_state_path`, atomically; its silo's parameters, optimiser, batch stream and rng states, as the
+    simulator's `save_federation_state` with one silo). resume: the ranks agree on the newest round they
+    all saved (`agreed_round`), restore it and go on to exactly the parameters of an uninterrupted run.
+    on_start(round): called once every rank has joined and they agreed on the rounds already done (0 for a
+    new run): rank 0 then drops its log lines after that round, the others write what they keep.
     """
     n = mixing.matrix.shape[0] if mixing.matrix is not None else (
         dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
@@ -290,10 +338,24 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     if mixing.matrix is not None:  # every rank mixes with rank 0's A (the protocol's own copy)
         with _guard(peer, "broadcasting the consensus matrix"):
             dist.broadcast(protocol.mixing.matrix, src=0)
-    engine = LoopEngine(template, [silo_stream(silo, train, template, fed.seed, rank, features)], train)
+    streams = [silo_stream(silo, train, template, fed.seed, rank, features)]
+    engine = LoopEngine(template, streams, train)
     global_model = copy.deepcopy(template)
     result = RankResult(silo_state={}, global_model=global_model)
-    for round_index in tqdm(range(protocol.rounds), desc=f"dfl rounds (rank {rank})", disable=not progress):
+    start_round = 0
+    if resume and state_dir is not None:
+        start_round = agreed_round(peer, state_dir, label)
+        if start_round:
+            path = rank_state_path(state_dir, label, rank, start_round)
+            if not path.is_file():
+                kept = saved_rounds(state_dir, label, rank)
+                raise CheckpointError(f"rank {rank}: the ranks can resume {label} after round {start_round} only, "
+                                      f"but this rank kept rounds {kept} in {state_dir}")
+            restore_federation_state(path, engine, protocol.rng, streams, fed, None)
+    if on_start:
+        on_start(start_round)
+    for round_index in tqdm(range(start_round, protocol.rounds), desc=f"dfl rounds (rank {rank})",
+                            disable=not progress, initial=start_round, total=protocol.rounds):
         started = time.perf_counter()
         plan = protocol.plan(round_index)
         what = f"round {plan.number}"
@@ -317,6 +379,11 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
         result.round_seconds.append(entry["seconds"])
         if log:
             log(entry)
+        if state_dir is not None and protocol.saves_state(plan.number):
+            save_federation_state(rank_state_path(state_dir, label, rank, plan.number), completed_rounds=plan.number,
+                                  engine=engine, rng=protocol.rng, streams=streams, fed=fed)
+            for old_round in saved_rounds(state_dir, label, rank)[:-RANK_STATES_KEPT]:
+                rank_state_path(state_dir, label, rank, old_round).unlink(missing_ok=True)
     result.silo_state = {k: v.detach().clone() for k, v in engine.models[0].state_dict().items()}
     global_model.eval()
     return result

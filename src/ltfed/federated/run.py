@@ -65,14 +65,28 @@ def silo_stragglers(fed: FederationConfig, topology, overlay, timing: CycleTimeC
                       deadline_ms=availability.deadline_ms, spread=availability.compute_spread)
 
 
+STATE_SUFFIX = ".federation_state.safetensors"  # <label> + this: a model's resumable state in its run folder
+
+
+RANK_STATES_FOLDER = "ranks"
+
+
+def rank_states_dir(state_path: Path) -> Path:
+    """Where torch.distributed ranks keep their states, beside the simulator's `state_path`."""
+    return Path(state_path).parent / RANK_STATES_FOLDER
+
+
 def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainConfig, splits: Splits, *,
                     cache_dir: str, progress: bool = True, log: Callable[[dict], None] | None = None,
-                    state_path: Path | None = None, resume: bool = False) -> tuple[SteeringModel, dict[str, Any]]:
+                    state_path: Path | None = None, resume: bool = False,
+                    on_start: Callable[[int], None] | None = None) -> tuple[SteeringModel, dict[str, Any]]:
     """Train `model` federated per `fed` on `splits.train` (`train`: the centralised recipe, which
     `silo_train_config` shares out); test on `splits.test`, select on `splits.val`.
 
     A frozen backbone's features are computed once per silo (cached under `cache_dir`) and the
-    silos train on them; state_path/resume: see `run_federation`."""
+    silos train on them; state_path/resume: see `run_federation`. On torch.distributed each rank saves
+    its own states in `rank_states_dir(state_path)` instead, and on_start(round) is called once the ranks
+    have joined and agreed on the rounds already done (`run_dfl_rank`)."""
     topology = load_topology(fed.topology)
     if fed.availability.trace:  # a bad trace fails before any data work
         read_availability_trace(fed.availability.trace, topology.n_nodes)
@@ -126,12 +140,15 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     transport: dict[str, Any] = {}
     selection = BestRound()  # filled by the simulator under best_val; empty: the last round's model
     if peer is not None:
-        lead = peer.rank == 0  # rank 0 evaluates and logs; state_path/resume: no resumable state yet
+        lead = peer.rank == 0  # rank 0 evaluates and logs
         result = run_dfl_rank(model, silos[own], splits.test if lead else None, fed, train,
                               mixing=mixing,
                               features=features[own] if features else None, test_features=test_features,
                               progress=progress and lead, log=log_round if lead else None,
-                              data_key=splits.train.content_key())
+                              data_key=splits.train.content_key(),
+                              state_dir=rank_states_dir(state_path) if state_path is not None else None,
+                              label=state_path.name.removesuffix(STATE_SUFFIX) if state_path is not None else "model",
+                              resume=resume, on_start=on_start)
         global_model = result.global_model
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
