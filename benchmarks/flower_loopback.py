@@ -61,9 +61,10 @@ def marked_pids(marker: str) -> list[int]:
 
 class LoopbackDeployment:
     """SuperLink + SuperNodes on 127.0.0.1 under folder `base` (logs, certificates, keys, database,
-    FLWR_HOME). `tls`: a CA and a server certificate (openssl), SuperNodes check it; `node_auth`
-    (needs tls): the SuperLink admits only registered SuperNode keys. `env`: extra environment
-    (a value None removes the key)."""
+    FLWR_HOME). `tls`: a CA and a server certificate (openssl), SuperNodes check it (without it the
+    connection is written with `insecure_plaintext=True`: loopback only); `node_auth` (needs tls):
+    the SuperLink admits only registered SuperNode keys. `env`: extra environment (a value None
+    removes the key)."""
 
     def __init__(self, base: Path, *, tls: bool = False, node_auth: bool = False, env: dict | None = None,
                  connection: str = "local") -> None:
@@ -91,7 +92,7 @@ class LoopbackDeployment:
         if self.tls:
             self.certs = make_certificates(self.base / "certs")
         write_connection(self.base / "home", self.connection, f"127.0.0.1:{self.port}",
-                         self.certs["ca"] if self.certs else None)
+                         self.certs["ca"] if self.certs else None, insecure_plaintext=not self.certs)
         return self
 
     def __exit__(self, *exc) -> None:

@@ -66,17 +66,22 @@ def write_folder(recording, root: Path) -> str:
 
 def flower_run(cache: Path, **federation) -> RunConfig:
     """SFL of a tiny LTTD (no dropout) with Adam (optimiser state across rounds) and λ drawn per round."""
-    fed = FederationConfig(scenario="sfl", rounds=ROUNDS, local_steps=LOCAL_STEPS, engine="loop", participation=0.5,
-                           monitor=MonitorConfig(checkpoint_every=0), **federation)
+    values = {"rounds": ROUNDS, "local_steps": LOCAL_STEPS, "participation": 0.5,
+              "monitor": MonitorConfig(checkpoint_every=0), **federation}
+    fed = FederationConfig(scenario="sfl", engine="loop", **values)
     data = DataConfig(source="embedded", reader=ReaderConfig(image_height=16, image_width=32), cache_dir=str(cache))
     return RunConfig(model=TINY, train=replace(TRAIN, grad_clip=0.5), federation=fed, data=data)
 
 
-@pytest.fixture(scope="module")
-def world(tmp_path_factory) -> tuple[list[str], Path]:
-    root = tmp_path_factory.mktemp("flower_world")
+def make_world(root: Path) -> tuple[list[str], Path]:
+    """SILOS vehicles' recordings in the `folder:` format under `root` (their sources) and a frame cache."""
     sources = [write_folder(silo, root / f"car{i}") for i, silo in enumerate(brightness_world(SILOS, seed=3))]
     return sources, root / "cache"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> tuple[list[str], Path]:
+    return make_world(tmp_path_factory.mktemp("flower_world"))
 
 
 def simulator_model(run: RunConfig, sources: list[str]):
@@ -92,6 +97,42 @@ def assert_same_state(actual: dict, expected: dict, **tolerance) -> None:
     assert actual.keys() == expected.keys()
     for name, value in expected.items():
         torch.testing.assert_close(actual[name], value, msg=name, **tolerance)
+
+
+def vehicle_keys(n: int) -> list[tuple[bytes, str]]:
+    """n fresh ECDSA P-384 public keys as the SuperLink holds them (PEM) and their fingerprints (run config
+    node-keys; what `ssh-keygen -lf` prints for the .pub)."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    from ltfed.federated.flower import openssh_fingerprint
+
+    keys = []
+    for _ in range(n):
+        public = ec.generate_private_key(ec.SECP384R1()).public_key()
+        pem = public.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+        line = public.public_bytes(serialization.Encoding.OpenSSH, serialization.PublicFormat.OpenSSH).decode()
+        keys.append((pem, openssh_fingerprint(line)))
+    return keys
+
+
+def in_process_run(run: RunConfig, sources: list[str], out: Path, *, keys: list[tuple[bytes, str]] | None = None,
+                   overrides: dict | None = None) -> tuple[InProcessGrid, dict]:
+    """A stand-in Grid over SILOS in-process vehicles (silo i reads sources[i]; node ids not in silo order) and
+    the run config, with vehicle keys (`vehicle_keys`, silo i's i-th; None: insecure-no-node-auth)."""
+    run_config = {"run": json.dumps(to_dict(run)), "out": str(out), "test-data": sources[0], "silos": len(sources),
+                  "wait-s": 5.0, "poll-s": 0.2, "pack": True, **(overrides or {})}
+    if keys is None:
+        run_config["insecure-no-node-auth"] = True
+    else:
+        run_config["node-keys"] = ",".join(fingerprint for _, fingerprint in keys)
+    configs = [{"data": s, "silo": i} for i, s in enumerate(sources)][::-1]
+    pems = [pem for pem, _ in keys][::-1] if keys is not None else None
+    return InProcessGrid(configs, run_config, pems), run_config
+
+
+def server_context(run_config: dict) -> Context:
+    return Context(run_id=1, node_id=0, node_config={}, state=RecordDict(), run_config=run_config)
 
 
 # --------------------------------------------------------------------------- plain functions
@@ -171,11 +212,14 @@ def test_the_generated_app_folder_carries_the_run_config(tmp_path):
     from ltfed.federated.flower.files import write_app
 
     run = flower_run(tmp_path / "cache")
-    path = write_app(tmp_path / "app", to_dict(run), out=tmp_path / "out", silos=2, test_data="folder:/x y/\"q\"")
+    path = write_app(tmp_path / "app", to_dict(run), out=tmp_path / "out", silos=2, test_data="folder:/x y/\"q\"",
+                     node_keys=["SHA256:a", "SHA256:b"])
     project = tomllib.loads(path.read_text())
     config = project["tool"]["flwr"]["app"]["config"]
     assert from_dict(RunConfig, json.loads(config["run"])) == run
     assert config["silos"] == 2 and config["test-data"] == "folder:/x y/\"q\""
+    assert config["node-keys"] == "SHA256:a,SHA256:b" and config["insecure-no-node-auth"] is False
+    assert config["resume"] is False  # `flwr run APP CONN -c resume=true` continues a killed run
     assert config["poll-s"] == 0.2  # the server pulls the replies every 0.2 s (0: Flower's send_and_receive)
     assert project["tool"]["flwr"]["app"]["components"]["serverapp"] == "ltfed_flower_app:server_app"
 
@@ -184,7 +228,7 @@ def test_ltfed_flower_app_writes_the_folder_or_says_what_is_missing(tmp_path, ca
     from ltfed.cli import main
 
     assert main(["flower", "app", str(tmp_path / "app"), "--silos", "3", "--results", str(tmp_path / "out"),
-                 "--set", 'federation.scenario="sfl"', "--set", "federation.rounds=4"]) == 0
+                 "--set", 'federation.scenario="sfl"', "--set", "federation.rounds=4", "--insecure-no-node-auth"]) == 0
     text = (tmp_path / "app" / "pyproject.toml").read_text()
     assert "silos = 3" in text and (tmp_path / "app" / "ltfed_flower_app.py").is_file()
     assert "FLWR_SUPEREXEC_TASK_POLL_INTERVAL=0.2" in capsys.readouterr().out  # the environment to start nodes with
@@ -199,13 +243,14 @@ def test_a_connection_is_added_to_the_flwr_config_not_overwritten(tmp_path):
         import tomli as tomllib
     from ltfed.federated.flower.files import write_connection
 
-    write_connection(tmp_path, "a", "127.0.0.1:1", None)
+    write_connection(tmp_path, "a", "127.0.0.1:1", None, insecure_plaintext=True)
+    (tmp_path / "ca.crt").write_text("a CA certificate\n")
     write_connection(tmp_path, "b", "10.0.0.1:2", tmp_path / "ca.crt")
     config = tomllib.loads((tmp_path / "config.toml").read_text())["superlink"]
     assert config["default"] == "a" and config["a"] == {"address": "127.0.0.1:1", "insecure": True}
     assert config["b"]["root-certificates"] == str((tmp_path / "ca.crt").resolve())
     with pytest.raises(ConfigError, match="already has a connection 'a'"):
-        write_connection(tmp_path, "a", "127.0.0.1:3", None)
+        write_connection(tmp_path, "a", "127.0.0.1:3", None, insecure_plaintext=True)
 
 
 # --------------------------------------------------------------------------- the server's pull loop
@@ -297,15 +342,21 @@ class InProcessGrid:
     with a node state that persists across messages (as a SuperNode keeps it). `calls` counts which
     of the two ways in was used (send_and_receive, or push_messages + pull_messages)."""
 
-    def __init__(self, node_configs: list[dict], run_config: dict) -> None:
+    def __init__(self, node_configs: list[dict], run_config: dict, public_keys: list[bytes] | None = None) -> None:
         self.contexts = {100 + 7 * i: Context(run_id=1, node_id=100 + 7 * i, node_config=c, state=RecordDict(),
                                               run_config=run_config)
                          for i, c in enumerate(node_configs)}
+        self.public_keys = dict(zip(self.contexts, public_keys or []))  # node id -> PEM, as the SuperLink holds them
         self.replies: dict[str, Message] = {}
         self.calls = {"send_and_receive": 0, "push_messages": 0, "pull_messages": 0}
 
     def get_node_ids(self) -> list[int]:
         return list(self.contexts)[::-1]  # not in silo order: the server sorts by the reported silo id
+
+    def get_nodes(self):
+        from flwr.proto.node_pb2 import NodeInfo
+
+        return [NodeInfo(node_id=node, public_key=self.public_keys.get(node, b"")) for node in self.get_node_ids()]
 
     def _answer(self, message):
         from ltfed.federated.flower.app import client_app
@@ -330,13 +381,17 @@ class InProcessGrid:
         return [self.replies.pop(i) for i in message_ids if i in self.replies]
 
 
-@pytest.fixture
-def task_identity(monkeypatch):
+def set_task_identity(monkeypatch) -> None:
     """What a ServerApp process sets before its messages are made (run, node and task ids)."""
     from flwr.supercore.task_identity import TaskIdentity
 
     for name, value in (("_run_id", 1), ("_node_id", 0), ("_task_id", 1)):
         monkeypatch.setattr(TaskIdentity, name, value)
+
+
+@pytest.fixture
+def task_identity(monkeypatch):
+    set_task_identity(monkeypatch)
 
 
 @pytest.mark.parametrize(("federation", "poll_s", "pack"), [({"weight_by_data": True}, 0.2, True),
@@ -349,10 +404,9 @@ def test_the_apps_in_process_end_with_the_simulators_global_model(world, tmp_pat
 
     sources, cache = world
     run = flower_run(cache, **federation)
-    run_config = {"run": json.dumps(to_dict(run)), "out": str(tmp_path / "out"), "test-data": sources[0],
-                  "silos": SILOS, "wait-s": 5.0, "poll-s": poll_s, "pack": pack}
-    grid = InProcessGrid([{"data": s, "silo": i} for i, s in enumerate(sources)][::-1], run_config)
-    server_main(grid, Context(run_id=1, node_id=0, node_config={}, state=RecordDict(), run_config=run_config))
+    grid, run_config = in_process_run(run, sources, tmp_path / "out", keys=vehicle_keys(SILOS),
+                                      overrides={"poll-s": poll_s, "pack": pack})
+    server_main(grid, server_context(run_config))
     exchanges = 2 + ROUNDS  # the silo query, the least-squares moments, the rounds
     assert grid.calls == ({"send_and_receive": exchanges, "push_messages": 0, "pull_messages": 0} if poll_s == 0
                           else {"send_and_receive": 0, "push_messages": exchanges, "pull_messages": exchanges})
@@ -388,7 +442,7 @@ def test_a_loopback_deployment_with_tls_and_node_auth_ends_with_the_simulators_m
     import tempfile
 
     from ltfed.checkpoint import load_model
-    from ltfed.federated.flower.files import write_app
+    from ltfed.federated.flower.files import read_node_keys, write_app
     if str(BENCHMARKS) not in sys.path:
         sys.path.insert(0, str(BENCHMARKS))
     from flower_loopback import LoopbackDeployment, have_tls_tools
@@ -404,7 +458,8 @@ def test_a_loopback_deployment_with_tls_and_node_auth_ends_with_the_simulators_m
     try:
         with deployment:
             keys = [deployment.make_node_key(f"node{i}") for i in range(3)]  # node2: never registered
-            write_app(base / "app", to_dict(run), out=base / "out", silos=SILOS, wait_s=60)
+            write_app(base / "app", to_dict(run), out=base / "out", silos=SILOS, wait_s=60,
+                      node_keys=read_node_keys(base / "keys", SILOS))  # node2's key is neither registered nor listed
             deployment.start_superlink()
             for key in keys[:SILOS]:
                 deployment.register(key)

@@ -1,15 +1,21 @@
 """`ltfed flower ...`: the files a Flower deployment needs, written without the internet.
 
-    ltfed flower app DIR --config run.json --silos N --results RESULTS [--test-data KIND:PATH] [--set k=v]
-        the Flower app folder for `flwr run DIR <connection>`: pyproject.toml (run config baked in)
+    ltfed flower app DIR --config run.json --silos N --results RESULTS --node-keys KEYS
+                     [--test-data KIND:PATH] [--set k=v]
+        the Flower app folder for `flwr run DIR <connection>`: pyproject.toml (run config baked in,
+        with the fingerprints of KEYS/node<i>.pub: the server admits only those SuperNodes, each as
+        silo i; `--insecure-no-node-auth` instead admits any SuperNode that reaches the SuperLink)
         and a two-line module re-exporting `ltfed.federated.flower.app`'s apps; prints the
-        environment the SuperLink and SuperNodes need (`flower_env`)
+        environment the SuperLink and SuperNodes need (`flower_env`). Resume a killed run with
+        `flwr run DIR <connection> -c resume=true` (the state is saved every
+        federation.monitor.checkpoint_every rounds)
     ltfed flower certs DIR [--name HOST ...]
         a CA and a SuperLink certificate for TLS (openssl): ca.crt, server.pem, server.key
     ltfed flower keys DIR N
         N SuperNode key pairs (ssh-keygen, ECDSA P-384): DIR/node<i> and DIR/node<i>.pub
     ltfed flower connection FLWR_HOME NAME ADDRESS --ca ca.crt
-        the `flwr` CLI's connection to a SuperLink ($FLWR_HOME/config.toml)
+        the `flwr` CLI's connection to a SuperLink ($FLWR_HOME/config.toml), TLS checked against
+        ca.crt (`--insecure-plaintext` instead: no TLS, for loopback tests only)
 
 The files are written by `ltfed.federated.flower.files`; nothing here imports torch or flwr.
 """
@@ -17,11 +23,13 @@ The files are written by `ltfed.federated.flower.files`; nothing here imports to
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ltfed.errors import ConfigError
 from ltfed.federated.flower import GRID_POLL_S
-from ltfed.federated.flower.files import flower_env, make_certificates, make_node_key, write_app, write_connection
+from ltfed.federated.flower.files import (flower_env, make_certificates, make_node_key, read_node_keys, write_app,
+                                          write_connection)
 
 
 def cmd_flower(args) -> int:
@@ -33,8 +41,19 @@ def cmd_flower(args) -> int:
         if run.federation.scenario != "sfl" or run.federation.rounds < 1:
             raise ConfigError("ltfed flower app: set federation.scenario=sfl and federation.rounds >= 1 "
                               "(--set federation.scenario='\"sfl\"' --set federation.rounds=10)")
+        if args.node_keys and args.insecure_no_node_auth:
+            raise ConfigError("ltfed flower app: --node-keys and --insecure-no-node-auth exclude each other")
+        if not args.node_keys and not args.insecure_no_node_auth:
+            raise ConfigError("ltfed flower app: no SuperNode authentication: pass --node-keys DIR (node<i>.pub of "
+                              "`ltfed flower keys DIR N`, silo i's key) or --insecure-no-node-auth to let any "
+                              "SuperNode that reaches the SuperLink join as a vehicle")
+        keys = read_node_keys(Path(args.node_keys), args.silos) if args.node_keys else None
         path = write_app(Path(args.dir), to_dict(run), out=Path(args.results), silos=args.silos,
-                         test_data=args.test_data or "", wait_s=args.wait, poll_s=args.poll)
+                         test_data=args.test_data or "", wait_s=args.wait, poll_s=args.poll, node_keys=keys,
+                         insecure_no_node_auth=args.insecure_no_node_auth)
+        if keys is None:
+            print("ltfed flower app: warning: --insecure-no-node-auth: any SuperNode that reaches the SuperLink "
+                  "can join this run as a vehicle", file=sys.stderr)
         print(f"wrote {path}; start the SuperLink and every SuperNode with\n    {flower_env()}\n"
               f"in their environment, then run it with: flwr run {args.dir} <connection> --stream")
     elif args.flower_command == "certs":
@@ -44,7 +63,9 @@ def cmd_flower(args) -> int:
         for i in range(args.n):
             print(f"wrote {make_node_key(Path(args.dir) / f'node{i}')}")
     elif args.flower_command == "connection":
-        print(f"wrote {write_connection(Path(args.flwr_home), args.name, args.address, args.ca)}")
+        path = write_connection(Path(args.flwr_home), args.name, args.address, args.ca,
+                                insecure_plaintext=args.insecure_plaintext)
+        print(f"wrote {path}")
     return 0
 
 
@@ -64,6 +85,11 @@ def register(subparsers) -> None:
     app.add_argument("--poll", type=float, default=GRID_POLL_S,
                      help=f"seconds between the server's pulls of the replies (default {GRID_POLL_S}; "
                           "0: Flower's send_and_receive, which pauses 3 s)")
+    app.add_argument("--node-keys", metavar="DIR",
+                     help="the vehicles' public keys, DIR/node<i>.pub for silo i (`ltfed flower keys`): the server "
+                          "admits only these SuperNodes")
+    app.add_argument("--insecure-no-node-auth", action="store_true",
+                     help="admit ANY SuperNode that reaches the SuperLink as a vehicle (no authentication)")
     certs = sub.add_parser("certs", help="a CA and a SuperLink certificate (openssl)")
     certs.add_argument("dir")
     certs.add_argument("--name", action="append", default=["localhost"], help="DNS name of the SuperLink")
@@ -75,5 +101,7 @@ def register(subparsers) -> None:
     conn.add_argument("flwr_home")
     conn.add_argument("name")
     conn.add_argument("address", help="HOST:PORT of the SuperLink")
-    conn.add_argument("--ca", help="the CA certificate (TLS); without it the connection is insecure")
+    conn.add_argument("--ca", help="the CA certificate the SuperLink's TLS certificate is checked against")
+    conn.add_argument("--insecure-plaintext", action="store_true",
+                      help="no TLS: unencrypted and the SuperLink unauthenticated (loopback tests only)")
     p.set_defaults(func=cmd_flower)

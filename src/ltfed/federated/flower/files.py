@@ -1,7 +1,10 @@
 """The files a Flower deployment needs, written without the internet: the app folder for `flwr run`
-(`write_app`), TLS certificates (`make_certificates`), SuperNode keys (`make_node_key`), the flwr
-CLI's connection (`write_connection`), and the environment every Flower process needs (`flower_env`).
-`ltfed flower ...` (`ltfed.cli.flower`) runs them.
+(`write_app`), TLS certificates (`make_certificates`), SuperNode keys (`make_node_key`) and their
+fingerprints for the app (`read_node_keys`), the flwr CLI's connection (`write_connection`), and the
+environment every Flower process needs (`flower_env`). `ltfed flower ...` (`ltfed.cli.flower`) runs them.
+
+Nothing insecure is written by default: an app folder needs the vehicles' public keys (or
+`insecure_no_node_auth=True`), a connection needs the CA certificate (or `insecure_plaintext=True`).
 
 The app folder is generated (not shipped as package data): the run config it bakes in is the
 run's, and the app code itself is this installed package, which every node must have.
@@ -15,7 +18,7 @@ import subprocess
 from pathlib import Path
 
 from ltfed.errors import ConfigError
-from ltfed.federated.flower import GRID_POLL_S, POLL_ENV, QUIET_ENV
+from ltfed.federated.flower import GRID_POLL_S, POLL_ENV, QUIET_ENV, openssh_fingerprint
 
 APP_MODULE = "ltfed_flower_app"
 
@@ -30,13 +33,46 @@ def _toml_string(text: str) -> str:
     return json.dumps(text)  # a JSON string is a valid TOML basic string
 
 
+def read_node_keys(folder: Path, silos: int) -> list[str]:
+    """The fingerprints of `folder/node<i>.pub` for silo i = 0..silos-1 (as `ltfed flower keys` names them):
+    the server admits only SuperNodes holding these keys, each as its own silo."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"flower: --node-keys {folder} is not a folder (node0.pub ... from `ltfed flower keys`)")
+    keys = []
+    for i in range(silos):
+        path = folder / f"node{i}.pub"
+        if not path.is_file():
+            raise ConfigError(f"flower: {path} is missing: --node-keys needs node0.pub ... node{silos - 1}.pub, "
+                              f"one per silo (`ltfed flower keys {folder} {silos}`)")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as error:
+            raise ConfigError(f"flower: {path}: cannot read it ({error})") from None
+        keys.append(openssh_fingerprint(text, str(path)))
+    if len(set(keys)) != len(keys):
+        raise ConfigError(f"flower: two of the keys in {folder} are the same key: give every vehicle its own")
+    return keys
+
+
 def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data: str = "",
-              wait_s: float = 300.0, poll_s: float = GRID_POLL_S, pack: bool = True) -> Path:
+              wait_s: float = 300.0, poll_s: float = GRID_POLL_S, pack: bool = True,
+              node_keys: list[str] | None = None, insecure_no_node_auth: bool = False) -> Path:
     """Write the Flower app folder; returns its pyproject.toml. `poll_s`: the server's pause between pulls
     of the replies (0: Flower's `send_and_receive`, 3 s); `pack`: the model travels as one array per dtype
-    (False: one per tensor)."""
+    (False: one per tensor). `node_keys`: the vehicles' key fingerprints (`read_node_keys`, silo i's at
+    index i), the only SuperNodes the server admits; `insecure_no_node_auth=True` instead admits any
+    SuperNode that reaches the SuperLink (ConfigError unless exactly one of the two is given)."""
     if not poll_s >= 0:
         raise ConfigError(f"flower: poll_s = {poll_s}: set seconds >= 0 (0: Flower's send_and_receive)")
+    if node_keys and insecure_no_node_auth:
+        raise ConfigError("flower: --node-keys and --insecure-no-node-auth exclude each other: keep one")
+    if not node_keys and not insecure_no_node_auth:
+        raise ConfigError("flower: no SuperNode authentication: pass the vehicles' public keys (--node-keys DIR: "
+                          "node<i>.pub for silo i) or --insecure-no-node-auth to let any SuperNode that reaches "
+                          "the SuperLink join as a vehicle")
+    if node_keys and len(node_keys) != silos:
+        raise ConfigError(f"flower: {len(node_keys)} node keys for --silos {silos}: one key per silo")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{APP_MODULE}.py").write_text(
@@ -46,7 +82,8 @@ def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data:
         "client_app = _app.client_app\n")
     config = {"run": json.dumps(run_json, sort_keys=True), "out": str(Path(out).resolve()),
               "test-data": test_data, "silos": int(silos), "wait-s": float(wait_s), "poll-s": float(poll_s),
-              "pack": bool(pack)}
+              "pack": bool(pack), "node-keys": ",".join(node_keys or []),
+              "insecure-no-node-auth": bool(insecure_no_node_auth), "resume": False}
     lines = [
         "[build-system]", 'requires = ["hatchling"]', 'build-backend = "hatchling.build"', "",
         "[project]", 'name = "ltfed-flower-app"', 'version = "1.0.0"',
@@ -108,8 +145,19 @@ def make_node_key(path: Path) -> Path:
     return path.with_name(path.name + ".pub")
 
 
-def write_connection(flwr_home: Path, name: str, address: str, root_certificates: Path | None) -> Path:
-    """`$FLWR_HOME/config.toml` with the connection `name` (TLS with `root_certificates`, else insecure)."""
+def write_connection(flwr_home: Path, name: str, address: str, root_certificates: Path | None, *,
+                     insecure_plaintext: bool = False) -> Path:
+    """`$FLWR_HOME/config.toml` with the connection `name`: TLS checked against `root_certificates`;
+    without them ConfigError, unless `insecure_plaintext=True` (`insecure = true`: unencrypted,
+    the SuperLink unauthenticated; for loopback tests)."""
+    if root_certificates is None and not insecure_plaintext:
+        raise ConfigError(f"flower: connection {name!r} has no CA certificate (--ca ca.crt): without TLS the "
+                          "SuperLink is not authenticated and everything travels in plain text; pass "
+                          "--insecure-plaintext only for a loopback test")
+    if root_certificates is not None and insecure_plaintext:
+        raise ConfigError("flower: --ca and --insecure-plaintext exclude each other: keep one")
+    if root_certificates is not None and not Path(root_certificates).is_file():
+        raise ConfigError(f"flower: --ca {root_certificates} is not a file (the CA certificate, ca.crt)")
     flwr_home = Path(flwr_home)
     flwr_home.mkdir(parents=True, exist_ok=True)
     security = (f"root-certificates = {_toml_string(str(Path(root_certificates).resolve()))}"
