@@ -52,12 +52,11 @@ class KillingGrid(InProcessGrid):
         return ids
 
 
-def _run(world, out: Path, state: Path, keys, *, grid_type=InProcessGrid, resume: bool = False, **kwargs):
-    """The SFL run on in-process vehicles whose states live under `state/silo<i>`; returns the grid."""
+def _run(world, out: Path, state: Path, keys, *, run, grid_type=InProcessGrid, resume: bool = False, **kwargs):
+    """The SFL run `run` on in-process vehicles whose states live under `state/silo<i>`; returns the grid."""
     from ltfed.federated.flower.app import server_main
 
-    sources, cache = world
-    run = kwargs.pop("run", None) or flower_run(cache, rounds=ROUNDS, seed=SEED, monitor=MonitorConfig(checkpoint_every=EVERY))
+    sources, _ = world
     _, run_config = in_process_run(run, sources, out, keys=keys, overrides={"resume": resume})
     configs = [{"data": s, "silo": i, "state": str(state / f"silo{i}")} for i, s in enumerate(sources)][::-1]
     grid = grid_type(configs, run_config, [pem for pem, _ in keys][::-1], **kwargs)
