@@ -20,7 +20,8 @@ from safetensors.torch import load_file
 
 from ltfed.errors import ConfigError
 from ltfed.federated.algorithms import mix, mix_one, stack_states
-from ltfed.federated.distributed import connect, gossip_bytes, load_buffer, neighbours, saved_rounds, silo_buffer
+from ltfed.federated.distributed import (connect, gossip_bytes, is_loopback, load_buffer, neighbours, saved_rounds,
+                                         silo_buffer)
 from ltfed.federated.config import FederationConfig, TransportConfig
 from ltfed.federated.rounds import Mixing
 from ltfed.federated.simulator import run_federation
@@ -85,6 +86,22 @@ def test_a_process_count_unlike_the_topology_is_one_clear_error(monkeypatch):
     monkeypatch.setenv("MASTER_PORT", "1")
     with pytest.raises(ConfigError, match="3 processes .* 4 silos"):
         connect(TransportConfig(kind="distributed"), 4)
+
+
+@pytest.mark.parametrize("address, loopback", [("127.0.0.1", True), ("127.8.0.1", True), ("::1", True),
+                                               ("[::1]", True), ("localhost", True), ("10.0.0.1", False),
+                                               ("192.168.1.5", False), ("node0.example.org", False)])
+def test_only_loopback_addresses_count_as_loopback(address, loopback):
+    assert is_loopback(address) is loopback
+
+
+def test_a_rendezvous_beyond_loopback_needs_the_private_network_flag(monkeypatch):
+    for name, value in {"RANK": "0", "WORLD_SIZE": "3", "MASTER_ADDR": "10.0.0.1", "MASTER_PORT": "1"}.items():
+        monkeypatch.setenv(name, value)
+    with pytest.raises(ConfigError, match="MASTER_ADDR=10.0.0.1 is not a loopback .*private_network = true"):
+        connect(TransportConfig(kind="distributed"), 3)
+    with pytest.raises(ConfigError, match="3 processes .* 4 silos"):  # past the address check
+        connect(TransportConfig(kind="distributed", private_network=True), 4)
 
 
 def test_ltfed_train_with_the_distributed_transport_outside_torchrun_says_how_to_launch(monkeypatch, capsys, tmp_path):

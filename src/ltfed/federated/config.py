@@ -51,6 +51,9 @@ class TransportConfig:
     kind: str = "simulator"
     timeout_s: float = 300.0  # distributed: the bound on every exchange and on joining
     backend: str = "auto"  # distributed: auto (gloo; nccl with a GPU per rank) | gloo | nccl
+    # distributed: torch.distributed has no authentication or encryption, so a rendezvous address other
+    # than loopback is refused unless the ranks are inside a private network (README "Security")
+    private_network: bool = False
 
     def __post_init__(self) -> None:
         check_choice("federation.transport.kind", self.kind, TRANSPORTS)

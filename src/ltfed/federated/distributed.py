@@ -43,6 +43,7 @@ import contextlib
 import copy
 import dataclasses
 import hashlib
+import ipaddress
 import json
 import os
 import re
@@ -115,6 +116,7 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
                               f"every rank with torchrun (README 'Run a real federation'), or use kind = simulator")
         world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
         backend = resolve_backend(transport.backend, int(os.environ.get("LOCAL_RANK", "0")))
+        check_rendezvous_address(os.environ["MASTER_ADDR"], transport)
     if world != n_silos:
         raise ConfigError(f"federation: {world} processes were launched for a topology of {n_silos} silos; start "
                           f"one process per silo ({n_silos} in total over all hosts, e.g. torchrun --nproc-per-node "
@@ -132,6 +134,26 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     return Peer(rank, world, backend, device, transport.timeout_s)
+
+
+def is_loopback(address: str) -> bool:
+    """Whether `address` (an IP or a host name) names this machine's loopback interface only."""
+    if address.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(address.strip().strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
+def check_rendezvous_address(address: str, transport: TransportConfig) -> None:
+    """ConfigError for a rendezvous beyond loopback unless `transport.private_network`: anyone who reaches
+    torch.distributed's ports can join the run, read every parameter or poison it."""
+    if not is_loopback(address) and not transport.private_network:
+        raise ConfigError(f"federation.transport: MASTER_ADDR={address} is not a loopback address, and "
+                          f"torch.distributed has no authentication or encryption (whoever reaches its ports can join, "
+                          f"read or poison the parameters): run every rank inside a private network (README 'Security') and set "
+                          f"federation.transport.private_network = true")
 
 
 def shutdown() -> None:
