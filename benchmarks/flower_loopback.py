@@ -180,10 +180,30 @@ class LoopbackDeployment:
             args += ["--max-retries", str(max_retries)]
         return self.start(name, args)
 
-    def run_app(self, app: Path, timeout: float = 300.0) -> subprocess.CompletedProcess:
-        """`flwr run APP <connection> --stream` (it exits 0 even when the run failed: check the app's output)."""
-        return subprocess.run([str(self.bin / "flwr"), "run", str(app), self.connection, "--stream"], env=self.env,
-                              capture_output=True, text=True, timeout=timeout, check=False)
+    def _run_args(self, app: Path, run_config: str | None) -> list[str]:
+        args = [str(self.bin / "flwr"), "run", str(app), self.connection, "--stream"]
+        return args + ["--run-config", run_config] if run_config else args
+
+    def run_app(self, app: Path, timeout: float = 300.0, run_config: str | None = None) -> subprocess.CompletedProcess:
+        """`flwr run APP <connection> --stream [--run-config RUN_CONFIG]` (it exits 0 even when the run failed:
+        check the app's output)."""
+        return subprocess.run(self._run_args(app, run_config), env=self.env, capture_output=True, text=True,
+                              timeout=timeout, check=False)
+
+    def start_app(self, app: Path, name: str = "flwr-run", run_config: str | None = None) -> subprocess.Popen:
+        """`flwr run` as `run_app`, in the background (its output in `base/<name>.log`)."""
+        return self.start(name, self._run_args(app, run_config))
+
+    def pids_of(self, name: str) -> list[int]:
+        """The deployment's live processes running program `name` (e.g. `flwr-serverapp`)."""
+        found = []
+        for pid in self.alive():
+            try:
+                if program(pid) == name:
+                    found.append(pid)
+            except OSError:
+                continue
+        return found
 
 
 def have_tls_tools() -> bool:

@@ -109,9 +109,97 @@ def test_what_cannot_be_resumed_is_refused_with_one_line(world, tmp_path, task_i
     changed = replace(run, train=replace(run.train, lr=run.train.lr * 2))
     with pytest.raises(CheckpointError, match=r"saved with a different config \(changed: \['train.lr'\]\)"):
         _run(world, tmp_path / "out", tmp_path / "state", keys, run=changed, resume=True)
+    swapped = (world[0][::-1], world[1])  # each vehicle now holds the other's recording
+    with pytest.raises(CheckpointError, match=r"silo 0's data differ from the saved run's"):
+        _run(swapped, tmp_path / "out", tmp_path / "state", keys, run=run, resume=True)
     with pytest.raises(CheckpointError, match=r"vehicle silo \d cannot resume round 3: no state of round 2 at "):
         _run(world, tmp_path / "out", tmp_path / "elsewhere", keys, run=run, resume=True)  # not its state folder
     # a longer budget is not a change: the run goes on to round 4 (federation.rounds may grow)
     longer = replace(run, federation=replace(run.federation, rounds=ROUNDS + 1))
     _run(world, tmp_path / "out", tmp_path / "state", keys, run=longer, resume=True)
     assert [e["round"] for e in _log(tmp_path / "out")] == [1, 2, 3, 4]
+
+
+@pytest.mark.slow
+def test_a_loopback_server_killed_with_sigkill_resumes_to_the_uninterrupted_runs_parameters(world, tmp_path,
+                                                                                         task_identity):
+    """SuperLink (TLS, node auth) + 2 SuperNodes: `kill -9` of the ServerApp once its state after round 1
+    exists, then `flwr run ... -c resume=true`: the final model is the in-process uninterrupted run's, bit
+    for bit (the same apps; one torch thread on both sides)."""
+    import os
+    import shutil
+    import signal
+    import sys
+    import tempfile
+    import time
+
+    from test_flower import BENCHMARKS
+
+    from ltfed.checkpoint import load_model
+    from ltfed.config import to_dict
+    from ltfed.federated.flower.app import SERVER_STATE
+    from ltfed.federated.flower.files import read_node_keys, write_app
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    from flower_loopback import LoopbackDeployment, have_tls_tools
+
+    if not have_tls_tools():
+        pytest.skip("needs openssl and ssh-keygen")
+    sources, cache = world
+    run = flower_run(cache, rounds=ROUNDS, seed=SEED, monitor=MonitorConfig(checkpoint_every=1))
+    _run(world, tmp_path / "reference", tmp_path / "reference-state", vehicle_keys(SILOS), run=run)
+    expected, _, _ = load_model(tmp_path / "reference" / run.model.name)
+    base = Path(tempfile.mkdtemp(prefix="ltfr", dir="/tmp"))
+    out = base / "out"
+    tests = str(Path(__file__).resolve().parents[1])
+    deployment = LoopbackDeployment(base, tls=True, node_auth=True,
+                                    env={"PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])})
+    try:
+        with deployment:
+            keys = [deployment.make_node_key(f"node{i}") for i in range(SILOS)]
+            write_app(base / "app", to_dict(run), out=out, silos=SILOS, wait_s=90,
+                      node_keys=read_node_keys(base / "keys", SILOS))
+            deployment.start_superlink()
+            for key in keys:
+                deployment.register(key)
+            for i in range(SILOS):
+                deployment.start_supernode(f"node{i}", f'data="{sources[i]}" silo={i} cache="{cache}" '
+                                                       f'state="{base}/state{i}"', key=keys[i])
+            first = deployment.start_app(base / "app")
+            deadline = time.monotonic() + 240
+            while not (out / SERVER_STATE).is_file():
+                assert time.monotonic() < deadline and first.poll() is None, deployment.log_tails()
+                time.sleep(0.1)
+            servers = deployment.pids_of("flwr-serverapp")
+            assert servers, deployment.log_tails()
+            for pid in servers:
+                os.kill(pid, signal.SIGKILL)
+            first.kill()
+            assert not (out / "flower_result.json").exists()  # killed before the end
+            result = deployment.run_app(base / "app", timeout=300, run_config="resume=true")
+            status = out / "flower_result.json"
+            assert status.is_file(), (result.stdout + result.stderr)[-4000:]
+            outcome = json.loads(status.read_text())
+            actual, _, _ = load_model(out / run.model.name)
+            log = _log(out)
+    finally:
+        deployment.stop()
+        shutil.rmtree(base, ignore_errors=True)
+    assert outcome["status"] == "completed" and 1 <= outcome["resumed_after"] < ROUNDS
+    assert [e["round"] for e in log] == list(range(1, ROUNDS + 1))
+    for name, value in expected.state_dict().items():
+        assert torch.equal(actual.state_dict()[name], value), name
+
+
+def test_changed_keys_names_what_differs_and_a_key_saved_before_it_existed_counts_as_its_default():
+    from ltfed.federated.flower import changed_keys
+
+    saved = {"train": {"lr": 0.1, "clip": 1.0}, "federation": {"seed": 0}}
+    assert changed_keys(saved, saved) == []
+    assert changed_keys(saved, {"train": {"lr": 0.2, "clip": 1.0}, "federation": {"seed": 0}}) == ["train.lr"]
+    newer = {"train": {"lr": 0.1, "clip": 1.0}, "federation": {"seed": 0, "aggregation": "mean"}}
+    defaults = {"train": {"lr": 1.0, "clip": 0.0}, "federation": {"seed": 0, "aggregation": "mean"}}
+    assert changed_keys(saved, newer) == ["federation.aggregation"]
+    assert changed_keys(saved, newer, defaults) == []  # saved before the key existed: it had its default
+    assert changed_keys(saved, {**newer, "federation": {"seed": 0, "aggregation": "median"}}, defaults) == [
+        "federation.aggregation"]

@@ -318,14 +318,18 @@ def check_train_metrics(metrics: dict[str, Any], silo: int, evaluates: bool, fra
     return None
 
 
-def changed_keys(saved: Any, current: Any, prefix: str = "") -> list[str]:
-    """The dotted keys whose values differ between two nested JSON-able dicts (a key on one side only too)."""
+def changed_keys(saved: Any, current: Any, defaults: Any = None, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two nested JSON-able dicts (a key on one side only too).
+    `defaults` (the same layout): a key `saved` lacks counts as its default (saved before the key existed)."""
     if not isinstance(saved, dict) or not isinstance(current, dict):
         return [] if saved == current else [prefix.rstrip(".") or "(all)"]
+    defaults = defaults if isinstance(defaults, dict) else {}
     out = []
     for key in sorted(set(saved) | set(current), key=str):
+        if key not in saved and key in defaults:
+            saved = {**saved, key: defaults[key]}
         if key not in saved or key not in current:
             out.append(f"{prefix}{key}")
         else:
-            out.extend(changed_keys(saved[key], current[key], f"{prefix}{key}."))
+            out.extend(changed_keys(saved[key], current[key], defaults.get(key), f"{prefix}{key}."))
     return out

@@ -485,6 +485,41 @@ def _saved_state(path: Path, resume: bool) -> tuple[dict, dict[str, torch.Tensor
     return None
 
 
+def _fit_closed_form(grid: Grid, nodes: list[int], template: SteeringModel, mean: float, std: float,
+                     timeout: float, poll_s: float) -> None:
+    """LTTD's highway: least squares on every silo's data from the vehicles' summed moments (gram, moment),
+    each checked (finite, shaped as the others'); a bad one stops the run with one line naming the node."""
+    requests = {node: RecordDict({"statistics": ConfigRecord({"mean": mean, "std": std})}) for node in nodes}
+    replies = _exchange(grid, requests, "query", timeout, "least-squares moments", poll_s)
+    moments = []
+    for node in nodes:
+        m = replies[node]["moments"].to_torch_state_dict() if "moments" in replies[node] else {}
+        if set(m) != {"gram", "moment"} or (moments and any(m[k].shape != moments[0][k].shape for k in m)) \
+                or not all(bool(torch.isfinite(v).all()) for v in m.values()):
+            raise TransportError(f"flower: least-squares moments: node {node} sent moments that are not finite "
+                                 "or not shaped as the others'; fix or remove that vehicle")
+        moments.append(m)
+    template.fit(sum(m["gram"] for m in moments), sum(m["moment"] for m in moments))
+
+
+def _resume(saved: tuple[dict, dict[str, torch.Tensor]], path: Path, config: dict, silos: list[dict],
+            protocol: RoundProtocol, like: dict[str, torch.Tensor]) -> tuple[int, str, dict[str, torch.Tensor]]:
+    """(rounds done, the run's token, the global model) of a saved server state, its rng loaded into
+    `protocol`; CheckpointError naming what changed (config keys, a silo's data, the model)."""
+    meta, tensors = saved
+    changed = changed_keys(meta["config"], config, _config_view(FlowerRun()))  # a key added since: its default
+    if changed:
+        raise CheckpointError(f"flower: {path}: saved with a different config (changed: {changed})")
+    if len(meta["silos"]) != len(silos) or set(tensors) != set(like):
+        raise CheckpointError(f"flower: {path}: saved with {len(meta['silos'])} silos and another model")
+    for i, (was, now) in enumerate(zip(meta["silos"], silos)):
+        if was != now:
+            raise CheckpointError(f"flower: {path}: silo {i}'s data differ from the saved run's ({was} -> {now}): "
+                                  "the vehicles must hold the data they trained on")
+    protocol.rng.bit_generator.state = meta["rng"]
+    return int(meta["completed_rounds"]), str(meta["token"]), {k: tensors[k].clone() for k in like}
+
+
 @server_app.main()
 def server_main(grid: Grid, context: Context) -> None:
     """The SFL rounds of `run_federation`, with the silos behind Flower's Grid."""
@@ -507,17 +542,8 @@ def server_main(grid: Grid, context: Context) -> None:
     mean, std = statistics_from_moments(*(sum(float(r[k]) for r in records) for k in ("count", "sum", "squares")))
     template = initial_model(run.model, run.train.seed)
     template.set_steering_statistics(mean, std)
-    if template.has_closed_form_part and saved is None:  # LTTD's highway: least squares from the summed moments
-        requests = {node: RecordDict({"statistics": ConfigRecord({"mean": mean, "std": std})}) for node in nodes}
-        replies = _exchange(grid, requests, "query", timeout, "least-squares moments", poll_s)
-        moments = [replies[node]["moments"].to_torch_state_dict() for node in nodes]
-        for node, m in zip(nodes, moments):
-            if set(m) != {"gram", "moment"} or m["gram"].shape != moments[0]["gram"].shape \
-                    or m["moment"].shape != moments[0]["moment"].shape \
-                    or not all(bool(torch.isfinite(v).all()) for v in m.values()):
-                raise TransportError(f"flower: least-squares moments: node {node} sent moments that are not finite "
-                                     "or not shaped as the others'; fix or remove that vehicle")
-        template.fit(sum(m["gram"] for m in moments), sum(m["moment"] for m in moments))
+    if template.has_closed_form_part and saved is None:  # resumed: the saved global model holds the fit
+        _fit_closed_form(grid, nodes, template, mean, std, timeout, poll_s)
     train = silo_train_config(run.train, fed, n)
     weights = torch.tensor([float(f) for f in frames], dtype=torch.float64) if fed.weight_by_data else None
     test = None
@@ -533,19 +559,7 @@ def server_main(grid: Grid, context: Context) -> None:
     if saved is None:
         metrics_path.unlink(missing_ok=True)
     else:
-        meta, tensors = saved
-        changed = changed_keys(meta["config"], config_view)
-        if changed:
-            raise CheckpointError(f"flower: {state_path}: saved with a different config (changed: {changed})")
-        for i, (was, now) in enumerate(zip(meta["silos"], silos)):
-            if was != now:
-                raise CheckpointError(f"flower: {state_path}: silo {i}'s data differ from the saved run's "
-                                      f"({was} -> {now}): the vehicles must hold the data they trained on")
-        if len(meta["silos"]) != n or set(tensors) != set(global_state):
-            raise CheckpointError(f"flower: {state_path}: saved with {len(meta['silos'])} silos and another model")
-        start, token = int(meta["completed_rounds"]), str(meta["token"])
-        protocol.rng.bit_generator.state = meta["rng"]
-        global_state = {k: tensors[k].clone() for k in global_state}
+        start, token, global_state = _resume(saved, state_path, config_view, silos, protocol, global_state)
         kept = [e for e in read_jsonl(metrics_path) if e.get("round", 0) <= start] if metrics_path.is_file() else []
         write_text(metrics_path, "".join(json.dumps(e) + "\n" for e in kept))  # a line past the state goes
         print(f"ltfed flower: resuming after round {start} of {fed.rounds} from {state_path}", flush=True)
