@@ -26,3 +26,8 @@ def test_the_writer_appends_valid_records(tmp_path):
     assert len(records) == 3 and b"brain.Event:2" in records[0]
     assert b"train_loss" in records[2]
     assert writer.path.name.startswith("events.out.tfevents.")
+
+
+def test_a_value_beyond_float32_is_written_as_infinity_not_an_error():
+    data = encode_event(wall_time=0.0, scalars={"loss": 1e60, "neg": -1e300})
+    assert struct.pack("<f", float("inf")) in data and struct.pack("<f", float("-inf")) in data

@@ -9,6 +9,7 @@ fields are encoded by hand below.
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 import time
@@ -58,6 +59,14 @@ def _length_delimited(field: int, payload: bytes) -> bytes:
     return _varint(field << 3 | 2) + _varint(len(payload)) + payload
 
 
+def _float32(value: float) -> bytes:
+    """`value` as a little-endian float32; beyond float32's range it is ±inf (as a float32 cast gives)."""
+    try:
+        return struct.pack("<f", value)
+    except OverflowError:
+        return struct.pack("<f", math.copysign(math.inf, value))
+
+
 def encode_event(*, wall_time: float, step: int = 0, file_version: str | None = None,
                  scalars: dict[str, float] | None = None) -> bytes:
     """An `Event` protobuf with the given fields."""
@@ -68,7 +77,7 @@ def encode_event(*, wall_time: float, step: int = 0, file_version: str | None = 
         out += _length_delimited(3, file_version.encode())
     if scalars:
         values = b"".join(
-            _length_delimited(1, _length_delimited(1, tag.encode()) + _varint(2 << 3 | 5) + struct.pack("<f", value))
+            _length_delimited(1, _length_delimited(1, tag.encode()) + _varint(2 << 3 | 5) + _float32(value))
             for tag, value in scalars.items()
         )
         out += _length_delimited(5, values)

@@ -264,3 +264,67 @@ def test_the_log_entry_counts_the_present_and_averages_the_loss_of_those_that_tr
     protocol = RoundProtocol(fed, TRAIN, 3, mixing=Mixing(matrix=RING), stragglers=stragglers(50.0))
     entry = protocol.entry(protocol.plan(0), [1.0, 3.0, float("nan")], 0.0)
     assert entry["present"] == 2 and entry["round_ms"] == 50.0 and entry["train_loss"] == 2.0
+
+
+def poisoned(n_silos: int = 5, attacker: int = 3, value: float = 1e6) -> dict[str, torch.Tensor]:
+    """Honest silos near 1.0 (w) and 0.0 (b); the attacker sends `value` everywhere (finite: it passes any
+    check of shapes and finiteness)."""
+    generator = torch.Generator().manual_seed(0)
+    state = {"w": 1 + 0.01 * torch.randn(n_silos, 4, generator=generator),
+             "b": 0.01 * torch.randn(n_silos, generator=generator), "steps": torch.arange(n_silos)}
+    state["w"][attacker], state["b"][attacker] = value, value
+    return state
+
+
+@pytest.mark.parametrize("aggregation", ["median", "trimmed_mean"])
+def test_a_vehicle_sending_poisoned_parameters_moves_fedavg_but_not_a_robust_aggregation(aggregation):
+    state = poisoned()
+    honest = torch.tensor([0, 1, 2, 4])
+    mean = RoundProtocol(FederationConfig(scenario="sfl", rounds=1), TRAIN, 5)
+    assert (mean.combine(state, mean.plan(0))["w"][0] > 1e5).all()  # one vehicle of five drags FedAvg to 2e5
+    fed = FederationConfig(scenario="sfl", rounds=1, aggregation=aggregation, trim_fraction=0.2)
+    protocol = RoundProtocol(fed, TRAIN, 5)
+    combined = protocol.combine(state, protocol.plan(0))
+    for name in ("w", "b"):
+        low, high = state[name][honest].amin(dim=0), state[name][honest].amax(dim=0)
+        assert ((combined[name][0] >= low) & (combined[name][0] <= high)).all(), name
+        assert all(torch.equal(combined[name][i], combined[name][0]) for i in range(5))  # every silo gets it
+    assert int(combined["steps"][0]) == 4  # integer entries: the maximum, as FedAvg
+
+
+def test_robust_averages_by_hand():
+    from ltfed.federated.algorithms import robust_average
+
+    state = {"x": torch.tensor([[1.0], [2.0], [10.0], [4.0]])}
+    assert robust_average(state, method="median")["x"].item() == 3.0  # the two middle values' mean
+    assert robust_average(state, torch.tensor([1, 1, 1, 0]), method="median")["x"].item() == 2.0
+    assert robust_average(state, method="trimmed_mean", trim_fraction=0.25)["x"].item() == 3.0  # drops 1 and 10
+    assert robust_average(state, method="trimmed_mean", trim_fraction=0.0)["x"].item() == 4.25  # the mean
+    with pytest.raises(ValueError, match="no silo"):
+        robust_average(state, torch.zeros(4, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: FederationConfig(scenario="dfl", aggregation="median"), "is how SFL's server combines"),
+    (lambda: FederationConfig(scenario="sfl", aggregation="median", weight_by_data=True), "weighs every silo alike"),
+    (lambda: FederationConfig(scenario="sfl", aggregation="mode"), "federation.aggregation"),
+    (lambda: FederationConfig(scenario="sfl", aggregation="trimmed_mean", trim_fraction=0.5), "trim_fraction"),
+])
+def test_robust_aggregation_is_refused_where_it_means_nothing(make, message):
+    with pytest.raises(ConfigError, match=message):
+        make()
+
+
+def test_a_silo_whose_loss_diverged_stops_the_run_in_one_line_but_an_absent_silo_does_not():
+    from ltfed.errors import TrainingDiverged
+
+    fed = FederationConfig(scenario="dfl", rounds=1, availability=AvailabilityConfig(deadline_ms=50.0),
+                           cost=CostConfig(compute_ms=10.0))
+    protocol = RoundProtocol(fed, TRAIN, 3, mixing=Mixing(matrix=RING), stragglers=stragglers(50.0))
+    plan = protocol.plan(0)  # silo 2 is late: absent, it reports NaN for not training
+    assert protocol.entry(plan, [1.0, 3.0, float("nan")], 0.0)["train_loss"] == 2.0
+    with pytest.raises(TrainingDiverged, match=r"round 1: the training loss is inf .*lower train\.lr"):
+        protocol.entry(plan, [1.0, float("inf"), float("nan")], 0.0)
+    sfl = RoundProtocol(FederationConfig(scenario="sfl", rounds=1), TRAIN, 3)
+    with pytest.raises(TrainingDiverged, match="nan"):
+        sfl.entry(sfl.plan(0), [float("nan")], 0.0)  # a transport's mean over silos

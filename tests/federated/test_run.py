@@ -3,6 +3,7 @@
 import contextlib
 import io
 import json
+import re
 
 import pytest
 import torch
@@ -143,3 +144,18 @@ def test_a_run_with_a_deadline_logs_who_took_part_and_each_rounds_length(tmp_pat
     assert all(0 <= r["present"] <= 4 and 0 < r["round_ms"] <= 40 for r in rounds)
     assert rounds[-1]["simulated_ms"] == pytest.approx(sum(r["round_ms"] for r in rounds))
     assert min(r["present"] for r in rounds) < 4  # a 20 ms step x lognormal(0.5) misses 40 ms now and then
+
+
+def test_a_diverging_federated_loss_stops_the_run_with_one_line_and_saves_nothing(tmp_path, capsys):
+    code, _, run_dir = train(tmp_path, "--scenario", "dfl", "--topology", "synthetic:3", "--rounds", "3",
+                             "--set", "train.lr=1e30", "--set", "train.grad_clip=0",
+                             "--set", "federation.monitor.checkpoint_every=1")
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "training diverged" in err
+    assert not (run_dir / "lttd.safetensors").exists()
+    diverged = int(re.search(r"round (\d+): the training loss is", err).group(1))
+    state = run_dir / "lttd.federation_state.safetensors"
+    if state.exists():  # only rounds before the diverged one were saved
+        from ltfed.federated.state import read_federation_state
+
+        assert read_federation_state(state)[0]["completed_rounds"] < diverged

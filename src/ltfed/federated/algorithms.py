@@ -24,6 +24,7 @@ would use for its momentum schedule).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,6 +193,36 @@ def fedavg(stacked: StackedState, weights: Tensor | None = None,
             out[name] = torch.tensordot(c.to(value.dtype), chosen, dims=1)  # (k,) · (k, *shape)
         else:
             out[name] = chosen.amax(dim=0)
+    return out
+
+
+def robust_average(stacked: StackedState, participation: Tensor | None = None, *, method: str = "median",
+                   trim_fraction: float = 0.1) -> dict[str, Tensor]:
+    """A global model `name -> (*shape)` that a few poisoned silos cannot drag: coordinate by coordinate
+    over the k participating silos, the median (the mean of the two middle values for even k; robust
+    to ⌊(k−1)/2⌋ arbitrary silos) or the trimmed mean (the mean after dropping the t = ⌊trim_fraction·k⌋
+    lowest and highest values; robust to t). Silos are unweighted. Integer/bool entries: the maximum."""
+    n = n_silos_of(stacked)
+    lam = torch.ones(n, dtype=torch.bool) if participation is None else torch.as_tensor(participation).bool()
+    index = torch.nonzero(lam).squeeze(1)
+    k = len(index)
+    if k == 0:
+        raise ValueError("no silo contributes to the aggregate: participation is all-zero")
+    if method not in ("median", "trimmed_mean"):
+        raise ValueError(f"method must be median or trimmed_mean, got {method!r}")
+    trim = int(math.floor(trim_fraction * k)) if method == "trimmed_mean" else 0
+    if k - 2 * trim < 1:
+        raise ValueError(f"trim_fraction {trim_fraction} drops every one of the {k} silos")
+    out = {}
+    for name, value in stacked.items():
+        chosen = value[index]
+        if not _is_mixable(value):
+            out[name] = chosen.amax(dim=0)
+        elif method == "median":
+            ordered = chosen.sort(dim=0).values
+            out[name] = (ordered[(k - 1) // 2] + ordered[k // 2]) / 2
+        else:
+            out[name] = chosen.sort(dim=0).values[trim:k - trim].mean(dim=0)
     return out
 
 

@@ -18,6 +18,7 @@ SCENARIOS = ("cll", "sfl", "dfl")
 LR_SCALINGS = ("auto", "none")
 TRANSPORTS = ("simulator", "distributed")
 SFL_ALGORITHMS = ("fedavg", "fedprox")
+AGGREGATIONS = ("mean", "median", "trimmed_mean")
 MODEL_SELECTIONS = ("best_val", "last")
 ENGINES = ("auto", "loop", "batched")
 BACKENDS = ("auto", "gloo", "nccl")
@@ -145,6 +146,10 @@ class FederationConfig:
     participation: float = 1.0
     fedprox_mu: float = 0.01  # sfl with algorithm = fedprox (DFL has no global model to anchor to: refused)
     weight_by_data: bool = False  # sfl: weight silos by their number of frames (the paper: equal)
+    # sfl: how the server combines the silos: mean (FedAvg, the paper) | median | trimmed_mean (coordinate-wise,
+    # unweighted: robust to a few vehicles sending poisoned parameters; `algorithms.robust_average`)
+    aggregation: str = "mean"
+    trim_fraction: float = 0.1  # trimmed_mean: the fraction of silos dropped at each end, per coordinate
     # loop (the reference) | batched (vmap over silos; frozen backbone) | auto: the same parameters either
     # way (tested), but each keeps its own resumable optimiser state
     engine: str = "auto"
@@ -166,6 +171,14 @@ class FederationConfig:
         check_between("federation.participation", self.participation, 0, 1, include_low=False, include_high=True)
         check_positive("federation.dirichlet_alpha", self.dirichlet_alpha)
         check_at_least("federation.fedprox_mu", self.fedprox_mu, 0)
+        check_choice("federation.aggregation", self.aggregation, AGGREGATIONS)
+        check_between("federation.trim_fraction", self.trim_fraction, 0, 0.5, include_low=True, include_high=False)
+        if self.aggregation != "mean" and self.scenario != "sfl":
+            raise ConfigError(f"federation.aggregation = {self.aggregation} is how SFL's server combines the silos; "
+                              f"DFL mixes with its overlay's weights: set federation.aggregation = mean")
+        if self.aggregation != "mean" and self.weight_by_data:
+            raise ConfigError(f"federation.aggregation = {self.aggregation} weighs every silo alike: set "
+                              f"federation.weight_by_data = false, or federation.aggregation = mean")
         if self.transport.kind == "distributed" and self.scenario != "dfl":
             raise ConfigError(f"federation.transport.kind = distributed runs DFL only, not {self.scenario!r}: set "
                               "federation.scenario = dfl, or federation.transport.kind = simulator")

@@ -152,8 +152,8 @@ def check_rendezvous_address(address: str, transport: TransportConfig) -> None:
     if not is_loopback(address) and not transport.private_network:
         raise ConfigError(f"federation.transport: MASTER_ADDR={address} is not a loopback address, and "
                           f"torch.distributed has no authentication or encryption (whoever reaches its ports can join, "
-                          f"read or poison the parameters): run every rank inside a private network (README 'Security') and set "
-                          f"federation.transport.private_network = true")
+                          f"read or poison the parameters): run every rank inside a private network (README "
+                          f"'Security') and set federation.transport.private_network = true")
 
 
 def shutdown() -> None:

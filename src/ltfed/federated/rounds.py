@@ -30,11 +30,11 @@ from torch import Tensor, nn
 
 from ltfed.errors import ConfigError, DataError
 from ltfed.federated.algorithms import (StackedState, broadcast, draw_availability, draw_participation, fedavg_round,
-                                        mask_consensus, mix)
+                                        mask_consensus, mix, robust_average)
 from ltfed.federated.config import FederationConfig
 from ltfed.federated.cycle_time import Stragglers
 from ltfed.models import ModelConfig, SteeringModel, build
-from ltfed.train.loop import TrainConfig, learning_rate_factor
+from ltfed.train.loop import TrainConfig, check_finite_loss, learning_rate_factor
 
 if TYPE_CHECKING:
     from ltfed.federated.overlays import Overlay
@@ -229,7 +229,8 @@ class RoundProtocol:
     def combine(self, stacked: StackedState, plan: RoundPlan,
                 previous: dict[str, Tensor] | None = None) -> StackedState:
         """The aggregation of the silos' trained states `(S, ...)`: SFL's weighted average of the silos
-        that answered (every silo receives it), or DFL's mixing θ_i ← Σ_j A_ij θ_j with A over the present.
+        that answered (or their coordinate-wise median / trimmed mean, `federation.aggregation`; every
+        silo receives it), or DFL's mixing θ_i ← Σ_j A_ij θ_j with A over the present.
 
         previous: SFL's global model at the start of the round (name -> tensor): what every silo gets
         when nobody answered (required then; a ValueError says so)."""
@@ -239,6 +240,10 @@ class RoundProtocol:
                     raise ValueError(f"round {plan.number}: no silo answered, and combine was not given the global "
                                      "model the round started from (previous=)")
                 return broadcast(previous, len(plan.participation))
+            if self.fed.aggregation != "mean":
+                robust = robust_average(stacked, plan.participation, method=self.fed.aggregation,
+                                        trim_fraction=self.fed.trim_fraction)
+                return broadcast(robust, len(plan.participation))
             return fedavg_round(stacked, self.weights, plan.participation)
         return mix(stacked, plan.matrix)
 
@@ -249,10 +254,17 @@ class RoundProtocol:
 
     @staticmethod
     def entry(plan: RoundPlan, losses: list[float], started: float, **metrics: Any) -> dict[str, Any]:
-        """The round's log line: round number, lr, the mean training loss of the silos that trained (a
-        silo that did not reports NaN), `metrics`, and the seconds since `started` (a `time.perf_counter()`).
+        """The round's log line: round number, lr, the mean training loss of the silos that trained (DFL)
+        or answered (SFL; a silo that did not reports NaN; one that did and reports NaN or inf stops the
+        run: `TrainingDiverged`), `metrics`, and the seconds since `started` (a `time.perf_counter()`).
         When silos may be absent: `present`, how many took part; under a deadline `round_ms`."""
-        trained = [v for v in losses if not math.isnan(v)]
+        counted = plan.trains if plan.trains is not None else plan.participation  # DFL: who trained; SFL: answered
+        if counted is not None and len(losses) == len(counted):  # one loss per silo: only those count
+            trained = [float(v) for v, took_part in zip(losses, counted.tolist()) if took_part]
+        else:
+            trained = [float(v) for v in losses]
+        for loss in trained:  # one line and no checkpoint once a silo diverged, on every transport
+            check_finite_loss(loss, f"round {plan.number}", plan.lr)
         entry = {"round": plan.number, "lr": plan.lr, "train_loss": float(np.mean(trained)) if trained else math.nan}
         if plan.present is not None:
             entry["present"] = int(plan.present.sum())
