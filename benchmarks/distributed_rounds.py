@@ -211,7 +211,7 @@ def flower_row(args: argparse.Namespace, run, sources: list[str], base: Path, se
     base, choice = base / setup, FLOWER_SETUPS[setup]
     out = base / "out"
     write_app(base / "app", to_dict(run), out=out, silos=FLOWER_SILOS, wait_s=120, poll_s=choice["poll_s"],
-              pack=choice["pack"])
+              pack=choice["pack"], insecure_no_node_auth=True)  # loopback only: no vehicle keys to check
     deployment = LoopbackDeployment(base / "deployment", env=choice["env"])
     try:
         with deployment:
