@@ -1,4 +1,6 @@
-"""Shared helpers of the benchmark scripts: arguments, device setup, timing, tables, JSON.
+"""Shared helpers of the benchmark scripts: arguments, device setup, timing, tables, JSON, and the
+benchmarks' hygiene: the machine's load and thread counts (with a warning when oversubscribed), the
+FLOPs of a measured operation and the matmul peak it is compared against, measured in the same run.
 
 Nothing here asserts a timing: the scripts report numbers and ratios measured in one run.
 """
@@ -12,9 +14,11 @@ import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from ltfed.data.recording import DrivingRecording
 from ltfed.models import ModelConfig, build
@@ -113,6 +117,111 @@ def percentile_ms(seconds: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(seconds), q) * 1e3)
 
 
+# --------------------------------------------------------------------------- load, FLOPs and the peak
+
+
+def cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one, else the CPU count)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def machine_load(threads: int | None = None) -> dict[str, Any]:
+    """The load average, torch's intra-op threads, the cores, and whether the machine is oversubscribed.
+
+    threads: how many compute threads the benchmark runs at once (default: torch's intra-op count; a benchmark
+    running several processes passes their total). Oversubscribed: the 1-minute load average above the cores,
+    or more threads than cores; `warning` then says so in one line, else it is None."""
+    n_cores, intra_op = cores(), torch.get_num_threads()
+    threads = intra_op if threads is None else threads
+    load = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+    reasons = []
+    if load is not None and load[0] > n_cores:
+        reasons.append(f"load average {load[0]:.2f} > {n_cores} cores")
+    if threads > n_cores:
+        reasons.append(f"{threads} compute threads > {n_cores} cores")
+    warning = ("WARNING: oversubscribed (" + "; ".join(reasons) + "): timings are slowed by contention; "
+               "compare only ratios measured in the same run") if reasons else None
+    return {"loadavg_1_5_15": load, "torch_threads": intra_op, "torch_interop_threads": torch.get_num_interop_threads(),
+            "compute_threads": threads, "cpu_count": os.cpu_count(), "cores": n_cores,
+            "oversubscribed": bool(reasons), "warning": warning}
+
+
+def print_load(load: dict[str, Any], when: str = "at start") -> None:
+    """One line of `machine_load`'s numbers, and its warning line when there is one."""
+    print(f"  load {when}: load average {load['loadavg_1_5_15']}, {load['torch_threads']} torch threads "
+          f"({load['compute_threads']} compute threads in all), {load['cores']} cores (cpu_count {load['cpu_count']})")
+    if load["warning"]:
+        print(f"  {load['warning']}")
+
+
+def count_flops(fn: Callable[[], object]) -> int:
+    """FLOPs of one call fn() as `torch.utils.flop_counter` counts them (matmuls, convolutions, attention; not
+    element-wise work). Call it outside the timed loop: the call runs for real (an optimiser step would step)."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def bf16_is_fast(device: torch.device) -> bool:
+    """Whether bfloat16 matmuls have hardware behind them: AMX or AVX512-BF16 on the CPU, bf16 support on a GPU."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    amx = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    if amx is not None and amx():
+        return True
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(flag in flags.split() for flag in ("avx512_bf16", "amx_bf16"))
+
+
+def matmul_peak_gflops(device: torch.device, dtype: torch.dtype = torch.float32, *, size: int = 1536,
+                       best_of: int = 6) -> float:
+    """This device's matmul rate (GFLOP/s) in `dtype` at the current thread count: the best of `best_of` timed
+    (size x size) @ (size x size) products after one untimed one (the best run is the least disturbed)."""
+    a = torch.randn(size, size, device=device).to(dtype)
+    b = torch.randn(size, size, device=device).to(dtype)
+    a @ b
+    best = min(timed(lambda: a @ b, device)[1] for _ in range(best_of))
+    return 2 * size**3 / best / 1e9
+
+
+def measure_peaks(device: torch.device, *, quick: bool = False) -> dict[str, Any]:
+    """The fp32 matmul peak and the bf16 one (with whether this hardware has fast bf16), at this thread count."""
+    best_of = 3 if quick else 6
+    fp32 = matmul_peak_gflops(device, torch.float32, best_of=best_of)
+    bf16 = matmul_peak_gflops(device, torch.bfloat16, best_of=best_of)
+    return {"fp32_matmul_gflops": fp32, "bf16_matmul_gflops": bf16, "bf16_fast": bf16_is_fast(device),
+            "threads": torch.get_num_threads(), "matmul": "1536 x 1536 @ 1536 x 1536, best of " + str(best_of)}
+
+
+def print_peaks(peaks: dict[str, Any]) -> None:
+    fp32, bf16 = peaks["fp32_matmul_gflops"], peaks["bf16_matmul_gflops"]
+    fast = "fast bf16 hardware (AMX / AVX512-BF16 / bf16 GPU)" if peaks["bf16_fast"] else \
+        "no fast bf16 hardware reported: bf16 is emulated"
+    print(f"  matmul peak ({peaks['matmul']}, {peaks['threads']} threads): fp32 {fp32:,.1f} GFLOP/s; "
+          f"bf16 {bf16:,.1f} GFLOP/s ({bf16 / fp32:.2f}x fp32; {fast})")
+
+
+def peak_fraction(flops: float, seconds: float, peaks: dict[str, Any], dtype: str = "fp32") -> dict[str, float]:
+    """{"gflops": achieved GFLOP/s, "peak_gflops", "fraction_of_peak"} of `flops` done in `seconds`."""
+    peak = peaks[f"{dtype}_matmul_gflops"]
+    gflops = flops / seconds / 1e9
+    return {"gflops": gflops, "peak_gflops": peak, "fraction_of_peak": gflops / peak, "peak_dtype": dtype}
+
+
+def fraction_text(fraction: dict[str, float]) -> str:
+    """"X GFLOP/s = Y % of the measured fp32 matmul peak (Z GFLOP/s)"."""
+    return (f"{fraction['gflops']:,.1f} GFLOP/s = {100 * fraction['fraction_of_peak']:.1f} % of the measured "
+            f"{fraction['peak_dtype']} matmul peak ({fraction['peak_gflops']:,.1f} GFLOP/s)")
+
+
+NOT_FLOP_BOUND = "not FLOP-bound: no fraction of the matmul peak is reported"
+
+
 # --------------------------------------------------------------------------- reporting
 
 
@@ -122,6 +231,7 @@ def machine_info(args: argparse.Namespace, device: torch.device) -> dict:
         "python": platform.python_version(),
         "cpu_count": os.cpu_count(),
         "threads": torch.get_num_threads(),
+        "load_at_start": machine_load(),
         "device": str(device),
         "backbone": args.backbone,
         "image": [args.height, args.width],
@@ -129,16 +239,17 @@ def machine_info(args: argparse.Namespace, device: torch.device) -> dict:
         "quick": args.quick,
         "seed": args.seed,
     }
-    if hasattr(os, "getloadavg"):
-        info["loadavg_at_start"] = [round(x, 2) for x in os.getloadavg()]
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
     return info
 
 
 def print_header(title: str, info: dict) -> None:
+    """The title, the run's settings, and its load at the start (with the oversubscription warning)."""
     print(title)
-    print("  " + ", ".join(f"{k}={v}" for k, v in info.items()))
+    print("  " + ", ".join(f"{k}={v}" for k, v in info.items() if not k.startswith("load_")))
+    if "load_at_start" in info:
+        print_load(info["load_at_start"])
 
 
 def print_table(headers: list[str], rows: list[list[object]]) -> None:

@@ -9,6 +9,13 @@ Both modes start from the same uint8 frames (the float conversion is inside each
 and are timed interleaved, frame by frame, so machine noise hits both alike. The first
 history_len + warm-up frames are not timed. Both modes must predict the same steering for the
 same frames; the largest difference is printed as a correctness check (it is not asserted).
+The whole loop runs in eval mode under `torch.inference_mode()`, at `--threads` torch threads: the
+way `ltfed.pipeline.measure_latency_ms` measures the latency a run's results.json records.
+
+Hygiene: the load average, torch's threads and the cores are printed at the start and the end (with a
+warning when the machine is oversubscribed); the FLOPs of one step of each mode (counted once by
+`torch.utils.flop_counter`, outside the timed loop) over its p50 time are printed as a fraction of the
+fp32 matmul peak measured in this run at the same thread count.
 
     python benchmarks/streaming_latency.py [--quick] [--threads N] [--backbone vit] [--json out.json]
 """
@@ -18,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from _common import (HISTORY_LEN, build_lttd, machine_info, parser, percentile_ms, print_header, print_table,
+from _common import (HISTORY_LEN, build_lttd, count_flops, fraction_text, machine_info, machine_load, measure_peaks,
+                     parser, peak_fraction, percentile_ms, print_header, print_load, print_peaks, print_table,
                      random_frames, setup, timed, write_json)
 from ltfed.contract import frames_to_tensor
 from ltfed.deploy.streaming import StreamingPredictor
@@ -36,6 +44,12 @@ def recompute_step(model: SteeringModel, frames, steering: torch.Tensor, valid: 
 def run_both(model: SteeringModel, frames_np: np.ndarray, steering_np: np.ndarray, device: torch.device,
              warmup: int) -> dict[str, list[float]]:
     """Feed every frame to both modes in turn; per-frame seconds and predictions of the timed frames."""
+    with torch.inference_mode():
+        return _run_both(model, frames_np, steering_np, device, warmup)
+
+
+def _run_both(model: SteeringModel, frames_np: np.ndarray, steering_np: np.ndarray, device: torch.device,
+              warmup: int) -> dict[str, list[float]]:
     model.eval()
     predictor = StreamingPredictor(model)
     # on CUDA the frames sit on the device already (no host-to-device copy is timed)
@@ -56,6 +70,22 @@ def run_both(model: SteeringModel, frames_np: np.ndarray, steering_np: np.ndarra
     return out
 
 
+def step_flops(model: SteeringModel, frames_np: np.ndarray, steering_np: np.ndarray,
+               device: torch.device) -> dict[str, int]:
+    """FLOPs of one step of each mode at a full history, counted once on a predictor of its own."""
+    model.eval()
+    predictor = StreamingPredictor(model)
+    frames = frames_np if device.type == "cpu" else torch.from_numpy(frames_np).to(device)
+    steering = torch.from_numpy(steering_np)[None].to(device)
+    valid = torch.ones(1, HISTORY_LEN + 1, dtype=torch.bool, device=device)
+    with torch.inference_mode():
+        for t in range(HISTORY_LEN):
+            predictor.step(frames[t], previous_steering_rad=float(steering_np[t - 1]) if t else None)
+        t = HISTORY_LEN
+        return {"streaming": count_flops(lambda: predictor.step(frames[t], float(steering_np[t - 1]))),
+                "recompute": count_flops(lambda: recompute_step(model, frames, steering, valid, t))}
+
+
 def summarise(measured: dict[str, list[float]]) -> dict:
     modes = {}
     for mode in ("streaming", "recompute"):
@@ -69,9 +99,20 @@ def summarise(measured: dict[str, list[float]]) -> dict:
             "prediction_std_rad": float(np.std(measured["streaming_pred"]))}  # a constant model would pass trivially
 
 
+def add_peak_fractions(summary: dict, flops: dict[str, int], peaks: dict) -> None:
+    """Each mode's FLOPs per step and its GFLOP/s at the p50 step against the fp32 matmul peak."""
+    for mode, m in summary["modes"].items():
+        m["flops_per_step"] = flops[mode]
+        m["at_p50"] = peak_fraction(flops[mode], m["p50_ms"] / 1e3, peaks)
+
+
 def report(summary: dict, parameters: dict) -> None:
-    rows = [[mode, m["p50_ms"], m["p90_ms"], m["mean_ms"], m["frames"]] for mode, m in summary["modes"].items()]
-    print_table(["mode (batch 1)", "p50 ms", "p90 ms", "mean ms", "frames"], rows)
+    rows = [[mode, m["p50_ms"], m["p90_ms"], m["mean_ms"], m["frames"], m["flops_per_step"] / 1e9,
+             f"{100 * m['at_p50']['fraction_of_peak']:.1f} %"] for mode, m in summary["modes"].items()]
+    print_table(["mode (batch 1)", "p50 ms", "p90 ms", "mean ms", "frames", "GFLOP/step", "of fp32 peak @p50"],
+                rows)
+    for mode, m in summary["modes"].items():
+        print(f"{mode} at p50: {fraction_text(m['at_p50'])}")
     for name, value in summary["ratios"].items():
         print(f"ratio {name}: {value:.2f}x")
     frames = summary["modes"]["streaming"]["frames"]
@@ -87,12 +128,21 @@ def main() -> None:
     warmup, timed_frames = (10, 60) if args.quick else (30, 400)
     info = machine_info(args, device)
     print_header("streaming latency: LTTD model, batch 1", info)
+    peaks = measure_peaks(device, quick=args.quick)
+    print_peaks(peaks)
     model = build_lttd(args, device)
+    with torch.no_grad():  # an untrained LTTD is its highway alone (output layer zero): give the fusion a voice
+        torch.nn.init.normal_(model.output[-1].weight, std=0.1)
     frames, steering = random_frames(HISTORY_LEN + warmup + timed_frames, args.height, args.width, args.seed)
+    flops = step_flops(model, frames, steering, device)
     summary = summarise(run_both(model, frames, steering, device, warmup))
+    add_peak_fractions(summary, flops, peaks)
     parameters = model.parameter_report()
     report(summary, parameters)
-    write_json(args.json, {"benchmark": "streaming_latency", "machine": info, **summary, "parameters": parameters})
+    info["load_at_end"] = machine_load()
+    print_load(info["load_at_end"], "at end")
+    write_json(args.json, {"benchmark": "streaming_latency", "machine": info, "peaks": peaks, **summary,
+                           "parameters": parameters})
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ model), TensorBoard event files, `<model>.safetensors` + `<model>.json` (checkpo
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from dataclasses import replace
@@ -35,19 +36,40 @@ from ltfed.train.evaluate import HISTORY_MODES, EvalResult, evaluate, pooled_err
 from ltfed.train.loop import train_model
 
 
-def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, frames: int = 60,
-                       warmup: int = 10) -> dict[str, float]:
-    """Per-frame latency (ms) of streaming inference at batch 1: p50 and p90."""
+def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, frames: int = 200,
+                       warmup: int = 30) -> dict[str, Any]:
+    """Per-frame latency (ms) of streaming inference at batch 1, measured as `benchmarks/streaming_latency.py`
+    measures it: eval mode, `torch.inference_mode()`, the process's torch threads, the history filled and
+    `warmup` more frames untimed, then `frames` timed steps on seeded uint8 frames with the previous angle.
+
+    Returns p50_ms, p90_ms, mean_ms, frames, and how the machine stood: torch_threads, cpu_count, the load
+    average before and after (1, 5, 15 minutes) and `oversubscribed` (the load average above the CPUs, or more
+    threads than CPUs: the latency is then inflated by contention, not the model's)."""
+    cpus = os.cpu_count() or 1
+    load_before = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+    untimed = model.history_len + warmup
     rng = np.random.default_rng(0)
-    video = rng.integers(0, 256, size=(warmup + frames, *image_size, 3), dtype=np.uint8)
-    stream = StreamingPredictor(model)
+    video = rng.integers(0, 256, size=(untimed + frames, *image_size, 3), dtype=np.uint8)
+    previous = (0.1 * rng.standard_normal(len(video))).astype(np.float32)
+    was_training = model.training
+    stream = StreamingPredictor(model)  # puts the model in eval mode
     times = []
-    for i, frame in enumerate(video):
-        start = time.perf_counter()
-        stream.step(frame, previous_steering_rad=0.0)
-        if i >= warmup:
-            times.append((time.perf_counter() - start) * 1e3)
-    return {"p50_ms": float(np.percentile(times, 50)), "p90_ms": float(np.percentile(times, 90))}
+    try:
+        with torch.inference_mode():
+            for i, frame in enumerate(video):
+                start = time.perf_counter()
+                stream.step(frame, previous_steering_rad=float(previous[i - 1]) if i else None)
+                if i >= untimed:
+                    times.append((time.perf_counter() - start) * 1e3)
+    finally:
+        model.train(was_training)
+    load_after = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+    threads = torch.get_num_threads()
+    busiest = max(load_before[0], load_after[0]) if load_before and load_after else 0.0
+    return {"p50_ms": float(np.percentile(times, 50)), "p90_ms": float(np.percentile(times, 90)),
+            "mean_ms": float(np.mean(times)), "frames": frames, "torch_threads": threads, "cpu_count": cpus,
+            "loadavg_before": load_before, "loadavg_after": load_after,
+            "oversubscribed": bool(busiest > cpus or threads > cpus)}
 
 
 def hardware() -> str:

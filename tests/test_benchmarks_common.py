@@ -1,0 +1,60 @@
+"""The benchmarks' hygiene helpers (benchmarks/_common.py) and the latency a run's results.json records.
+
+No timing is asserted: only that the numbers are there, have the right kinds and are plausible."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from ltfed.models import ModelConfig, build
+from ltfed.models.backbones import BackboneConfig
+from ltfed.models.lttd import LTTDConfig
+from ltfed.pipeline import measure_latency_ms
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import _common  # noqa: E402
+
+
+def tiny_lttd():
+    torch.manual_seed(0)
+    return build(ModelConfig(name="lttd", history_len=3,
+                             backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=16,
+                                                     cnn_channels=[8, 8, 16, 16]),
+                             fusion=LTTDConfig(hidden_dim=32, slices=4, joint_dim=32), head_hidden_dim=16))
+
+
+def test_measure_latency_ms_reports_percentiles_threads_and_load():
+    model = tiny_lttd().train()
+    latency = measure_latency_ms(model, (16, 32), frames=12, warmup=2)
+    assert {"p50_ms", "p90_ms", "mean_ms", "torch_threads", "cpu_count", "loadavg_before", "loadavg_after",
+            "oversubscribed"} <= set(latency)
+    assert 0 < latency["p50_ms"] <= latency["p90_ms"] and math.isfinite(latency["p90_ms"])
+    assert latency["frames"] == 12 and latency["torch_threads"] == torch.get_num_threads()
+    assert len(latency["loadavg_before"]) == 3 and isinstance(latency["oversubscribed"], bool)
+    assert model.training  # the caller's mode is restored
+
+
+def test_machine_load_warns_when_threads_exceed_the_cores():
+    quiet = _common.machine_load(threads=1)
+    assert quiet["cores"] >= 1 and quiet["torch_threads"] == torch.get_num_threads()
+    crowded = _common.machine_load(threads=quiet["cores"] + 1)
+    assert crowded["oversubscribed"] and "compute threads" in crowded["warning"]
+
+
+def test_count_flops_and_the_fraction_of_the_peak():
+    a, b = torch.randn(8, 16), torch.randn(16, 4)
+    assert _common.count_flops(lambda: a @ b) == 2 * 8 * 16 * 4
+    peaks = {"fp32_matmul_gflops": 100.0}
+    fraction = _common.peak_fraction(50e9, 1.0, peaks)
+    assert fraction["gflops"] == pytest.approx(50.0) and fraction["fraction_of_peak"] == pytest.approx(0.5)
+    assert _common.fraction_text(fraction) == ("50.0 GFLOP/s = 50.0 % of the measured fp32 matmul peak "
+                                               "(100.0 GFLOP/s)")
+
+
+def test_matmul_peak_is_a_positive_rate():
+    assert _common.matmul_peak_gflops(torch.device("cpu"), size=64, best_of=2) > 0
