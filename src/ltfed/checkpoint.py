@@ -33,7 +33,7 @@ def checkpoint_stems(folder: Path) -> list[Path]:
 def save_model(model: SteeringModel, config: ModelConfig, stem: str | Path, extra: dict[str, Any] | None = None) -> None:
     """Write `stem.safetensors` and `stem.json` atomically."""
     stem = Path(stem)
-    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
     with atomic_path(_beside(stem, ".safetensors")) as tmp:
         save_file(tensors, str(tmp))
     write_json(_beside(stem, ".json"), {"format_version": FORMAT_VERSION, "model": to_dict(config),

@@ -2,6 +2,7 @@
 
 `check_fits(run)` (from the config alone) and `check_fits(run, splits)` (once the data is read)
 refuse a run that cannot work, with one line naming the config values behind it:
+- a `train.device` this machine does not have (CUDA without a GPU);
 - more silos than training episodes (every silo needs one whole episode);
 - more memory than the machine has, summing what is certain to be held at once: the embedded
   world's frames (uint8), the model (fp32 weights; trained ones also hold a gradient and Adam's two
@@ -84,8 +85,10 @@ def _model_keys_set(config: ModelConfig) -> str:
 def check_fits(run: RunConfig, splits: Splits | None = None, *, memory_bytes: int | None = None) -> None:
     """ConfigError (one line) if `run` cannot work on this machine; `splits`: the data once read
     (then the silos are checked against its training episodes and the epoch schedule is counted)."""
+    from ltfed.devices import resolve_device
     from ltfed.models import MODELS
 
+    resolve_device(run.train.device)  # a CUDA device this machine lacks: refused before anything else
     memory = physical_memory_bytes() if memory_bytes is None else memory_bytes
     fed = run.federation
     n_silos = 1

@@ -32,6 +32,10 @@ class RunConfig:
         check_run_name(self.name)
         for name in self.models:  # every name before anything is trained or written
             check_choice("models", name, sorted(MODELS))
+        if self.federation.scenario != "cll" and self.train.device.startswith("cuda"):
+            raise ConfigError(f"train.device = {self.train.device} trains centralised runs (CLL) and evaluates on the "
+                              f"GPU; the federated engines and transports run on the CPU so far: set train.device = "
+                              f"cpu (or auto, which uses the CPU for {self.federation.scenario})")
         trains_lttd = "lttd" in (self.models or (self.model.name,))
         if trains_lttd and self.model.fusion.history_provenance and self.train.history_rollout_fraction == 0:
             raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0: "
@@ -63,10 +67,10 @@ def read_run_config(run_dir: str | Path, file_name: str = "config.json") -> RunC
         raise CheckpointError(f"{path}: {error}") from None
 
 
-# What a resumed run may change: where it is written, which models it trains, how long and how it
-# federates (rounds, transport), how often it saves, where its cache lives. Everything else would
+# What a resumed run may change: where it is written, which models it trains, on which device, how long
+# and how it federates (rounds, transport), how often it saves, where its cache lives. Everything else would
 # change the training half-way through. The backbone's frame size is derived from the data.
-RESUMABLE_KEYS = ("name", "out_dir", "models", "federation.rounds", "federation.transport",
+RESUMABLE_KEYS = ("name", "out_dir", "models", "train.device", "federation.rounds", "federation.transport",
                   "federation.monitor.checkpoint_every", "data.cache_dir", "model.backbone.image_height",
                   "model.backbone.image_width")
 

@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError
+from ltfed.devices import model_device, to_device
 from ltfed.io import atomic_path
 from ltfed.models.steering import SteeringModel
 
@@ -42,13 +43,14 @@ def encode_recording(model: SteeringModel, recording: DrivingRecording, *, batch
     if model.encodes_while_training:
         raise ConfigError("model.backbone.frozen must be true to cache features (a trained backbone changes them)")
     model.backbone.eval()
+    device = model_device(model)
     out = None
     for start in tqdm(range(0, recording.n_frames, batch_size), desc="encode frames", disable=not progress,
                       leave=False):
-        tokens, _ = model.encode(frames_to_tensor(recording.frames[start:start + batch_size]))
+        tokens, _ = model.encode(to_device(frames_to_tensor(recording.frames[start:start + batch_size]), device))
         if out is None:
             out = np.empty((recording.n_frames, *tokens.shape[1:]), dtype=np.float32)
-        out[start:start + tokens.shape[0]] = tokens.numpy()
+        out[start:start + tokens.shape[0]] = tokens.float().cpu().numpy()
     return out if out is not None else np.zeros((0, 1, 1), dtype=np.float32)
 
 

@@ -15,6 +15,7 @@ positions, and evaluation ignores the mask (it predicts every frame).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,7 @@ from torch import Tensor
 
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
+from ltfed.devices import to_device
 from ltfed.errors import DataError
 
 TARGET_MASK = "target_mask"  # extras key: (n_frames,) bool, the frames that are training targets
@@ -54,6 +56,13 @@ class RunBatch:
         for frames in (self.images, self.tokens):
             if frames is not None:
                 frames[runs, :self.history_len] = 0.0
+
+    def to(self, device: torch.device) -> "RunBatch":
+        """This batch with every tensor on `device` (itself on the CPU; `ltfed.devices.to_device`)."""
+        if device.type == "cpu":
+            return self
+        return dataclasses.replace(self, **{name: to_device(getattr(self, name), device) for name in
+                                            ("images", "steering_rad", "valid", "tokens", "target_mask", "rollout")})
 
     @property
     def target_valid(self) -> Tensor:

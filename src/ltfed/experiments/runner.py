@@ -130,10 +130,11 @@ def check_feasible(run: RunConfig, cell: Cell) -> None:
 
 
 def _comparable(run: RunConfig) -> dict[str, Any]:
-    """The config a finished run is matched on: everything but where it is written."""
+    """The config a finished run is matched on: everything but where it is written and on which device."""
     values = to_dict(run)
     values.pop("name")
     values.pop("out_dir")
+    values["train"].pop("device")  # where it ran, not what it is (cells written before the key match too)
     return values
 
 

@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import load_runs, tile_runs
+from ltfed.devices import model_device, to_device
 from ltfed.models.steering import SteeringModel
 
 HISTORY_MODES = ("ground_truth", "closed_loop")
@@ -57,17 +58,17 @@ def predict(model: SteeringModel, recording: DrivingRecording, *, history_mode: 
     if history_mode == "closed_loop" and model.uses_history_steering:
         return _predict_closed_loop(model, recording, runs_per_batch=runs_per_batch, progress=progress,
                                     features=features)
-    hist = model.history_len
+    hist, device = model.history_len, model_device(model)
     runs = tile_runs(recording, targets_per_run=targets_per_run)
     out = np.zeros(recording.n_frames, dtype=np.float32)
     for start in tqdm(range(0, len(runs), runs_per_batch), desc=f"evaluate {recording.name}", disable=not progress,
                       leave=False):
         chunk = runs[start:start + runs_per_batch]
         batch = load_runs(recording, chunk, history_len=hist, targets_per_run=targets_per_run,
-                          with_images=model.uses_images, features=features)
-        pred = model.forward_batch(batch).float().numpy()  # float(): bfloat16 under autocast
+                          with_images=model.uses_images, features=features).to(device)
+        pred = model.forward_batch(batch).float().cpu().numpy()  # float(): bfloat16 under autocast
         index = chunk[:, :1] + np.arange(targets_per_run)[None, :]
-        keep = batch.target_valid.numpy()
+        keep = batch.target_valid.cpu().numpy()
         out[index[keep]] = pred[keep]
     return out
 
@@ -76,7 +77,7 @@ def _predict_closed_loop(model: SteeringModel, recording: DrivingRecording, *, r
                          encode_batch: int = 256, progress: bool = False,
                          features: np.ndarray | None = None) -> np.ndarray:
     """Feed the model its own predictions as steering history, episodes in parallel, frame by frame."""
-    hist = model.history_len
+    hist, device = model.history_len, model_device(model)
     out = np.zeros(recording.n_frames, dtype=np.float32)
     bounds = recording.episode_bounds()
     for first in tqdm(range(0, len(bounds), runs_per_batch), desc=f"closed-loop {recording.name}",
@@ -94,15 +95,18 @@ def _predict_closed_loop(model: SteeringModel, recording: DrivingRecording, *, r
             tokens = encoded[0].new_zeros(n, hist + length, *encoded[0].shape[1:])
             for row, episode_tokens in enumerate(encoded):
                 tokens[row, hist:hist + episode_tokens.shape[0]] = episode_tokens
-        own = model.feed_back(tokens, torch.zeros(n, hist), valid)  # standardised, every episode from its start
-        radians = model.to_radians(own).float().numpy()
+        own = model.feed_back(to_device(tokens, device), torch.zeros(n, hist, device=device),
+                              to_device(valid, device))  # standardised, every episode from its start
+        radians = model.to_radians(own).float().cpu().numpy()
         for row, (a, b) in enumerate(group):
             out[a:b] = radians[row, : b - a]
     return out
 
 
 def _encode_frames(model: SteeringModel, recording: DrivingRecording, a: int, b: int, batch: int) -> Tensor:
-    parts = [model.encode(frames_to_tensor(recording.frames[i:min(i + batch, b)]))[0] for i in range(a, b, batch)]
+    device = model_device(model)
+    parts = [model.encode(to_device(frames_to_tensor(recording.frames[i:min(i + batch, b)]), device))[0].cpu()
+             for i in range(a, b, batch)]
     return torch.cat(parts)
 
 

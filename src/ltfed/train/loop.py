@@ -20,6 +20,7 @@ from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
 from ltfed.checks import check_at_least, check_between, check_choice, check_positive
+from ltfed.devices import check_device_name, resolve_device
 from ltfed.errors import DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
@@ -58,6 +59,9 @@ class TrainConfig:
     # README "Closed-loop training, measured" compares the two)
     history_rollout_start: str = "cold"
     seed: int = 0
+    # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where centralised training,
+    # evaluation and feature encoding run; federated engines run on the CPU (a cuda device is refused there)
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         check_choice("train.optimizer", self.optimizer, OPTIMIZERS)
@@ -72,6 +76,7 @@ class TrainConfig:
         check_between("train.grad_clip", self.grad_clip, 0, math.inf)  # 0: no clipping
         check_between("train.history_rollout_fraction", self.history_rollout_fraction, 0, 1, include_high=True)
         check_choice("train.history_rollout_start", self.history_rollout_start, ROLLOUT_STARTS)
+        check_device_name("train.device", self.device)
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -212,6 +217,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
     """Train `model` in place; on return it holds the weights of the best validation epoch."""
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
+    device = resolve_device(config.device)  # refuses a missing CUDA device before any work
     model.set_steering_statistics(float(np.mean(train.steering_rad)), float(np.std(train.steering_rad)))
     start_time = time.perf_counter()
     fit_closed_form(model, [train])
@@ -222,6 +228,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
             log(entry)
         return TrainResult([entry], 0, entry["seconds"])
 
+    model.to(device)  # after the closed-form fit, which runs on the CPU
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(config, parameters)
     # tile every epoch up front so the schedule knows the exact number of steps
@@ -241,6 +248,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
         bar = tqdm(batches, total=steps[epoch], desc=f"{label} epoch {epoch + 1}/{config.epochs}",
                    disable=not progress, leave=False)
         for batch in bar:
+            batch = batch.to(device)
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * learning_rate_factor(config, step, total_steps)
             loss = masked_mse(model, batch)

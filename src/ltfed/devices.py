@@ -1,0 +1,62 @@
+"""Where tensors run: `train.device = "auto" | "cpu" | "cuda" | "cuda:N"`.
+
+`auto` is the first CUDA device when torch sees one, else the CPU. Asking for CUDA where there is none
+is one clear error. Frames and labels are built on the CPU and copied to the device from pinned memory
+with non-blocking copies (`to_device`); results come back to the CPU for numpy.
+
+Determinism: on the CPU a seed gives bit-identical runs (the tests rely on it). On CUDA the same seed
+gives the same data, split, initialisation and batches, but some kernels (cuDNN convolutions, atomic
+adds) reorder floating-point sums, so parameters agree closely, not bit for bit, unless the user sets
+`torch.use_deterministic_algorithms(True)` (and CUBLAS_WORKSPACE_CONFIG=:4096:8) at a speed cost.
+"""
+
+from __future__ import annotations
+
+import re
+
+import torch
+from torch import Tensor, nn
+
+from ltfed.errors import ConfigError
+
+DEVICE_SYNTAX = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+def check_device_name(field: str, value: str) -> None:
+    """ConfigError unless `value` is auto, cpu, cuda or cuda:N (whether that device exists is checked
+    when it is used: `resolve_device`)."""
+    if not isinstance(value, str) or not DEVICE_SYNTAX.fullmatch(value):
+        raise ConfigError(f"{field}: {value!r} is not a device; use auto, cpu, cuda or cuda:N")
+
+
+def resolve_device(value: str, field: str = "train.device") -> torch.device:
+    """The torch device `value` names; ConfigError (one line) for CUDA on a machine without it."""
+    check_device_name(field, value)
+    if value == "auto":
+        return torch.device("cuda", 0) if torch.cuda.is_available() else torch.device("cpu")
+    if value == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+        raise ConfigError(f"{field} = {value}: torch {torch.__version__} ({build}) sees no CUDA device here; "
+                          f"use {field}=cpu (or auto, which picks CUDA where there is one)")
+    device = torch.device(value if ":" in value else "cuda:0")
+    if device.index >= torch.cuda.device_count():
+        raise ConfigError(f"{field} = {value}: this machine has {torch.cuda.device_count()} CUDA device(s) "
+                          f"(cuda:0 to cuda:{torch.cuda.device_count() - 1})")
+    return device
+
+
+def model_device(model: nn.Module) -> torch.device:
+    """The device of `model`'s parameters (the CPU for a model without any)."""
+    parameter = next(model.parameters(), None)
+    return parameter.device if parameter is not None else torch.device("cpu")
+
+
+def to_device(tensor: Tensor | None, device: torch.device) -> Tensor | None:
+    """`tensor` on `device`: unchanged on the CPU; else copied from pinned memory without blocking."""
+    if tensor is None or tensor.device == device:
+        return tensor
+    if device.type == "cuda" and tensor.device.type == "cpu":
+        return tensor.pin_memory().to(device, non_blocking=True)
+    return tensor.to(device)

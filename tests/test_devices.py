@@ -1,0 +1,76 @@
+"""`train.device`: auto, cpu, cuda, cuda:N; CUDA where there is none is one line, before anything is written."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tiny import TINY_MODEL, TINY_WORLD, run_cli
+
+from ltfed.data.windows import RunBatch
+from ltfed.devices import check_device_name, model_device, resolve_device, to_device
+from ltfed.errors import ConfigError
+from ltfed.federated.config import FederationConfig
+from ltfed.runs import RunConfig
+from ltfed.train.loop import TrainConfig
+
+NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+@pytest.mark.parametrize("name", ["auto", "cpu", "cuda", "cuda:0", "cuda:3"])
+def test_device_names_are_auto_cpu_cuda_and_cuda_n(name):
+    check_device_name("train.device", name)
+    assert TrainConfig(device=name).device == name
+
+
+@pytest.mark.parametrize("name", ["gpu", "cuda:", "cuda:x", "CPU", "", "mps"])
+def test_other_names_are_refused_naming_the_field(name):
+    with pytest.raises(ConfigError, match="train.device: .* is not a device; use auto, cpu, cuda or cuda:N"):
+        TrainConfig(device=name)
+
+
+def test_auto_and_cpu_resolve_to_a_device_torch_has():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@NO_CUDA
+def test_cuda_without_a_gpu_is_one_clear_error():
+    with pytest.raises(ConfigError, match="train.device = cuda: torch .* sees no CUDA device here"):
+        resolve_device("cuda")
+
+
+@NO_CUDA
+def test_ltfed_train_on_cuda_without_a_gpu_exits_2_in_one_line_and_writes_nothing(tmp_path, capsys):
+    code, _ = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "train.device=cuda", "--out", str(tmp_path),
+                      "--name", "gpu", "--models", "lttd", "--no-progress")
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "train.device = cuda" in err
+    assert not (tmp_path / "gpu").exists()
+
+
+def test_federated_scenarios_refuse_a_cuda_device_until_their_engines_run_there():
+    with pytest.raises(ConfigError, match="federated engines and transports run on the CPU"):
+        RunConfig(train=TrainConfig(device="cuda"), federation=FederationConfig(scenario="dfl"))
+
+
+def test_on_the_cpu_a_batch_and_a_tensor_stay_where_they_are():
+    batch = RunBatch(images=None, steering_rad=torch.zeros(2, 4), valid=torch.ones(2, 4, dtype=torch.bool),
+                     history_len=1)
+    assert batch.to(torch.device("cpu")) is batch
+    tensor = torch.ones(3)
+    assert to_device(tensor, torch.device("cpu")) is tensor and to_device(None, torch.device("cpu")) is None
+    assert model_device(torch.nn.Linear(2, 2)) == torch.device("cpu")
+    assert model_device(torch.nn.Identity()) == torch.device("cpu")
+
+
+@CUDA
+def test_a_tiny_run_trains_and_evaluates_on_cuda_and_its_checkpoint_loads_on_the_cpu(tmp_path):
+    from ltfed.checkpoint import load_model
+
+    code, out = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "train.device=cuda", "--set", "train.epochs=1",
+                        "--set", f"data.cache_dir={tmp_path}/cache", "--out", str(tmp_path), "--name", "gpu",
+                        "--models", "lttd", "--no-progress")
+    assert code == 0, out
+    model, _, extra = load_model(tmp_path / "gpu" / "lttd")
+    assert model_device(model).type == "cpu" and extra["summary"]["test_ground_truth"]["rmse"] > 0
