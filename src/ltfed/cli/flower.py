@@ -50,7 +50,7 @@ def cmd_flower(args) -> int:
         keys = read_node_keys(Path(args.node_keys), args.silos) if args.node_keys else None
         path = write_app(Path(args.dir), to_dict(run), out=Path(args.results), silos=args.silos,
                          test_data=args.test_data or "", wait_s=args.wait, poll_s=args.poll, node_keys=keys,
-                         insecure_no_node_auth=args.insecure_no_node_auth)
+                         insecure_no_node_auth=args.insecure_no_node_auth, drop_silent=args.drop_silent)
         if keys is None:
             print("ltfed flower app: warning: --insecure-no-node-auth: any SuperNode that reaches the SuperLink "
                   "can join this run as a vehicle", file=sys.stderr)
@@ -88,6 +88,9 @@ def register(subparsers) -> None:
     app.add_argument("--node-keys", metavar="DIR",
                      help="the vehicles' public keys, DIR/node<i>.pub for silo i (`ltfed flower keys`): the server "
                           "admits only these SuperNodes")
+    app.add_argument("--drop-silent", action="store_true",
+                     help="a vehicle that fails or does not answer a round within --wait is dropped from that round "
+                          "(the others are averaged) instead of ending the run")
     app.add_argument("--insecure-no-node-auth", action="store_true",
                      help="admit ANY SuperNode that reaches the SuperLink as a vehicle (no authentication)")
     certs = sub.add_parser("certs", help="a CA and a SuperLink certificate (openssl)")

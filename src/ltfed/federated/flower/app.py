@@ -17,6 +17,9 @@ config (`[tool.flwr.app.config]` of the app folder that `write_app` generates, o
                server admits only SuperNodes holding these keys, each as its own silo
     insecure-no-node-auth  true: no node-keys, any SuperNode that reaches the SuperLink is admitted
     resume     true: continue from `<out>/flower_state.safetensors` (`flwr run APP CONN -c resume=true`)
+    drop-silent  true: a vehicle that fails or does not reply to a round within wait-s is dropped from that
+               round (logged, as a bad reply is; the others are averaged, the global model kept when nobody
+               answered) instead of ending the run; false (default): the run stops with one line
 
 Each SuperNode's node config: `data=KIND:PATH silo=ID [cache=DIR] [state=DIR]` (its own recording,
 read with `ltfed.data.readers`; ids 0..N-1; `state`: where it keeps its resumable state, default
@@ -290,8 +293,9 @@ def _push_and_pull(grid: Grid, messages: list[Message], timeout: float, poll_s: 
 
 
 def _exchange(grid: Grid, contents: dict[int, RecordDict], message_type: str, timeout: float,
-              what: str, poll_s: float = GRID_POLL_S) -> dict[int, RecordDict]:
-    """Send one message per node, return node id -> reply content; TransportError on a missing or failed reply.
+              what: str, poll_s: float = GRID_POLL_S, silent: list[dict] | None = None) -> dict[int, RecordDict]:
+    """Send one message per node, return node id -> reply content; TransportError on a missing or failed reply,
+    or, given a `silent` list, each such node appended to it as {"node", "reason"} and left out of the result.
     `poll_s`: the pause between pulls of the replies; 0 for Flower's `send_and_receive` (3 s pauses)."""
     messages = [Message(content=content, message_type=message_type, dst_node_id=node)
                 for node, content in contents.items()]
@@ -306,11 +310,18 @@ def _exchange(grid: Grid, contents: dict[int, RecordDict], message_type: str, ti
             log.warning("flower: %s: ignored %s from node %s", what,
                         "a second reply" if node in out else "a reply nobody asked for", node)
         elif reply.has_error():
-            errors.append(f"node {node}: {reply.error.reason}")
+            errors.append((node, reply.error.reason))
         else:
             out[node] = reply.content
+    if silent is not None:
+        failed = {node: reason for node, reason in errors}
+        for node in sorted(set(contents) - set(out)):
+            silent.append({"node": node, "reason": f"failed: {failed[node]}" if node in failed
+                           else f"no reply within {timeout:g} s"})
+        return out
     if errors or len(out) != len(contents):
         missing = sorted(set(contents) - set(out))
+        errors = [f"node {node}: {reason}" for node, reason in errors]
         raise TransportError(f"flower: {what}: {len(out)}/{len(contents)} replies"
                              f"{'; ' + '; '.join(errors) if errors else ''}"
                              f"{f'; no reply from nodes {missing} within {timeout:g} s' if missing else ''}")
@@ -529,7 +540,8 @@ def server_main(grid: Grid, context: Context) -> None:
     timeout = float(context.run_config.get("wait-s", 300))
     expected = int(context.run_config.get("silos", 2))
     poll_s = float(context.run_config.get("poll-s", GRID_POLL_S))
-    pack = bool(context.run_config.get("pack", True))
+    pack = flag_of(context.run_config, "pack") if "pack" in context.run_config else True
+    drop_silent = flag_of(context.run_config, "drop-silent")
     if not poll_s >= 0:
         raise ConfigError(f"flower: poll-s = {poll_s} in the run config: set seconds >= 0 (0: send_and_receive)")
     keys = node_keys_of(context.run_config)  # refuses a run config without node-keys or the explicit opt-out
@@ -571,9 +583,11 @@ def server_main(grid: Grid, context: Context) -> None:
         model = _model_record(global_state, pack)
         config = ConfigRecord({"round": plan.number, "lr": plan.lr, "n-silos": n, "evaluate": plan.evaluates,
                                "token": token, "checkpoint": checkpoint})
+        silent: list[dict] | None = [] if drop_silent else None
         replies = _exchange(grid, {node: RecordDict({**model, "config": config}) for node in nodes},
-                            "train", timeout, f"round {plan.number}", poll_s)
+                            "train", timeout, f"round {plan.number}", poll_s, silent)
         accepted, dropped = screen_replies(replies, nodes, global_state, plan.evaluates, frames)
+        dropped += [{**d, "silo": nodes.index(d["node"])} for d in silent or []]
         for d in dropped:
             log.warning("flower: round %d: dropped the reply of node %s (silo %s): %s", plan.number, d["node"],
                         d["silo"], d["reason"])

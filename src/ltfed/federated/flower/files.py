@@ -57,12 +57,14 @@ def read_node_keys(folder: Path, silos: int) -> list[str]:
 
 def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data: str = "",
               wait_s: float = 300.0, poll_s: float = GRID_POLL_S, pack: bool = True,
-              node_keys: list[str] | None = None, insecure_no_node_auth: bool = False) -> Path:
+              node_keys: list[str] | None = None, insecure_no_node_auth: bool = False,
+              drop_silent: bool = False) -> Path:
     """Write the Flower app folder; returns its pyproject.toml. `poll_s`: the server's pause between pulls
     of the replies (0: Flower's `send_and_receive`, 3 s); `pack`: the model travels as one array per dtype
     (False: one per tensor). `node_keys`: the vehicles' key fingerprints (`read_node_keys`, silo i's at
     index i), the only SuperNodes the server admits; `insecure_no_node_auth=True` instead admits any
-    SuperNode that reaches the SuperLink (ConfigError unless exactly one of the two is given)."""
+    SuperNode that reaches the SuperLink (ConfigError unless exactly one of the two is given). `drop_silent`:
+    a vehicle that fails or does not answer a round within `wait_s` is dropped from that round, not fatal."""
     if not poll_s >= 0:
         raise ConfigError(f"flower: poll_s = {poll_s}: set seconds >= 0 (0: Flower's send_and_receive)")
     if node_keys and insecure_no_node_auth:
@@ -83,7 +85,8 @@ def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data:
     config = {"run": json.dumps(run_json, sort_keys=True), "out": str(Path(out).resolve()),
               "test-data": test_data, "silos": int(silos), "wait-s": float(wait_s), "poll-s": float(poll_s),
               "pack": bool(pack), "node-keys": ",".join(node_keys or []),
-              "insecure-no-node-auth": bool(insecure_no_node_auth), "resume": False}
+              "insecure-no-node-auth": bool(insecure_no_node_auth), "resume": False,
+              "drop-silent": bool(drop_silent)}
     lines = [
         "[build-system]", 'requires = ["hatchling"]', 'build-backend = "hatchling.build"', "",
         "[project]", 'name = "ltfed-flower-app"', 'version = "1.0.0"',
