@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from tiny import TINY_MODEL, TINY_WORLD, run_cli
@@ -74,3 +75,40 @@ def test_a_tiny_run_trains_and_evaluates_on_cuda_and_its_checkpoint_loads_on_the
     assert code == 0, out
     model, _, extra = load_model(tmp_path / "gpu" / "lttd")
     assert model_device(model).type == "cpu" and extra["summary"]["test_ground_truth"]["rmse"] > 0
+
+
+def test_precisions_are_fp32_bf16_and_auto_and_auto_picks_bf16_only_where_it_is_fast():
+    from ltfed.devices import has_fast_bf16, resolve_precision
+
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_precision("auto", cpu) == ("bf16" if has_fast_bf16(cpu) else "fp32")
+    with pytest.raises(ConfigError, match="train.precision"):
+        TrainConfig(precision="fp16")
+
+
+def test_bf16_training_runs_its_products_in_bfloat16_and_keeps_an_fp32_loss_and_fp32_weights(tmp_path):
+    from ltfed.data.world import WorldConfig, generate_world
+    from ltfed.devices import autocast
+    from ltfed.models import ModelConfig, build
+    from ltfed.models.backbones import BackboneConfig
+    from ltfed.train.loop import masked_mse, sample_batches, tile_runs, train_model
+
+    world = generate_world(WorldConfig(n_episodes=3, frames_per_episode=24, height=16, width=32))
+    config = ModelConfig(name="lttd", history_len=3, backbone=BackboneConfig(image_height=16, image_width=32,
+                                                                             embed_dim=16, cnn_channels=(8, 8, 16, 16)))
+    torch.manual_seed(0)
+    model = build(config)
+    model.set_steering_statistics(0.0, 0.1)
+    train = TrainConfig(epochs=1, runs_per_batch=4, targets_per_run=8, precision="bf16", device="cpu")
+    batch = next(iter(sample_batches(world, tile_runs(world, targets_per_run=8), train, 3,
+                                     np.random.default_rng(0), with_images=True)))
+    frames = batch.images[:, 0]
+    full = model.encode(frames)[0]
+    with autocast("bf16"):
+        reduced = model.encode(frames)[0].float()
+        assert masked_mse(model, batch).dtype == torch.float32
+    assert not torch.equal(full, reduced) and torch.allclose(full, reduced, atol=0.05)  # products in bfloat16
+    result = train_model(model, world, None, train, progress=False)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    assert torch.isfinite(torch.tensor(result.history[-1]["train_loss"]))

@@ -1,4 +1,5 @@
-"""Where tensors run: `train.device = "auto" | "cpu" | "cuda" | "cuda:N"`.
+"""Where tensors run, and in which precision: `train.device = "auto" | "cpu" | "cuda" | "cuda:N"`,
+`train.precision = "fp32" | "bf16" | "auto"`.
 
 `auto` is the first CUDA device when torch sees one, else the CPU. Asking for CUDA where there is none
 is one clear error. Frames and labels are built on the CPU and copied to the device from pinned memory
@@ -12,7 +13,9 @@ adds) reorder floating-point sums, so parameters agree closely, not bit for bit,
 
 from __future__ import annotations
 
+import contextlib
 import re
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
@@ -20,6 +23,8 @@ from torch import Tensor, nn
 from ltfed.errors import ConfigError
 
 DEVICE_SYNTAX = re.compile(r"auto|cpu|cuda(:\d+)?")
+TORCH_PRECISIONS = ("fp32", "bf16")
+PRECISIONS = (*TORCH_PRECISIONS, "auto")
 
 
 def check_device_name(field: str, value: str) -> None:
@@ -60,3 +65,34 @@ def to_device(tensor: Tensor | None, device: torch.device) -> Tensor | None:
     if device.type == "cuda" and tensor.device.type == "cpu":
         return tensor.pin_memory().to(device, non_blocking=True)
     return tensor.to(device)
+
+
+def has_fast_bf16(device: torch.device) -> bool:
+    """Whether bfloat16 matrix products run faster than float32 on `device`: a CUDA device that supports
+    bf16, or a CPU with AMX tiles (Linux's `amx_bf16` flag). AVX-512 CPUs without AMX emulate bf16 products
+    more slowly than fp32 (measured on this project's 2-core VM: 19 against 63 GFLOP/s for 2048² matmuls)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags.split()
+
+
+def resolve_precision(value: str, device: torch.device, field: str = "train.precision") -> str:
+    """fp32 or bf16: `value`, with auto picking bf16 where the device has fast bf16 (`has_fast_bf16`)."""
+    if value not in PRECISIONS:
+        raise ConfigError(f"{field}: {value!r} is not a precision; use one of {list(PRECISIONS)}")
+    if value == "auto":
+        return "bf16" if has_fast_bf16(device) else "fp32"
+    return value
+
+
+def autocast(precision: str, device: torch.device | str = "cpu"):
+    """A context running torch in `precision`: "fp32" (nothing changes) or "bf16" (torch.autocast: matrix
+    products and convolutions in bfloat16, fast on CPUs with AMX and on recent GPUs; the rest stays fp32)."""
+    if precision not in TORCH_PRECISIONS:
+        raise ConfigError(f"--precision: the torch backend runs {list(TORCH_PRECISIONS)}, got {precision!r}")
+    device_type = torch.device(device).type
+    return contextlib.nullcontext() if precision == "fp32" else torch.autocast(device_type, dtype=torch.bfloat16)

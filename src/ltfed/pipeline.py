@@ -22,7 +22,8 @@ from ltfed.checkpoint import load_model, save_model
 from ltfed.config import to_dict
 from ltfed.data.splits import Splits
 from ltfed.data.windows import training_targets
-from ltfed.deploy.streaming import StreamingPredictor, autocast
+from ltfed.deploy.streaming import StreamingPredictor
+from ltfed.devices import autocast
 from ltfed.errors import ConfigError, RunFolderError
 from ltfed.federated.rounds import initial_model
 from ltfed.federated.state import read_federation_state

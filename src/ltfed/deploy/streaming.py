@@ -8,27 +8,13 @@ each new frame costs one backbone pass plus the fusion head, instead of re-encod
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 import torch
 from torch import Tensor
 
 from ltfed.deploy.step import StreamingStep, initial_state
-from ltfed.errors import ConfigError
+from ltfed.devices import autocast
 from ltfed.models.steering import SteeringModel
-
-TORCH_PRECISIONS = ("fp32", "bf16")
-
-
-def autocast(precision: str, device: torch.device | str = "cpu"):
-    """A context running torch in `precision`: "fp32" (nothing changes) or "bf16" (torch.autocast: matrix
-    products and convolutions in bfloat16, fast on CPUs with AMX and on recent GPUs; the rest stays fp32)."""
-    if precision not in TORCH_PRECISIONS:
-        raise ConfigError(f"--precision: the torch backend runs {list(TORCH_PRECISIONS)}, got {precision!r}")
-    device_type = torch.device(device).type
-    return contextlib.nullcontext() if precision == "fp32" else torch.autocast(device_type, dtype=torch.bfloat16)
-
 
 class StreamingPredictor:
     """Feed frames in time order with `step`; `reset` at the start of each new drive."""

@@ -20,7 +20,7 @@ from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
 from ltfed.checks import check_at_least, check_between, check_choice, check_positive
-from ltfed.devices import check_device_name, resolve_device
+from ltfed.devices import PRECISIONS, autocast, check_device_name, resolve_device, resolve_precision
 from ltfed.errors import DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
@@ -62,6 +62,9 @@ class TrainConfig:
     # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where centralised training,
     # evaluation and feature encoding run; federated engines run on the CPU (a cuda device is refused there)
     device: str = "auto"
+    # fp32 | bf16 (torch.autocast: matrix products and convolutions in bfloat16, optimiser state and loss in
+    # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): centralised training
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         check_choice("train.optimizer", self.optimizer, OPTIMIZERS)
@@ -77,6 +80,7 @@ class TrainConfig:
         check_between("train.history_rollout_fraction", self.history_rollout_fraction, 0, 1, include_high=True)
         check_choice("train.history_rollout_start", self.history_rollout_start, ROLLOUT_STARTS)
         check_device_name("train.device", self.device)
+        check_choice("train.precision", self.precision, PRECISIONS)
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -112,7 +116,7 @@ def gradient_step(optimizer: torch.optim.Optimizer, objective: torch.Tensor, par
 def masked_mse(model: SteeringModel, batch: RunBatch) -> torch.Tensor:
     """MSE of standardised steering over the batch's target positions that count (`target_valid`:
     real frames, and selected by the batch's `target_mask` when it has one)."""
-    pred = model.forward_batch(batch)
+    pred = model.forward_batch(batch).float()  # bfloat16 under autocast: the loss is always fp32
     error = (model.standardise(pred) - model.standardise(batch.targets)) * batch.target_valid
     return error.pow(2).sum() / batch.target_valid.sum().clamp(min=1)
 
@@ -218,6 +222,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     device = resolve_device(config.device)  # refuses a missing CUDA device before any work
+    precision = resolve_precision(config.precision, device)
     model.set_steering_statistics(float(np.mean(train.steering_rad)), float(np.std(train.steering_rad)))
     start_time = time.perf_counter()
     fit_closed_form(model, [train])
@@ -251,7 +256,8 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
             batch = batch.to(device)
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * learning_rate_factor(config, step, total_steps)
-            loss = masked_mse(model, batch)
+            with autocast(precision, device):
+                loss = masked_mse(model, batch)
             losses.append(loss.item())
             check_finite_loss(losses[-1], f"{label}: epoch {epoch + 1}, step {step + 1}", group["lr"])
             gradient_step(optimizer, loss, parameters, config.grad_clip)
