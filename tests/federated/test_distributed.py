@@ -307,3 +307,18 @@ def test_ltfed_train_resume_on_torchrun_continues_from_the_ranks_states_to_the_s
     assert after[:2] == lines[:2]  # rounds 1 and 2 were not trained again (a restart would log them anew)
     assert sorted(p.name for p in (run_dir / "ranks").glob("config.rank*.json")) == ["config.rank1.json",
                                                                                     "config.rank2.json"]
+
+
+def test_a_machine_that_never_starts_stops_torchruns_rendezvous_within_its_rdzv_timeout(tmp_path):
+    """The README's launch line bounds torchrun's own rendezvous (before ltfed runs) with --rdzv-conf
+    timeout=S: node 0 of 2, alone, stops after about S seconds instead of torchrun's default 600."""
+    script = tmp_path / "never_reached.py"
+    script.write_text("raise SystemExit('the rendezvous should not have completed')\n")
+    started = time.monotonic()
+    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node-rank", "0",
+                           "--nproc-per-node", "1", "--master-addr", "127.0.0.1", "--master-port", str(_free_port()),
+                           "--rdzv-conf", "timeout=3", str(script)], env=_env(), capture_output=True, text=True,
+                          timeout=120)
+    elapsed = time.monotonic() - started
+    assert done.returncode != 0 and "1/2 clients joined" in done.stderr, done.stderr[-2000:]
+    assert elapsed < 60
