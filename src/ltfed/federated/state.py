@@ -45,14 +45,21 @@ def save_federation_state(path: Path, *, completed_rounds: int, engine: Engine, 
         save_file(tensors, str(tmp), metadata={"ltfed": json.dumps(meta)})
 
 
-def read_federation_state(path: Path) -> tuple[dict, dict[str, Tensor]]:
-    """(metadata, tensors) of a `save_federation_state` file; CheckpointError if unreadable."""
+def read_state_file(path: Path, what: str) -> tuple[dict, dict[str, Tensor]]:
+    """(the JSON under metadata key "ltfed", every tensor) of a state file ltfed wrote with safetensors;
+    CheckpointError naming the file and `what` it should hold when it cannot be read."""
     try:
         with safe_open(str(path), framework="pt") as handle:
             meta = json.loads(handle.metadata()["ltfed"])
             tensors = {k: handle.get_tensor(k) for k in handle.keys()}
     except Exception as error:  # safetensors raises its own error types for corrupt files
-        raise CheckpointError(f"{path}: cannot read the federation state ({error})") from None
+        raise CheckpointError(f"{path}: cannot read the {what} ({error})") from None
+    return meta, tensors
+
+
+def read_federation_state(path: Path) -> tuple[dict, dict[str, Tensor]]:
+    """(metadata, tensors) of a `save_federation_state` file; CheckpointError if unreadable."""
+    meta, tensors = read_state_file(path, "federation state")
     if meta.get("version") != STATE_VERSION:
         raise CheckpointError(f"{path}: federation state version {meta.get('version')} is not {STATE_VERSION}")
     return meta, tensors

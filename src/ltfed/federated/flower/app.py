@@ -55,7 +55,6 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, 
 from flwr.clientapp import ClientApp
 from flwr.serverapp import Grid, ServerApp
 
-from safetensors import safe_open
 from safetensors.torch import save_file
 
 from ltfed.checkpoint import save_model
@@ -75,7 +74,7 @@ from ltfed.federated.config import FederationConfig
 from ltfed.federated.engines import LoopEngine
 from ltfed.federated.rounds import RoundProtocol, initial_model
 from ltfed.federated.silo import BatchStream, silo_stream, silo_train_config, statistics_from_moments, steering_moments
-from ltfed.federated.state import resumable_view
+from ltfed.federated.state import read_state_file, resumable_view
 from ltfed.io import append_jsonl, atomic_path, read_jsonl, write_json, write_text
 from ltfed.models import ModelConfig, build
 from ltfed.models.steering import SteeringModel
@@ -170,12 +169,7 @@ def save_vehicle_state(folder: Path, silo: int, round_number: int, engine: LoopE
 
 def load_vehicle_state(path: Path, engine: LoopEngine, stream: BatchStream, silo: int, token: str) -> None:
     """Inverse of `save_vehicle_state`; CheckpointError naming the file when it is unreadable or another's."""
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            meta = json.loads(handle.metadata()["ltfed"])
-            tensors = {k: handle.get_tensor(k) for k in handle.keys()}
-    except Exception as error:  # safetensors raises its own error types for corrupt files
-        raise CheckpointError(f"flower: {path}: cannot read the vehicle state ({error})") from None
+    meta, tensors = read_state_file(path, "vehicle state")
     if meta.get("version") != STATE_VERSION or meta.get("silo") != silo or meta.get("token") != token:
         raise CheckpointError(f"flower: {path} is not silo {silo}'s state of run {token} (version "
                               f"{meta.get('version')}, silo {meta.get('silo')}, run {meta.get('token')})")
@@ -468,12 +462,8 @@ def save_server_state(path: Path, *, completed_rounds: int, rounds: int, global_
 
 def read_server_state(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
     """(metadata, global state) of a `save_server_state` file; CheckpointError naming it if unreadable."""
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            meta = json.loads(handle.metadata()["ltfed"])
-            tensors = {k.removeprefix("global/"): handle.get_tensor(k) for k in handle.keys()}
-    except Exception as error:  # safetensors raises its own error types for corrupt files
-        raise CheckpointError(f"flower: {path}: cannot read the server state ({error})") from None
+    meta, saved = read_state_file(path, "server state")
+    tensors = {k.removeprefix("global/"): v for k, v in saved.items()}
     if meta.get("version") != STATE_VERSION or meta.get("kind") != "flower-server":
         raise CheckpointError(f"flower: {path}: not a Flower server state of version {STATE_VERSION}")
     return meta, tensors
