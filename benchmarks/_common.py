@@ -141,8 +141,8 @@ def machine_load(threads: int | None = None) -> dict[str, Any]:
         reasons.append(f"load average {load[0]:.2f} > {n_cores} cores")
     if threads > n_cores:
         reasons.append(f"{threads} compute threads > {n_cores} cores")
-    warning = ("WARNING: oversubscribed (" + "; ".join(reasons) + "): timings are slowed by contention; "
-               "compare only ratios measured in the same run") if reasons else None
+    warning = ("WARNING: oversubscribed (" + "; ".join(reasons) + "): timings are slowed by contention (fewer "
+               "threads suffer less); compare only ratios measured in the same run") if reasons else None
     return {"loadavg_1_5_15": load, "torch_threads": intra_op, "torch_interop_threads": torch.get_num_interop_threads(),
             "compute_threads": threads, "cpu_count": os.cpu_count(), "cores": n_cores,
             "oversubscribed": bool(reasons), "warning": warning}

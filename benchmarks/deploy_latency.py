@@ -11,6 +11,13 @@ run. The INT8 graph is calibrated on the benchmark's own random frames: its late
 accuracy is not (the README reports the INT8 RMSE change from `ltfed export --int8` on the demo's real
 frames). The models are untrained (seeded): latency does not depend on the weights.
 
+Hygiene: the load average, torch's threads and the cores are printed at the start and the end (with a warning
+when the machine is oversubscribed); for each configuration the FLOPs of one step (counted once by
+`torch.utils.flop_counter` on the eager step, outside the timed frames) over each runtime's p50 are printed as
+a fraction of the matmul peak measured in this run at the same thread count (fp32; bf16 for the bf16 row; the
+INT8 row is set against the fp32 peak, its own was not measured). `--quick` runs the demo and paper-size
+configurations at 2 threads without torch.compile (well under a minute).
+
     python benchmarks/deploy_latency.py [--quick] [--configs demo,paper,mobilenet_v2_224,vit_224]
                                         [--threads 1,2] [--no-compile] [--device cpu|cuda] [--json out.json]
 """
@@ -28,7 +35,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from _common import HISTORY_LEN, percentile_ms, print_table, random_frames, synchronize, write_json
+from _common import (HISTORY_LEN, bf16_is_fast, count_flops, fraction_text, machine_load, measure_peaks,
+                     peak_fraction, percentile_ms, print_load, print_peaks, print_table, random_frames, synchronize,
+                     write_json)
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BackboneConfig
 from ltfed.models.lttd import LTTDConfig
@@ -54,14 +63,6 @@ CONFIGS: dict[str, tuple[str, ModelConfig]] = {
 }
 
 
-def bf16_is_fast(device: torch.device) -> bool:
-    """bfloat16 matrix units: AMX on the CPU, or a GPU with bf16 support."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    amx = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    return bool(amx and amx())
-
-
 def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.device, folder: Path,
                    frames: np.ndarray, steering: np.ndarray) -> tuple[dict, dict]:
     """{runtime name: a predictor with reset() and step(frame, previous_steering_rad)}, and {runtime: setup
@@ -79,7 +80,9 @@ def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.
         runtimes["torch eager bf16"] = StreamingPredictor(model, precision="bf16")
     else:
         notes["torch eager bf16"] = "skipped: no fast bf16 on this device (AMX / a bf16 GPU)"
-    if not args.no_compile:
+    if args.quick:
+        notes["torch.compile"] = "skipped: --quick"
+    elif not args.no_compile:
         start = time.perf_counter()
         try:
             compiled = StreamingPredictor(model, compiled=True)
@@ -107,6 +110,17 @@ def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.
     except Exception as error:  # the deploy extra is missing, or an export failed
         notes["onnxruntime"] = f"unavailable: {type(error).__name__}: {str(error).splitlines()[0][:100]}"
     return runtimes, notes
+
+
+def step_flops(predictor, frames: np.ndarray, steering: np.ndarray) -> int:
+    """FLOPs of one streaming step at a full history (the ring buffer filled first; the predictor is reset)."""
+    predictor.reset()
+    with torch.inference_mode():
+        for t in range(HISTORY_LEN):
+            predictor.step(frames[t], previous_steering_rad=float(steering[t - 1]) if t else None)
+        flops = count_flops(lambda: predictor.step(frames[HISTORY_LEN], float(steering[HISTORY_LEN - 1])))
+    predictor.reset()
+    return flops
 
 
 def frames_recording(frames: np.ndarray, steering: np.ndarray):
@@ -145,15 +159,16 @@ def time_runtimes(runtimes: dict, frames: np.ndarray, steering: np.ndarray, warm
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="fewer frames, 2 threads only (a few minutes)")
-    p.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated, of {list(CONFIGS)}")
+    p.add_argument("--quick", action="store_true",
+                   help="fewer frames, 2 threads only, no torch.compile, demo,paper unless --configs says otherwise")
+    p.add_argument("--configs", default=None, help=f"comma-separated, of {list(CONFIGS)} (default: all)")
     p.add_argument("--threads", default="1,2", help="comma-separated thread counts (default 1,2)")
     p.add_argument("--no-compile", action="store_true", help="skip torch.compile (it takes a minute per model)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
-    configs = args.configs.split(",")
+    configs = (args.configs or ("demo,paper" if args.quick else ",".join(CONFIGS))).split(",")
     unknown = [c for c in configs if c not in CONFIGS]
     if unknown:
         raise SystemExit(f"--configs: unknown {unknown[0]!r}; valid: {list(CONFIGS)}")
@@ -174,6 +189,10 @@ def main() -> None:
         pass
     print("deploy latency: one streaming step, batch 1, history_len 5")
     print("  " + ", ".join(f"{k}={v}" for k, v in info.items()))
+    torch.set_num_threads(threads_list[0])
+    load = {"at_start": machine_load(max(threads_list))}
+    print_load(load["at_start"])
+    info["load"], peaks_by_threads = load, {}
     results = []
     with tempfile.TemporaryDirectory() as scratch:
         for key in configs:
@@ -184,17 +203,31 @@ def main() -> None:
             folder.mkdir()
             for threads in threads_list:
                 torch.set_num_threads(threads)
+                if threads not in peaks_by_threads:
+                    peaks_by_threads[threads] = measure_peaks(device, quick=args.quick)
+                    print_peaks(peaks_by_threads[threads])
+                peaks = peaks_by_threads[threads]
                 runtimes, notes = build_runtimes(model_config, args, threads, device, folder, frames, steering)
+                flops = step_flops(runtimes["torch eager"], frames, steering)
                 measured = time_runtimes(runtimes, frames, steering, warmup, device)
                 eager = measured["torch eager"]
-                print(f"\n{title}, {threads} thread(s)" + "".join(f"; {k}: {v}" for k, v in notes.items()))
+                for name, m in measured.items():
+                    m["at_p50"] = peak_fraction(flops, m["p50_ms"] / 1e3, peaks, "bf16" if "bf16" in name else "fp32")
+                print(f"\n{title}, {threads} thread(s), {flops / 1e9:.4f} GFLOP per step"
+                      + "".join(f"; {k}: {v}" for k, v in notes.items()))
                 rows = [[name, m["p50_ms"], m["p90_ms"], eager["p50_ms"] / m["p50_ms"],
-                         f"{m['max_abs_difference_vs_eager_rad']:.1e}"] for name, m in measured.items()]
-                print_table(["runtime", "p50 ms", "p90 ms", "speed-up vs eager (p50)", "max |angle - eager| rad"],
-                            rows)
+                         f"{m['max_abs_difference_vs_eager_rad']:.1e}",
+                         f"{100 * m['at_p50']['fraction_of_peak']:.1f} % ({m['at_p50']['peak_dtype']})"]
+                        for name, m in measured.items()]
+                print_table(["runtime", "p50 ms", "p90 ms", "speed-up vs eager (p50)", "max |angle - eager| rad",
+                             "of matmul peak @p50"], rows)
+                print(f"torch eager at p50: {fraction_text(eager['at_p50'])}")
                 results.append({"config": key, "title": title, "threads": threads, "notes": notes,
-                                "runtimes": measured})
-    write_json(args.json, {"benchmark": "deploy_latency", "machine": info, "results": results})
+                                "flops_per_step": flops, "runtimes": measured})
+    load["at_end"] = machine_load(max(threads_list))
+    print_load(load["at_end"], "at end")
+    write_json(args.json, {"benchmark": "deploy_latency", "machine": info, "peaks": peaks_by_threads,
+                           "results": results})
 
 
 if __name__ == "__main__":

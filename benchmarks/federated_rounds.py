@@ -8,8 +8,11 @@ over the flattened buffer versus a per-parameter, per-neighbour Python loop (the
 implementation's way). Prints ratios measured in the same run; asserts nothing.
 
 "Know the limit": the script also counts the FLOPs of one silo step (forward + backward, by
-`torch.utils.flop_counter`), measures this CPU's fp32 matmul rate at the same thread count, and
-prints each engine's achieved GFLOP/s. Where the reference loop already runs near the matmul
+`torch.utils.flop_counter`, once, outside the timed rounds), measures this CPU's fp32 (and bf16)
+matmul peak at the same thread count at the start of the run (`_common.measure_peaks`), and prints
+each engine's achieved GFLOP/s as a fraction of the fp32 peak. The load average, torch's threads
+and the cores are printed at the start and the end, with a warning when the machine is
+oversubscribed. Where the reference loop already runs near the matmul
 rate, no batching can make a round much faster than FLOPs / matmul rate; the batched engine's
 edge is the per-silo overhead it removes, which dominates for small heads (the small-head rows).
 """
@@ -24,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, random_feature_silos, write_json  # noqa: E402
+from _common import (count_flops, fraction_text, machine_load, measure_peaks, peak_fraction, print_load,  # noqa: E402
+                     print_peaks, print_table, random_feature_silos, write_json)
 
 from ltfed.federated.algorithms import mix  # noqa: E402
 from ltfed.federated.engines import ENGINES  # noqa: E402
@@ -76,20 +79,7 @@ def round_seconds(engine, A: torch.Tensor, args: argparse.Namespace, rounds: int
 def silo_step_gflop(args: argparse.Namespace) -> float:
     """GFLOP (matmul-like ops) of one silo's optimiser step: forward + backward of one batch."""
     engine = make_engine("loop", 1, args)
-    with FlopCounterMode(display=False) as counter:
-        masked_mse(engine.models[0], next(engine.streams[0])).backward()
-    return counter.get_total_flops() / 1e9
-
-
-def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
-    """This CPU's fp32 matmul rate (GFLOP/s) at the current thread count: (2 size) x size x size."""
-    a, b = torch.randn(2 * size, size), torch.randn(size, size)
-    for _ in range(2):
-        a @ b
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+    return count_flops(lambda: masked_mse(engine.models[0], next(engine.streams[0])).backward()) / 1e9
 
 
 def peak_rss_mb() -> float:
@@ -112,7 +102,7 @@ def mixing_loop(states: list[dict[str, torch.Tensor]], A: torch.Tensor) -> list[
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true")
+    p.add_argument("--quick", action="store_true", help="11 and 79 silos, 1 timed round (well under a minute)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--local-steps", type=int, default=2)
     p.add_argument("--runs-per-batch", type=int, default=4)
@@ -123,12 +113,17 @@ def main() -> None:
                    help="skip the small-head rows (h=32, d_z=64)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    rounds = 2 if args.quick else 4
+    rounds = 1 if args.quick else 4
     print(f"federated round time: LTTD head h={args.hidden_dim} d_z={args.joint_dim} on cached features, "
           f"{args.runs_per_batch} runs x 8 targets per step, u={args.local_steps}, threads={args.threads}")
-    results = {"config": vars(args) | {"json": None}, "engines": [], "scaling": [], "mixing": []}
+    load = {"at_start": machine_load()}
+    print_load(load["at_start"])
+    peaks = measure_peaks(torch.device("cpu"), quick=args.quick)
+    print_peaks(peaks)
+    results = {"config": vars(args) | {"json": None}, "load": load, "peaks": peaks, "engines": [], "scaling": [],
+               "mixing": []}
     rows = []
-    for n in (11, 22, 79):
+    for n in ((11, 79) if args.quick else (11, 22, 79)):
         A = ring_matrix(n)
         loop = round_seconds(make_engine("loop", n, args), A, args, rounds)
         batched = round_seconds(make_engine("batched", n, args), A, args, rounds)
@@ -136,23 +131,30 @@ def main() -> None:
         results["engines"].append({"silos": n, "loop_s": loop, "batched_s": batched})
     print_table(["silos", "loop ms/round", "batched ms/round", "loop/batched"], rows)
 
-    # the limit: FLOPs of a round against this CPU's matmul rate
-    step_gflop, peak = silo_step_gflop(args), matmul_gflops()
+    # the limit: FLOPs of a round against this CPU's matmul peak
+    step_gflop, peak = silo_step_gflop(args), peaks["fp32_matmul_gflops"]
     rows = []
     for entry in results["engines"]:
         round_gflop = step_gflop * entry["silos"] * args.local_steps
+        entry["loop_at_peak"] = peak_fraction(round_gflop * 1e9, entry["loop_s"], peaks)
+        entry["batched_at_peak"] = peak_fraction(round_gflop * 1e9, entry["batched_s"], peaks)
         rows.append([entry["silos"], round_gflop, round_gflop / entry["loop_s"], round_gflop / entry["batched_s"],
+                     f"{100 * entry['loop_at_peak']['fraction_of_peak']:.1f} %",
+                     f"{100 * entry['batched_at_peak']['fraction_of_peak']:.1f} %",
                      entry["loop_s"] / (round_gflop / peak)])
     results["limit"] = {"silo_step_gflop": step_gflop, "matmul_gflops": peak}
-    print(f"\nthe limit: {step_gflop:.3f} GFLOP per silo step (forward + backward); fp32 matmul on this CPU: "
-          f"{peak:.1f} GFLOP/s at {torch.get_num_threads()} threads")
-    print_table(["silos", "GFLOP/round", "loop GFLOP/s", "batched GFLOP/s", "max loop/any-engine at matmul rate"],
-                rows)
+    print(f"\nthe limit: {step_gflop:.3f} GFLOP per silo step (forward + backward; the mixing's FLOPs are left out); "
+          f"fp32 matmul peak measured in this run: {peak:.1f} GFLOP/s at {torch.get_num_threads()} threads")
+    print_table(["silos", "GFLOP/round", "loop GFLOP/s", "batched GFLOP/s", "loop of fp32 peak",
+                 "batched of fp32 peak", "max loop/any-engine at matmul rate"], rows)
+    for entry in results["engines"]:
+        print(f"{entry['silos']} silos: loop {fraction_text(entry['loop_at_peak'])}; "
+              f"batched {fraction_text(entry['batched_at_peak'])}")
 
     if args.small_head:  # where per-silo overhead, not FLOPs, dominates: a tiny head
         small = argparse.Namespace(**{**vars(args), "hidden_dim": 32, "joint_dim": 64})
         rows = []
-        for n in (11, 79):
+        for n in ((11,) if args.quick else (11, 79)):
             A = ring_matrix(n)
             loop = round_seconds(make_engine("loop", n, small), A, small, rounds)
             batched = round_seconds(make_engine("batched", n, small), A, small, rounds)
@@ -162,7 +164,7 @@ def main() -> None:
         print_table(["silos", "loop ms/round", "batched ms/round", "loop/batched"], rows)
 
     rows = []
-    for n in ((11, 79, 200) if args.quick else (11, 22, 79, 200, 500)):
+    for n in ((11, 79) if args.quick else (11, 22, 79, 200, 500)):
         seconds = round_seconds(make_engine("batched", n, args), ring_matrix(n), args, max(1, rounds - 2))
         rows.append([n, seconds * 1e3, seconds * 1e3 / n, peak_rss_mb()])
         results["scaling"].append({"silos": n, "batched_s": seconds, "peak_rss_mb": peak_rss_mb()})
@@ -186,6 +188,9 @@ def main() -> None:
         results["mixing"].append({"silos": n, "matmul_s": matmul, "loop_s": looped, "max_abs_diff": worst})
     print("\nmixing step alone: A @ Θ on one flat buffer versus per-parameter, per-neighbour loop")
     print_table(["silos", "matmul ms", "loop ms", "loop/matmul", "max |diff|"], rows)
+    print("  (the mixing is memory-bound, not FLOP-bound: no fraction of the matmul peak for it)")
+    load["at_end"] = machine_load()
+    print_load(load["at_end"], "at end")
     if args.json:
         write_json(args.json, results)
 

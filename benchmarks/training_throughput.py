@@ -16,6 +16,11 @@ seconds; "@p50 step" is samples per step over the median step time (robust to lo
 The recording is seeded random frames (4 episodes x 200 frames): the cost does not depend on
 what the frames show.
 
+Hygiene: the load average, torch's threads and the cores are printed at the start and the end (with a
+warning when the machine is oversubscribed); the FLOPs of one step (forward + backward on the first
+batch, counted once by `torch.utils.flop_counter` before timing) over the p50 step time are printed as a
+fraction of the fp32 matmul peak measured in this run at the same thread count.
+
     python benchmarks/training_throughput.py [--quick] [--threads N] [--json out.json]
 """
 
@@ -25,7 +30,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from _common import (HISTORY_LEN, build_lttd, machine_info, parser, percentile_ms, print_header, print_table,
+from _common import (HISTORY_LEN, build_lttd, count_flops, fraction_text, machine_info, machine_load, measure_peaks,
+                     parser, peak_fraction, percentile_ms, print_header, print_load, print_peaks, print_table,
                      random_frames, setup, time_steps, timed, write_json)
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
@@ -106,11 +112,14 @@ def train_steps(model: SteeringModel, batches: list[RunBatch], *, warmup: int, s
         nn.utils.clip_grad_norm_(parameters, config.grad_clip)
         optimizer.step()
 
-    seconds = time_steps(step, warmup=warmup, iterations=steps, device=device)
+    # the first warm-up step, its FLOPs counted: forward + backward of the first batch (clipping and the
+    # optimiser are element-wise work, which the counter does not count)
+    flops = count_flops(lambda: step(0))
+    seconds = time_steps(lambda i: step(i + 1), warmup=warmup - 1, iterations=steps, device=device)
     samples = sum(int(batches[i % len(batches)].target_valid.sum()) for i in range(warmup, warmup + steps))
     p50_ms = percentile_ms(seconds, 50)
     return {"samples_per_s": samples / sum(seconds), "samples_per_s_at_p50_step": samples / steps / (p50_ms / 1e3),
-            "step_p50_ms": p50_ms,
+            "step_p50_ms": p50_ms, "flops_per_step": flops,
             "steps": steps, "samples": samples, "trainable_parameters": model.count_parameters(),
             "frames_encoded_per_sample": frames_per_sample(batches[0])}
 
@@ -140,9 +149,12 @@ def end_to_end(args, recording, device, warmup, steps, targets_per_run: int) -> 
 
 def report(results: dict, ratios: dict) -> None:
     rows = [[name, r["samples_per_s"], r["samples_per_s_at_p50_step"], r["step_p50_ms"], r["steps"],
-             r["frames_encoded_per_sample"], f"{r['trainable_parameters']:,}"] for name, r in results.items()]
+             r["frames_encoded_per_sample"], f"{r['trainable_parameters']:,}", r["flops_per_step"] / 1e9,
+             f"{100 * r['at_p50_step']['fraction_of_peak']:.1f} %"] for name, r in results.items()]
     print_table(["set-up (256 samples/step)", "samples/s", "samples/s @p50 step", "step p50 ms", "steps",
-                 "frames enc./sample", "trainable params"], rows)
+                 "frames enc./sample", "trainable params", "GFLOP/step", "of fp32 peak @p50"], rows)
+    for name, r in results.items():
+        print(f"{name} at the p50 step: {fraction_text(r['at_p50_step'])}")
     a = results["(a) head, cached features"]
     print(f"(a) precomputation: {a['precompute_frames']} frames encoded once in {a['precompute_s'] * 1e3:.1f} ms "
           f"({a['precompute_frames'] / a['precompute_s']:,.0f} frames/s), not included in (a)")
@@ -153,21 +165,27 @@ def report(results: dict, ratios: dict) -> None:
 def main() -> None:
     args = parser(__doc__.splitlines()[0]).parse_args()
     device = setup(args)
-    warmup, steps = (2, 6) if args.quick else (3, 20)
+    warmup, steps = (1, 3) if args.quick else (3, 20)
     info = machine_info(args, device)
     print_header("training throughput: LTTD model", info)
+    peaks = measure_peaks(device, quick=args.quick)
+    print_peaks(peaks)
     recording = make_recording(args)
     results = {
         "(a) head, cached features": head_on_cached_features(args, recording, device, warmup, 4 * steps),
         "(b) end to end, runs 16x16": end_to_end(args, recording, device, warmup, steps, targets_per_run=16),
         "(c) naive, runs 256x1": end_to_end(args, recording, device, warmup, steps, targets_per_run=1),
     }
+    for r in results.values():
+        r["at_p50_step"] = peak_fraction(r["flops_per_step"], r["step_p50_ms"] / 1e3, peaks)
     ratios = {}
     for key, label in (("samples_per_s", "samples/s"), ("samples_per_s_at_p50_step", "samples/s @p50 step")):
         a, b, c = (r[key] for r in results.values())
         ratios.update({f"(a)/(b) {label}": a / b, f"(b)/(c) {label}": b / c})
     report(results, ratios)
-    write_json(args.json, {"benchmark": "training_throughput", "machine": info, "results": results,
+    info["load_at_end"] = machine_load()
+    print_load(info["load_at_end"], "at end")
+    write_json(args.json, {"benchmark": "training_throughput", "machine": info, "peaks": peaks, "results": results,
                            "ratios": ratios})
 
 

@@ -39,6 +39,19 @@ def test_measure_latency_ms_reports_percentiles_threads_and_load():
     assert model.training  # the caller's mode is restored
 
 
+def test_measure_latency_ms_times_one_thread_too_when_oversubscribed():
+    before = torch.get_num_threads()
+    cpus = measure_latency_ms(tiny_lttd(), (16, 32), frames=4, warmup=1)["cpu_count"]
+    torch.set_num_threads(cpus + 1)  # more threads than CPUs: oversubscribed whatever the load
+    try:
+        latency = measure_latency_ms(tiny_lttd(), (16, 32), frames=4, warmup=1)
+        assert torch.get_num_threads() == cpus + 1  # the caller's thread count is restored
+    finally:
+        torch.set_num_threads(before)
+    assert latency["oversubscribed"] and latency["torch_threads"] == cpus + 1
+    assert 0 < latency["single_thread"]["p50_ms"] <= latency["single_thread"]["p90_ms"]
+
+
 def test_machine_load_warns_when_threads_exceed_the_cores():
     quiet = _common.machine_load(threads=1)
     assert quiet["cores"] >= 1 and quiet["torch_threads"] == torch.get_num_threads()

@@ -45,32 +45,46 @@ def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, fra
 
     Returns p50_ms, p90_ms, mean_ms, frames, and how the machine stood: torch_threads, cpu_count, the load
     average before and after (1, 5, 15 minutes) and `oversubscribed` (the load average above the CPUs, or more
-    threads than CPUs: the latency is then inflated by contention, not the model's)."""
-    cpus = os.cpu_count() or 1
-    load_before = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+    threads than CPUs). Oversubscribed with more than one thread, every parallel op waits for a descheduled
+    thread (on a loaded 2-core VM, 2 threads gave 300 ms where 1 thread gave 3 ms): the same frames are then
+    timed again at 1 thread, under `single_thread` (p50_ms, p90_ms)."""
     untimed = model.history_len + warmup
     rng = np.random.default_rng(0)
     video = rng.integers(0, 256, size=(untimed + frames, *image_size, 3), dtype=np.uint8)
     previous = (0.1 * rng.standard_normal(len(video))).astype(np.float32)
-    was_training = model.training
-    stream = StreamingPredictor(model)  # puts the model in eval mode
-    times = []
-    try:
+
+    def step_ms() -> list[float]:
+        stream = StreamingPredictor(model)  # puts the model in eval mode
+        times = []
         with torch.inference_mode():
             for i, frame in enumerate(video):
                 start = time.perf_counter()
                 stream.step(frame, previous_steering_rad=float(previous[i - 1]) if i else None)
                 if i >= untimed:
                     times.append((time.perf_counter() - start) * 1e3)
-    finally:
-        model.train(was_training)
-    load_after = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+        return times
+
+    cpus = os.cpu_count() or 1
+    load_before = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
     threads = torch.get_num_threads()
-    busiest = max(load_before[0], load_after[0]) if load_before and load_after else 0.0
-    return {"p50_ms": float(np.percentile(times, 50)), "p90_ms": float(np.percentile(times, 90)),
-            "mean_ms": float(np.mean(times)), "frames": frames, "torch_threads": threads, "cpu_count": cpus,
-            "loadavg_before": load_before, "loadavg_after": load_after,
-            "oversubscribed": bool(busiest > cpus or threads > cpus)}
+    was_training = model.training
+    try:
+        times = step_ms()
+        load_after = [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+        busiest = max(load_before[0], load_after[0]) if load_before and load_after else 0.0
+        oversubscribed = bool(busiest > cpus or threads > cpus)
+        result = {"p50_ms": float(np.percentile(times, 50)), "p90_ms": float(np.percentile(times, 90)),
+                  "mean_ms": float(np.mean(times)), "frames": frames, "torch_threads": threads, "cpu_count": cpus,
+                  "loadavg_before": load_before, "loadavg_after": load_after, "oversubscribed": oversubscribed}
+        if oversubscribed and threads > 1:
+            torch.set_num_threads(1)
+            single = step_ms()
+            result["single_thread"] = {"p50_ms": float(np.percentile(single, 50)),
+                                       "p90_ms": float(np.percentile(single, 90))}
+    finally:
+        torch.set_num_threads(threads)
+        model.train(was_training)
+    return result
 
 
 def hardware() -> str:
