@@ -6,9 +6,11 @@ gradient plus seeded noise, quality 90) in `folder` format, episodes of 500 fram
 through `ltfed.data.readers.read_source` with the default `ReaderConfig` (96x192) unless
 `--height/--width` say otherwise; the cached read also sums every frame, so its pages are really
 read. The cached timing is the median of `--repeats` reads (the OS page cache is warm by then:
-this is the steady state of a second run).
+this is the steady state of a second run). The load average, torch's threads and the cores are printed at
+the start and the end, with a warning when the machine is oversubscribed (the decode threads count as
+compute threads). JPEG decoding, resizing and page reads are not FLOP-bound: no fraction of a matmul peak.
 
-    python benchmarks/decode_cache.py [--frames 20000] [--workers 0] [--json out.json]
+    python benchmarks/decode_cache.py [--quick] [--frames 20000] [--workers 0] [--json out.json]
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from _common import print_header, print_table, write_json
+from _common import NOT_FLOP_BOUND, machine_load, print_header, print_load, print_table, write_json
 from ltfed.data.readers import ReaderConfig, read_source
 
 EPISODE_FRAMES = 500
@@ -49,7 +51,8 @@ def make_dataset(root: Path, n_frames: int, seed: int) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=20_000, help="JPEG frames to generate (default 20000)")
+    p.add_argument("--quick", action="store_true", help="2000 frames unless --frames says otherwise")
+    p.add_argument("--frames", type=int, default=None, help="JPEG frames to generate (default 20000; --quick 2000)")
     p.add_argument("--workers", type=int, default=0, help="decode threads (0: min(8, CPU count))")
     p.add_argument("--height", type=int, default=ReaderConfig.image_height)
     p.add_argument("--width", type=int, default=ReaderConfig.image_width)
@@ -58,6 +61,7 @@ def main() -> None:
     p.add_argument("--dir", type=Path, default=None, help="work folder (default: a temporary one, removed after)")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     args = p.parse_args()
+    args.frames = args.frames or (2000 if args.quick else 20_000)
     if args.frames < 1 or args.repeats < 1:
         raise SystemExit("--frames and --repeats must be >= 1")
 
@@ -66,9 +70,8 @@ def main() -> None:
     shutil.rmtree(cache, ignore_errors=True)
     config = ReaderConfig(image_height=args.height, image_width=args.width, workers=args.workers)
     info = {"frames": args.frames, "source": "320x240 JPEG q90", "target": f"{args.height}x{args.width}",
-            "workers": config.decode_workers, "cpu_count": os.cpu_count()}
-    if hasattr(os, "getloadavg"):
-        info["loadavg_at_start"] = [round(x, 2) for x in os.getloadavg()]
+            "workers": config.decode_workers, "cpu_count": os.cpu_count(),
+            "load_at_start": machine_load(config.decode_workers)}
     print_header("decode cache: first read (decode + resize + cache) vs cached reads", info)
     try:
         started = time.perf_counter()
@@ -97,6 +100,9 @@ def main() -> None:
         print_table(["read", "seconds", "frames/s"], rows)
         print(f"cached / first: {first_s / cached_s:.1f}x frames/s; cache {report.cache} "
               f"({recording.frames.nbytes / 2**20:.0f} MiB)")
+        print(f"decode and cached reads: {NOT_FLOP_BOUND} (JPEG decoding, resizing, page reads)")
+        info["load_at_end"] = machine_load(config.decode_workers)
+        print_load(info["load_at_end"], "at end")
         write_json(args.json, {"info": info, "first_s": first_s, "cached_s": cached, "first_fps": n / first_s,
                                "cached_fps": n / cached_s, "ratio": first_s / cached_s})
     finally:
