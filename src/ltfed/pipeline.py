@@ -37,10 +37,10 @@ from ltfed.train.evaluate import HISTORY_MODES, EvalResult, evaluate, pooled_err
 from ltfed.train.loop import train_model
 
 
-def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, frames: int = 200,
-                       warmup: int = 30) -> dict[str, Any]:
-    """Per-frame latency (ms) of streaming inference at batch 1, measured as `benchmarks/streaming_latency.py`
-    measures it: eval mode, `torch.inference_mode()`, the process's torch threads, the history filled and
+def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, frames: int = 60,
+                       warmup: int = 10) -> dict[str, Any]:
+    """Per-frame latency (ms) of streaming inference at batch 1, measured as `benchmarks/streaming_latency.py
+    --quick` measures it: eval mode, `torch.inference_mode()`, the process's torch threads, the history filled and
     `warmup` more frames untimed, then `frames` timed steps on seeded uint8 frames with the previous angle.
 
     Returns p50_ms, p90_ms, mean_ms, frames, and how the machine stood: torch_threads, cpu_count, the load
