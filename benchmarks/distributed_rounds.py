@@ -32,7 +32,15 @@ goes, `CpuMonitor` samples the CPU seconds of every process of the deployment (b
 flwr-clientapp, flower-superlink, ...), printed per timed round. Then it times what a ClientApp
 process costs before its first message (a fresh Python importing flwr-clientapp's module and
 ltfed's apps, alone and FLOWER_SILOS at once) and prints the floor that remains. `--no-flower`
-skips the SFL rows; they are skipped with a reason when flwr is not importable.
+skips the SFL rows; they are skipped with a reason when flwr is not importable; `--quick` skips them too
+unless `--flower-rounds` is given (a loopback deployment takes minutes).
+
+Hygiene: the load average, torch's threads and the cores are printed at the start and the end, with a
+warning when the machine is oversubscribed (the torchrun row runs 4 one-thread ranks: on fewer cores it is
+oversubscribed by design, and says so). The DFL rows' FLOPs (one silo step's forward + backward, counted
+once by `torch.utils.flop_counter`, times silos and local steps) over their round time are printed as a
+fraction of the fp32 matmul peak measured in this run at `--threads` threads. The Flower rows are not
+FLOP-bound (process starts, RPCs, polls) and get no fraction.
 """
 
 from __future__ import annotations
@@ -51,7 +59,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, random_feature_silos, write_json  # noqa: E402
+from _common import (NOT_FLOP_BOUND, count_flops, cores, fraction_text, machine_load, measure_peaks,  # noqa: E402
+                     peak_fraction, print_load, print_peaks, print_table, random_feature_silos, write_json)
 
 from ltfed.config import to_dict  # noqa: E402
 from ltfed.data.features import load_or_encode  # noqa: E402
@@ -61,13 +70,13 @@ from ltfed.federated.overlays import build_overlay  # noqa: E402
 from ltfed.federated.flower import GRID_POLL_S, POLL_ENV, payload_bytes  # noqa: E402
 from ltfed.federated.config import FederationConfig, MonitorConfig, TransportConfig  # noqa: E402
 from ltfed.federated.rounds import Mixing  # noqa: E402
-from ltfed.federated.silo import silo_train_config  # noqa: E402
+from ltfed.federated.silo import BatchStream, silo_train_config  # noqa: E402
 from ltfed.federated.simulator import run_federation  # noqa: E402
 from ltfed.federated.topology import load_topology  # noqa: E402
 from ltfed.models import ModelConfig, build  # noqa: E402
 from ltfed.models.backbones import BackboneConfig  # noqa: E402
 from ltfed.models.lttd import LTTDConfig  # noqa: E402
-from ltfed.train.loop import TrainConfig  # noqa: E402
+from ltfed.train.loop import TrainConfig, masked_mse  # noqa: E402
 
 SILOS, N_TOKENS, DIM, HISTORY, FRAMES = 4, 19, 64, 5, 80
 FLOWER_SILOS = 2
@@ -96,6 +105,13 @@ def inputs(args: argparse.Namespace, engine: str):
     train = train_config(args)
     A = torch.from_numpy(build_overlay("ring", load_topology(f"synthetic:{SILOS}")).A)
     return template, silos, features, fed, train, A
+
+
+def round_flops(args: argparse.Namespace) -> int:
+    """FLOPs of one DFL round's local work: one silo step (forward + backward) x silos x local steps."""
+    template, silos, features, _, train, _ = inputs(args, "loop")
+    stream = BatchStream(silos[0], train, HISTORY, np.random.default_rng([0, 0]), True, features[0])
+    return count_flops(lambda: masked_mse(template, next(stream)).backward()) * SILOS * args.local_steps
 
 
 def simulator_row(args: argparse.Namespace, engine: str) -> dict:
@@ -266,8 +282,8 @@ def clientapp_start_s(parallel: int, repeats: int = 3) -> float:
 def sfl_rows(args: argparse.Namespace) -> tuple[list[dict], dict]:
     """[simulator SFL, Flower before, Flower after] on the same 2 silos and what a ClientApp process costs
     to start, or ([], {}) with a printed reason."""
-    if args.no_flower:
-        print("Flower rows: skipped (--no-flower)")
+    if args.skip_flower:
+        print(f"Flower rows: skipped ({args.skip_flower})")
         return [], {}
     try:
         import flwr  # noqa: F401
@@ -326,26 +342,44 @@ def main() -> None:
     p.add_argument("--local-steps", type=int, default=2)
     p.add_argument("--rounds", type=int, default=None, help="timed rounds (default 20, --quick 5)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--flower-rounds", type=int, default=2,
-                   help="timed SFL rounds of the Flower rows (default 2; + a warm-up and a last round)")
+    p.add_argument("--flower-rounds", type=int, default=None,
+                   help="timed SFL rounds of the Flower rows (default 2; + a warm-up and a last round); "
+                        "--quick skips the Flower rows unless this is given")
     p.add_argument("--no-flower", action="store_true", help="skip the SFL rows (simulator and Flower loopback)")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = p.parse_args()
     args.rounds = args.rounds or (5 if args.quick else 20)
+    args.skip_flower = "--no-flower" if args.no_flower else None
+    if args.flower_rounds is None:
+        if args.quick and not args.no_flower:
+            args.skip_flower = "--quick; pass --flower-rounds N to run them: a loopback deployment takes minutes"
+        args.flower_rounds = 2
     if args.worker:
         worker(args)
         return
     torch.set_num_threads(args.threads)
     info = {"torch": torch.__version__, "cpu_count": os.cpu_count(), "silos": SILOS, "rounds": args.rounds,
-            "local_steps": args.local_steps, "loadavg_at_start": [round(x, 2) for x in os.getloadavg()]}
+            "local_steps": args.local_steps}
     print("DFL rounds: in-process simulator versus torch.distributed; SFL rounds: simulator versus Flower")
     print("  " + ", ".join(f"{k}={v}" for k, v in info.items()))
+    info["load_at_start"] = machine_load()
+    print_load(info["load_at_start"])
+    if SILOS > cores():
+        print(f"  note: the torch.distributed row runs {SILOS} one-thread ranks on {cores()} cores: oversubscribed "
+              "by design")
+    peaks = measure_peaks(torch.device("cpu"), quick=args.quick)
+    print_peaks(peaks)
+    flops = round_flops(args)
     rows = [simulator_row(args, "loop"), simulator_row(args, "batched"), distributed_row(args)]
+    for r in rows:
+        r["round_flops"] = flops
+        r["at_peak"] = peak_fraction(flops, r["ms_per_round"] / 1e3, peaks)
     base = rows[0]["ms_per_round"]
     table = [[f"DFL, {SILOS} silos (ring)", r["transport"], r["ms_per_round"], f"{r['bytes_per_silo']:,.0f}",
-              r["measured"], f"{r['ms_per_round'] / base:.2f}x (vs simulator loop, DFL)"] for r in rows]
+              r["measured"], f"{r['ms_per_round'] / base:.2f}x (vs simulator loop, DFL)",
+              f"{100 * r['at_peak']['fraction_of_peak']:.1f} %"] for r in rows]
     print(f"model: {rows[-1]['bytes_per_silo'] / 4:,.0f} floats per silo buffer (parameters + float buffers)")
     sfl, start = sfl_rows(args)
     if sfl:
@@ -353,16 +387,23 @@ def main() -> None:
         table += [[f"SFL FedAvg, {FLOWER_SILOS} silos", r["transport"], r["ms_per_round"],
                    f"{r['bytes_per_silo']:,.0f}", r["measured"],
                    f"{r['ms_per_round'] / sfl_base:.2f}x (vs simulator SFL, same config)"
-                   + (f"; before / after: {before / r['ms_per_round']:.2f}x" if i == 2 else "")]
+                   + (f"; before / after: {before / r['ms_per_round']:.2f}x" if i == 2 else ""),
+                   "not FLOP-bound" if r["measured"] else ""]
                   for i, r in enumerate(sfl)]
         info.update(flower_rounds_timed=args.flower_rounds, **start)
-    info["loadavg_at_end"] = [round(x, 2) for x in os.getloadavg()]
-    print_table(["scenario", "transport", "ms/round (p50)", "bytes/silo/round", "measured bytes", "time ratio"],
-                table)
-    print(f"  load average at the end: {info['loadavg_at_end']}")
+    info["load_at_end"] = machine_load()
+    print_table(["scenario", "transport", "ms/round (p50)", "bytes/silo/round", "measured bytes", "time ratio",
+                 "of fp32 peak"], table)
+    print(f"DFL rounds: {flops / 1e9:.3f} GFLOP each ({SILOS} silos x {args.local_steps} local steps, forward + "
+          "backward; the mixing left out)")
+    for r in rows:
+        print(f"  {r['transport']}: {fraction_text(r['at_peak'])}")
+    if sfl:
+        print(f"Flower rows: {NOT_FLOP_BOUND} (a round is process starts, RPCs and polls)")
+    print_load(info["load_at_end"], "at end")
     if sfl:
         print_flower_floor(sfl, start)
-    write_json(args.json, {"info": info, "rows": rows, "sfl_rows": sfl})
+    write_json(args.json, {"info": info, "peaks": peaks, "rows": rows, "sfl_rows": sfl})
 
 
 if __name__ == "__main__":
