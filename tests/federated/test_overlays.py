@@ -262,3 +262,35 @@ def test_overlays_on_one_and_two_silos(name):
         np.testing.assert_allclose(o.A.sum(axis=1), 1)
         if n == 2:
             assert second_eigenvalue_modulus(o.A) < 1
+
+
+def test_a_ring_is_re_formed_over_the_present_silos_in_its_tour_order():
+    from ltfed.federated.overlays import ring_matrix, ring_over_present
+
+    tour = [2, 0, 3, 1]  # 2 -> 0 -> 3 -> 1 -> 2
+    everyone = np.ones(4, dtype=bool)
+    assert np.array_equal(ring_over_present(tour, everyone), ring_matrix(tour))
+    A = ring_over_present(tour, np.array([True, True, True, False]))  # silo 3 absent: 0 -> 1 directly
+    expected = np.eye(4)
+    expected[0, [0, 2]] = expected[1, [1, 0]] = expected[2, [2, 1]] = 0.5
+    assert np.array_equal(A, expected) and np.allclose(A.sum(axis=1), 1)
+    assert np.array_equal(ring_over_present(tour, np.array([False, True, False, False])), np.eye(4))  # alone
+
+
+def test_the_rings_mixing_re_forms_it_each_round_and_other_overlays_mask_theirs():
+    import torch
+
+    from ltfed.federated.algorithms import mask_consensus
+    from ltfed.federated.overlays import build_overlay, ring_over_present
+    from ltfed.federated.rounds import Mixing
+    from ltfed.federated.topology import load_topology
+
+    topology = load_topology("synthetic:6")
+    present = torch.tensor([True, False, True, True, False, True])
+    ring = build_overlay("ring", topology)
+    mixing = Mixing.of(ring)
+    assert mixing.tour == tuple(ring.info["tour"])
+    assert torch.equal(mixing.over_present(mixing.matrix, present),
+                       torch.from_numpy(ring_over_present(ring.info["tour"], present.numpy())))
+    mst = Mixing.of(build_overlay("mst", topology))
+    assert mst.tour is None and torch.equal(mst.over_present(mst.matrix, present), mask_consensus(mst.matrix, present))

@@ -159,3 +159,18 @@ def test_a_diverging_federated_loss_stops_the_run_with_one_line_and_saves_nothin
         from ltfed.federated.state import read_federation_state
 
         assert read_federation_state(state)[0]["completed_rounds"] < diverged
+
+
+def test_the_data_budget_counts_the_silos_that_train_in_a_round(tmp_path):
+    from ltfed.federated.config import AvailabilityConfig, FederationConfig
+    from ltfed.federated.run import training_share
+
+    assert training_share(FederationConfig(scenario="sfl", availability=AvailabilityConfig(probability=0.5)), 4) == 1
+    assert training_share(FederationConfig(scenario="dfl", availability=AvailabilityConfig(probability=0.7)),
+                          4) == pytest.approx(0.7)
+    assert training_share(FederationConfig(scenario="dfl", participation=0.5,
+                                           availability=AvailabilityConfig(probability=0.8)), 4) == pytest.approx(0.4)
+    trace = tmp_path / "up.csv"
+    trace.write_text("1,1,1,1\n1,0,0,1\n")
+    assert training_share(FederationConfig(scenario="dfl", availability=AvailabilityConfig(trace=str(trace))),
+                          4) == pytest.approx(0.75)

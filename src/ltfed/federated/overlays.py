@@ -71,6 +71,20 @@ def ring_matrix(tour: list[int]) -> np.ndarray:
     return matrix
 
 
+def ring_over_present(tour: list[int], present: np.ndarray) -> np.ndarray:
+    """A (n, n) of the ring re-formed over the present silos, in the tour's order (each present silo
+    mixes with its nearest present predecessor, as a gossip ring routes around a departed member);
+    an absent silo's row is e_i (it keeps its model)."""
+    present = np.asarray(present, dtype=bool)
+    kept = [node for node in tour if present[node]]
+    matrix = np.eye(len(tour))
+    if len(kept) > 1:
+        for k, node in enumerate(kept):
+            matrix[node, node] = 0.5
+            matrix[node, kept[k - 1]] = 0.5
+    return matrix
+
+
 def second_eigenvalue_modulus(matrix: np.ndarray) -> float:
     """The largest |eigenvalue| of A - J: the contraction factor of consensus with a doubly
     stochastic A (0 for J, 1 for a disconnected overlay)."""

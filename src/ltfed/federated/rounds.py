@@ -33,6 +33,7 @@ from ltfed.federated.algorithms import (StackedState, broadcast, draw_availabili
                                         mask_consensus, mix, robust_average)
 from ltfed.federated.config import FederationConfig
 from ltfed.federated.cycle_time import Stragglers
+from ltfed.federated.overlays import ring_over_present
 from ltfed.models import ModelConfig, SteeringModel, build
 from ltfed.train.loop import TrainConfig, check_finite_loss, learning_rate_factor
 
@@ -68,6 +69,9 @@ class Mixing:
 
     matrix: Tensor | None = None
     sampler: Callable[[int, np.random.Generator], np.ndarray] | None = None
+    # a ring's tour: with silos absent, the ring is re-formed over the present ones (`ring_over_present`)
+    # instead of masking A (where a silo whose one predecessor is absent would not mix at all)
+    tour: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if (self.matrix is None) == (self.sampler is None):
@@ -80,7 +84,15 @@ class Mixing:
         """An overlay's mixing: its per-round draw when it has matchings (MATCHA), else its A."""
         if overlay.matchings:
             return cls(sampler=overlay.sample_matrix)
-        return cls(matrix=torch.from_numpy(overlay.A))
+        tour = tuple(overlay.info["tour"]) if overlay.name == "ring" and "tour" in overlay.info else None
+        return cls(matrix=torch.from_numpy(overlay.A), tour=tour)
+
+    def over_present(self, matrix: Tensor, present: Tensor) -> Tensor:
+        """A_t over the present silos: the ring re-formed around the absent (with a tour), else
+        `mask_consensus` (absent rows e_i, present rows renormalised over present in-neighbours)."""
+        if self.tour is not None:
+            return torch.from_numpy(ring_over_present(list(self.tour), present.numpy()))
+        return mask_consensus(matrix, present)
 
     def for_round(self, round_index: int, rng: np.random.Generator) -> Tensor:
         """A_t (S, S) float64 of round `round_index` (a sampler draws from `rng`)."""
@@ -192,7 +204,7 @@ class RoundProtocol:
         matrix = self.mixing.for_round(round_index, self.rng)
         present, round_ms = self._present(round_index, chosen)
         if present is not None:
-            matrix = mask_consensus(matrix, present)
+            matrix = self.mixing.over_present(matrix, present)
         return RoundPlan(round_index, lr, evaluates, matrix=matrix, present=present, round_ms=round_ms)
 
     @property

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -65,6 +66,18 @@ def silo_stragglers(fed: FederationConfig, topology, overlay, timing: CycleTimeC
                       deadline_ms=availability.deadline_ms, spread=availability.compute_spread)
 
 
+def training_share(fed: FederationConfig, n_silos: int) -> float:
+    """The expected share of silos that run their local steps in a round: 1, except in DFL with absent silos
+    (participation × availability, or the trace's mean; a deadline's drops are not known in advance). The
+    data budget of `train.epochs` then needs 1/share as many rounds: every silo still sees its data that often."""
+    if fed.scenario != "dfl":
+        return 1.0  # SFL: every silo trains; the server averages who answered
+    up = fed.availability.probability
+    if fed.availability.trace:
+        up = float(read_availability_trace(fed.availability.trace, n_silos).mean())
+    return max(fed.participation * up, 1.0 / n_silos)
+
+
 STATE_SUFFIX = ".federation_state.safetensors"  # <label> + this: a model's resumable state in its run folder
 
 
@@ -105,8 +118,10 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
           f"{train.runs_per_batch} runs x {train.targets_per_run} targets, silo lr {train.lr:.3g}")
     print(partition_summary(splits.train, parts))
     if fed.rounds == 0:  # the centralised recipe's data budget
-        fed = dataclasses.replace(fed, rounds=rounds_for_epochs(train, silos, fed.local_steps))
-        print(f"{fed.rounds} rounds of {fed.local_steps} local steps: the data budget of {train.epochs} epochs")
+        share = training_share(fed, topology.n_nodes)
+        fed = dataclasses.replace(fed, rounds=math.ceil(rounds_for_epochs(train, silos, fed.local_steps) / share))
+        budget = f" with {share:.0%} of the silos training per round" if share < 1 else ""
+        print(f"{fed.rounds} rounds of {fed.local_steps} local steps: the data budget of {train.epochs} epochs{budget}")
     own = 0 if peer is None else peer.rank  # a rank encodes (and times a step on) its own silo only
     features = test_features = val_features = None
     validation = splits.val if splits.val.n_frames else None
