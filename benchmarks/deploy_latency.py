@@ -160,9 +160,9 @@ def time_runtimes(runtimes: dict, frames: np.ndarray, steering: np.ndarray, warm
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true",
-                   help="fewer frames, 2 threads only, no torch.compile, demo,paper unless --configs says otherwise")
+                   help="fewer frames, no torch.compile; 2 threads, demo,paper unless --threads/--configs say")
     p.add_argument("--configs", default=None, help=f"comma-separated, of {list(CONFIGS)} (default: all)")
-    p.add_argument("--threads", default="1,2", help="comma-separated thread counts (default 1,2)")
+    p.add_argument("--threads", default=None, help="comma-separated thread counts (default 1,2; --quick 2)")
     p.add_argument("--no-compile", action="store_true", help="skip torch.compile (it takes a minute per model)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--seed", type=int, default=0)
@@ -172,7 +172,7 @@ def main() -> None:
     unknown = [c for c in configs if c not in CONFIGS]
     if unknown:
         raise SystemExit(f"--configs: unknown {unknown[0]!r}; valid: {list(CONFIGS)}")
-    threads_list = [2] if args.quick else [int(t) for t in args.threads.split(",")]
+    threads_list = [int(t) for t in (args.threads or ("2" if args.quick else "1,2")).split(",")]
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available; run with --device cpu")
     device = torch.device(args.device)
