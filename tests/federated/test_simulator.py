@@ -228,6 +228,15 @@ def test_a_killed_run_resumes_to_exactly_the_uninterrupted_parameters(tmp_path, 
     fed = FederationConfig(scenario=scenario, rounds=5, local_steps=2, engine=engine, participation=0.67,
                            monitor=MonitorConfig(checkpoint_every=2))
     ring = torch.tensor([[0.5, 0, 0.5], [0.5, 0.5, 0], [0, 0.5, 0.5]])
+    uninterrupted, resumed, rounds = kill_after_round_3_and_resume(tmp_path, template, silos, fed, ring, features)
+    assert rounds == [3, 4, 5]
+    for name in uninterrupted:
+        assert torch.equal(resumed[name], uninterrupted[name]), name
+
+
+def kill_after_round_3_and_resume(tmp_path, template, silos, fed, ring, features):
+    """(the final parameters of an uninterrupted run, of a run killed after round 3 and resumed, the rounds
+    the resumed run logged)."""
 
     def run(state_path, log=None, resume=False):
         return run_federation(build_copy(template), silos, None, fed, TRAIN, mixing=Mixing(matrix=ring),
@@ -243,9 +252,7 @@ def test_a_killed_run_resumes_to_exactly_the_uninterrupted_parameters(tmp_path, 
         run(tmp_path / "b.safetensors", log=kill_after_round_3)
     rounds = []
     resumed = final_parameters(run(tmp_path / "b.safetensors", log=lambda e: rounds.append(e["round"]), resume=True))
-    assert rounds == [3, 4, 5]
-    for name in uninterrupted:
-        assert torch.equal(resumed[name], uninterrupted[name]), name
+    return uninterrupted, resumed, rounds
 
 
 def replace_dropout(config):
@@ -519,20 +526,7 @@ def test_a_killed_run_with_absent_silos_resumes_to_exactly_the_uninterrupted_par
     features = [encode_recording(template, s) for s in silos] if engine == "batched" else None
     fed = FederationConfig(scenario=scenario, rounds=5, local_steps=2, engine=engine,
                            availability=AvailabilityConfig(probability=0.6), monitor=MonitorConfig(checkpoint_every=2))
-
-    def run(state_path, log=None, resume=False):
-        return run_federation(build_copy(template), silos, None, fed, TRAIN, mixing=Mixing(matrix=RING3),
-                              features=features, progress=False, log=log, state_path=state_path, resume=resume)
-
-    uninterrupted = final_parameters(run(tmp_path / "a.safetensors"))
-
-    def kill_after_round_3(entry):
-        if entry["round"] == 3:
-            raise Killed
-
-    with pytest.raises(Killed):
-        run(tmp_path / "b.safetensors", log=kill_after_round_3)
-    resumed = final_parameters(run(tmp_path / "b.safetensors", resume=True))
+    uninterrupted, resumed, _ = kill_after_round_3_and_resume(tmp_path, template, silos, fed, RING3, features)
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in uninterrupted)
 
 
