@@ -76,19 +76,24 @@ class Interrupted(BaseException):
     pass
 
 
+def decode_dying_at(monkeypatch, call: int) -> list:
+    """`decode.decode_frame` raising Interrupted at its `call`-th call; returns the paths it was called on."""
+    real, calls = decode.decode_frame, []
+
+    def dies(path, *args):
+        calls.append(path)
+        if len(calls) == call:
+            raise Interrupted
+        return real(path, *args)
+
+    monkeypatch.setattr(decode, "decode_frame", dies)
+    return calls
+
+
 def test_an_interrupted_build_resumes_where_it_stopped(tmp_path, monkeypatch):
     monkeypatch.setattr(decode, "CHUNK_FRAMES", 4)
     root = rd.folder_dataset(tmp_path / "d", episodes=2, frames=7)
-    real = decode.decode_frame
-    calls = []
-
-    def dies_at_the_ninth(path, *args):
-        calls.append(path)
-        if len(calls) == 9:
-            raise Interrupted  # like Ctrl-C in the middle of chunk 2
-        return real(path, *args)
-
-    monkeypatch.setattr(decode, "decode_frame", dies_at_the_ninth)
+    real, calls = decode.decode_frame, decode_dying_at(monkeypatch, 9)  # like Ctrl-C in the middle of chunk 2
     config = ReaderConfig(image_height=16, image_width=32, workers=1)
     with pytest.raises(Interrupted):
         read_source(f"folder:{root}", config, tmp_path / "cache")
@@ -129,16 +134,7 @@ def test_a_truncated_cache_file_is_refused_naming_the_cache_folder(tmp_path, nam
 def test_an_unreadable_chunk_record_of_an_interrupted_build_is_decoded_again(tmp_path, monkeypatch):
     monkeypatch.setattr(decode, "CHUNK_FRAMES", 4)
     root = rd.folder_dataset(tmp_path / "d", episodes=2, frames=5)
-    real = decode.decode_frame
-    calls = []
-
-    def dies_at_the_fifth(path, *args):
-        calls.append(path)
-        if len(calls) == 5:
-            raise Interrupted
-        return real(path, *args)
-
-    monkeypatch.setattr(decode, "decode_frame", dies_at_the_fifth)
+    real, calls = decode.decode_frame, decode_dying_at(monkeypatch, 5)
     with pytest.raises(Interrupted):
         read_source(f"folder:{root}", TINY, tmp_path / "cache")
     record = next((tmp_path / "cache").glob("frames-*/chunks/0.json"))
