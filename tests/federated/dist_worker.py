@@ -1,7 +1,8 @@
 """One rank of the 4-process DFL equivalence test (and of the rank-failure test): run as a script.
 
-`python dist_worker.py OUT [--fail-rank R] [--other-data-rank R] [--state DIR [--resume]] [--kill-rank R
---kill-after-round N]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
+`python dist_worker.py OUT [--fail-rank R [--hang-seconds S]] [--other-data-rank R]
+[--state DIR [--resume]] [--kill-rank R --kill-after-round N] [--drop-silent] [--availability P | --trace CSV]
+[--linger S]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
 MASTER_PORT set): trains this rank's silo of `inputs(world)` and writes `OUT/rank<R>.safetensors`
 (its silo's final state), rank 0 also `OUT/global.safetensors` and `OUT/log.json`. The first thing
 it writes is `OUT/pid<R>`, so the test can kill every process it started, whatever happens.
@@ -24,12 +25,13 @@ ROUNDS, LOCAL_STEPS = 2, 2
 
 
 def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.0, rounds: int = ROUNDS,
-           checkpoint_every: int = ROUNDS):
-    """(template, silos, fed, train, A): a tiny LTTD without dropout on a `world`-node ring."""
+           checkpoint_every: int = ROUNDS, drop_silent: bool = False, availability: float = 1.0, trace: str = ""):
+    """(template, silos, fed, train, A): a tiny LTTD without dropout on a `world`-node ring (silos up with
+    probability `availability`, or per the trace file `trace`)."""
     from test_simulator import TINY, TRAIN, brightness_world
 
     from ltfed.federated.overlays import build_overlay
-    from ltfed.federated.config import FederationConfig, MonitorConfig, TransportConfig
+    from ltfed.federated.config import AvailabilityConfig, FederationConfig, MonitorConfig, TransportConfig
     from ltfed.federated.topology import load_topology
     from ltfed.models import build
 
@@ -37,8 +39,9 @@ def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.
     template = build(TINY)  # TINY has dropout 0: the transports then agree exactly (see distributed.py)
     silos = brightness_world(world)
     fed = FederationConfig(scenario="dfl", rounds=rounds, local_steps=LOCAL_STEPS, engine="loop",
-                           transport=TransportConfig(kind=transport, timeout_s=timeout_s),
-                           monitor=MonitorConfig(checkpoint_every=checkpoint_every))
+                           transport=TransportConfig(kind=transport, timeout_s=timeout_s, drop_silent=drop_silent),
+                           monitor=MonitorConfig(checkpoint_every=checkpoint_every),
+                           availability=AvailabilityConfig(probability=availability, trace=trace))
     A = torch.from_numpy(build_overlay("ring", load_topology(f"synthetic:{world}")).A)
     return template, silos, fed, replace(TRAIN, grad_clip=0.5), A
 
@@ -46,7 +49,12 @@ def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("out", type=Path)
-    parser.add_argument("--fail-rank", type=int, default=None, help="this rank hangs in round 2")
+    parser.add_argument("--fail-rank", type=int, default=None, help="this rank hangs in round 2 ...")
+    parser.add_argument("--hang-seconds", type=float, default=120.0, help="... for this long")
+    parser.add_argument("--drop-silent", action="store_true")
+    parser.add_argument("--availability", type=float, default=1.0)
+    parser.add_argument("--trace", default="")
+    parser.add_argument("--linger", type=float, default=0.0, help="rank 0 (the store) stays this long at the end")
     parser.add_argument("--timeout", type=float, default=30.0)
     parser.add_argument("--other-data-rank", type=int, default=None, help="this rank claims to read other data")
     parser.add_argument("--rounds", type=int, default=ROUNDS)
@@ -65,11 +73,12 @@ def main() -> int:
     from ltfed.federated.rounds import Mixing
 
     template, silos, fed, train, A = inputs(world, timeout_s=args.timeout, rounds=args.rounds,
-                                            checkpoint_every=args.checkpoint_every)
+                                            checkpoint_every=args.checkpoint_every, drop_silent=args.drop_silent,
+                                            availability=args.availability, trace=args.trace)
 
     def sampler(round_index, rng):  # the static ring through the time-varying path; a hang on demand
         if rank == args.fail_rank and round_index == 1:
-            time.sleep(120)
+            time.sleep(args.hang_seconds)
         return A.numpy()
 
     log = []
@@ -87,6 +96,7 @@ def main() -> int:
         save_file({k: v.contiguous() for k, v in result.global_model.state_dict().items()},
                   str(args.out / "global.safetensors"))
         (args.out / "log.json").write_text(json.dumps(log))
+        time.sleep(args.linger)
     shutdown()
     return 0
 

@@ -1,5 +1,6 @@
 """DFL on torch.distributed: the transport's plain functions, a 4-process run equal to the in-process
-simulator, and a hung rank that makes the others fail within the timeout instead of hanging."""
+simulator (also with silos absent), a hung rank that makes the others fail within the timeout instead of
+hanging, and with `drop_silent` a killed or lagging rank that the others drop and go on without."""
 
 from __future__ import annotations
 
@@ -260,6 +261,81 @@ def test_a_hung_rank_makes_the_others_fail_within_the_timeout(tmp_path):
         assert "TransportError" in errors[rank], errors[rank][-2000:]
         assert "federation.transport.timeout_s = 4 s" in errors[rank], errors[rank][-2000:]
     assert elapsed < 45
+
+
+def _simulated_silos(tmp_path: Path, world: int, **options) -> dict[str, torch.Tensor]:
+    """The simulator's final stacked silo states `name -> (world, ...)` for `inputs(world, **options)`."""
+    template, silos, fed, train, A = inputs(world, transport="simulator", **options)
+    state_path = tmp_path / "simulator.safetensors"
+    run_federation(template, silos, None, fed, train, mixing=Mixing(matrix=A), progress=False, state_path=state_path)
+    return {k.removeprefix("model/"): v for k, v in read_federation_state(state_path)[1].items()
+            if k.startswith("model/")}
+
+
+def _launch_ranks(out: Path, world: int, *worker_args: str, timeout: float = 90) -> list[tuple[int, str]]:
+    """`world` plain processes of dist_worker.py (no torchrun, which stops every rank when one fails) ->
+    each rank's (exit code, stderr)."""
+    out.mkdir(parents=True, exist_ok=True)
+    port, procs = _free_port(), []
+    try:
+        for rank in range(world):
+            env = {**_env(), "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
+                   "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+            procs.append(subprocess.Popen([sys.executable, str(WORKER), str(out), *worker_args], env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        errors = [p.communicate(timeout=timeout)[1] for p in procs]
+    finally:
+        _kill_all(out, *procs)
+    return [(p.returncode, e) for p, e in zip(procs, errors)]
+
+
+def test_torchrun_ranks_with_silos_absent_end_with_the_simulators_parameters(tmp_path):
+    """availability 0.6: each rank skips the rounds the protocol draws it absent in, as the simulator does."""
+    code, output = _torchrun(tmp_path / "ranks", 4, "--availability", "0.6", "--rounds", "3")
+    assert code == 0, output[-3000:]
+    stacked = _simulated_silos(tmp_path, 4, availability=0.6, rounds=3)
+    for rank in range(4):
+        for name, value in load_file(str(tmp_path / "ranks" / f"rank{rank}.safetensors")).items():
+            torch.testing.assert_close(value, stacked[name][rank], rtol=1e-6, atol=1e-7, msg=f"silo {rank}: {name}")
+    present = [e["present"] for e in json.loads((tmp_path / "ranks" / "log.json").read_text())]
+    assert len(present) == 3 and min(present) < 4  # some silo was absent (seed 0 draws it)
+
+
+def test_a_rank_killed_mid_run_is_dropped_and_the_others_end_as_the_simulator_without_it(tmp_path):
+    """drop_silent, 4 ranks, 4 rounds: rank 2 SIGKILLs itself after round 2. The others drop it at round 3
+    (within the 3 s timeout), finish, and end with the parameters of the simulator whose trace has silo 2
+    down from round 3; the global model is the average of the three left."""
+    results = _launch_ranks(tmp_path / "ranks", 4, "--drop-silent", "--timeout", "3", "--rounds", "4",
+                            "--kill-rank", "2", "--kill-after-round", "2")
+    assert results[2][0] == -signal.SIGKILL
+    for rank in (0, 1, 3):
+        assert results[rank][0] == 0, results[rank][1][-3000:]
+    assert "round 3: dropped rank(s) [2]" in results[0][1]
+    trace = tmp_path / "trace.csv"
+    trace.write_text("1 1 1 1\n1 1 1 1\n1 1 0 1\n1 1 0 1\n")
+    stacked = _simulated_silos(tmp_path, 4, trace=str(trace), rounds=4)
+    for rank in (0, 1, 3):
+        for name, value in load_file(str(tmp_path / "ranks" / f"rank{rank}.safetensors")).items():
+            torch.testing.assert_close(value, stacked[name][rank], rtol=1e-6, atol=1e-7, msg=f"silo {rank}: {name}")
+    averaged = load_file(str(tmp_path / "ranks" / "global.safetensors"))
+    for name, value in averaged.items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, stacked[name][[0, 1, 3]].mean(0), rtol=1e-5, atol=1e-6, msg=name)
+    log = json.loads((tmp_path / "ranks" / "log.json").read_text())
+    assert [e["round"] for e in log] == [1, 2, 3, 4]
+    assert [e.get("present") for e in log] == [None, None, 3, 3]
+
+
+def test_a_lagging_rank_is_dropped_and_told_so_while_the_others_finish(tmp_path):
+    """drop_silent, timeout 2 s: rank 1 of 3 stalls 6 s in round 2. Ranks 0 and 2 finish without it; rank 1,
+    once awake, learns it was dropped (from rank 0's store, which lingers 10 s) and exits non-zero saying so."""
+    results = _launch_ranks(tmp_path / "ranks", 3, "--drop-silent", "--timeout", "2", "--fail-rank", "1",
+                            "--hang-seconds", "6", "--linger", "10")
+    for rank in (0, 2):
+        assert results[rank][0] == 0, results[rank][1][-3000:]
+    assert results[1][0] != 0
+    assert "rank 1: dropped from the federation in round 2" in results[1][1], results[1][1][-3000:]
+    assert [e.get("present") for e in json.loads((tmp_path / "ranks" / "log.json").read_text())] == [None, 2]
 
 
 def _ltfed_ranks(cwd: Path, n: int, *args: str) -> tuple[int, str]:

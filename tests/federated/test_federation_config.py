@@ -39,10 +39,6 @@ def test_bad_availability_values_name_the_key(values, message):
 
 @pytest.mark.parametrize("make, message", [
     (lambda: FederationConfig(scenario="dfl", algorithm="fedprox"), "fedprox is SFL's"),
-    (lambda: FederationConfig(scenario="dfl", participation=0.5, transport=TransportConfig(kind="distributed")),
-     "simulator only"),
-    (lambda: FederationConfig(scenario="dfl", availability=AvailabilityConfig(probability=0.9),
-                              transport=TransportConfig(kind="distributed")), "simulator only"),
     (lambda: FederationConfig(scenario="sfl", availability=AvailabilityConfig(deadline_ms=100.0)),
      "set federation.cost.compute_ms or federation.availability.silo_compute_ms"),
 ])
@@ -56,3 +52,10 @@ def test_a_deadline_with_a_fixed_compute_time_is_accepted():
                            cost=CostConfig(compute_ms=5.0))
     assert fed.availability.drops_silos
     assert FederationConfig(scenario="dfl", participation=0.5).participation == 0.5  # DFL: absent silos
+
+
+def test_absent_silos_run_on_torch_distributed_too():
+    distributed = TransportConfig(kind="distributed", drop_silent=True)
+    fed = FederationConfig(scenario="dfl", availability=AvailabilityConfig(probability=0.9), transport=distributed)
+    assert fed.availability.drops_silos and fed.transport.drop_silent
+    assert FederationConfig(scenario="dfl", participation=0.5, transport=distributed).participation == 0.5

@@ -168,6 +168,26 @@ def test_dfl_mixes_over_the_present_and_the_absent_do_not_train():
         assert torch.equal(plan.matrix, mask_consensus(RING, up)) and plan.participation is None
 
 
+def test_a_plan_restricted_to_the_silos_still_up_is_the_plan_that_drew_the_others_absent():
+    fed = FederationConfig(scenario="dfl", rounds=4, seed=3, availability=AvailabilityConfig(probability=0.8))
+    full = torch.full((4, 4), 0.25)
+    protocol = RoundProtocol(fed, TRAIN, 4, mixing=Mixing(matrix=full))
+    up = torch.tensor([True, True, False, True])  # a transport lost silo 2 during the round
+    for r in range(4):
+        plan = protocol.plan(r)
+        restricted = protocol.restrict(plan, up)
+        assert torch.equal(restricted.present, plan.present & up)
+        assert torch.equal(restricted.matrix, mask_consensus(full, plan.present & up))  # masked once, from A_t
+        assert restricted.lr == plan.lr and restricted.index == plan.index
+        assert protocol.restrict(plan, torch.ones(4, dtype=torch.bool)) is plan  # nothing lost: the plan itself
+    ring = Mixing(matrix=RING, tour=(0, 1, 2))  # a ring re-forms over who is left: 0 and 2 mix with each other
+    plain = RoundProtocol(FederationConfig(scenario="dfl", rounds=1), TRAIN, 3, mixing=ring).plan(0)
+    assert plain.present is None
+    reformed = RoundProtocol(FederationConfig(scenario="dfl", rounds=1), TRAIN, 3, mixing=ring).restrict(
+        plain, torch.tensor([True, False, True]))
+    assert reformed.matrix[0, 2] > 0 and reformed.matrix[2, 0] > 0 and reformed.matrix[1].tolist() == [0, 1, 0]
+
+
 def test_dfl_participation_draws_exactly_k_present_silos_every_round():
     fed = FederationConfig(scenario="dfl", rounds=6, participation=0.5, seed=1)
     protocol = RoundProtocol(fed, TRAIN, 4, mixing=Mixing(matrix=torch.full((4, 4), 0.25)))

@@ -55,6 +55,9 @@ class TransportConfig:
     # distributed: torch.distributed has no authentication or encryption, so a rendezvous address other
     # than loopback is refused unless the ranks are inside a private network (README "Security")
     private_network: bool = False
+    # distributed: a rank that has not finished its local steps within timeout_s of rank 0 is dropped from the
+    # round and from the rest of the run (the others mix over who is left) instead of ending the run
+    drop_silent: bool = False
 
     def __post_init__(self) -> None:
         check_choice("federation.transport.kind", self.kind, TRANSPORTS)
@@ -186,10 +189,6 @@ class FederationConfig:
             raise ConfigError("federation.algorithm = fedprox is SFL's (a proximal term towards the server's model); "
                               "DFL has no global model to anchor to: set federation.algorithm = fedavg, or "
                               "federation.scenario = sfl")
-        absent = self.availability.drops_silos or self.participation < 1
-        if self.transport.kind == "distributed" and absent:
-            raise ConfigError("federation: absent silos (availability or participation < 1) run on "
-                              "federation.transport.kind = simulator only (a torchrun rank does not skip a round yet)")
         if self.availability.deadline_ms > 0 and self.cost.compute_ms is None and not self.availability.silo_compute_ms:
             raise ConfigError("federation.availability.deadline_ms drops silos by their compute time: set "
                               "federation.cost.compute_ms or federation.availability.silo_compute_ms, so that a run "

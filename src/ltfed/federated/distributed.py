@@ -29,6 +29,20 @@ Randomness: batches come from each silo's own numpy stream, as in the simulator;
 one global torch RNG in silo order, so the two transports end with identical parameters only
 without dropout (`model.fusion.dropout = 0`; the equivalence test uses that).
 
+Absent and vanished silos: a silo the round protocol plans absent (participation, availability, a
+deadline over the cycle-time model's stragglers) skips its local steps and its row of A_t is e_i, as in
+the simulator. With `federation.transport.drop_silent = true` a rank that vanishes (exits, is killed,
+hangs or lags) is dropped instead of ending the run: each round every rank posts its loss in the
+rendezvous store once its local steps are done (`roll_call`); rank 0 waits up to `timeout_s` for the
+others and posts whom it heard; the round then mixes over those (`RoundProtocol.restrict`: the ring
+re-formed around the missing, other overlays renormalised) and a dropped rank stays out for the rest of
+the run (later rounds, later models and their collectives run over the others, `Peer.members`). A rank
+that learns it was dropped stops with a TransportError; one that vanishes during the exchange itself
+is left out by the silos that miss its buffer (they renormalise their row) and dropped at the next roll
+call. Rank 0 is the coordinator (and, launched without torchrun, hosts the store): it must stay. Note
+that torchrun stops every rank of a machine when one of them fails: ranks survive a peer on another
+machine (one torchrun per machine), not a sibling.
+
 Resume: every `federation.monitor.checkpoint_every` rounds each rank saves its own state (its newest
 two are kept); `run_dfl_rank(resume=True)` has the ranks agree on the newest round all of them
 saved and continue from it, to the parameters of an uninterrupted run.
@@ -46,7 +60,9 @@ import hashlib
 import ipaddress
 import json
 import os
+import math
 import re
+import sys
 import time
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -61,10 +77,11 @@ from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import CheckpointError, ConfigError, TransportError
-from ltfed.federated.algorithms import FlatSpec, flatten, mix_one, unflatten
+from ltfed.federated.algorithms import FlatSpec, flatten, mask_consensus, mix_one, unflatten
 from ltfed.federated.config import FederationConfig, TransportConfig
+from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.engines import LoopEngine
-from ltfed.federated.rounds import Mixing, RoundProtocol
+from ltfed.federated.rounds import Mixing, RoundPlan, RoundProtocol
 from ltfed.federated.silo import silo_stream, statistics_from_moments, steering_moments
 from ltfed.federated.state import restore_federation_state, save_federation_state
 from ltfed.models.steering import SteeringModel
@@ -86,6 +103,14 @@ class Peer:
     backend: str
     device: torch.device  # where buffers travel: cpu (gloo) or this rank's GPU (nccl)
     timeout_s: float
+    members: tuple[int, ...] = ()  # the ranks still in the federation (all but those dropped, `drop_silent`)
+    group: object | None = None  # their process group for collectives (None: the default group, every rank)
+
+
+# Ranks this process's federation dropped (`federation.transport.drop_silent`): every later round, model
+# and collective runs over the others. Rank 0's roll calls keep the members agreeing on it.
+_DROPPED: set[int] = set()
+_GROUPS: dict[tuple[int, ...], object] = {}
 
 
 def launched_rank() -> int | None:
@@ -133,7 +158,14 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
     if backend == "nccl":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
-    return Peer(rank, world, backend, device, transport.timeout_s)
+    members = tuple(r for r in range(world) if r not in _DROPPED)
+    group = None
+    if len(members) < world:  # only the members create it (the dropped ones may be gone)
+        if members not in _GROUPS:
+            _GROUPS[members] = dist.new_group(list(members), timeout=timedelta(seconds=transport.timeout_s),
+                                              use_local_synchronization=True)
+        group = _GROUPS[members]
+    return Peer(rank, world, backend, device, transport.timeout_s, members, group)
 
 
 def is_loopback(address: str) -> bool:
@@ -157,9 +189,11 @@ def check_rendezvous_address(address: str, transport: TransportConfig) -> None:
 
 
 def shutdown() -> None:
-    """Leave the process group, if joined."""
+    """Leave the process group, if joined (and forget the ranks dropped from it)."""
     if dist.is_initialized():
         dist.destroy_process_group()
+    _DROPPED.clear()
+    _GROUPS.clear()
 
 
 def _first_line(error: BaseException) -> str:
@@ -210,34 +244,80 @@ def gossip_bytes(A: Tensor | np.ndarray, silo: int, numel: int, element_size: in
 # --------------------------------------------------------------------------- communication
 
 
-def exchange(peer: Peer, flat: Tensor, sources: list[int], targets: list[int], what: str) -> dict[int, Tensor]:
-    """Send `flat (P,)` to every target and receive one `(P,)` buffer from every source (on the CPU)."""
+def exchange(peer: Peer, flat: Tensor, sources: list[int], targets: list[int], what: str, *,
+             tolerant: bool = False) -> dict[int, Tensor]:
+    """Send `flat (P,)` to every target and receive one `(P,)` buffer from every source (on the CPU).
+
+    tolerant: a peer that fails (exited, timed out) is left out instead of raising: the result then lacks
+    its buffer, and a send to it is given up."""
     buffer = flat.detach().to(peer.device).contiguous()
     received = {j: torch.empty_like(buffer) for j in sources}
+    failed: set[int] = set()
     with _guard(peer, f"{what}: exchanging with silos {sorted(set(sources) | set(targets))}"):
-        works = [dist.isend(buffer, dst=k) for k in targets] + [dist.irecv(t, src=j) for j, t in received.items()]
-        for work in works:
-            work.wait(timedelta(seconds=peer.timeout_s))
-    return {j: t.cpu() for j, t in received.items()}
+        works = ([(k, dist.isend(buffer, dst=k)) for k in targets]
+                 + [(j, dist.irecv(t, src=j)) for j, t in received.items()])
+        for other, work in works:
+            try:
+                work.wait(timedelta(seconds=peer.timeout_s))
+            except RuntimeError:
+                if not tolerant:
+                    raise
+                failed.add(other)
+    return {j: t.cpu() for j, t in received.items() if j not in failed}
+
+
+def roll_call(peer: Peer, key: str, value: float) -> dict[int, float]:
+    """Who of `peer.members` is still in the federation, by rank 0's count, with the `value` each posted.
+
+    Every member posts `value` (its round's loss) under `key` in the rendezvous store; rank 0 waits up
+    to `timeout_s` for the others, then posts whom it heard; the others wait for that answer (up to twice
+    `timeout_s`: rank 0 may still be training). Returns rank -> value of the ranks heard, the same on every
+    rank that reads it."""
+    store = dist.distributed_c10d._get_default_store()  # torch's rendezvous store (no public getter)
+    with _guard(peer, f"{key}: roll call"):
+        store.set(f"{key}/{peer.rank}", json.dumps(value))
+        if peer.rank != 0:
+            store.wait([f"{key}/heard"], timedelta(seconds=2 * peer.timeout_s))
+            return {int(r): v for r, v in json.loads(store.get(f"{key}/heard")).items()}
+        deadline = time.monotonic() + peer.timeout_s
+        heard: dict[int, float] = {}
+        for rank in peer.members:
+            try:
+                store.wait([f"{key}/{rank}"], timedelta(seconds=max(deadline - time.monotonic(), 1e-3)))
+            except RuntimeError:  # DistStoreError: not posted in time
+                continue
+            heard[rank] = json.loads(store.get(f"{key}/{rank}"))
+        store.set(f"{key}/heard", json.dumps(heard))
+    return heard
+
+
+def forget_roll_call(peer: Peer, key: str) -> None:
+    """Rank 0 deletes an old roll call's keys from the store (every member has read it long since)."""
+    if peer.rank == 0:
+        store = dist.distributed_c10d._get_default_store()
+        for name in [f"{key}/{rank}" for rank in range(peer.world_size)] + [f"{key}/heard"]:
+            store.delete_key(name)
 
 
 def all_reduce(peer: Peer, tensor: Tensor, op: dist.ReduceOp.RedOpType, what: str) -> Tensor:
     """`tensor` reduced over every rank (a new CPU tensor)."""
     work = tensor.detach().clone().to(peer.device)
     with _guard(peer, what):
-        dist.all_reduce(work, op=op)
+        dist.all_reduce(work, op=op, group=peer.group)
     return work.cpu()
 
 
 def global_average(peer: Peer, state: dict[str, Tensor], what: str) -> tuple[dict[str, Tensor], float]:
-    """(the silos' average state dict, the consensus distance (1/S) Σ_i ||θ_i − θ̄||²) on every rank.
+    """(the silos' average state dict, the consensus distance (1/S) Σ_i ||θ_i − θ̄||²) on every rank,
+    over `peer.members` (every silo, unless some were dropped).
 
     Floating-point entries are averaged with equal weights, integer entries take the maximum over
     silos: `fedavg` and `consensus_distance` of the stacked state, computed by all-reduces."""
     flat, spec = silo_buffer(state)
-    mean = all_reduce(peer, flat, dist.ReduceOp.SUM, what) / peer.world_size
+    count = len(peer.members) or peer.world_size
+    mean = all_reduce(peer, flat, dist.ReduceOp.SUM, what) / count
     own = ((flat.double() - mean.double()) ** 2).sum().reshape(1)
-    distance = float(all_reduce(peer, own, dist.ReduceOp.SUM, what)[0]) / peer.world_size
+    distance = float(all_reduce(peer, own, dist.ReduceOp.SUM, what)[0]) / count
     kept = {name: all_reduce(peer, value[0], dist.ReduceOp.MAX, what).unsqueeze(0) for name, value in spec.kept.items()}
     return load_buffer(mean, FlatSpec(spec.fields, kept, spec.names)), distance
 
@@ -310,6 +390,34 @@ def rank0_says(transport: TransportConfig, n_silos: int, flag: bool, what: str) 
 
 # --------------------------------------------------------------------------- one rank's rounds
 
+# a roll call's keys stay in the store this many rounds, for a lagging rank to learn it was dropped
+ROLL_CALLS_KEPT = 10
+
+
+def _after_roll_call(peer: Peer, protocol: RoundProtocol, plan: RoundPlan, label: str,
+                     loss: float) -> tuple[RoundPlan, Peer, list[float]]:
+    """`drop_silent`'s step between local steps and mixing: (the plan over the ranks heard, the peer over
+    them, every silo's loss (NaN: not heard)). Raises TransportError on a rank that was not heard."""
+    key = f"ltfed/{label}/round{plan.number}"
+    heard = roll_call(peer, key, loss)
+    if peer.rank not in heard:
+        raise TransportError(f"rank {peer.rank}: dropped from the federation in round {plan.number}: rank 0 did not "
+                             f"hear from it within federation.transport.timeout_s = {peer.timeout_s:g} s "
+                             f"(federation.transport.drop_silent = true); the other ranks go on without it")
+    gone = sorted(set(peer.members) - set(heard))
+    if gone:
+        _DROPPED.update(gone)
+        if peer.rank == 0:
+            print(f"round {plan.number}: dropped rank(s) {gone}: not heard within federation.transport.timeout_s = "
+                  f"{peer.timeout_s:g} s; {len(heard)} silos go on", file=sys.stderr, flush=True)
+        peer = connect(protocol.fed.transport, peer.world_size)
+    if plan.number > ROLL_CALLS_KEPT:
+        forget_roll_call(peer, f"ltfed/{label}/round{plan.number - ROLL_CALLS_KEPT}")
+    up = torch.zeros(peer.world_size, dtype=torch.bool)
+    up[list(heard)] = True
+    return protocol.restrict(plan, up), peer, [heard.get(r, math.nan) for r in range(peer.world_size)]
+
+
 
 @dataclass
 class RankResult:
@@ -326,8 +434,8 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
                  fed: FederationConfig, train: TrainConfig, *, mixing: Mixing, features: np.ndarray | None = None,
                  test_features: np.ndarray | None = None, progress: bool = True,
                  log: Callable[[dict], None] | None = None, data_key: str = "", state_dir: Path | None = None,
-                 label: str = "model", resume: bool = False,
-                 on_start: Callable[[int], None] | None = None) -> RankResult:
+                 label: str = "model", resume: bool = False, on_start: Callable[[int], None] | None = None,
+                 stragglers: Stragglers | None = None) -> RankResult:
     """This rank's silo of `run_federation`'s DFL, exchanging with the other ranks each round.
 
     silo: this rank's own recording (rank = silo index); test: where given (rank 0), the global
@@ -342,10 +450,14 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     all saved (`agreed_round`), restore it and go on to exactly the parameters of an uninterrupted run.
     on_start(round): called once every rank has joined and they agreed on the rounds already done (0 for a
     new run): rank 0 then drops its log lines after that round, the others write what they keep.
+    stragglers: the silos' round times a deadline checks (`federation.availability.deadline_ms`), as in
+    `run_federation`. With `federation.transport.drop_silent` a rank not heard within `timeout_s` of rank 0
+    is dropped (module docstring); the log entries then count the silos `present`.
     """
     n = mixing.matrix.shape[0] if mixing.matrix is not None else (
         dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
-    protocol = RoundProtocol(fed, train, n, mixing=mixing)  # checks A's shape; its rng: the same on every rank
+    # checks A's shape; its rng: the same on every rank
+    protocol = RoundProtocol(fed, train, n, mixing=mixing, stragglers=stragglers)
     peer = connect(fed.transport, n)
     rank = peer.rank
     torch.manual_seed(_torch_seed(fed.seed, rank))
@@ -359,7 +471,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     check_same_run(peer, fed, train, template, data_key)
     if mixing.matrix is not None:  # every rank mixes with rank 0's A (the protocol's own copy)
         with _guard(peer, "broadcasting the consensus matrix"):
-            dist.broadcast(protocol.mixing.matrix, src=0)
+            dist.broadcast(protocol.mixing.matrix, src=0, group=peer.group)
     streams = [silo_stream(silo, train, template, fed.seed, rank, features)]
     engine = LoopEngine(template, streams, train)
     global_model = copy.deepcopy(template)
@@ -376,20 +488,35 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
             restore_federation_state(path, engine, protocol.rng, streams, fed, None)
     if on_start:
         on_start(start_round)
+    drop = fed.transport.drop_silent
     for round_index in tqdm(range(start_round, protocol.rounds), desc=f"dfl rounds (rank {rank})",
                             disable=not progress, initial=start_round, total=protocol.rounds):
         started = time.perf_counter()
         plan = protocol.plan(round_index)
         what = f"round {plan.number}"
-        loss = engine.local_steps(fed.local_steps, plan.lr, None)[0]
+        trains = plan.trains is None or bool(plan.trains[rank])  # an absent silo keeps its model
+        loss = engine.local_steps(fed.local_steps, plan.lr, None)[0] if trains else math.nan
         flat, spec = silo_buffer(engine.models[0].state_dict())
+        if drop:
+            plan, peer, losses = _after_roll_call(peer, protocol, plan, label, loss)
         sources, targets = neighbours(plan.matrix, rank)
-        received = exchange(peer, flat, sources, targets, what)
-        engine.models[0].load_state_dict(load_buffer(mix_one({rank: flat, **received}, plan.matrix[rank]), spec))
+        received = exchange(peer, flat, sources, targets, what, tolerant=drop)
+        weights = plan.matrix[rank]
+        if len(received) < len(sources):  # a peer vanished mid-exchange: mix over the buffers that came
+            arrived = torch.ones(n, dtype=torch.bool)
+            arrived[sorted(set(sources) - set(received))] = False
+            weights = mask_consensus(plan.matrix, arrived)[rank]
+        engine.models[0].load_state_dict(load_buffer(mix_one({rank: flat, **received}, weights), spec))
         sent = len(targets) * flat.numel() * flat.element_size()
         result.bytes_sent.append(sent)
-        totals = all_reduce(peer, torch.tensor([loss, float(sent)], dtype=torch.float64), dist.ReduceOp.SUM, what)
-        metrics: dict[str, float] = {"bytes_sent": float(totals[1]) / n}
+        if drop:  # every rank knows A_t and who is in: the traffic needs no reduction
+            total_sent = sum(gossip_bytes(plan.matrix, r, flat.numel(), flat.element_size()) for r in peer.members)
+        else:
+            totals = all_reduce(peer, torch.tensor([loss if trains else 0.0, float(trains), float(sent)],
+                                                   dtype=torch.float64), dist.ReduceOp.SUM, what)
+            losses = [float(totals[0]) / float(totals[1])] if totals[1] else []
+            total_sent = float(totals[2])
+        metrics: dict[str, float] = {"bytes_sent": total_sent / n}
         if plan.evaluates:
             average, metrics["consensus_distance"] = global_average(peer, engine.models[0].state_dict(),
                                                                     f"{what}: averaging")
@@ -397,7 +524,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
             if test is not None:
                 evaluation = evaluate(global_model, test, features=test_features)
                 metrics.update(test_rmse=evaluation.rmse, test_mae=evaluation.mae)
-        entry = protocol.entry(plan, [float(totals[0]) / n], started, **metrics)
+        entry = protocol.entry(plan, losses, started, **metrics)
         result.round_seconds.append(entry["seconds"])
         if log:
             log(entry)

@@ -18,6 +18,7 @@ Flower (`ltfed.federated.flower.app`: the server combines the replies).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -137,6 +138,7 @@ class RoundPlan:
     matrix: Tensor | None = None  # DFL: A_t (S, S) float64 over the present silos, the consensus matrix mixed with
     present: Tensor | None = None  # (S,) bool: the silos taking part (λ, up, on time); None: every silo
     round_ms: float | None = None  # under a deadline: this round's simulated length (ms)
+    drawn: Tensor | None = None  # DFL: A_t (S, S) before its restriction to the present (`RoundProtocol.restrict`)
 
     @property
     def number(self) -> int:
@@ -201,11 +203,22 @@ class RoundProtocol:
             answered = chosen if present is None else present
             return RoundPlan(round_index, lr, evaluates, participation=answered, present=present, round_ms=round_ms)
         chosen = draw_participation(self.rng, self.n_silos, fed.participation) if fed.participation < 1 else None
-        matrix = self.mixing.for_round(round_index, self.rng)
+        drawn = self.mixing.for_round(round_index, self.rng)
         present, round_ms = self._present(round_index, chosen)
-        if present is not None:
-            matrix = self.mixing.over_present(matrix, present)
-        return RoundPlan(round_index, lr, evaluates, matrix=matrix, present=present, round_ms=round_ms)
+        matrix = drawn if present is None else self.mixing.over_present(drawn, present)
+        return RoundPlan(round_index, lr, evaluates, matrix=matrix, present=present, round_ms=round_ms, drawn=drawn)
+
+    def restrict(self, plan: RoundPlan, up: Tensor) -> RoundPlan:
+        """DFL's `plan` with the silos not `up` (S,) bool also absent: a transport that lost a silo during the
+        round (a torchrun rank that vanished) mixes over the rest, as if the plan had drawn it absent. Draws
+        nothing; `plan` itself when every silo is up."""
+        if plan.drawn is None:
+            raise ValueError("RoundProtocol.restrict takes a DFL plan (one with a consensus matrix)")
+        up = torch.as_tensor(up, dtype=torch.bool)
+        if bool(up.all()):
+            return plan
+        present = up if plan.present is None else plan.present & up
+        return dataclasses.replace(plan, present=present, matrix=self.mixing.over_present(plan.drawn, present))
 
     @property
     def drops_silos(self) -> bool:

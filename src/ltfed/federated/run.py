@@ -163,7 +163,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                               data_key=splits.train.content_key(),
                               state_dir=rank_states_dir(state_path) if state_path is not None else None,
                               label=state_path.name.removesuffix(STATE_SUFFIX) if state_path is not None else "model",
-                              resume=resume, on_start=on_start)
+                              resume=resume, on_start=on_start, stragglers=stragglers)
         global_model = result.global_model
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
