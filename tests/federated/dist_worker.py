@@ -2,7 +2,7 @@
 
 `python dist_worker.py OUT [--fail-rank R [--hang-seconds S]] [--other-data-rank R]
 [--state DIR [--resume]] [--kill-rank R --kill-after-round N] [--drop-silent] [--availability P | --trace CSV]
-[--linger S]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
+[--linger S] [--again]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
 MASTER_PORT set): trains this rank's silo of `inputs(world)` and writes `OUT/rank<R>.safetensors`
 (its silo's final state), rank 0 also `OUT/global.safetensors` and `OUT/log.json`. The first thing
 it writes is `OUT/pid<R>`, so the test can kill every process it started, whatever happens.
@@ -55,6 +55,7 @@ def main() -> int:
     parser.add_argument("--availability", type=float, default=1.0)
     parser.add_argument("--trace", default="")
     parser.add_argument("--linger", type=float, default=0.0, help="rank 0 (the store) stays this long at the end")
+    parser.add_argument("--again", action="store_true", help="then train a second model (rank 0: OUT/log2.json)")
     parser.add_argument("--timeout", type=float, default=30.0)
     parser.add_argument("--other-data-rank", type=int, default=None, help="this rank claims to read other data")
     parser.add_argument("--rounds", type=int, default=ROUNDS)
@@ -96,6 +97,13 @@ def main() -> int:
         save_file({k: v.contiguous() for k, v in result.global_model.state_dict().items()},
                   str(args.out / "global.safetensors"))
         (args.out / "log.json").write_text(json.dumps(log))
+    if args.again:  # a second model in the same process group (after a drop: over the ranks left)
+        log.clear()
+        run_dfl_rank(template, silos[rank], None, fed, train, mixing=mixing, progress=False, log=log.append,
+                     data_key=data_key, label="second")
+        if rank == 0:
+            (args.out / "log2.json").write_text(json.dumps(log))
+    if rank == 0:
         time.sleep(args.linger)
     shutdown()
     return 0

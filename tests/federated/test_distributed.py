@@ -304,9 +304,10 @@ def test_torchrun_ranks_with_silos_absent_end_with_the_simulators_parameters(tmp
 def test_a_rank_killed_mid_run_is_dropped_and_the_others_end_as_the_simulator_without_it(tmp_path):
     """drop_silent, 4 ranks, 4 rounds: rank 2 SIGKILLs itself after round 2. The others drop it at round 3
     (within the 3 s timeout), finish, and end with the parameters of the simulator whose trace has silo 2
-    down from round 3; the global model is the average of the three left."""
+    down from round 3; the global model is the average of the three left; a second model then trains over
+    the three from its start."""
     results = _launch_ranks(tmp_path / "ranks", 4, "--drop-silent", "--timeout", "3", "--rounds", "4",
-                            "--kill-rank", "2", "--kill-after-round", "2")
+                            "--kill-rank", "2", "--kill-after-round", "2", "--again")
     assert results[2][0] == -signal.SIGKILL
     for rank in (0, 1, 3):
         assert results[rank][0] == 0, results[rank][1][-3000:]
@@ -324,6 +325,7 @@ def test_a_rank_killed_mid_run_is_dropped_and_the_others_end_as_the_simulator_wi
     log = json.loads((tmp_path / "ranks" / "log.json").read_text())
     assert [e["round"] for e in log] == [1, 2, 3, 4]
     assert [e.get("present") for e in log] == [None, None, 3, 3]
+    assert [e["present"] for e in json.loads((tmp_path / "ranks" / "log2.json").read_text())] == [3, 3, 3, 3]
 
 
 def test_a_lagging_rank_is_dropped_and_told_so_while_the_others_finish(tmp_path):
