@@ -133,15 +133,20 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         state_path = federation_state_path(run_dir, label)
         distributed = run.federation.transport.kind == "distributed"  # its ranks' states: `rank_states_dir`
 
-        def keep_rounds_until(done: int) -> None:
+        def keep_rounds_until(done: int) -> float:
+            """Drop the log lines after round `done`; the simulated time that round ended at (0: none logged)."""
             keep_log_lines(metrics_path, lambda e: e.get("model") != label or e.get("round", 0) <= done)
+            last = [e for e in read_jsonl(metrics_path) if e.get("model") == label and e.get("round") == done] \
+                if metrics_path.is_file() else []
+            return float(last[-1].get("simulated_ms", 0.0)) if last else 0.0
 
         resume_here = resume and (distributed or state_path.is_file())
+        simulated_ms = 0.0
         if resume_here and not distributed:
-            keep_rounds_until(read_federation_state(state_path)[0]["completed_rounds"])
+            simulated_ms = keep_rounds_until(read_federation_state(state_path)[0]["completed_rounds"])
         model, federated = train_federated(model, run.federation, run.train, splits, cache_dir=run.data.cache_dir,
                                            progress=progress, log=log, state_path=state_path, resume=resume_here,
-                                           on_start=keep_rounds_until)
+                                           simulated_ms=simulated_ms, on_start=keep_rounds_until)
         extra.update(federated)
     seconds = time.perf_counter() - started
     evaluations = {mode: evaluate(model, splits.test, history_mode=mode, progress=progress) for mode in HISTORY_MODES}

@@ -61,13 +61,15 @@ class Killed(Exception):
 
 @pytest.mark.slow
 def test_train_resume_continues_a_killed_run_to_the_uninterrupted_result(tmp_path, monkeypatch):
-    """The process dies right after saving its state at round 2 of 4; `--resume` finishes the job."""
+    """The process dies right after saving its state at round 2 of 4; `--resume` finishes the job (under a
+    deadline: its log's simulated time goes on from round 2's)."""
     from safetensors.torch import load_file
 
     import ltfed.federated.simulator as simulator
 
     args = ("--scenario", "dfl", "--topology", "synthetic:3", "--rounds", "4", "--local-steps", "2",
-            "--set", "federation.monitor.checkpoint_every=2")
+            "--set", "federation.monitor.checkpoint_every=2", "--set", "federation.availability.deadline_ms=40",
+            "--set", "federation.cost.compute_ms=20", "--set", "federation.availability.compute_spread=0.5")
     code, _, reference_dir = train(tmp_path / "reference", *args)
     assert code == 0
 
@@ -92,8 +94,10 @@ def test_train_resume_continues_a_killed_run_to_the_uninterrupted_result(tmp_pat
     assert reference.keys() == resumed.keys()
     for name in reference:
         assert torch.equal(reference[name], resumed[name]), name
-    rounds = [json.loads(line)["round"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert rounds == [1, 2, 3, 4]  # the log holds each round once
+    rounds = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rounds] == [1, 2, 3, 4]  # the log holds each round once
+    expected = [json.loads(line)["simulated_ms"] for line in (reference_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["simulated_ms"] for r in rounds] == pytest.approx(expected)
 
 
 @pytest.mark.slow

@@ -91,15 +91,17 @@ def rank_states_dir(state_path: Path) -> Path:
 
 def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainConfig, splits: Splits, *,
                     cache_dir: str, progress: bool = True, log: Callable[[dict], None] | None = None,
-                    state_path: Path | None = None, resume: bool = False,
-                    on_start: Callable[[int], None] | None = None) -> tuple[SteeringModel, dict[str, Any]]:
+                    state_path: Path | None = None, resume: bool = False, simulated_ms: float = 0.0,
+                    on_start: Callable[[int], float | None] | None = None) -> tuple[SteeringModel, dict[str, Any]]:
     """Train `model` federated per `fed` on `splits.train` (`train`: the centralised recipe, which
     `silo_train_config` shares out); test on `splits.test`, select on `splits.val`.
 
     A frozen backbone's features are computed once per silo (cached under `cache_dir`) and the
     silos train on them; state_path/resume: see `run_federation`. On torch.distributed each rank saves
     its own states in `rank_states_dir(state_path)` instead, and on_start(round) is called once the ranks
-    have joined and agreed on the rounds already done (`run_dfl_rank`)."""
+    have joined and agreed on the rounds already done (`run_dfl_rank`). simulated_ms: under a deadline, the
+    simulated time of the rounds a resumed run already did (on torch.distributed: what on_start returns), so
+    that the log's `simulated_ms` goes on from it."""
     topology = load_topology(fed.topology)
     if fed.availability.trace:  # a bad trace fails before any data work
         read_availability_trace(fed.availability.trace, topology.n_nodes)
@@ -139,7 +141,12 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     overlay = build_overlay("star" if fed.scenario == "sfl" else fed.overlay, topology, timing)
     cycle_ms = cycle_time_ms(topology, overlay, timing, seed=fed.seed)
     stragglers = silo_stragglers(fed, topology, overlay, timing)
-    elapsed_ms = [0.0]  # under a deadline: the rounds' own lengths, summed since this (re)start
+    elapsed_ms = [simulated_ms]  # under a deadline: the rounds' own lengths, summed since the first round
+
+    def joined(done: int) -> None:
+        resumed_ms = on_start(done) if on_start else None
+        if resumed_ms is not None:
+            elapsed_ms[0] = resumed_ms
 
     def log_round(entry: dict) -> None:
         if "round_ms" in entry:
@@ -163,7 +170,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                               data_key=splits.train.content_key(),
                               state_dir=rank_states_dir(state_path) if state_path is not None else None,
                               label=state_path.name.removesuffix(STATE_SUFFIX) if state_path is not None else "model",
-                              resume=resume, on_start=on_start, stragglers=stragglers)
+                              resume=resume, on_start=joined, stragglers=stragglers)
         global_model = result.global_model
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
