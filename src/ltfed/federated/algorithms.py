@@ -20,6 +20,11 @@ Integer (and bool) entries, e.g. BatchNorm's `num_batches_tracked`, are counters
 they are never averaged or mixed. `mix` keeps each silo's own value; `fedavg` takes the maximum
 over the participating silos (the most-trained counter, which is what a restarted BatchNorm
 would use for its momentum schedule).
+
+Devices: every function works on the device its stacked tensors are on (the CPU or one GPU) and returns
+its result there; the small control tensors (weights, participation, consensus matrices: float64 or
+bool on the CPU) are moved and cast where they meet the parameters. The stacked optimisers keep their
+buffers on the parameters' device, and Adam's per-silo step counters on the CPU, as torch.optim does.
 """
 
 from __future__ import annotations
@@ -136,7 +141,7 @@ def flatten(stacked: StackedState) -> tuple[Tensor, FlatSpec]:
             dtype = torch.promote_types(dtype, column.dtype)
         flat = torch.cat([column.to(dtype) for column in columns], dim=1)
     else:
-        flat = torch.zeros(n, 0)
+        flat = torch.zeros(n, 0, device=next(iter(stacked.values())).device if stacked else None)
     return flat, FlatSpec(tuple(fields), kept, tuple(stacked))
 
 
@@ -188,9 +193,9 @@ def fedavg(stacked: StackedState, weights: Tensor | None = None,
     c = c[index]
     out = {}
     for name, value in stacked.items():
-        chosen = value[index]
+        chosen = value[index.to(value.device)]
         if _is_mixable(value):
-            out[name] = torch.tensordot(c.to(value.dtype), chosen, dims=1)  # (k,) · (k, *shape)
+            out[name] = torch.tensordot(c.to(dtype=value.dtype, device=value.device), chosen, dims=1)  # (k,)·(k, ...)
         else:
             out[name] = chosen.amax(dim=0)
     return out
@@ -215,7 +220,7 @@ def robust_average(stacked: StackedState, participation: Tensor | None = None, *
         raise ValueError(f"trim_fraction {trim_fraction} drops every one of the {k} silos")
     out = {}
     for name, value in stacked.items():
-        chosen = value[index]
+        chosen = value[index.to(value.device)]
         if not _is_mixable(value):
             out[name] = chosen.amax(dim=0)
         elif method == "median":
@@ -281,7 +286,8 @@ def fedprox_penalty(params: dict[str, Tensor], global_params: dict[str, Tensor],
     silo i's parameters is silo i's own `fedprox_gradient`.
     """
     terms = [((value - g) ** 2).sum() for _, value, g in _prox_pairs(params, global_params)]
-    total = torch.stack(terms).sum() if terms else torch.zeros(())
+    device = next(iter(params.values())).device if params else None
+    total = torch.stack(terms).sum() if terms else torch.zeros((), device=device)
     return 0.5 * mu * total
 
 
@@ -378,6 +384,11 @@ def consensus_distance(stacked: StackedState) -> float:
 # stacked optimisers: one torch.optim optimiser per silo, element-wise over (S, ...) tensors
 # ---------------------------------------------------------------------------------------------
 
+def _on(rows: Tensor, like: Tensor) -> Tensor:
+    """`rows` (k,) int64 on `like`'s device, to index its leading dimension."""
+    return rows.to(like.device)
+
+
 class StackedOptimizer:
     """Common state handling: `self.state[buffer][param_name] -> (S, *shape)` plus a step counter.
 
@@ -420,15 +431,16 @@ class StackedOptimizer:
         optimiser state are left exactly as they were, as if their own optimiser had not been called.
         """
         self.n_steps += 1
-        active = None if active is None else torch.as_tensor(active, dtype=torch.bool)
+        active = None if active is None else torch.as_tensor(active, dtype=torch.bool).cpu()
         idle = None if active is None or bool(active.all()) else ~active
         if idle is not None:
             for store in self.state.values():  # a counter saved shared by all silos (older states): one per silo
                 for name, value in store.items():
                     if value.dim() == 0 and name in params:
                         store[name] = value.repeat(params[name].shape[0])
-            kept_params = {name: param[idle].clone() for name, param in params.items()}
-            kept_state = {kind: {name: value[idle].clone() for name, value in store.items()}
+            rows = torch.nonzero(idle).squeeze(1)  # (k,) the idle silos, indexed on each tensor's own device
+            kept_params = {name: param.index_select(0, _on(rows, param)) for name, param in params.items()}
+            kept_state = {kind: {name: value.index_select(0, _on(rows, value)) for name, value in store.items()}
                           for kind, store in self.state.items()}
         with torch.no_grad():
             for name, param in params.items():
@@ -438,10 +450,13 @@ class StackedOptimizer:
                 self._update(name, param, self._decayed(param, grad.detach()))
             if idle is not None:  # the idle silos' rows back; a buffer created by this step starts at 0 for them
                 for name, param in params.items():
-                    param[idle] = kept_params[name]
+                    param.index_copy_(0, _on(rows, param), kept_params[name])
                 for kind, store in self.state.items():
                     for name, value in store.items():
-                        value[idle] = kept_state[kind][name] if name in kept_state[kind] else 0
+                        if name in kept_state[kind]:
+                            value.index_copy_(0, _on(rows, value), kept_state[kind][name])
+                        else:
+                            value.index_fill_(0, _on(rows, value), 0)
 
     def _update(self, name: str, param: Tensor, grad: Tensor) -> None:
         raise NotImplementedError
@@ -459,8 +474,16 @@ class StackedOptimizer:
             out.update({f"{kind}/{name}": value.clone() for name, value in store.items()})
         return out
 
+    def to(self, device: torch.device) -> None:
+        """Move the buffers to `device` (the parameters'); step counters stay on the CPU, as torch.optim's."""
+        for kind, store in self.state.items():
+            if kind != "step":
+                for name, value in store.items():
+                    store[name] = value.to(device)
+
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        """Restore what `state_dict()` returned; unknown keys raise ValueError naming them."""
+        """Restore what `state_dict()` returned (on the CPU, as saved: `to` moves it); unknown keys raise
+        ValueError naming them."""
         if "step" not in state:
             raise ValueError("optimiser state has no 'step' entry")
         restored: dict[str, dict[str, Tensor]] = {b: {} for b in self.buffers}
@@ -524,8 +547,8 @@ class StackedAdam(StackedOptimizer):
             shape = (-1, *[1] * (param.dim() - 1))
             bias1 = torch.tensor([1 - beta1 ** int(t) for t in steps], dtype=torch.float64).reshape(shape)
             bias2 = torch.tensor([(1 - beta2 ** int(t)) ** 0.5 for t in steps], dtype=torch.float64).reshape(shape)
-            step_size = (self._lr_for(param) / bias1).to(param.dtype)
-            denom = (exp_avg_sq.sqrt() / bias2.to(param.dtype)).add_(self.eps)
+            step_size = (self._lr_for(param) / bias1.to(param.device)).to(param.dtype)
+            denom = (exp_avg_sq.sqrt() / bias2.to(dtype=param.dtype, device=param.device)).add_(self.eps)
         param.sub_(step_size * exp_avg / denom)
 
     def _silo_steps(self, name: str, n_silos: int) -> Tensor:
