@@ -5,10 +5,22 @@
 is one clear error. Frames and labels are built on the CPU and copied to the device from pinned memory
 with non-blocking copies (`to_device`); results come back to the CPU for numpy.
 
-Determinism: on the CPU a seed gives bit-identical runs (the tests rely on it). On CUDA the same seed
-gives the same data, split, initialisation and batches, but some kernels (cuDNN convolutions, atomic
-adds) reorder floating-point sums, so parameters agree closely, not bit for bit, unless the user sets
-`torch.use_deterministic_algorithms(True)` (and CUBLAS_WORKSPACE_CONFIG=:4096:8) at a speed cost.
+Where each path runs: centralised training (CLL), evaluation and the frozen backbone's feature encoding
+on `resolve_device(train.device)`; so do the simulator's engines (the silos' stacked parameters, their
+optimiser state, the mixing and aggregation, the global model), and a Flower vehicle's local steps. A
+torch.distributed rank trains on `rank_device`: cuda:LOCAL_RANK, one GPU per local rank. What is shared
+or saved (checkpoints, federation and vehicle states, Flower messages) is copied to the CPU first, so
+it loads anywhere; the consensus matrices stay float64 on the CPU and are cast where they are applied.
+
+Determinism: on the CPU a seed gives bit-identical runs on every path (the tests rely on it: the same
+parameters whether `train.device` is cpu or auto on a machine without a GPU, and after a kill and
+resume). On CUDA the same seed gives the same data, split, initialisation, batches, silo draws and
+availability (all from numpy and CPU generators), but dropout draws from the CUDA generator (so a CUDA
+run's dropout masks are not the CPU run's), and some kernels (cuDNN convolutions, atomic adds, vmap's
+batched matmuls) reorder floating-point sums: a CUDA run agrees closely with the CPU run, not bit for bit,
+and two CUDA runs agree bit for bit only with `torch.use_deterministic_algorithms(True)` (and
+CUBLAS_WORKSPACE_CONFIG=:4096:8) at a speed cost. The federation states save the CUDA generator too, so
+a resumed CUDA run continues the same dropout stream.
 """
 
 from __future__ import annotations
@@ -50,6 +62,28 @@ def resolve_device(value: str, field: str = "train.device") -> torch.device:
         raise ConfigError(f"{field} = {value}: this machine has {torch.cuda.device_count()} CUDA device(s) "
                           f"(cuda:0 to cuda:{torch.cuda.device_count() - 1})")
     return device
+
+
+def rank_device(value: str, local_rank: int, local_world_size: int, field: str = "train.device") -> torch.device:
+    """The device a torch.distributed rank trains on: one GPU per local rank, cuda:LOCAL_RANK.
+
+    cpu: the CPU; auto: cuda:LOCAL_RANK when this machine has a GPU for every one of its
+    `local_world_size` ranks, else the CPU (every rank of the machine decides alike); cuda: cuda:LOCAL_RANK,
+    ConfigError (one line) when this rank's LOCAL_RANK has no GPU; cuda:N is refused (each rank's GPU is
+    its LOCAL_RANK's)."""
+    check_device_name(field, value)
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if value == "cpu" or (value == "auto" and (gpus == 0 or local_world_size > gpus or local_rank >= gpus)):
+        return torch.device("cpu")
+    if value not in ("auto", "cuda"):
+        raise ConfigError(f"{field} = {value}: on torch.distributed each rank trains on its own GPU, "
+                          f"cuda:LOCAL_RANK; set {field} = cuda (or auto)")
+    resolve_device(value, field)  # no CUDA at all: the usual line
+    if local_rank >= gpus:
+        raise ConfigError(f"{field} = {value}: this rank's LOCAL_RANK = {local_rank} has no GPU of its own (this "
+                          f"machine has {gpus}: cuda:0 to cuda:{gpus - 1}); start at most {gpus} rank(s) per machine "
+                          f"(torchrun --nproc-per-node {gpus}) or set {field} = cpu")
+    return torch.device("cuda", local_rank)
 
 
 def model_device(model: nn.Module) -> torch.device:

@@ -5,6 +5,11 @@
 `BatchedEngine` stacks all silos' parameters `(silos, ...)`, runs one vmap-ped forward/backward
 and element-wise optimisers over the stacked tensors; a test shows both end with the same
 parameters. Both satisfy `Engine`.
+
+Both run on the device of the template's parameters (`ltfed.devices.model_device`: the caller moves the
+template to `train.device`): the silos' modules or stacked parameters and their optimiser state live
+there, and each step's batches (built on the CPU by the silos' `BatchStream`s) are copied there from
+pinned memory without blocking (`ltfed.devices.to_device`). Losses come back to the CPU once per call.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad_and_value, vmap
 
 from ltfed.data.windows import RunBatch
+from ltfed.devices import model_device, to_device
 from ltfed.errors import ConfigError
 from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, fedprox_penalty,
                                         stack_states, unstack_state)
@@ -57,6 +63,7 @@ class LoopEngine:
         self.optimizers = [make_optimizer(train, [p for p in m.parameters() if p.requires_grad]) for m in self.models]
         self.streams = streams
         self.grad_clip = train.grad_clip
+        self.device = model_device(template)
 
     def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
         """`steps` optimiser steps on every (active) silo; each silo's mean loss (NaN: did not train)."""
@@ -71,14 +78,14 @@ class LoopEngine:
         params = [p for p in model.parameters() if p.requires_grad]
         losses = []
         for _ in range(steps):
-            loss = masked_mse(model, next(self.streams[silo]))
+            loss = masked_mse(model, next(self.streams[silo]).to(self.device))
             objective = loss
             if prox is not None:
                 own = {k: v for k, v in model.named_parameters() if v.requires_grad}
                 objective = loss + fedprox_penalty(own, {k: prox.anchor[k] for k in own}, prox.mu)
             gradient_step(optimizer, objective, params, self.grad_clip)
-            losses.append(loss.item())
-        return float(np.mean(losses))
+            losses.append(loss.detach())
+        return float(np.mean(torch.stack(losses).cpu().tolist()))  # one device sync per silo and call
 
     def stacked_state(self) -> StackedState:
         return stack_states([m.state_dict() for m in self.models])
@@ -147,6 +154,7 @@ class BatchedEngine:
         self.keys = list(state)
         self.streams = streams
         self.grad_clip = train.grad_clip
+        self.device = model_device(template)
         self.optimizer = _stacked_optimizer(train)
         self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
         self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0 if self.rollout else None),
@@ -185,13 +193,16 @@ class BatchedEngine:
         for _ in range(steps):
             drawn = {i: next(stream) for i, stream in enumerate(self.streams) if training[i]}
             batches = [drawn.get(i, drawn[stand_in]) for i in range(self.n_silos)]
-            tokens = torch.stack([b.tokens for b in batches]) if batches[0].tokens is not None else None
-            steering = torch.stack([b.steering_rad for b in batches])
-            valid = torch.stack([b.valid for b in batches])
-            targets = torch.stack([b.target_valid for b in batches])  # honours each silo's target mask
-            rollout = torch.stack([b.rollout for b in batches]) if self.rollout else None
+
+            def stacked(name: str) -> Tensor:  # (S, ...) on the engine's device, stacked on the CPU
+                return to_device(torch.stack([getattr(b, name) for b in batches]), self.device)
+
+            tokens = stacked("tokens") if batches[0].tokens is not None else None
+            steering, valid = stacked("steering_rad"), stacked("valid")
+            targets = stacked("target_valid")  # honours each silo's target mask
+            rollout = stacked("rollout") if self.rollout else None
             if tokens is None:  # a model that reads no frames: vmap needs a tensor, any will do
-                tokens = torch.zeros(len(batches), 1)
+                tokens = torch.zeros(len(batches), 1, device=self.device)
             grads, loss = self._chunked_grad(tokens, steering, valid, targets, rollout)
             if prox is not None:
                 for k in grads:
@@ -208,6 +219,7 @@ class BatchedEngine:
 
     def load_optimizer_state(self, flat: dict[str, Tensor]) -> None:
         self.optimizer.load_state_dict(flat)
+        self.optimizer.to(self.device)
 
     def stacked_state(self) -> StackedState:
         """name -> (S, *shape); the shared entries as broadcast views (no copies)."""

@@ -4,6 +4,10 @@ Per round the log holds the silos' training loss, the global model's test RMSE/M
 consensus distance and the simulated wall-clock (cycle time × rounds, Marfoq et al.'s model
 with the model's real size and a measured local step time; under `federation.availability.deadline_ms`
 the sum of the rounds' own lengths, `round_ms`, since the run (re)started).
+
+`train.device` decides where the silos train (`federation_device`: the simulator's device, or on
+torch.distributed this rank's GPU), where the frozen backbone's features are encoded and where the local
+step is timed; it is resolved before any data work, so a missing GPU is one line.
 """
 
 from __future__ import annotations
@@ -11,13 +15,16 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+import torch
 
 from ltfed.data.features import load_or_encode
+from ltfed.devices import model_device, rank_device, resolve_device
 from ltfed.errors import ConfigError
 from ltfed.data.splits import Splits
 from ltfed.federated.cycle_time import CycleTimeConfig, Stragglers, cycle_time_ms, silo_link_ms
@@ -34,17 +41,35 @@ from ltfed.models.steering import SteeringModel
 from ltfed.train.loop import TrainConfig, gradient_step, make_optimizer, masked_mse
 
 
-def measure_step_ms(model: SteeringModel, train: TrainConfig, data, features=None, repeats: int = 3) -> float:
-    """Wall-clock of one local optimiser step (forward, backward, update) on this machine (ms)."""
+def federation_device(train: TrainConfig, fed: FederationConfig) -> torch.device:
+    """Where this process's silos train: `train.device` (`resolve_device`), or on torch.distributed this
+    rank's own GPU (`rank_device`: cuda:LOCAL_RANK). ConfigError (one line) for a GPU this machine lacks."""
+    if fed.transport.kind == "distributed":
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        return rank_device(train.device, local_rank, int(os.environ.get("LOCAL_WORLD_SIZE", str(local_rank + 1))))
+    return resolve_device(train.device)
+
+
+def measure_step_ms(model: SteeringModel, train: TrainConfig, data, features=None, repeats: int = 3,
+                    device: torch.device | None = None) -> float:
+    """Wall-clock of one local optimiser step (forward, backward, update) on this machine (ms), on `device`
+    (None: the model's); a CUDA step is timed to its end (synchronised)."""
     probe = copy.deepcopy(model).train()  # a copy: the step must not touch the model about to be trained
+    if device is not None:
+        probe.to(device)
+    device = model_device(probe)
     params = [p for p in probe.parameters() if p.requires_grad]
     optimizer = make_optimizer(train, params)
     batches = BatchStream(data, train, probe.history_len, np.random.default_rng(0), probe.uses_images, features)
     times = []
     for i in range(repeats + 1):
-        batch = next(batches)
+        batch = next(batches).to(device)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         start = time.perf_counter()
         gradient_step(optimizer, masked_mse(probe, batch), params, train.grad_clip)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         if i:  # the first step warms up
             times.append((time.perf_counter() - start) * 1e3)
     return float(np.median(times))
@@ -102,6 +127,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     have joined and agreed on the rounds already done (`run_dfl_rank`). simulated_ms: under a deadline, the
     simulated time of the rounds a resumed run already did (on torch.distributed: what on_start returns), so
     that the log's `simulated_ms` goes on from it."""
+    device = federation_device(train, fed)  # a GPU this machine lacks: one line, before anything else
     topology = load_topology(fed.topology)
     if fed.availability.trace:  # a bad trace fails before any data work
         read_availability_trace(fed.availability.trace, topology.n_nodes)
@@ -128,15 +154,17 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     features = test_features = val_features = None
     validation = splits.val if splits.val.n_frames else None
     if model.uses_images and not model.encodes_while_training:
-        features = [load_or_encode(model, silo, cache_dir, progress=progress) if peer is None or i == own
+        encoder = model if device.type == "cpu" else copy.deepcopy(model).to(device)  # encodes on the device
+        features = [load_or_encode(encoder, silo, cache_dir, progress=progress) if peer is None or i == own
                     else None for i, silo in enumerate(silos)]
         if own == 0:
-            test_features = load_or_encode(model, splits.test, cache_dir, progress=progress)
+            test_features = load_or_encode(encoder, splits.test, cache_dir, progress=progress)
             if validation is not None and peer is None:
-                val_features = load_or_encode(model, validation, cache_dir, progress=progress)
+                val_features = load_or_encode(encoder, validation, cache_dir, progress=progress)
+        del encoder
     model_bits = fed.cost.model_bits or 32 * sum(p.numel() for p in model.parameters() if p.requires_grad)
-    step_ms = fed.cost.compute_ms if fed.cost.compute_ms is not None else measure_step_ms(model, train, silos[own],
-                                                                                 features[own] if features else None)
+    step_ms = fed.cost.compute_ms if fed.cost.compute_ms is not None else measure_step_ms(
+        model, train, silos[own], features[own] if features else None, device=device)
     timing = CycleTimeConfig(model_bits=model_bits, compute_ms=step_ms, local_steps=fed.local_steps)
     overlay = build_overlay("star" if fed.scenario == "sfl" else fed.overlay, topology, timing)
     cycle_ms = cycle_time_ms(topology, overlay, timing, seed=fed.seed)

@@ -7,6 +7,10 @@ on time; FedProx adds the proximal term to the local loss), DFL mixes every pres
 present overlay neighbours (DPASGD `eq:skipbatch_DFL`; an absent silo neither trains nor mixes).
 The evaluated global model is the silos' average (`eq:aggr_model`). This module only moves state
 between the engine and the protocol, and saves the resumable state (`ltfed.federated.state`).
+
+Everything of the rounds runs on `train.device` (`ltfed.devices.resolve_device`; a CUDA device this
+machine lacks is refused before any work): the engine's silos, the aggregation or mixing, the global
+model and its evaluation. The steering statistics and the closed-form fit are computed on the CPU first.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
+from ltfed.devices import resolve_device
 from ltfed.errors import CheckpointError
 from ltfed.federated.algorithms import consensus_distance, fedavg
 from ltfed.federated.config import FederationConfig
@@ -55,12 +60,17 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     selection: a `BestRound` to fill (the selected round and its validation RMSE) under "best_val".
     stragglers: the silos' round times, for `fed.availability.deadline_ms` (`ltfed.federated.run` builds them).
     Silos absent from a round (`RoundPlan.present`) do not train in DFL and are not averaged in SFL.
+    The rounds run on `train.device`, and so do `template` and the returned model; the features stay on
+    the CPU (numpy), each batch copied to the device.
     """
+    device = resolve_device(train.device)  # a missing CUDA device: one line, before any work
     weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
     protocol = RoundProtocol(fed, train, len(silo_data), mixing=mixing, weights=weights, stragglers=stragglers)
     torch.manual_seed(fed.seed)
+    template.cpu()  # the statistics and the least-squares moments are computed on the CPU
     template.set_steering_statistics(*federation_steering_statistics(silo_data))
     fit_closed_form(template, silo_data)  # from the silos' summed least-squares moments
+    template.to(device)
     streams = [silo_stream(data, train, template, fed.seed, i, features[i] if features is not None else None)
                for i, data in enumerate(silo_data)]
     engine = ENGINES[resolve_engine(fed, template)](template, streams, train)

@@ -1,6 +1,7 @@
 """A simulated federation's resumable state: ONE safetensors file, written atomically every
 `federation.monitor.checkpoint_every` rounds, from which a run continues to exactly the parameters of an
-uninterrupted one."""
+uninterrupted one. Tensors are saved from CPU copies whatever device the engine runs on (a state saved
+on a GPU resumes on the CPU and back); a CUDA engine's generator state is saved beside the CPU's."""
 
 from __future__ import annotations
 
@@ -28,12 +29,16 @@ def save_federation_state(path: Path, *, completed_rounds: int, engine: Engine, 
                           streams: list[BatchStream], fed: FederationConfig, best: BestRound | None = None) -> None:
     """Everything a run needs to continue bit-identically, in ONE safetensors file (one atomic rename):
     every silo's parameters and buffers, optimiser states, batch-stream and rng states, the round,
-    and the best validation round's global model so far."""
-    tensors = {f"model/{k}": v.contiguous() for k, v in engine.stacked_state().items()}
+    and the best validation round's global model so far; every tensor as a CPU copy."""
+    stacked = engine.stacked_state()
+    tensors = {f"model/{k}": _cpu(v) for k, v in stacked.items()}
     if best is not None and best.state is not None:
-        tensors.update({f"best/{k}": v.contiguous() for k, v in best.state.items()})
-    tensors.update({f"optim/{k}": v.contiguous() for k, v in engine.optimizer_state().items()})
+        tensors.update({f"best/{k}": _cpu(v) for k, v in best.state.items()})
+    tensors.update({f"optim/{k}": _cpu(v) for k, v in engine.optimizer_state().items()})
     tensors["rng/torch"] = torch.get_rng_state()
+    device = _state_device(stacked)
+    if device.type == "cuda":  # dropout on the GPU draws from its own generator
+        tensors["rng/cuda"] = torch.cuda.get_rng_state(device)
     meta = {"version": STATE_VERSION, "completed_rounds": completed_rounds, "rng": rng.bit_generator.state,
             "streams": [], "federation": dataclasses.asdict(fed),
             "best": None if best is None else {"round": best.round, "val_rmse": best.val_rmse}}
@@ -80,6 +85,9 @@ def restore_federation_state(path: Path, engine: Engine, rng: np.random.Generato
     engine.load_stacked({k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")})
     engine.load_optimizer_state({k.removeprefix("optim/"): v for k, v in tensors.items() if k.startswith("optim/")})
     torch.set_rng_state(tensors["rng/torch"])
+    device = _state_device(engine.stacked_state())
+    if device.type == "cuda" and "rng/cuda" in tensors:  # a state saved on the CPU: the CUDA generator as seeded
+        torch.cuda.set_rng_state(tensors["rng/cuda"], device)
     rng.bit_generator.state = meta["rng"]
     for i, stream in enumerate(streams):
         stream.load_state(meta["streams"][i], tensors[f"stream/{i}"].numpy())
@@ -87,6 +95,16 @@ def restore_federation_state(path: Path, engine: Engine, rng: np.random.Generato
         best.round, best.val_rmse = int(meta["best"]["round"]), float(meta["best"]["val_rmse"])
         best.state = {k.removeprefix("best/"): v for k, v in tensors.items() if k.startswith("best/")}
     return int(meta["completed_rounds"])
+
+
+def _cpu(tensor: Tensor) -> Tensor:
+    """A contiguous CPU copy (the tensor itself when it is one already), as safetensors saves it."""
+    return tensor.detach().cpu().contiguous()
+
+
+def _state_device(stacked: dict[str, Tensor]) -> torch.device:
+    """The device an engine's stacked state lives on (the CPU for an empty one)."""
+    return next(iter(stacked.values())).device if stacked else torch.device("cpu")
 
 
 def resumable_view(fed: FederationConfig) -> dict:
