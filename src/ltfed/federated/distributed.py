@@ -19,8 +19,11 @@ moving tensors:
 
 Launch: `torchrun` (or anything that sets RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT), one
 process per silo: the number of processes must equal the topology's node count. Backend gloo
-(CPU); `nccl` when asked for, or with `backend = auto` when every local rank has its own GPU (the
-buffers then travel on that GPU; training stays on the CPU). Every blocking operation is bounded
+(CPU); `nccl` when asked for, or with `backend = auto` when this local rank has its own GPU (the
+buffers then travel on that GPU). Training runs where `train.device` says (`ltfed.devices.rank_device`):
+the CPU, or with cuda (or auto on a machine with a GPU per local rank) this rank's GPU cuda:LOCAL_RANK,
+one GPU per local rank (a LOCAL_RANK without its own GPU is one ConfigError); the buffers exchanged and
+reduced come back to the training device. Every blocking operation is bounded
 by `federation.transport.timeout_s`: a rank that exits, hangs or never joins makes the others raise
 `TransportError` (a clear one-line error from the CLI), never hang.
 
@@ -76,6 +79,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
+from ltfed.devices import rank_device
 from ltfed.errors import CheckpointError, ConfigError, TransportError
 from ltfed.federated.algorithms import FlatSpec, flatten, mask_consensus, mix_one, unflatten
 from ltfed.federated.config import FederationConfig, TransportConfig
@@ -246,7 +250,7 @@ def gossip_bytes(A: Tensor | np.ndarray, silo: int, numel: int, element_size: in
 
 def exchange(peer: Peer, flat: Tensor, sources: list[int], targets: list[int], what: str, *,
              tolerant: bool = False) -> dict[int, Tensor]:
-    """Send `flat (P,)` to every target and receive one `(P,)` buffer from every source (on the CPU).
+    """Send `flat (P,)` to every target and receive one `(P,)` buffer from every source (on `flat`'s device).
 
     tolerant: a peer that fails (exited, timed out) is left out instead of raising: the result then lacks
     its buffer, and a send to it is given up."""
@@ -263,7 +267,7 @@ def exchange(peer: Peer, flat: Tensor, sources: list[int], targets: list[int], w
                 if not tolerant:
                     raise
                 failed.add(other)
-    return {j: t.cpu() for j, t in received.items() if j not in failed}
+    return {j: t.to(flat.device) for j, t in received.items() if j not in failed}
 
 
 def roll_call(peer: Peer, key: str, value: float) -> dict[int, float]:
@@ -300,11 +304,11 @@ def forget_roll_call(peer: Peer, key: str) -> None:
 
 
 def all_reduce(peer: Peer, tensor: Tensor, op: dist.ReduceOp.RedOpType, what: str) -> Tensor:
-    """`tensor` reduced over every rank (a new CPU tensor)."""
+    """`tensor` reduced over every rank (a new tensor on `tensor`'s device)."""
     work = tensor.detach().clone().to(peer.device)
     with _guard(peer, what):
         dist.all_reduce(work, op=op, group=peer.group)
-    return work.cpu()
+    return work.to(tensor.device)
 
 
 def global_average(peer: Peer, state: dict[str, Tensor], what: str) -> tuple[dict[str, Tensor], float]:
@@ -453,7 +457,11 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     stragglers: the silos' round times a deadline checks (`federation.availability.deadline_ms`), as in
     `run_federation`. With `federation.transport.drop_silent` a rank not heard within `timeout_s` of rank 0
     is dropped (module docstring); the log entries then count the silos `present`.
+    The silo trains on `rank_device(train.device, LOCAL_RANK, LOCAL_WORLD_SIZE)`, and the returned models
+    live there; the steering statistics and the least-squares fit are computed on the CPU first.
     """
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = rank_device(train.device, local_rank, int(os.environ.get("LOCAL_WORLD_SIZE", str(local_rank + 1))))
     n = mixing.matrix.shape[0] if mixing.matrix is not None else (
         dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
     # checks A's shape; its rng: the same on every rank
@@ -469,9 +477,12 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
         summed = all_reduce(peer, torch.cat([gram.flatten(), moment]), dist.ReduceOp.SUM, "least-squares moments")
         template.fit(summed[:gram.numel()].view_as(gram), summed[gram.numel():])
     check_same_run(peer, fed, train, template, data_key)
-    if mixing.matrix is not None:  # every rank mixes with rank 0's A (the protocol's own copy)
+    if mixing.matrix is not None:  # every rank mixes with rank 0's A (the protocol's own copy, on the CPU)
+        matrix = protocol.mixing.matrix.to(peer.device)  # nccl broadcasts GPU tensors only
         with _guard(peer, "broadcasting the consensus matrix"):
-            dist.broadcast(protocol.mixing.matrix, src=0, group=peer.group)
+            dist.broadcast(matrix, src=0, group=peer.group)
+        protocol.mixing.matrix.copy_(matrix)
+    template.to(device)  # after the statistics and the fit, which ran on the CPU
     streams = [silo_stream(silo, train, template, fed.seed, rank, features)]
     engine = LoopEngine(template, streams, train)
     global_model = copy.deepcopy(template)
