@@ -19,7 +19,8 @@ protocol's (`ltfed.federated.rounds`), as in the simulator's SFL:
   the simulator's `silo_stream`, `silo_train_config` and optimiser (`LoopEngine` with one silo),
   FedProx's anchor from `RoundProtocol.proximal`. A ClientApp is a fresh process per message, so
   the optimiser state and the batch stream's state travel in the node's `context.state` (kept by
-  the SuperNode across rounds).
+  the SuperNode across rounds). A vehicle trains on its `train.device` (a GPU it lacks is one
+  line); what it sends and keeps is copied to the CPU. The server aggregates and evaluates on the CPU.
 
 What the server trusts (`app`): a vehicle is admitted only when its SuperNode's public key is one of
 the run's `node-keys` (fingerprints of `node<i>.pub`, bound to silo i; run config
@@ -83,8 +84,8 @@ def pooled_rmse(squared_error_sums: list[float], counts: list[float]) -> float:
 
 def optimizer_arrays(flat: dict[str, Tensor]) -> dict[str, Tensor]:
     """`LoopEngine.optimizer_state()` (keys `silo0/<index>/<key>`) with 0-d tensors kept as (1,):
-    ready for an ArrayRecord; `optimizer_from_arrays` undoes it."""
-    return {k: v.detach().reshape(1) if v.dim() == 0 else v.detach() for k, v in flat.items()}
+    ready for an ArrayRecord (CPU copies); `optimizer_from_arrays` undoes it."""
+    return {k: v.detach().cpu().reshape(1) if v.dim() == 0 else v.detach().cpu() for k, v in flat.items()}
 
 
 def optimizer_from_arrays(arrays: dict[str, Tensor]) -> dict[str, Tensor]:

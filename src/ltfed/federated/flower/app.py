@@ -63,6 +63,7 @@ from ltfed.data.features import load_or_encode
 from ltfed.data.readers import read_source
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig
+from ltfed.devices import resolve_device
 from ltfed.errors import CheckpointError, ConfigError, RunFolderError, TransportError
 from ltfed.federated.algorithms import consensus_distance, stack_states, unstack_state
 from ltfed.federated.flower import (GRID_POLL_S, changed_keys, check_packed, check_silo_record, check_state,
@@ -150,7 +151,7 @@ def save_vehicle_state(folder: Path, silo: int, round_number: int, engine: LoopE
     pending runs (n, 3)) in ONE safetensors file, atomically; older files the server no longer needs
     (before the newest one of an earlier round) are removed."""
     rng_state, pending = stream.state()
-    tensors = {f"optim/{k}": v.contiguous() for k, v in engine.optimizer_state().items()}
+    tensors = {f"optim/{k}": v.detach().cpu().contiguous() for k, v in engine.optimizer_state().items()}
     tensors["stream/pending"] = torch.from_numpy(np.ascontiguousarray(pending, dtype=np.int64))
     meta = {"version": STATE_VERSION, "kind": "flower-vehicle", "silo": silo, "round": round_number,
             "token": token, "stream_rng": rng_state}
@@ -218,8 +219,11 @@ def client_query(msg: Message, context: Context) -> Message:
 
 @client_app.train()
 def client_train(msg: Message, context: Context) -> Message:
-    """`local_steps` steps of the simulator's silo `silo` from the received global model."""
+    """`local_steps` steps of the simulator's silo `silo` from the received global model, on the vehicle's
+    `train.device` (its features encoded and the received model evaluated there; the reply, the optimiser
+    state and the vehicle's state file are CPU copies)."""
     run = run_config_of(context)
+    device = resolve_device(run.train.device)  # a GPU this vehicle lacks: one line, before any work
     fed = run.federation
     recording, silo, cache = _local_silo(context, run)
     config = msg.content["config"]
@@ -229,6 +233,7 @@ def client_train(msg: Message, context: Context) -> Message:
     template = build(run.model)
     packed = "packed" in msg.content  # the reply travels as the model came
     template.load_state_dict(_received_state(msg.content, template))
+    template.to(device)
     features = _features(template, recording, cache)
     metrics: dict[str, float] = {}
     if bool(config["evaluate"]):  # the received global model on this silo's data: pooled at the server
@@ -252,7 +257,9 @@ def client_train(msg: Message, context: Context) -> Message:
 
 
 def _model_record(state: dict[str, torch.Tensor], packed: bool) -> dict[str, ArrayRecord]:
-    """A model's state for a message: {"packed": one array per dtype} or {"arrays": one per tensor}."""
+    """A model's state for a message: {"packed": one array per dtype} or {"arrays": one per tensor}, from
+    CPU copies."""
+    state = {k: v.detach().cpu() for k, v in state.items()}
     return {"packed": ArrayRecord(pack_state(state))} if packed else {"arrays": ArrayRecord(state)}
 
 
