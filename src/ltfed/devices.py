@@ -69,8 +69,9 @@ def rank_device(value: str, local_rank: int, local_world_size: int, field: str =
 
     cpu: the CPU; auto: cuda:LOCAL_RANK when this machine has a GPU for every one of its
     `local_world_size` ranks, else the CPU (every rank of the machine decides alike); cuda: cuda:LOCAL_RANK,
-    ConfigError (one line) when this rank's LOCAL_RANK has no GPU; cuda:N is refused (each rank's GPU is
-    its LOCAL_RANK's)."""
+    ConfigError (one line) when this rank's LOCAL_RANK has no GPU, and on its siblings too (a machine
+    with fewer GPUs than ranks stops all of them at once, not one and a timeout); cuda:N is refused (each
+    rank's GPU is its LOCAL_RANK's)."""
     check_device_name(field, value)
     gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
     if value == "cpu" or (value == "auto" and (gpus == 0 or local_world_size > gpus or local_rank >= gpus)):
@@ -79,10 +80,12 @@ def rank_device(value: str, local_rank: int, local_world_size: int, field: str =
         raise ConfigError(f"{field} = {value}: on torch.distributed each rank trains on its own GPU, "
                           f"cuda:LOCAL_RANK; set {field} = cuda (or auto)")
     resolve_device(value, field)  # no CUDA at all: the usual line
-    if local_rank >= gpus:
-        raise ConfigError(f"{field} = {value}: this rank's LOCAL_RANK = {local_rank} has no GPU of its own (this "
-                          f"machine has {gpus}: cuda:0 to cuda:{gpus - 1}); start at most {gpus} rank(s) per machine "
-                          f"(torchrun --nproc-per-node {gpus}) or set {field} = cpu")
+    if local_rank >= gpus or local_world_size > gpus:
+        whose = (f"this rank's LOCAL_RANK = {local_rank} has no GPU of its own" if local_rank >= gpus else
+                 f"LOCAL_RANK {gpus} to {local_world_size - 1} of this machine's {local_world_size} ranks have no GPU")
+        raise ConfigError(f"{field} = {value}: {whose} (this machine has {gpus}: cuda:0 to cuda:{gpus - 1}; one GPU "
+                          f"per local rank); start at most {gpus} rank(s) per machine (torchrun --nproc-per-node "
+                          f"{gpus}) or set {field} = cpu")
     return torch.device("cuda", local_rank)
 
 
