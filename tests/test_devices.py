@@ -50,9 +50,11 @@ def test_ltfed_train_on_cuda_without_a_gpu_exits_2_in_one_line_and_writes_nothin
     assert not (tmp_path / "gpu").exists()
 
 
-def test_federated_scenarios_refuse_a_cuda_device_until_their_engines_run_there():
-    with pytest.raises(ConfigError, match="federated engines and transports run on the CPU"):
-        RunConfig(train=TrainConfig(device="cuda"), federation=FederationConfig(scenario="dfl"))
+def test_federated_scenarios_take_a_cuda_device_like_centralised_runs():
+    """The federated engines and transports honour train.device (tests/federated/test_federated_devices.py);
+    whether the device exists is checked where it is used, before any work."""
+    for scenario in ("cll", "sfl", "dfl"):
+        assert RunConfig(train=TrainConfig(device="cuda"), federation=FederationConfig(scenario=scenario))
 
 
 def test_on_the_cpu_a_batch_and_a_tensor_stay_where_they_are():

@@ -32,10 +32,10 @@ class RunConfig:
         check_run_name(self.name)
         for name in self.models:  # every name before anything is trained or written
             check_choice("models", name, sorted(MODELS))
-        if self.federation.scenario != "cll" and self.train.device.startswith("cuda"):
-            raise ConfigError(f"train.device = {self.train.device} trains centralised runs (CLL) and evaluates on the "
-                              f"GPU; the federated engines and transports run on the CPU so far: set train.device = "
-                              f"cpu (or auto, which uses the CPU for {self.federation.scenario})")
+        distributed = self.federation.scenario != "cll" and self.federation.transport.kind == "distributed"
+        if distributed and self.train.device.startswith("cuda:"):  # one config for all ranks: no fixed GPU
+            raise ConfigError(f"train.device = {self.train.device}: on torch.distributed each rank trains on its own "
+                              f"GPU, cuda:LOCAL_RANK; set train.device = cuda (or auto)")
         trains_lttd = "lttd" in (self.models or (self.model.name,))
         if trains_lttd and self.model.fusion.history_provenance and self.train.history_rollout_fraction == 0:
             raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0: "
