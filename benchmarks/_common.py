@@ -23,26 +23,73 @@ from torch.utils.flop_counter import FlopCounterMode
 from ltfed.data.recording import DrivingRecording
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BACKBONES, BackboneConfig
+from ltfed.models.lttd import LTTDConfig
 from ltfed.models.steering import SteeringModel
 
 HISTORY_LEN = 5
+DEFAULT_BACKBONE, DEFAULT_HEIGHT, DEFAULT_WIDTH = "compact_cnn", 48, 96
+
+# The authors' released configuration of LTTD (`--reference-config`): a frozen MobileNetV2 (width 1.0) at
+# 224x224, fusion h = 512, R = 32, d_z = 1024, 2 glimpses, at history 2 and 10. What it does not name keeps
+# ltfed's defaults (the backbone's token width 64, the fusion's token layouts and its highway).
+REFERENCE_CONFIG: dict[str, Any] = {
+    "backbone": "mobilenet_v2", "mobilenet_width_mult": 1.0, "image": [224, 224], "frozen_backbone": True,
+    "hidden_dim": 512, "slices": 32, "joint_dim": 1024, "glimpses": 2, "history_lens": [2, 10],
+}
 
 
 # --------------------------------------------------------------------------- arguments and setup
 
 
 def parser(description: str) -> argparse.ArgumentParser:
-    """The arguments both scripts take."""
+    """The arguments both scripts take; parse them with `parse_args`, which resolves `--reference-config`."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--quick", action="store_true", help="fewer iterations (well under a minute)")
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    p.add_argument("--backbone", choices=sorted(BACKBONES), default="compact_cnn")
-    p.add_argument("--height", type=int, default=48, help="image rows (default 48)")
-    p.add_argument("--width", type=int, default=96, help="image columns (default 96)")
+    p.add_argument("--backbone", choices=sorted(BACKBONES), default=None, help=f"default {DEFAULT_BACKBONE}")
+    p.add_argument("--height", type=int, default=None, help=f"image rows (default {DEFAULT_HEIGHT})")
+    p.add_argument("--width", type=int, default=None, help=f"image columns (default {DEFAULT_WIDTH})")
+    p.add_argument("--history-len", default=None,
+                   help=f"comma-separated history lengths, one run each (default {HISTORY_LEN}; "
+                        f"with --reference-config {','.join(map(str, REFERENCE_CONFIG['history_lens']))})")
+    p.add_argument("--reference-config", action="store_true",
+                   help="the authors' released LTTD: frozen MobileNetV2 at 224x224, h 512, R 32, d_z 1024, "
+                        "2 glimpses, history 2 and 10 (sets --backbone, --height, --width)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     return p
+
+
+def parse_args(p: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse, then resolve the model: `args.history_lens` (list of int), `args.fusion` (LTTDConfig),
+    `args.frozen_backbone` and `args.reference` (REFERENCE_CONFIG or None) are added; `--reference-config`
+    sets the backbone and the image size, and is refused together with --backbone, --height or --width."""
+    args = p.parse_args(argv)
+    if args.reference_config:
+        given = [f"--{k}" for k in ("backbone", "height", "width") if getattr(args, k) is not None]
+        if given:
+            p.error(f"--reference-config sets the backbone and the image size: drop {', '.join(given)}")
+        args.backbone = REFERENCE_CONFIG["backbone"]
+        args.height, args.width = REFERENCE_CONFIG["image"]
+        args.fusion = LTTDConfig(**{k: REFERENCE_CONFIG[k] for k in ("hidden_dim", "slices", "joint_dim",
+                                                                     "glimpses")})
+        args.frozen_backbone, args.reference = True, dict(REFERENCE_CONFIG)
+        default_lens = REFERENCE_CONFIG["history_lens"]
+    else:
+        args.backbone = args.backbone or DEFAULT_BACKBONE
+        args.height = args.height or DEFAULT_HEIGHT
+        args.width = args.width or DEFAULT_WIDTH
+        args.fusion, args.frozen_backbone, args.reference = LTTDConfig(), False, None
+        default_lens = [HISTORY_LEN]
+    try:
+        args.history_lens = ([int(h) for h in args.history_len.split(",")] if args.history_len is not None
+                             else list(default_lens))
+    except ValueError:
+        p.error(f"--history-len: comma-separated integers, got {args.history_len!r}")
+    if not args.history_lens or min(args.history_lens) < 1:
+        p.error(f"--history-len: every length must be >= 1, got {args.history_len!r}")
+    return args
 
 
 def setup(args: argparse.Namespace) -> torch.device:
@@ -57,11 +104,30 @@ def setup(args: argparse.Namespace) -> torch.device:
     return torch.device(args.device)
 
 
-def build_lttd(args: argparse.Namespace, device: torch.device, *, frozen: bool = False) -> SteeringModel:
-    """The default LTTD model (history_len 5) with the chosen backbone and image size, seeded."""
+def model_config(args: argparse.Namespace, history_len: int = HISTORY_LEN, *, frozen: bool = False) -> ModelConfig:
+    """The LTTD ModelConfig of these arguments at `history_len` (frozen backbone if asked or if the
+    configuration says so: `--reference-config`)."""
+    backbone = BackboneConfig(name=args.backbone, image_height=args.height, image_width=args.width,
+                              frozen=frozen or getattr(args, "frozen_backbone", False))
+    return ModelConfig(name="lttd", history_len=history_len, backbone=backbone,
+                       fusion=getattr(args, "fusion", None) or LTTDConfig())
+
+
+def config_label(args: argparse.Namespace, history_len: int) -> str:
+    """One line naming the measured configuration, e.g. "reference config (frozen MobileNetV2 224x224, h 512,
+    R 32, d_z 1024, 2 glimpses), history_len 10"."""
+    f = getattr(args, "fusion", None) or LTTDConfig()
+    fusion = f"h {f.hidden_dim}, R {f.slices}, d_z {f.joint_dim}, {f.glimpses} glimpses"
+    if getattr(args, "reference", None):
+        return f"reference config (frozen MobileNetV2 {args.height}x{args.width}, {fusion}), history_len {history_len}"
+    return f"{args.backbone} {args.height}x{args.width}, {fusion}, history_len {history_len}"
+
+
+def build_lttd(args: argparse.Namespace, device: torch.device, *, frozen: bool = False,
+               history_len: int = HISTORY_LEN) -> SteeringModel:
+    """The LTTD model of `model_config(args, history_len)` with the chosen backbone and image size, seeded."""
     torch.manual_seed(args.seed)
-    backbone = BackboneConfig(name=args.backbone, image_height=args.height, image_width=args.width, frozen=frozen)
-    model = build(ModelConfig(name="lttd", history_len=HISTORY_LEN, backbone=backbone))
+    model = build(model_config(args, history_len, frozen=frozen))
     # non-trivial statistics so that standardisation is exercised (and must agree between code paths)
     model.set_steering_statistics(0.01, 0.1)
     return model.to(device)
@@ -235,7 +301,11 @@ def machine_info(args: argparse.Namespace, device: torch.device) -> dict:
         "device": str(device),
         "backbone": args.backbone,
         "image": [args.height, args.width],
-        "history_len": HISTORY_LEN,
+        "history_len": getattr(args, "history_lens", [HISTORY_LEN]),
+        "fusion": {k: getattr(getattr(args, "fusion", None) or LTTDConfig(), k)
+                   for k in ("hidden_dim", "slices", "joint_dim", "glimpses")},
+        "frozen_backbone": getattr(args, "frozen_backbone", False),
+        "reference_config": getattr(args, "reference", None),
         "quick": args.quick,
         "seed": args.seed,
     }

@@ -9,6 +9,15 @@
 (c) naive end to end: runs with targets_per_run = 1, 256 of them per step, so every sample
     re-encodes its history_len + 1 frames (what the run layout saves).
 
+`--setups a,b` picks set-ups (default all three). `--history-len 2,10` measures one model per length;
+`--reference-config` measures the authors' released configuration (a frozen MobileNetV2 at 224x224, h 512,
+R 32, d_z 1024, 2 glimpses) at history 2 and 10, (a) and (b) by default: (c) then encodes 256 x
+(history_len + 1) frames of 224x224 at once every step (at history 10, 2816 frames: 256 x 11 x 3 x 224 x 224
+float32 = 1.7 GB of images per batch, the epoch's batches gathered before timing, and the backbone's
+activations over all 2816 frames), so it runs only when `--setups` names it. The
+backbone is frozen in every set-up of the reference configuration: (b) and (c) then run it forward on every
+step (as the reference implementation does) and train the fusion alone.
+
 Every step is zero_grad + loss + backward + gradient clipping (1.0) + RMSprop step, as in
 `ltfed.train.loop.train_model`; batches are gathered before timing (data loading is not timed).
 A sample is a real (non-padding) target position. samples/s is all samples over all timed
@@ -21,7 +30,8 @@ warning when the machine is oversubscribed); the FLOPs of one step (forward + ba
 batch, counted once by `torch.utils.flop_counter` before timing) over the p50 step time are printed as a
 fraction of the fp32 matmul peak measured in this run at the same thread count.
 
-    python benchmarks/training_throughput.py [--quick] [--threads N] [--json out.json]
+    python benchmarks/training_throughput.py [--quick] [--threads N] [--setups a,b,c] [--history-len 2,10]
+                                             [--reference-config] [--device cpu|cuda] [--json out.json]
 """
 
 from __future__ import annotations
@@ -30,9 +40,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from _common import (HISTORY_LEN, build_lttd, count_flops, fraction_text, machine_info, machine_load, measure_peaks,
-                     parser, peak_fraction, percentile_ms, print_header, print_load, print_peaks, print_table,
-                     random_frames, setup, time_steps, timed, write_json)
+from _common import (build_lttd, config_label, count_flops, fraction_text, machine_info, machine_load, measure_peaks,
+                     parse_args, parser, peak_fraction, percentile_ms, print_header, print_load, print_peaks,
+                     print_table, random_frames, setup, time_steps, timed, write_json)
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, run_indices, tile_runs
@@ -41,6 +51,8 @@ from ltfed.train.loop import TrainConfig, make_optimizer, masked_mse
 
 N_EPISODES, FRAMES_PER_EPISODE = 4, 200
 SAMPLES_PER_STEP = 256  # (a), (b): 16 runs x 16 targets; (c): 256 runs x 1 target
+SETUPS = {"a": "(a) head, cached features", "b": "(b) end to end, runs 16x16", "c": "(c) naive, runs 256x1"}
+REFERENCE_SETUPS = "a,b"
 
 
 class PassThrough(nn.Module):
@@ -70,8 +82,9 @@ def to_device(batch: RunBatch, device: torch.device) -> RunBatch:
     return RunBatch(images, batch.steering_rad.to(device), batch.valid.to(device), batch.history_len)
 
 
-def image_batches(recording: DrivingRecording, targets_per_run: int, seed: int, device: torch.device) -> list[RunBatch]:
-    return [to_device(load_runs(recording, runs, history_len=HISTORY_LEN, targets_per_run=targets_per_run), device)
+def image_batches(recording: DrivingRecording, targets_per_run: int, seed: int, device: torch.device,
+                  history_len: int) -> list[RunBatch]:
+    return [to_device(load_runs(recording, runs, history_len=history_len, targets_per_run=targets_per_run), device)
             for runs in batch_runs(recording, targets_per_run, seed)]
 
 
@@ -85,15 +98,17 @@ def precompute_tokens(model: SteeringModel, recording: DrivingRecording, device:
     return torch.cat(parts)
 
 
-def feature_batches(tokens: Tensor, recording: DrivingRecording, seed: int, device: torch.device) -> list[RunBatch]:
-    """RunBatches (16 runs x 16 targets) whose 'images' are the cached tokens of each run position."""
+def feature_batches(tokens: Tensor, recording: DrivingRecording, seed: int, device: torch.device,
+                    history_len: int) -> list[RunBatch]:
+    """RunBatches (16 runs x 16 targets) whose 'images' are the cached tokens (runs, 16 + history_len,
+    n_tokens, d) of each run position."""
     batches = []
     for runs in batch_runs(recording, 16, seed):
-        index, valid = run_indices(runs, history_len=HISTORY_LEN, targets_per_run=16)
+        index, valid = run_indices(runs, history_len=history_len, targets_per_run=16)
         steering = np.where(valid, recording.steering_rad[np.where(valid, index, 0)], 0.0).astype(np.float32)
         valid_t = torch.from_numpy(valid).to(device)
         images = tokens[torch.from_numpy(np.where(valid, index, 0)).to(device)] * valid_t[..., None, None]
-        batches.append(RunBatch(images, torch.from_numpy(steering).to(device), valid_t, HISTORY_LEN))
+        batches.append(RunBatch(images, torch.from_numpy(steering).to(device), valid_t, history_len))
     return batches
 
 
@@ -129,25 +144,44 @@ def frames_per_sample(batch: RunBatch) -> float:
     return float(batch.valid.sum() / batch.target_valid.sum())
 
 
-def head_on_cached_features(args, recording, device, warmup, steps) -> dict:
-    model = build_lttd(args, device, frozen=True)
+def head_on_cached_features(args, recording, device, warmup, steps, history_len: int) -> dict:
+    model = build_lttd(args, device, frozen=True, history_len=history_len)
     model.set_steering_statistics(float(recording.steering_rad.mean()), float(recording.steering_rad.std()))
     tokens, precompute_s = timed(lambda: precompute_tokens(model, recording, device), device)
     model.backbone = PassThrough()  # the head now reads cached tokens in place of images
-    result = train_steps(model, feature_batches(tokens, recording, args.seed, device),
+    result = train_steps(model, feature_batches(tokens, recording, args.seed, device, history_len),
                          warmup=warmup, steps=steps, device=device)
     result["frames_encoded_per_sample"] = 0.0  # the cache is filled once: precompute_s
     return {**result, "precompute_s": precompute_s, "precompute_frames": recording.n_frames}
 
 
-def end_to_end(args, recording, device, warmup, steps, targets_per_run: int) -> dict:
-    model = build_lttd(args, device)
+def end_to_end(args, recording, device, warmup, steps, targets_per_run: int, history_len: int) -> dict:
+    model = build_lttd(args, device, history_len=history_len)
     model.set_steering_statistics(float(recording.steering_rad.mean()), float(recording.steering_rad.std()))
-    return train_steps(model, image_batches(recording, targets_per_run, args.seed, device),
+    return train_steps(model, image_batches(recording, targets_per_run, args.seed, device, history_len),
                        warmup=warmup, steps=steps, device=device)
 
 
-def report(results: dict, ratios: dict) -> None:
+def parse_setups(text: str) -> list[str]:
+    """"a,b" -> ["a", "b"] (keys of SETUPS, in the order given); SystemExit names an unknown one."""
+    keys = [k.strip() for k in text.split(",") if k.strip()]
+    unknown = [k for k in keys if k not in SETUPS]
+    if unknown or not keys:
+        raise SystemExit(f"--setups: comma-separated, of {list(SETUPS)}; got {text!r}")
+    return keys
+
+
+def ratios_of(results: dict) -> dict[str, float]:
+    """(a)/(b) and (b)/(c) of both samples/s columns, for the pairs of set-ups that were run."""
+    ratios = {}
+    for key, label in (("samples_per_s", "samples/s"), ("samples_per_s_at_p50_step", "samples/s @p50 step")):
+        for x, y in (("a", "b"), ("b", "c")):
+            if SETUPS[x] in results and SETUPS[y] in results:
+                ratios[f"({x})/({y}) {label}"] = results[SETUPS[x]][key] / results[SETUPS[y]][key]
+    return ratios
+
+
+def report(results: dict, ratios: dict, skipped: dict[str, str]) -> None:
     rows = [[name, r["samples_per_s"], r["samples_per_s_at_p50_step"], r["step_p50_ms"], r["steps"],
              r["frames_encoded_per_sample"], f"{r['trainable_parameters']:,}", r["flops_per_step"] / 1e9,
              f"{100 * r['at_p50_step']['fraction_of_peak']:.1f} %"] for name, r in results.items()]
@@ -155,38 +189,58 @@ def report(results: dict, ratios: dict) -> None:
                  "frames enc./sample", "trainable params", "GFLOP/step", "of fp32 peak @p50"], rows)
     for name, r in results.items():
         print(f"{name} at the p50 step: {fraction_text(r['at_p50_step'])}")
-    a = results["(a) head, cached features"]
-    print(f"(a) precomputation: {a['precompute_frames']} frames encoded once in {a['precompute_s'] * 1e3:.1f} ms "
-          f"({a['precompute_frames'] / a['precompute_s']:,.0f} frames/s), not included in (a)")
+    a = results.get(SETUPS["a"])
+    if a is not None:
+        print(f"(a) precomputation: {a['precompute_frames']} frames encoded once in {a['precompute_s'] * 1e3:.1f} ms "
+              f"({a['precompute_frames'] / a['precompute_s']:,.0f} frames/s), not included in (a)")
     for name, value in ratios.items():
         print(f"ratio {name}: {value:.2f}x")
+    for name, why in skipped.items():
+        print(f"{name}: {why}")
 
 
 def main() -> None:
-    args = parser(__doc__.splitlines()[0]).parse_args()
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--setups", default=None,
+                   help=f"comma-separated, of {list(SETUPS)} (default a,b,c; with --reference-config "
+                        f"{REFERENCE_SETUPS})")
+    args = parse_args(p)
+    setups = parse_setups(args.setups or (REFERENCE_SETUPS if args.reference else ",".join(SETUPS)))
     device = setup(args)
     warmup, steps = (1, 3) if args.quick else (3, 20)
     info = machine_info(args, device)
+    info["setups"] = setups
     print_header("training throughput: LTTD model", info)
     peaks = measure_peaks(device, quick=args.quick)
     print_peaks(peaks)
     recording = make_recording(args)
-    results = {
-        "(a) head, cached features": head_on_cached_features(args, recording, device, warmup, 4 * steps),
-        "(b) end to end, runs 16x16": end_to_end(args, recording, device, warmup, steps, targets_per_run=16),
-        "(c) naive, runs 256x1": end_to_end(args, recording, device, warmup, steps, targets_per_run=1),
-    }
-    for r in results.values():
-        r["at_p50_step"] = peak_fraction(r["flops_per_step"], r["step_p50_ms"] / 1e3, peaks)
-    ratios = {}
-    for key, label in (("samples_per_s", "samples/s"), ("samples_per_s_at_p50_step", "samples/s @p50 step")):
-        a, b, c = (r[key] for r in results.values())
-        ratios.update({f"(a)/(b) {label}": a / b, f"(b)/(c) {label}": b / c})
-    report(results, ratios)
+    runs = []
+    for history_len in args.history_lens:
+        label = config_label(args, history_len)
+        print(f"\n{label}")
+        measure = {
+            "a": lambda: head_on_cached_features(args, recording, device, warmup, 4 * steps, history_len),
+            "b": lambda: end_to_end(args, recording, device, warmup, steps, 16, history_len),
+            "c": lambda: end_to_end(args, recording, device, warmup, steps, 1, history_len),
+        }
+        results = {SETUPS[k]: measure[k]() for k in setups}
+        skipped = {SETUPS[k]: "not run (pass --setups " + ",".join([*setups, k]) + " to run it)"
+                   for k in SETUPS if k not in setups}
+        for r in results.values():
+            r["at_p50_step"] = peak_fraction(r["flops_per_step"], r["step_p50_ms"] / 1e3, peaks)
+        ratios = ratios_of(results)
+        report(results, ratios, skipped)
+        runs.append({"config": label, "history_len": history_len, "results": results, "ratios": ratios,
+                     "skipped": skipped})
+    if len(runs) > 1:
+        print("\ntraining samples/s (256 samples per optimiser step)")
+        print_table(["configuration", "set-up", "samples/s", "samples/s @p50 step", "of fp32 peak @p50"],
+                    [[r["config"], name, x["samples_per_s"], x["samples_per_s_at_p50_step"],
+                      f"{100 * x['at_p50_step']['fraction_of_peak']:.1f} %"]
+                     for r in runs for name, x in r["results"].items()])
     info["load_at_end"] = machine_load()
     print_load(info["load_at_end"], "at end")
-    write_json(args.json, {"benchmark": "training_throughput", "machine": info, "peaks": peaks, "results": results,
-                           "ratios": ratios})
+    write_json(args.json, {"benchmark": "training_throughput", "machine": info, "peaks": peaks, "runs": runs})
 
 
 if __name__ == "__main__":

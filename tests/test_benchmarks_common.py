@@ -71,3 +71,47 @@ def test_count_flops_and_the_fraction_of_the_peak():
 
 def test_matmul_peak_is_a_positive_rate():
     assert _common.matmul_peak_gflops(torch.device("cpu"), size=64, best_of=2) > 0
+
+
+# --------------------------------------------------------------------------- the arguments (--reference-config)
+
+
+def test_the_default_arguments_keep_the_default_model():
+    args = _common.parse_args(_common.parser("t"), [])
+    assert (args.backbone, args.height, args.width) == ("compact_cnn", 48, 96)
+    assert args.history_lens == [_common.HISTORY_LEN] and args.reference is None and not args.frozen_backbone
+    config = _common.model_config(args, 5)
+    assert config.fusion == LTTDConfig() and not config.backbone.frozen
+    assert _common.parse_args(_common.parser("t"), ["--history-len", "2,10"]).history_lens == [2, 10]
+
+
+def test_the_reference_config_sets_the_authors_model_and_names_it():
+    args = _common.parse_args(_common.parser("t"), ["--reference-config"])
+    assert (args.backbone, args.height, args.width) == ("mobilenet_v2", 224, 224) and args.history_lens == [2, 10]
+    config = _common.model_config(args, 10)
+    fusion = config.fusion
+    assert (fusion.hidden_dim, fusion.slices, fusion.joint_dim, fusion.glimpses) == (512, 32, 1024, 2)
+    assert config.backbone.name == "mobilenet_v2" and config.backbone.frozen and config.history_len == 10
+    assert config.backbone.mobilenet_width_mult == 1.0
+    label = _common.config_label(args, 10)
+    assert "reference config" in label and "h 512, R 32, d_z 1024, 2 glimpses" in label and label.endswith("10")
+    assert _common.parse_args(_common.parser("t"), ["--reference-config", "--history-len", "2"]).history_lens == [2]
+
+
+@pytest.mark.parametrize("argv", [["--reference-config", "--backbone", "vit"], ["--reference-config", "--height", "96"],
+                                  ["--history-len", "two"], ["--history-len", "0"]])
+def test_contradicting_or_malformed_arguments_are_refused(argv, capsys):
+    with pytest.raises(SystemExit):
+        _common.parse_args(_common.parser("t"), argv)
+    assert "error:" in capsys.readouterr().err
+
+
+def test_training_set_ups_and_the_ratios_of_those_run():
+    import training_throughput as tt
+
+    assert tt.parse_setups("a,b") == ["a", "b"] and tt.parse_setups(tt.REFERENCE_SETUPS) == ["a", "b"]
+    with pytest.raises(SystemExit, match="--setups"):
+        tt.parse_setups("a,d")
+    results = {tt.SETUPS["a"]: {"samples_per_s": 40.0, "samples_per_s_at_p50_step": 50.0},
+               tt.SETUPS["b"]: {"samples_per_s": 10.0, "samples_per_s_at_p50_step": 25.0}}
+    assert tt.ratios_of(results) == {"(a)/(b) samples/s": 4.0, "(a)/(b) samples/s @p50 step": 2.0}
