@@ -81,8 +81,9 @@ def rank_device(value: str, local_rank: int, local_world_size: int, field: str =
                           f"cuda:LOCAL_RANK; set {field} = cuda (or auto)")
     resolve_device(value, field)  # no CUDA at all: the usual line
     if local_rank >= gpus or local_world_size > gpus:
+        without = f"{gpus}" if local_world_size - 1 == gpus else f"{gpus} to {local_world_size - 1}"
         whose = (f"this rank's LOCAL_RANK = {local_rank} has no GPU of its own" if local_rank >= gpus else
-                 f"LOCAL_RANK {gpus} to {local_world_size - 1} of this machine's {local_world_size} ranks have no GPU")
+                 f"LOCAL_RANK {without} of this machine's {local_world_size} ranks have no GPU")
         raise ConfigError(f"{field} = {value}: {whose} (this machine has {gpus}: cuda:0 to cuda:{gpus - 1}; one GPU "
                           f"per local rank); start at most {gpus} rank(s) per machine (torchrun --nproc-per-node "
                           f"{gpus}) or set {field} = cpu")

@@ -134,6 +134,8 @@ def test_a_rank_trains_on_the_gpu_of_its_local_rank(monkeypatch):
         rank_device("cuda", 2, 4)
     with pytest.raises(ConfigError, match=r"LOCAL_RANK 2 to 3 of this machine's 4 ranks have no GPU"):
         rank_device("cuda", 0, 4)  # a rank with a GPU stops with its siblings, not after a timeout
+    with pytest.raises(ConfigError, match=r"LOCAL_RANK 2 of this machine's 3 ranks have no GPU"):
+        rank_device("cuda", 1, 3)
     with pytest.raises(ConfigError, match="cuda:LOCAL_RANK; set train.device = cuda"):
         rank_device("cuda:0", 0, 1)
 
