@@ -163,12 +163,11 @@ def end_to_end(args, recording, device, warmup, steps, targets_per_run: int, his
 
 
 def parse_setups(text: str) -> list[str]:
-    """"a,b" -> ["a", "b"] (keys of SETUPS, in the order given); SystemExit names an unknown one."""
-    keys = [k.strip() for k in text.split(",") if k.strip()]
-    unknown = [k for k in keys if k not in SETUPS]
-    if unknown or not keys:
+    """"b,a" -> ["a", "b"] (keys of SETUPS, in SETUPS' order); SystemExit names an unknown one."""
+    keys = {k.strip() for k in text.split(",") if k.strip()}
+    if not keys or keys - set(SETUPS):
         raise SystemExit(f"--setups: comma-separated, of {list(SETUPS)}; got {text!r}")
-    return keys
+    return [k for k in SETUPS if k in keys]
 
 
 def ratios_of(results: dict) -> dict[str, float]:
@@ -224,8 +223,8 @@ def main() -> None:
             "c": lambda: end_to_end(args, recording, device, warmup, steps, 1, history_len),
         }
         results = {SETUPS[k]: measure[k]() for k in setups}
-        skipped = {SETUPS[k]: "not run (pass --setups " + ",".join([*setups, k]) + " to run it)"
-                   for k in SETUPS if k not in setups}
+        skipped = {SETUPS[k]: "not run (pass --setups " + ",".join(parse_setups(",".join([*setups, k])))
+                   + " to run it)" for k in SETUPS if k not in setups}
         for r in results.values():
             r["at_p50_step"] = peak_fraction(r["flops_per_step"], r["step_p50_ms"] / 1e3, peaks)
         ratios = ratios_of(results)

@@ -109,7 +109,7 @@ def test_contradicting_or_malformed_arguments_are_refused(argv, capsys):
 def test_training_set_ups_and_the_ratios_of_those_run():
     import training_throughput as tt
 
-    assert tt.parse_setups("a,b") == ["a", "b"] and tt.parse_setups(tt.REFERENCE_SETUPS) == ["a", "b"]
+    assert tt.parse_setups("b,a") == ["a", "b"] and tt.parse_setups(tt.REFERENCE_SETUPS) == ["a", "b"]
     with pytest.raises(SystemExit, match="--setups"):
         tt.parse_setups("a,d")
     results = {tt.SETUPS["a"]: {"samples_per_s": 40.0, "samples_per_s_at_p50_step": 50.0},

@@ -4,6 +4,7 @@ GPU. The benchmarks themselves are not run: stand-in scripts (plain Python, no t
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -100,9 +101,11 @@ def test_unknown_job_names_are_refused(capsys):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present: nothing to refuse")
-def test_device_cuda_without_a_gpu_fails_in_one_line(tmp_path):
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_suite.py"), "--out", str(tmp_path / "s.json")],
-                         capture_output=True, text=True, timeout=120)
+@pytest.mark.parametrize("entry", ["gpu_suite.py", "gpu_suite.sh"])
+def test_device_cuda_without_a_gpu_fails_in_one_line(tmp_path, entry):
+    prefix = [sys.executable] if entry.endswith(".py") else ["bash"]
+    run = subprocess.run([*prefix, str(ROOT / "benchmarks" / entry), "--out", str(tmp_path / "s.json")],
+                         capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHON": sys.executable})
     assert run.returncode == 1 and run.stdout == ""
     assert len(run.stderr.strip().splitlines()) == 1 and "no CUDA device" in run.stderr
     assert not (tmp_path / "s.json").exists()
