@@ -9,6 +9,7 @@ from ltfed.errors import ConfigError
 from ltfed.models.lttd import (
     LTTDConfig,
     LTTDFusion,
+    contraction_order,
     decomposed_logits,
     full_interaction_parameters,
     joint_representation,
@@ -45,7 +46,8 @@ def projection_factors(fusion, modality, glimpse):
     return weight.reshape(cfg.hidden_dim, cfg.glimpses, cfg.slices, -1)[:, glimpse]
 
 
-def test_decomposed_logits_equal_contraction_with_reconstructed_tensor():
+@pytest.mark.parametrize("order", ["fewest_tokens", "modality_order"])
+def test_decomposed_logits_equal_contraction_with_reconstructed_tensor(order):
     fusion = make_fusion()
     frames, steering, tokens, _ = make_inputs()
     embedded = fusion.embed_modalities(frames, steering, tokens)
@@ -54,7 +56,7 @@ def test_decomposed_logits_equal_contraction_with_reconstructed_tensor():
     W_all = [[projection_factors(fusion, m, glimpse) for m in ("frames", "steering", "image")] for glimpse in glimpses]
     factors = [torch.stack([torch.einsum("bnh,hrp->bnrp", E, W_all[glimpse][l]) for glimpse in glimpses], dim=1)
                for l, E in enumerate((E1, E2, E3))]  # (batch, glimpses, n_l, R, p)
-    all_glimpses = decomposed_logits(factors, fusion.cores)
+    all_glimpses = decomposed_logits(factors, fusion.cores, order)
     assert all_glimpses.shape == (2, fusion.config.glimpses, HISTORY, HISTORY, N_TOKENS)
     for glimpse in glimpses:
         W = W_all[glimpse]
@@ -65,6 +67,21 @@ def test_decomposed_logits_equal_contraction_with_reconstructed_tensor():
         for b, i, j, k in itertools.product(range(2), range(HISTORY), range(HISTORY), range(N_TOKENS)):
             explicit[b, i, j, k] = torch.einsum("abc,a,b,c->", T_M, E1[b, i], E2[b, j], E3[b, k])
         torch.testing.assert_close(decomposed, explicit, rtol=1e-10, atol=1e-12)
+
+
+def test_the_modalities_are_contracted_fewest_tokens_first_and_every_order_gives_the_same_logits():
+    assert contraction_order([5, 1, 1]) == [1, 2, 0]  # the default layouts: image and steering first
+    assert contraction_order([5, 1, 1], "modality_order") == [0, 1, 2]
+    assert contraction_order([3, 7]) == [0, 1]
+    generator = torch.Generator().manual_seed(0)
+    counts, ranks = (5, 1, 3), (2, 3, 4)
+    factors = [torch.randn(4, 2, n, 6, p, generator=generator, dtype=torch.float64) for n, p in zip(counts, ranks)]
+    cores = torch.randn(2, 6, *ranks, generator=generator, dtype=torch.float64)
+    fast, before = decomposed_logits(factors, cores), decomposed_logits(factors, cores, "modality_order")
+    assert fast.shape == (4, 2, *counts)
+    torch.testing.assert_close(fast, before, rtol=1e-12, atol=1e-12)
+    explicit = torch.einsum("bgirx,bgjry,bgkrz,grxyz->bgijk", *factors, cores)
+    torch.testing.assert_close(fast, explicit, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("affine_joint", [False, True])

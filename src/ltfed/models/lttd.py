@@ -45,23 +45,46 @@ INPUT_SETS = {
 HIGHWAYS = ("none", "ar", "ar_fixed")
 IMAGE_TOKENS = ("all", "global")
 HISTORY_TOKENS = ("per_step", "vector")
+CONTRACTIONS = ("fewest_tokens", "modality_order")
 
 
 # --------------------------------------------------------------------------- tensor maths
 
 
-def decomposed_logits(factors: list[Tensor], cores: Tensor) -> Tensor:
+def decomposed_logits(factors: list[Tensor], cores: Tensor, order: str = "fewest_tokens") -> Tensor:
     """Attention logits of `eq:tri_attmap_decomp` for any number L of modalities, every glimpse at once.
 
     factors: L tensors (batch, glimpses, n_l, R, p_l) — the slices E_l W_lr of each modality.
     cores:   (glimpses, R, p_1, ..., p_L) — one Tucker core G_r per slice and glimpse.
     returns: (batch, glimpses, n_1, ..., n_L), summed over slices r.
 
-    Contracts one modality at a time into the cores, so the largest intermediate is
-    (batch, glimpses, n_1, ..., n_{L-1}, R, p_L): never the (n_1 ... n_L, R, p_1 ... p_L) product.
-    The glimpses stay one tensor axis: slicing them apart makes every backward pass allocate and
-    fill a zero gradient of the whole factor per glimpse.
+    Contracts one modality at a time into the cores, the modality with the fewest tokens first (`contraction_order`),
+    so the largest intermediate is (batch, glimpses, n_(1), ..., n_(L-1), R, p_(L)) over the L - 1 smallest n:
+    never the (n_1 ... n_L, R, p_1 ... p_L) product. With the default layouts (one image token, the steering
+    history as one vector, 5 history frames) the frames come last, and a training step of the paper-size head
+    ran 1.7x faster than with the frames first (README "Benchmarks"): that order made each sample's
+    5 x R x p^2 intermediate and thousands of rank-1 products. The glimpses stay one tensor axis: slicing them
+    apart makes every backward pass allocate and fill a zero gradient of the whole factor per glimpse.
+    order: "fewest_tokens" | "modality_order" (M1 first: the code path before, kept for benchmarks and checks).
     """
+    sequence = contraction_order([f.shape[2] for f in factors], order)
+    logits = _contract_in_order([factors[l] for l in sequence], cores.permute(0, 1, *[2 + l for l in sequence]))
+    return logits.permute(0, 1, *[2 + sequence.index(l) for l in range(len(factors))])  # back to modality order
+
+
+def contraction_order(token_counts: list[int], order: str = "fewest_tokens") -> list[int]:
+    """The order `decomposed_logits` contracts the modalities in: "fewest_tokens" (n_l ascending, ties in
+    modality order) or "modality_order" (M1, M2, M3). Each step's intermediate holds the token axes
+    contracted so far times R p of the rest, so the large n are best left to the end, where they meet a
+    tensor that is already small."""
+    if order == "modality_order":
+        return list(range(len(token_counts)))
+    return sorted(range(len(token_counts)), key=lambda l: token_counts[l])
+
+
+def _contract_in_order(factors: list[Tensor], cores: Tensor) -> Tensor:
+    """`decomposed_logits` with the modalities contracted in the order given: factors (batch, glimpses, n_l,
+    R, p_l) and cores (glimpses, R, p_1, ..., p_L) in that order -> (batch, glimpses, n_1, ..., n_L)."""
     letters = string.ascii_lowercase.replace("b", "").replace("g", "").replace("r", "")
     token_axes, rank_axes = letters[: len(factors)], letters[len(factors): 2 * len(factors)]
     # partial: (batch, glimpses, n_1..n_l, R, p_{l+1}..p_L); start by folding the first modality into the cores
@@ -196,6 +219,10 @@ class LTTDConfig:
     # (`StreamingPredictor.step`'s `previous_steering_rad`), but training on its own predictions
     # (`train.history_rollout_fraction` > 0; a run refuses it otherwise). False is the paper's layout.
     history_provenance: bool = False
+    # the order the attention logits contract the modalities in (`decomposed_logits`): "fewest_tokens" (the
+    # fastest: 1.7x a training step of the paper-size head) | "modality_order" (frames first, as before; the
+    # same maths up to float rounding, kept so that benchmarks can measure what the order saves)
+    contraction: str = "fewest_tokens"
 
     def __post_init__(self) -> None:
         check_choice("model.fusion.inputs", self.inputs, sorted(INPUT_SETS))
@@ -210,6 +237,7 @@ class LTTDConfig:
             check_choice(f"model.fusion.{name}", getattr(self, name), HISTORY_TOKENS)
         check_choice("model.fusion.image_tokens", self.image_tokens, IMAGE_TOKENS)
         check_choice("model.fusion.highway", self.highway, HIGHWAYS)
+        check_choice("model.fusion.contraction", self.contraction, CONTRACTIONS)
 
     @property
     def modalities(self) -> tuple[str, ...]:
@@ -292,7 +320,8 @@ class LTTDFusion(nn.Module):
         for m in self.modalities:
             projected = self.attention_proj[m](embedded[m])
             factors.append(projected.view(*projected.shape[:2], g, r, -1).transpose(1, 2))
-        return masked_triplet_softmax(decomposed_logits(factors, self.cores), masks)
+        logits = decomposed_logits(factors, self.cores, self.config.contraction)
+        return masked_triplet_softmax(logits, masks)
 
     def forward(self, frames: Tensor, steering: Tensor, tokens: Tensor, history_mask: Tensor | None = None,
                 own: Tensor | None = None) -> Tensor:
