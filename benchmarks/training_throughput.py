@@ -9,7 +9,11 @@
 (c) naive end to end: runs with targets_per_run = 1, 256 of them per step, so every sample
     re-encodes its history_len + 1 frames (what the run layout saves).
 
-`--setups a,b` picks set-ups (default all three). `--history-len 2,10` measures one model per length;
+`--setups a,b` picks set-ups (default all three). `--compare-before` also runs (a) and (b) on the code path
+before this project's training speed-up, kept as a flag: the attention logits contracted in modality order
+(`model.fusion.contraction = modality_order`, not fewest tokens first), and prints how much faster the
+default is, measured in the same run.
+`--history-len 2,10` measures one model per length;
 `--reference-config` measures the authors' released configuration (a frozen MobileNetV2 at 224x224, h 512,
 R 32, d_z 1024, 2 glimpses) at history 2 and 10, (a) and (b) by default: (c) then encodes 256 x
 (history_len + 1) frames of 224x224 at once every step (at history 10, 2816 frames: 256 x 11 x 3 x 224 x 224
@@ -162,6 +166,16 @@ def end_to_end(args, recording, device, warmup, steps, targets_per_run: int, his
                        warmup=warmup, steps=steps, device=device)
 
 
+def the_path_before(args):
+    """A copy of the parsed arguments on the code path before the speed-up: attention logits contracted in
+    modality order."""
+    import argparse
+    import dataclasses
+
+    return argparse.Namespace(**{**vars(args), "fusion": dataclasses.replace(args.fusion,
+                                                                             contraction="modality_order")})
+
+
 def parse_setups(text: str) -> list[str]:
     """"b,a" -> ["a", "b"] (keys of SETUPS, in SETUPS' order); SystemExit names an unknown one."""
     keys = {k.strip() for k in text.split(",") if k.strip()}
@@ -200,6 +214,8 @@ def report(results: dict, ratios: dict, skipped: dict[str, str]) -> None:
 
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
+    p.add_argument("--compare-before", action="store_true",
+                   help="also run (a) and (b) on the code path before (model.fusion.contraction = modality_order)")
     p.add_argument("--setups", default=None,
                    help=f"comma-separated, of {list(SETUPS)} (default a,b,c; with --reference-config "
                         f"{REFERENCE_SETUPS})")
@@ -223,11 +239,23 @@ def main() -> None:
             "c": lambda: end_to_end(args, recording, device, warmup, steps, 1, history_len),
         }
         results = {SETUPS[k]: measure[k]() for k in setups}
+        before = the_path_before(args)
+        compared = {
+            "a": lambda: head_on_cached_features(before, recording, device, warmup, 4 * steps, history_len),
+            "b": lambda: end_to_end(before, recording, device, warmup, steps, 16, history_len),
+        }
+        for k in [k for k in setups if k in compared] if args.compare_before else []:
+            results[SETUPS[k] + " [the path before]"] = compared[k]()
         skipped = {SETUPS[k]: "not run (pass --setups " + ",".join(parse_setups(",".join([*setups, k])))
                    + " to run it)" for k in SETUPS if k not in setups}
         for r in results.values():
             r["at_p50_step"] = peak_fraction(r["flops_per_step"], r["step_p50_ms"] / 1e3, peaks)
         ratios = ratios_of(results)
+        for k in setups:
+            if SETUPS[k] + " [the path before]" in results:
+                ratios[f"({k}) now / the path before, samples/s @p50 step"] = (
+                    results[SETUPS[k]]["samples_per_s_at_p50_step"]
+                    / results[SETUPS[k] + " [the path before]"]["samples_per_s_at_p50_step"])
         report(results, ratios, skipped)
         runs.append({"config": label, "history_len": history_len, "results": results, "ratios": ratios,
                      "skipped": skipped})

@@ -115,3 +115,13 @@ def test_training_set_ups_and_the_ratios_of_those_run():
     results = {tt.SETUPS["a"]: {"samples_per_s": 40.0, "samples_per_s_at_p50_step": 50.0},
                tt.SETUPS["b"]: {"samples_per_s": 10.0, "samples_per_s_at_p50_step": 25.0}}
     assert tt.ratios_of(results) == {"(a)/(b) samples/s": 4.0, "(a)/(b) samples/s @p50 step": 2.0}
+
+
+def test_the_path_before_differs_only_in_the_contraction_order():
+    import training_throughput as tt
+
+    args = _common.parse_args(_common.parser("t"), ["--reference-config"])
+    before = tt.the_path_before(args)
+    assert before.fusion.contraction == "modality_order" and args.fusion.contraction == "fewest_tokens"
+    assert {**vars(before), "fusion": None} == {**vars(args), "fusion": None}
+    assert _common.model_config(before).fusion.hidden_dim == 512  # the rest of the reference config is kept
