@@ -64,3 +64,16 @@ def test_the_cli_refuses_with_one_line_and_writes_no_folder(tmp_path, capsys, ov
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and named in err
     assert not (tmp_path / "runs" / "big").exists()
+
+
+def test_a_machine_with_fewer_gpus_than_its_ranks_is_refused_before_anything_is_written(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setenv("LOCAL_RANK", "0")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    distributed = ("federation.scenario=dfl", "federation.transport.kind=distributed", "train.device=cuda")
+    with pytest.raises(ConfigError, match="train.device"):
+        check_fits(run_config(*distributed))  # rank 0 has its GPU; its sibling has none: both stop here
+    check_fits(run_config(*distributed[:2], "train.device=auto"))  # auto: every rank of the machine on the CPU

@@ -89,6 +89,11 @@ def check_fits(run: RunConfig, splits: Splits | None = None, *, memory_bytes: in
     from ltfed.models import MODELS
 
     resolve_device(run.train.device)  # a CUDA device this machine lacks: refused before anything else
+    if run.federation.transport.kind == "distributed":  # a GPU per local rank, checked before rank 0 writes
+        from ltfed.devices import rank_device
+
+        rank_device(run.train.device, int(os.environ.get("LOCAL_RANK", "0")),
+                    int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
     memory = physical_memory_bytes() if memory_bytes is None else memory_bytes
     fed = run.federation
     n_silos = 1

@@ -59,8 +59,8 @@ class TrainConfig:
     # README "Closed-loop training, measured" compares the two)
     history_rollout_start: str = "cold"
     seed: int = 0
-    # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where centralised training,
-    # evaluation and feature encoding run; federated engines run on the CPU (a cuda device is refused there)
+    # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where every scenario trains,
+    # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; README "train.device")
     device: str = "auto"
     # fp32 | bf16 (torch.autocast: matrix products and convolutions in bfloat16, optimiser state and loss in
     # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): centralised training
