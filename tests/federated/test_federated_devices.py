@@ -77,6 +77,22 @@ def test_train_device_cpu_gives_bit_identical_results_to_the_default(engine, sce
     assert moved  # it trained
 
 
+@pytest.mark.parametrize("engine", ["loop", "batched"])
+def test_train_precision_bf16_runs_the_silos_forward_passes_in_bfloat16_close_to_fp32(engine):
+    template, silos, features = engine_inputs(engine)
+    fed = FederationConfig(scenario="dfl", rounds=2, local_steps=2, engine=engine, monitor=MonitorConfig(eval_every=1))
+    fp32_model, fp32_log = federate(template, silos, features, fed, TRAIN)
+    bf16_model, bf16_log = federate(template, silos, features, fed, dataclasses.replace(TRAIN, precision="bf16"))
+    fp32, bf16 = final_parameters(fp32_model), final_parameters(bf16_model)
+    assert any(not torch.equal(bf16[k], v) for k, v in fp32.items())  # autocast took effect (also under vmap)
+    start = final_parameters(template)
+    for name, value in [(k, v) for k, v in fp32.items() if v.is_floating_point()]:  # bf16 roundings of the steps
+        assert value.dtype == bf16[name].dtype == torch.float32, name  # parameters and state stay fp32
+        moved = (value - start[name]).norm()
+        assert (bf16[name] - value).norm() <= 0.5 * moved + 1e-6, name
+    assert all(abs(b["train_loss"] - f["train_loss"]) < 0.1 * f["train_loss"] for b, f in zip(bf16_log, fp32_log))
+
+
 # --------------------------------------------------------------------------- CUDA where there is none
 
 

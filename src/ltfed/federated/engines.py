@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad_and_value, vmap
 
 from ltfed.data.windows import RunBatch
-from ltfed.devices import model_device, to_device
+from ltfed.devices import autocast, model_device, resolve_precision, to_device
 from ltfed.errors import ConfigError
 from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, fedprox_penalty,
                                         stack_states, unstack_state)
@@ -64,6 +64,7 @@ class LoopEngine:
         self.streams = streams
         self.grad_clip = train.grad_clip
         self.device = model_device(template)
+        self.precision = resolve_precision(train.precision, self.device)  # bf16: autocast on the forward pass
 
     def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
         """`steps` optimiser steps on every (active) silo; each silo's mean loss (NaN: did not train)."""
@@ -78,7 +79,8 @@ class LoopEngine:
         params = [p for p in model.parameters() if p.requires_grad]
         losses = []
         for _ in range(steps):
-            loss = masked_mse(model, next(self.streams[silo]).to(self.device))
+            with autocast(self.precision, self.device):
+                loss = masked_mse(model, next(self.streams[silo]).to(self.device))
             objective = loss
             if prox is not None:
                 own = {k: v for k, v in model.named_parameters() if v.requires_grad}
@@ -155,6 +157,7 @@ class BatchedEngine:
         self.streams = streams
         self.grad_clip = train.grad_clip
         self.device = model_device(template)
+        self.precision = resolve_precision(train.precision, self.device)  # bf16: autocast on the forward pass
         self.optimizer = _stacked_optimizer(train)
         self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
         self._grad = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0 if self.rollout else None),
@@ -178,7 +181,8 @@ class BatchedEngine:
         return {k: torch.cat([g[k] for g in grads]) for k in grads[0]}, torch.cat(losses)
 
     def _loss(self, params, shared, tokens, steering, valid, targets, rollout):
-        return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, rollout))
+        with autocast(self.precision, self.device):  # bf16: the matrix products of each silo's forward pass
+            return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, rollout))
 
     def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
         """`steps` steps of every (active) silo in one vmap pass each. An inactive silo's slot is

@@ -222,7 +222,9 @@ class LTTDModel(SteeringModel):
         if not self.fusion.config.history_provenance:
             own_mask = None
         z = self.fusion(history_pooled, steering_history, tokens, history_mask, own_mask)
-        features = self.output[:-1](z)
+        # z is bfloat16 under autocast: cast before the LayerNorm (autocast's own cast there has no backward
+        # under torch.func.vmap with per-silo LayerNorm weights: the batched engine)
+        features = self.output[:-1](z.float())
         out = self.output[-1](features).squeeze(-1)
         if self.own_output is not None and own_mask is not None:
             own_share = (own_mask & history_mask).sum(1) / history_mask.sum(1).clamp(min=1)  # (B,) in [0, 1]

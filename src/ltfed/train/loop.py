@@ -63,7 +63,7 @@ class TrainConfig:
     # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; README "train.device")
     device: str = "auto"
     # fp32 | bf16 (torch.autocast: matrix products and convolutions in bfloat16, optimiser state and loss in
-    # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): centralised training
+    # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): every scenario
     precision: str = "fp32"
 
     def __post_init__(self) -> None:
