@@ -128,6 +128,8 @@ def build_lttd(args: argparse.Namespace, device: torch.device, *, frozen: bool =
     """The LTTD model of `model_config(args, history_len)` with the chosen backbone and image size, seeded."""
     torch.manual_seed(args.seed)
     model = build(model_config(args, history_len, frozen=frozen))
+    if getattr(args, "unchunked", False) and getattr(model, "backbone", None) is not None:
+        model.backbone.chunk_frames = 2**62  # the path before: every batch of frames through the network at once
     # non-trivial statistics so that standardisation is exercised (and must agree between code paths)
     model.set_steering_statistics(0.01, 0.1)
     return model.to(device)

@@ -10,9 +10,10 @@
     re-encodes its history_len + 1 frames (what the run layout saves).
 
 `--setups a,b` picks set-ups (default all three). `--compare-before` also runs (a) and (b) on the code path
-before this project's training speed-up, kept as a flag: the attention logits contracted in modality order
-(`model.fusion.contraction = modality_order`, not fewest tokens first), and prints how much faster the
-default is, measured in the same run.
+before this project's training speed-ups, kept as flags: the attention logits contracted in modality order
+(`model.fusion.contraction = modality_order`, not fewest tokens first) and every batch of frames through the
+backbone at once (`Backbone.chunk_frames` unbounded; in eval mode, e.g. a frozen backbone, it now runs in
+chunks that fit the caches), and prints how much faster the defaults are, measured in the same run.
 `--history-len 2,10` measures one model per length;
 `--reference-config` measures the authors' released configuration (a frozen MobileNetV2 at 224x224, h 512,
 R 32, d_z 1024, 2 glimpses) at history 2 and 10, (a) and (b) by default: (c) then encodes 256 x
@@ -167,13 +168,13 @@ def end_to_end(args, recording, device, warmup, steps, targets_per_run: int, his
 
 
 def the_path_before(args):
-    """A copy of the parsed arguments on the code path before the speed-up: attention logits contracted in
-    modality order."""
+    """A copy of the parsed arguments on the code path before the speed-ups: attention logits contracted in
+    modality order, frames through the backbone in one batch."""
     import argparse
     import dataclasses
 
-    return argparse.Namespace(**{**vars(args), "fusion": dataclasses.replace(args.fusion,
-                                                                             contraction="modality_order")})
+    return argparse.Namespace(**{**vars(args), "unchunked": True,
+                                 "fusion": dataclasses.replace(args.fusion, contraction="modality_order")})
 
 
 def parse_setups(text: str) -> list[str]:
@@ -215,7 +216,7 @@ def report(results: dict, ratios: dict, skipped: dict[str, str]) -> None:
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--compare-before", action="store_true",
-                   help="also run (a) and (b) on the code path before (model.fusion.contraction = modality_order)")
+                   help="also run (a) and (b) on the code path before (modality-order contraction, unchunked frames)")
     p.add_argument("--setups", default=None,
                    help=f"comma-separated, of {list(SETUPS)} (default a,b,c; with --reference-config "
                         f"{REFERENCE_SETUPS})")

@@ -117,11 +117,15 @@ def test_training_set_ups_and_the_ratios_of_those_run():
     assert tt.ratios_of(results) == {"(a)/(b) samples/s": 4.0, "(a)/(b) samples/s @p50 step": 2.0}
 
 
-def test_the_path_before_differs_only_in_the_contraction_order():
+def test_the_path_before_differs_only_in_the_contraction_order_and_the_unchunked_frames():
     import training_throughput as tt
 
-    args = _common.parse_args(_common.parser("t"), ["--reference-config"])
+    args = _common.parse_args(_common.parser("t"), ["--height", "16", "--width", "32"])
     before = tt.the_path_before(args)
     assert before.fusion.contraction == "modality_order" and args.fusion.contraction == "fewest_tokens"
-    assert {**vars(before), "fusion": None} == {**vars(args), "fusion": None}
-    assert _common.model_config(before).fusion.hidden_dim == 512  # the rest of the reference config is kept
+    assert {**vars(before), "fusion": None, "unchunked": None} == {**vars(args), "fusion": None, "unchunked": None}
+    device = torch.device("cpu")
+    assert _common.build_lttd(before, device).backbone.chunk_frames > 10**12
+    assert _common.build_lttd(args, device).backbone.chunk_frames < 10**6
+    reference = tt.the_path_before(_common.parse_args(_common.parser("t"), ["--reference-config"]))
+    assert _common.model_config(reference).fusion.hidden_dim == 512  # the rest of the configuration is kept

@@ -284,3 +284,24 @@ def test_group_norm_compact_cnn_has_no_running_statistics():
     assert tokens.shape == (2, backbone.n_tokens, 64) and torch.isfinite(tokens).all()
     with pytest.raises(ConfigError, match="cnn_norm"):
         BackboneConfig(cnn_norm="layer")
+
+
+def test_a_large_batch_runs_in_chunks_of_bounded_activation_in_eval_mode_only(monkeypatch) -> None:
+    from ltfed.models import backbones
+
+    net = build_backbone(BackboneConfig(name="compact_cnn"))
+    assert net.chunk_frames == backbones.CHUNK_ACTIVATION_BYTES // backbones.largest_activation_bytes(
+        net.features, net.image_size)
+    assert backbones.largest_activation_bytes(net.features, net.image_size) == 24 * 24 * 48 * 4  # the first block
+    images = torch.rand(10, 3, *net.image_size)
+    net.eval()
+    whole = net(images)[0]
+    net.chunk_frames = 3
+    calls = []
+    monkeypatch.setattr(net, "_tokens", lambda part, real=net._tokens: calls.append(len(part)) or real(part))
+    torch.testing.assert_close(net(images)[0], whole, rtol=1e-5, atol=1e-6)
+    assert calls == [3, 3, 3, 1]
+    calls.clear()
+    net.train()  # BatchNorm's batch statistics: one pass over the whole batch
+    net(images)
+    assert calls == [10]

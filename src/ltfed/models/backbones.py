@@ -30,6 +30,7 @@ model can also run on DroNet's or FADNet's trunk.
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
@@ -241,6 +242,32 @@ def _require_positive_int(name: str, value: Any) -> None:
 # Models
 # ----------------------------------------------------------------------------------------------
 
+# On the CPU a large batch of frames runs through the native network in chunks whose largest activation
+# stays within this many bytes: the layers then work in the caches instead of streaming every activation
+# through memory. Measured on this project's 2-core VM (1 thread, frames per chunk -> ms per frame, eval
+# mode): MobileNetV2 at 224x224, 96 -> 48.7, 8 -> 23.8, 2 -> 19.8 (its widest activation is 4.8 MB a
+# frame); the compact CNN at 48x96, 336 -> 0.46, 64 -> 0.27, 16 -> 0.30 (110 KB a frame).
+CHUNK_ACTIVATION_BYTES = 8 * 2**20
+
+
+def largest_activation_bytes(network: nn.Module, image_size: tuple[int, int]) -> int:
+    """The bytes of the largest output any submodule of `network` makes for one (3, H, W) float32 frame,
+    found by running a copy on the meta device (no memory, no computation)."""
+    largest = [0]
+
+    def record(module: nn.Module, inputs: Any, output: Any) -> None:
+        for tensor in output if isinstance(output, (tuple, list)) else (output,):
+            if isinstance(tensor, Tensor):
+                largest[0] = max(largest[0], tensor.numel() * 4)
+
+    probe = copy.deepcopy(network).to("meta").eval()  # eval: a BatchNorm over one frame of 1x1 maps is fine
+    hooks = [m.register_forward_hook(record) for m in probe.modules()]
+    with torch.no_grad():
+        probe(torch.empty(1, 3, *image_size, device="meta"))
+    for hook in hooks:
+        hook.remove()
+    return largest[0]
+
 
 class Backbone(nn.Module):
     """Base class: normalise -> `features` -> `head` -> (tokens, pooled).
@@ -275,6 +302,9 @@ class Backbone(nn.Module):
     def _finalise(self) -> None:
         """Called at the end of a subclass constructor: load `config.weights`, apply `frozen`."""
         self.n_tokens = 1 + self.grid[0] * self.grid[1]
+        # frames per chunk on the CPU (`CHUNK_ACTIVATION_BYTES`)
+        self.chunk_frames = max(1, CHUNK_ACTIVATION_BYTES // max(1, largest_activation_bytes(self.features,
+                                                                                             self.image_size)))
         if self.config.weights is not None:
             load_backbone_weights(self, self.config.weights)
         if self.config.frozen:
@@ -305,8 +335,16 @@ class Backbone(nn.Module):
             )
         if not images.is_floating_point():
             raise ValueError(f"expected float images in [0, 1], got dtype {images.dtype}")
-        tokens = self.head(self.features(torch.addcmul(self._shift, images, self._scale)))
+        if images.shape[0] > self.chunk_frames and images.device.type == "cpu" and not self.features.training:
+            # in eval mode (and frozen) every frame is computed alone, so chunks change nothing but the speed;
+            # never in training mode, where BatchNorm's statistics are the whole batch's
+            tokens = torch.cat([self._tokens(part) for part in images.split(self.chunk_frames)])
+        else:
+            tokens = self._tokens(images)
         return tokens, tokens[:, 0]
+
+    def _tokens(self, images: Tensor) -> Tensor:
+        return self.head(self.features(torch.addcmul(self._shift, images, self._scale)))
 
 
 class CompactCNNBackbone(Backbone):
