@@ -251,10 +251,11 @@ def _stacked_optimizer(train: TrainConfig):
 
 
 def _clip_per_silo(grads: dict[str, Tensor], max_norm: float) -> None:
-    """torch.nn.utils.clip_grad_norm_ applied to each silo's gradients separately, in place."""
+    """torch.nn.utils.clip_grad_norm_ applied to each silo's gradients separately, in place: as it does, the
+    norm of the tensors' norms (in their own dtype; a float64 sum of squares cost 17 % of a batched step)."""
     first = next(iter(grads.values()))
-    squared = sum(g.double().pow(2).reshape(g.shape[0], -1).sum(dim=1) for g in grads.values())
-    coef = (max_norm / (squared.sqrt() + 1e-6)).clamp(max=1.0).to(first.dtype)
+    norms = torch.stack([torch.linalg.vector_norm(g.reshape(g.shape[0], -1), dim=1) for g in grads.values()], dim=1)
+    coef = (max_norm / (torch.linalg.vector_norm(norms, dim=1) + 1e-6)).clamp(max=1.0).to(first.dtype)
     for g in grads.values():
         g.mul_(coef.view(-1, *[1] * (g.dim() - 1)))
 
