@@ -400,3 +400,15 @@ def test_a_machine_that_never_starts_stops_torchruns_rendezvous_within_its_rdzv_
     elapsed = time.monotonic() - started
     assert done.returncode != 0 and "1/2 clients joined" in done.stderr, done.stderr[-2000:]
     assert elapsed < 60
+
+
+def test_backend_auto_picks_nccl_only_when_every_local_rank_has_a_gpu(monkeypatch):
+    from ltfed.federated.distributed import resolve_backend
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert resolve_backend("auto", 0, 2) == resolve_backend("auto", 1, 2) == "nccl"
+    assert resolve_backend("auto", 0, 3) == resolve_backend("auto", 2, 3) == "gloo"  # one rank short: all gloo
+    assert resolve_backend("gloo", 0, 1) == "gloo"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_backend("auto", 0, 1) == "gloo"

@@ -123,11 +123,14 @@ def launched_rank() -> int | None:
     return int(rank) if rank is not None else None
 
 
-def resolve_backend(backend: str, local_rank: int) -> str:
-    """`auto`: nccl when this rank has its own GPU (LOCAL_RANK < the GPU count), else gloo."""
+def resolve_backend(backend: str, local_rank: int, local_world_size: int = 1) -> str:
+    """`auto`: nccl when every rank of this machine has its own GPU (LOCAL_WORLD_SIZE <= the GPU count, as
+    `devices.rank_device` decides for train.device = auto), else gloo: all ranks of a machine alike, never a
+    mix of backends in one process group."""
     if backend != "auto":
         return backend
-    return "nccl" if torch.cuda.is_available() and local_rank < torch.cuda.device_count() else "gloo"
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    return "nccl" if local_rank < gpus and local_world_size <= gpus else "gloo"
 
 
 def connect(transport: TransportConfig, n_silos: int) -> Peer:
@@ -144,7 +147,8 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
             raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch "
                               f"every rank with torchrun (README 'Run a real federation'), or use kind = simulator")
         world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
-        backend = resolve_backend(transport.backend, int(os.environ.get("LOCAL_RANK", "0")))
+        backend = resolve_backend(transport.backend, int(os.environ.get("LOCAL_RANK", "0")),
+                                  int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
         check_rendezvous_address(os.environ["MASTER_ADDR"], transport)
     if world != n_silos:
         raise ConfigError(f"federation: {world} processes were launched for a topology of {n_silos} silos; start "
