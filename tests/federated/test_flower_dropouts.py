@@ -76,3 +76,40 @@ def test_without_drop_silent_a_silent_vehicle_stops_the_run_with_one_line(world,
     _, grid, run_config = silent_run(world, tmp_path / "out")
     with pytest.raises(TransportError, match=r"round 1: 1/2 replies; no reply from nodes \[\d+\] within 0.5 s"):
         server_main(grid, server_context(run_config))
+
+
+def test_a_vehicle_that_missed_rounds_goes_on_from_its_newest_state_and_without_any_is_refused(tmp_path, caplog):
+    """Silent in round 2 (no state of round 2 or 3), asked for round 4: it continues from round 1's state."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    from test_simulator import TINY, TRAIN, brightness_world
+
+    from ltfed.errors import CheckpointError
+    from ltfed.federated.engines import LoopEngine
+    from ltfed.federated.flower.app import _restore_vehicle, save_vehicle_state
+    from ltfed.federated.silo import silo_stream
+    from ltfed.models import build
+
+    recording = brightness_world(1)[0]
+
+    def fresh():
+        torch.manual_seed(0)
+        template = build(TINY)
+        stream = silo_stream(recording, TRAIN, template, 0, 0, None)
+        return LoopEngine(template, [stream], TRAIN), stream
+
+    engine, stream = fresh()
+    engine.local_steps(2, 1e-3, None)  # round 1, saved
+    save_vehicle_state(tmp_path, 0, 1, engine, stream, "run")
+    rng_after_1, pending_after_1 = stream.state()
+    engine.local_steps(2, 1e-3, None)  # round 2: trained, but silent and nothing saved
+    restored_engine, restored = fresh()
+    with caplog.at_level(logging.WARNING, logger="ltfed.federated.flower"):
+        _restore_vehicle(SimpleNamespace(state={}), restored_engine, restored, 0, 4, "run", tmp_path)
+    assert "has no state of round 3 (it missed rounds): it goes on from its state of round 1" in caplog.text
+    rng, pending = restored.state()
+    assert rng == rng_after_1 and np.array_equal(pending, pending_after_1)
+    assert restored_engine.optimizer_state().keys() == engine.optimizer_state().keys()
+    with pytest.raises(CheckpointError, match="vehicle silo 0 cannot resume round 4: no state of round 3"):
+        _restore_vehicle(SimpleNamespace(state={}), *fresh(), 0, 4, "run", tmp_path / "elsewhere")

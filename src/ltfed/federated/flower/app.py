@@ -158,9 +158,7 @@ def save_vehicle_state(folder: Path, silo: int, round_number: int, engine: LoopE
     path = vehicle_state_path(folder, silo, round_number)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata={"ltfed": json.dumps(meta)})
-    rounds = sorted(int(f.name.removesuffix(".safetensors").rsplit("round", 1)[1])
-                    for f in Path(folder).glob(f"silo{silo}-round*.safetensors")
-                    if f.name.removesuffix(".safetensors").rsplit("round", 1)[1].isdigit())
+    rounds = saved_vehicle_rounds(folder, silo)
     earlier = [r for r in rounds if r < round_number]
     for r in rounds:  # the server has saved the newest earlier round before it sent this one: keep that
         if earlier and r < earlier[-1]:
@@ -178,25 +176,53 @@ def load_vehicle_state(path: Path, engine: LoopEngine, stream: BatchStream, silo
     stream.load_state(meta["stream_rng"], tensors["stream/pending"].numpy().reshape(-1, 3))
 
 
+def saved_vehicle_rounds(folder: Path, silo: int) -> list[int]:
+    """The rounds after which silo `silo` saved a state in `folder` (ascending)."""
+    names = (f.name.removesuffix(".safetensors").rsplit("round", 1)[1]
+             for f in Path(folder).glob(f"silo{silo}-round*.safetensors"))
+    return sorted(int(n) for n in names if n.isdigit())
+
+
 def _restore_vehicle(context: Context, engine: LoopEngine, stream: BatchStream, silo: int, round_number: int,
                      token: str, folder: Path) -> None:
     """The state this vehicle ended round `round_number - 1` with: from the node's Flower context (the usual
-    case), none before round 1, else (a resumed run: a new Flower run, a fresh context) from its file."""
+    case), none before round 1, else (a resumed run: a new Flower run, a fresh context) from its file.
+
+    A vehicle that missed rounds (silent and dropped, `drop-silent`; or its node restarted) has no state of
+    round `round_number - 1`: it goes on from the newest state of this run it has, in its context or its
+    folder, with a warning; CheckpointError when it has none at all."""
     progress = dict(context.state["progress"]) if "progress" in context.state else {}
-    if progress.get("round") == round_number - 1 and progress.get("token") == token:
-        if "stream" in context.state:
-            stream.load_state(*stream_state_from_config(dict(context.state["stream"])))
-        if "optimizer" in context.state:
-            engine.load_optimizer_state(optimizer_from_arrays(context.state["optimizer"].to_torch_state_dict()))
+    in_context = progress.get("round") if progress.get("token") == token else None
+    if in_context == round_number - 1:
+        _load_context_state(context, engine, stream)
         return
     if round_number == 1:
         return
     path = vehicle_state_path(folder, silo, round_number - 1)
-    if not path.is_file():
+    if path.is_file():
+        load_vehicle_state(path, engine, stream, silo, token)
+        return
+    on_disk = [r for r in saved_vehicle_rounds(folder, silo) if r < round_number - 1]
+    newest = max([*on_disk, *([in_context] if in_context is not None and in_context < round_number else [])],
+                 default=None)
+    if newest is None:
         raise CheckpointError(f"flower: vehicle silo {silo} cannot resume round {round_number}: no state of round "
                               f"{round_number - 1} at {path} (its node config state=DIR must be the folder it "
                               "trained with; states are written every federation.monitor.checkpoint_every rounds)")
-    load_vehicle_state(path, engine, stream, silo, token)
+    log.warning("flower: vehicle silo %d has no state of round %d (it missed rounds): it goes on from its state "
+                "of round %d", silo, round_number - 1, newest)
+    if newest == in_context:
+        _load_context_state(context, engine, stream)
+    else:
+        load_vehicle_state(vehicle_state_path(folder, silo, newest), engine, stream, silo, token)
+
+
+def _load_context_state(context: Context, engine: LoopEngine, stream: BatchStream) -> None:
+    """The optimiser and batch-stream state a vehicle keeps in its node's Flower context between rounds."""
+    if "stream" in context.state:
+        stream.load_state(*stream_state_from_config(dict(context.state["stream"])))
+    if "optimizer" in context.state:
+        engine.load_optimizer_state(optimizer_from_arrays(context.state["optimizer"].to_torch_state_dict()))
 
 
 @client_app.query()
