@@ -50,6 +50,8 @@ def ring_matrix(n: int) -> torch.Tensor:
 
 
 def make_engine(name: str, n: int, args: argparse.Namespace):
+    """Engine `name` on `n` silos of random cached features, on `args.device` (the template moved there: the
+    engines train where it lives, `train.device`)."""
     torch.manual_seed(0)
     config = ModelConfig(name="lttd", history_len=HISTORY,
                          backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=DIM, frozen=True),
@@ -61,7 +63,7 @@ def make_engine(name: str, n: int, args: argparse.Namespace):
     template.set_steering_statistics(*federation_steering_statistics(recordings))
     streams = [BatchStream(r, train, HISTORY, np.random.default_rng([0, i]), True, f)
                for i, (r, f) in enumerate(zip(recordings, features))]
-    return ENGINES[name](template, streams, train)
+    return ENGINES[name](template.to(getattr(args, "device", "cpu")), streams, train)
 
 
 def round_seconds(engine, A: torch.Tensor, args: argparse.Namespace, rounds: int) -> float:
@@ -71,6 +73,8 @@ def round_seconds(engine, A: torch.Tensor, args: argparse.Namespace, rounds: int
         start = time.perf_counter()
         engine.local_steps(args.local_steps, 1e-3, None)
         engine.load_stacked(mix(engine.stacked_state(), A))
+        if torch.device(getattr(args, "device", "cpu")).type == "cuda":
+            torch.cuda.synchronize()
         if r:  # the first round warms up
             times.append(time.perf_counter() - start)
     return float(np.median(times))
@@ -79,7 +83,7 @@ def round_seconds(engine, A: torch.Tensor, args: argparse.Namespace, rounds: int
 def silo_step_gflop(args: argparse.Namespace) -> float:
     """GFLOP (matmul-like ops) of one silo's optimiser step: forward + backward of one batch."""
     engine = make_engine("loop", 1, args)
-    return count_flops(lambda: masked_mse(engine.models[0], next(engine.streams[0])).backward()) / 1e9
+    return count_flops(lambda: masked_mse(engine.models[0], next(engine.streams[0]).to(engine.device)).backward()) / 1e9
 
 
 def peak_rss_mb() -> float:
@@ -104,6 +108,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="11 and 79 silos, 1 timed round (well under a minute)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="where the engines train (the feature streams stay on the CPU, as in a run)")
     p.add_argument("--local-steps", type=int, default=2)
     p.add_argument("--runs-per-batch", type=int, default=4)
     p.add_argument("--hidden-dim", type=int, default=128)
@@ -113,12 +119,17 @@ def main() -> None:
                    help="skip the small-head rows (h=32, d_z=64)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"--device cuda: no CUDA device is available to this torch {torch.__version__}; "
+                         f"run with --device cpu")
+    device = torch.device(args.device)
     rounds = 1 if args.quick else 4
     print(f"federated round time: LTTD head h={args.hidden_dim} d_z={args.joint_dim} on cached features, "
-          f"{args.runs_per_batch} runs x 8 targets per step, u={args.local_steps}, threads={args.threads}")
+          f"{args.runs_per_batch} runs x 8 targets per step, u={args.local_steps}, threads={args.threads}, "
+          f"device={args.device}")
     load = {"at_start": machine_load()}
     print_load(load["at_start"])
-    peaks = measure_peaks(torch.device("cpu"), quick=args.quick)
+    peaks = measure_peaks(device, quick=args.quick)
     print_peaks(peaks)
     results = {"config": vars(args) | {"json": None}, "load": load, "peaks": peaks, "engines": [], "scaling": [],
                "mixing": []}
