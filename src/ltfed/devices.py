@@ -26,6 +26,7 @@ a resumed CUDA run continues the same dropout stream.
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 from pathlib import Path
 
@@ -88,6 +89,18 @@ def rank_device(value: str, local_rank: int, local_world_size: int, field: str =
                           f"per local rank); start at most {gpus} rank(s) per machine (torchrun --nproc-per-node "
                           f"{gpus}) or set {field} = cpu")
     return torch.device("cuda", local_rank)
+
+
+def local_ranks() -> tuple[int, int]:
+    """(LOCAL_RANK, LOCAL_WORLD_SIZE) of this process as torchrun sets them ((0, 1) when not launched so)."""
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    return local_rank, int(os.environ.get("LOCAL_WORLD_SIZE", str(local_rank + 1)))
+
+
+def training_device(value: str, distributed: bool, field: str = "train.device") -> torch.device:
+    """Where this process trains: `resolve_device(value)`, or as a torch.distributed rank `rank_device` at
+    this process's LOCAL_RANK and LOCAL_WORLD_SIZE. ConfigError (one line) for a GPU this machine lacks."""
+    return rank_device(value, *local_ranks(), field) if distributed else resolve_device(value, field)
 
 
 def model_device(model: nn.Module) -> torch.device:

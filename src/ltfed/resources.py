@@ -85,15 +85,11 @@ def _model_keys_set(config: ModelConfig) -> str:
 def check_fits(run: RunConfig, splits: Splits | None = None, *, memory_bytes: int | None = None) -> None:
     """ConfigError (one line) if `run` cannot work on this machine; `splits`: the data once read
     (then the silos are checked against its training episodes and the epoch schedule is counted)."""
-    from ltfed.devices import resolve_device
+    from ltfed.devices import training_device
     from ltfed.models import MODELS
 
-    resolve_device(run.train.device)  # a CUDA device this machine lacks: refused before anything else
-    if run.federation.transport.kind == "distributed":  # a GPU per local rank, checked before rank 0 writes
-        from ltfed.devices import rank_device
-
-        rank_device(run.train.device, int(os.environ.get("LOCAL_RANK", "0")),
-                    int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    # a CUDA device this machine lacks (on torch.distributed: a GPU per local rank): refused before anything else
+    training_device(run.train.device, run.federation.transport.kind == "distributed")
     memory = physical_memory_bytes() if memory_bytes is None else memory_bytes
     fed = run.federation
     n_silos = 1

@@ -79,7 +79,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.devices import rank_device
+from ltfed.devices import local_ranks, training_device
 from ltfed.errors import CheckpointError, ConfigError, TransportError
 from ltfed.federated.algorithms import FlatSpec, flatten, mask_consensus, mix_one, unflatten
 from ltfed.federated.config import FederationConfig, TransportConfig
@@ -147,8 +147,7 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
             raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch "
                               f"every rank with torchrun (README 'Run a real federation'), or use kind = simulator")
         world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
-        backend = resolve_backend(transport.backend, int(os.environ.get("LOCAL_RANK", "0")),
-                                  int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+        backend = resolve_backend(transport.backend, *local_ranks())
         check_rendezvous_address(os.environ["MASTER_ADDR"], transport)
     if world != n_silos:
         raise ConfigError(f"federation: {world} processes were launched for a topology of {n_silos} silos; start "
@@ -464,8 +463,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     The silo trains on `rank_device(train.device, LOCAL_RANK, LOCAL_WORLD_SIZE)`, and the returned models
     live there; the steering statistics and the least-squares fit are computed on the CPU first.
     """
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    device = rank_device(train.device, local_rank, int(os.environ.get("LOCAL_WORLD_SIZE", str(local_rank + 1))))
+    device = training_device(train.device, distributed=True)
     n = mixing.matrix.shape[0] if mixing.matrix is not None else (
         dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
     # checks A's shape; its rng: the same on every rank

@@ -5,7 +5,7 @@ consensus distance and the simulated wall-clock (cycle time × rounds, Marfoq et
 with the model's real size and a measured local step time; under `federation.availability.deadline_ms`
 the sum of the rounds' own lengths, `round_ms`, since the run (re)started).
 
-`train.device` decides where the silos train (`federation_device`: the simulator's device, or on
+`train.device` decides where the silos train (`devices.training_device`: the simulator's device, or on
 torch.distributed this rank's GPU), where the frozen backbone's features are encoded and where the local
 step is timed; it is resolved before any data work, so a missing GPU is one line.
 """
@@ -15,7 +15,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -24,7 +23,7 @@ import numpy as np
 import torch
 
 from ltfed.data.features import load_or_encode
-from ltfed.devices import model_device, rank_device, resolve_device
+from ltfed.devices import model_device, training_device
 from ltfed.errors import ConfigError
 from ltfed.data.splits import Splits
 from ltfed.federated.cycle_time import CycleTimeConfig, Stragglers, cycle_time_ms, silo_link_ms
@@ -39,15 +38,6 @@ from ltfed.federated.simulator import run_federation
 from ltfed.federated.topology import load_topology
 from ltfed.models.steering import SteeringModel
 from ltfed.train.loop import TrainConfig, gradient_step, make_optimizer, masked_mse
-
-
-def federation_device(train: TrainConfig, fed: FederationConfig) -> torch.device:
-    """Where this process's silos train: `train.device` (`resolve_device`), or on torch.distributed this
-    rank's own GPU (`rank_device`: cuda:LOCAL_RANK). ConfigError (one line) for a GPU this machine lacks."""
-    if fed.transport.kind == "distributed":
-        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-        return rank_device(train.device, local_rank, int(os.environ.get("LOCAL_WORLD_SIZE", str(local_rank + 1))))
-    return resolve_device(train.device)
 
 
 def measure_step_ms(model: SteeringModel, train: TrainConfig, data, features=None, repeats: int = 3,
@@ -127,7 +117,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     have joined and agreed on the rounds already done (`run_dfl_rank`). simulated_ms: under a deadline, the
     simulated time of the rounds a resumed run already did (on torch.distributed: what on_start returns), so
     that the log's `simulated_ms` goes on from it."""
-    device = federation_device(train, fed)  # a GPU this machine lacks: one line, before anything else
+    # a GPU this machine lacks: one line, before anything else
+    device = training_device(train.device, fed.transport.kind == "distributed")
     topology = load_topology(fed.topology)
     if fed.availability.trace:  # a bad trace fails before any data work
         read_availability_trace(fed.availability.trace, topology.n_nodes)
