@@ -302,9 +302,7 @@ class Backbone(nn.Module):
     def _finalise(self) -> None:
         """Called at the end of a subclass constructor: load `config.weights`, apply `frozen`."""
         self.n_tokens = 1 + self.grid[0] * self.grid[1]
-        # frames per chunk on the CPU (`CHUNK_ACTIVATION_BYTES`)
-        self.chunk_frames = max(1, CHUNK_ACTIVATION_BYTES // max(1, largest_activation_bytes(self.features,
-                                                                                             self.image_size)))
+        self._chunk_frames: int | None = None  # found on the first batch that could be chunked
         if self.config.weights is not None:
             load_backbone_weights(self, self.config.weights)
         if self.config.frozen:
@@ -312,6 +310,18 @@ class Backbone(nn.Module):
             if not self.config.train_projection:
                 self.head.requires_grad_(False)
             self.train(self.training)
+
+    @property
+    def chunk_frames(self) -> int:
+        """Frames per chunk on the CPU (`CHUNK_ACTIVATION_BYTES` over the largest activation of one frame)."""
+        if self._chunk_frames is None:
+            largest = largest_activation_bytes(self.features, self.image_size)
+            self._chunk_frames = max(1, CHUNK_ACTIVATION_BYTES // max(1, largest))
+        return self._chunk_frames
+
+    @chunk_frames.setter
+    def chunk_frames(self, frames: int) -> None:
+        self._chunk_frames = frames
 
     def train(self, mode: bool = True) -> Backbone:
         """Set the train/eval mode; a frozen native network always stays in eval mode."""
@@ -335,7 +345,8 @@ class Backbone(nn.Module):
             )
         if not images.is_floating_point():
             raise ValueError(f"expected float images in [0, 1], got dtype {images.dtype}")
-        if images.shape[0] > self.chunk_frames and images.device.type == "cpu" and not self.features.training:
+        if images.shape[0] > 1 and images.device.type == "cpu" and not self.features.training \
+                and images.shape[0] > self.chunk_frames:
             # in eval mode (and frozen) every frame is computed alone, so chunks change nothing but the speed;
             # never in training mode, where BatchNorm's statistics are the whole batch's
             tokens = torch.cat([self._tokens(part) for part in images.split(self.chunk_frames)])
