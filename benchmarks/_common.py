@@ -8,7 +8,6 @@ Nothing here asserts a timing: the scripts report numbers and ratios measured in
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -21,6 +20,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from ltfed.data.recording import DrivingRecording
+from ltfed.io import write_json as atomic_write_json
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BACKBONES, BackboneConfig
 from ltfed.models.lttd import LTTDConfig
@@ -340,6 +340,7 @@ def print_table(headers: list[str], rows: list[list[object]]) -> None:
 
 
 def write_json(path: Path | None, payload: dict) -> None:
+    """`payload` to `path` (atomically: `ltfed.io.write_json`), if given."""
     if path is not None:
-        path.write_text(json.dumps(payload, indent=2) + "\n")
+        atomic_write_json(path, payload)
         print(f"wrote {path}")

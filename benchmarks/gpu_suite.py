@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ltfed.io import write_json
+
 HERE = Path(__file__).resolve().parent
 TAIL_LINES = 40
 MIN_SLOT_S = 20  # a benchmark is not started with less time than this left in the budget
@@ -255,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                         wall_s=time.perf_counter() - start, budget_s=args.budget_s, quick=args.quick,
                         load_at_start=load_at_start)
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(payload, indent=2) + "\n")
+        write_json(args.out, payload)  # atomically: a suite killed mid-write keeps the previous file
 
     with tempfile.TemporaryDirectory(prefix="gpu_suite_") as scratch:
         for job in jobs:
