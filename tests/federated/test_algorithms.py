@@ -24,6 +24,7 @@ from ltfed.federated.algorithms import (
     flatten,
     mask_consensus,
     mix,
+    silo_blocks,
     stack_states,
     unflatten,
     unstack_state,
@@ -311,6 +312,38 @@ def test_optimizer_state_dict_round_trip_through_safetensors_continues_identical
     run_stacked(opt, params, range(3, 6))
     run_stacked(resumed, resumed_params, range(3, 6))
     assert_states_close(resumed_params, params, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("block_elements", [1, 7])
+@pytest.mark.parametrize("stacked_cls, torch_cls, kwargs", OPTIMIZER_CASES,
+                         ids=[f"{c.__name__}-{i}" for i, (c, _, _) in enumerate(OPTIMIZER_CASES)])
+def test_an_update_in_blocks_of_silos_equals_one_over_all_silos(stacked_cls, torch_cls, kwargs, block_elements):
+    """The CPU's cache-sized blocks (`block_elements`: here one silo, or a few, per block) reorder the memory
+    traffic, not the arithmetic: the same parameters and state, bit for bit, with per-silo learning rates and
+    idle silos too."""
+    start = {k: v.float() for k, v in random_stacked(n_silos=5).items()}
+    lrs = torch.tensor([0.01, 0.05, 0.2, 0.1, 0.02])
+    idle_first = torch.tensor([True, False, True, True, False])  # silos 1 and 4 miss the first step
+    results = []
+    for blocks in (None, block_elements):
+        for lr in (kwargs["lr"], lrs):
+            opt = stacked_cls(**dict(kwargs, lr=lr), block_elements=blocks)
+            params = {k: v.clone() for k, v in start.items()}
+            opt.step(params, quadratic_grads(params, 0), idle_first)
+            run_stacked(opt, params, range(1, 4))
+            results.append((params, opt.state_dict()))
+    for (params, state), (blocked_params, blocked_state) in zip(results[:2], results[2:]):
+        assert_states_close(blocked_params, params, rtol=0, atol=0)
+        assert state.keys() == blocked_state.keys()
+        assert_states_close(blocked_state, state, rtol=0, atol=0)
+
+
+def test_silo_blocks_cover_the_silos_in_order_within_the_budget():
+    tensor = torch.zeros(10, 3, 4)  # 12 elements per silo
+    assert silo_blocks(tensor, None) == [slice(0, 10)]
+    assert silo_blocks(tensor, 30) == [slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8), slice(8, 10)]
+    assert silo_blocks(tensor, 5) == [slice(i, i + 1) for i in range(10)]  # at least one silo per block
+    assert silo_blocks(tensor, 1000) == [slice(0, 10)]
 
 
 def test_optimizer_load_state_dict_rejects_unknown_keys():

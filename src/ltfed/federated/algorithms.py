@@ -389,17 +389,37 @@ def _on(rows: Tensor, like: Tensor) -> Tensor:
     return rows.to(like.device)
 
 
+# On the CPU the optimisers update each stacked tensor a block of silos at a time, about 1 MiB of fp32 per
+# block: every element-wise pass then reads what the previous one wrote from the cache, not from memory. One
+# pass per operation over a whole (79, 1024, 256) tensor streams 83 MB through memory five or six times; a
+# step of the batched engine's RMSprop on 79 paper-size heads took 3.9x longer that way (README "Benchmarks").
+# On a GPU a block is the whole tensor (more, smaller kernels would only add launches).
+CPU_BLOCK_ELEMENTS = 1 << 18
+
+
+def silo_blocks(tensor: Tensor, block_elements: int | None) -> list[slice]:
+    """Slices of `tensor`'s leading (silo) dimension, each at most `block_elements` elements (but at least one
+    silo), covering it in order; one slice of every silo for block_elements None."""
+    n = tensor.shape[0]
+    per_silo = max(1, tensor[0].numel()) if n else 1
+    rows = n if block_elements is None else max(1, block_elements // per_silo)
+    return [slice(start, min(start + rows, n)) for start in range(0, n, rows)] or [slice(0, 0)]
+
+
 class StackedOptimizer:
     """Common state handling: `self.state[buffer][param_name] -> (S, *shape)` plus a step counter.
 
     lr: a float, or a `(S,)` tensor for one learning rate per silo. Mutable between steps (an
     adaptive learning rate just assigns `opt.lr`); it is configuration, not state, so it is not
-    in `state_dict()`.
+    in `state_dict()`. block_elements: on the CPU, how many elements of a stacked tensor one block of
+    the update covers (`CPU_BLOCK_ELEMENTS`; None: each tensor in one block, as on a GPU). The blocks
+    change the order of memory traffic, not the arithmetic: every element gets the same operations.
     """
 
     buffers: tuple[str, ...] = ()
 
-    def __init__(self, lr: float | Tensor, weight_decay: float) -> None:
+    def __init__(self, lr: float | Tensor, weight_decay: float, block_elements: int | None = CPU_BLOCK_ELEMENTS
+                 ) -> None:
         if isinstance(lr, Tensor):
             if lr.dim() != 1 or (lr < 0).any():
                 raise ValueError(f"per-silo lr must be a non-negative (S,) tensor, got shape {tuple(lr.shape)}")
@@ -407,22 +427,36 @@ class StackedOptimizer:
             raise ValueError(f"lr must be >= 0, got {lr}")
         if weight_decay < 0:
             raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
+        if block_elements is not None and block_elements < 1:
+            raise ValueError(f"block_elements must be >= 1 (or None), got {block_elements}")
         self.lr = lr
         self.weight_decay = weight_decay
+        self.block_elements = block_elements
         self.n_steps = 0
         self.state: dict[str, dict[str, Tensor]] = {b: {} for b in self.buffers}
 
-    def _lr_for(self, param: Tensor) -> float | Tensor:
-        """lr broadcastable against `param (S, *shape)`: a float or `(S, 1, ..., 1)`."""
+    def _lr_for(self, param: Tensor, rows: slice) -> float | Tensor:
+        """lr of the silos `rows`, broadcastable against their block `param (k, *shape)`: a float or
+        `(k, 1, ..., 1)`."""
         if not isinstance(self.lr, Tensor):
             return self.lr
-        if self.lr.shape[0] != param.shape[0]:
-            raise ValueError(f"per-silo lr has {self.lr.shape[0]} entries, parameters have {param.shape[0]} silos")
-        return self.lr.to(param).reshape(-1, *([1] * (param.dim() - 1)))
+        return self.lr[rows].to(param).reshape(-1, *([1] * (param.dim() - 1)))
 
     def _decayed(self, param: Tensor, grad: Tensor) -> Tensor:
         # L2 weight decay folded into the gradient, as torch.optim's SGD/Adam/RMSprop do.
         return grad.add(param, alpha=self.weight_decay) if self.weight_decay else grad
+
+    def _descend(self, param: Tensor, rows: slice, direction: Tensor, denominator: Tensor | None = None,
+                 scale: float | Tensor | None = None) -> None:
+        """θ ← θ − scale · direction [/ denominator] on the block `param` of silos `rows`; scale defaults to
+        lr. A float scale goes through `add_` / `addcdiv_`, as torch.optim does; a per-silo one broadcasts."""
+        scale = self._lr_for(param, rows) if scale is None else scale
+        if isinstance(scale, Tensor):
+            param.sub_(scale * (direction if denominator is None else direction / denominator))
+        elif denominator is None:
+            param.add_(direction, alpha=-scale)
+        else:
+            param.addcdiv_(direction, denominator, value=-scale)
 
     def step(self, params: dict[str, Tensor], grads: dict[str, Tensor | None], active: Tensor | None = None) -> None:
         """Update `params` (`(S, *shape)` each) in place from `grads`; a missing/None grad is skipped.
@@ -431,6 +465,10 @@ class StackedOptimizer:
         optimiser state are left exactly as they were, as if their own optimiser had not been called.
         """
         self.n_steps += 1
+        if isinstance(self.lr, Tensor):
+            n = next(iter(params.values())).shape[0]
+            if self.lr.shape[0] != n:
+                raise ValueError(f"per-silo lr has {self.lr.shape[0]} entries, parameters have {n} silos")
         active = None if active is None else torch.as_tensor(active, dtype=torch.bool).cpu()
         idle = None if active is None or bool(active.all()) else ~active
         if idle is not None:
@@ -447,7 +485,10 @@ class StackedOptimizer:
                 grad = grads.get(name)
                 if grad is None:
                     continue
-                self._update(name, param, self._decayed(param, grad.detach()))
+                self._begin(name, param)
+                grad = grad.detach()
+                for block in silo_blocks(param, self.block_elements if param.device.type == "cpu" else None):
+                    self._update(name, param[block], self._decayed(param[block], grad[block]), block)
             if idle is not None:  # the idle silos' rows back; a buffer created by this step starts at 0 for them
                 for name, param in params.items():
                     param.index_copy_(0, _on(rows, param), kept_params[name])
@@ -458,14 +499,21 @@ class StackedOptimizer:
                         else:
                             value.index_fill_(0, _on(rows, value), 0)
 
-    def _update(self, name: str, param: Tensor, grad: Tensor) -> None:
-        raise NotImplementedError
+    def _begin(self, name: str, param: Tensor) -> None:
+        """Before the blocks of `param`'s update: create its zero buffers (`_zero_buffers`) where missing."""
+        for kind in self._zero_buffers():
+            store = self.state[kind]
+            if name not in store:
+                store[name] = torch.zeros_like(param, memory_format=torch.contiguous_format)
 
-    def _buffer(self, kind: str, name: str, like: Tensor) -> Tensor:
-        store = self.state[kind]
-        if name not in store:
-            store[name] = torch.zeros_like(like, memory_format=torch.contiguous_format)
-        return store[name]
+    def _zero_buffers(self) -> tuple[str, ...]:
+        """The buffers this configuration keeps per parameter, starting at zero."""
+        return ()
+
+    def _update(self, name: str, param: Tensor, grad: Tensor, rows: slice) -> None:
+        """One step on the block `param` (k, *shape) of the silos `rows`, gradient `grad` (weight decay
+        folded in); its buffers are `self.state[kind][name][rows]`."""
+        raise NotImplementedError
 
     def state_dict(self) -> dict[str, Tensor]:
         """Tensors only (safetensors-ready): `"step"` and `"<buffer>/<param name>"` -> `(S, *shape)`."""
@@ -504,18 +552,18 @@ class StackedSGD(StackedOptimizer):
 
     buffers = ("momentum_buffer",)
 
-    def __init__(self, lr: float | Tensor, momentum: float = 0.0, weight_decay: float = 0.0) -> None:
-        super().__init__(lr, weight_decay)
+    def __init__(self, lr: float | Tensor, momentum: float = 0.0, weight_decay: float = 0.0,
+                 block_elements: int | None = CPU_BLOCK_ELEMENTS) -> None:
+        super().__init__(lr, weight_decay, block_elements)
         self.momentum = momentum
 
-    def _update(self, name: str, param: Tensor, grad: Tensor) -> None:
-        if self.momentum:
-            store = self.state["momentum_buffer"]
-            if name in store:
-                grad = store[name].mul_(self.momentum).add_(grad)
-            else:
-                grad = store[name] = grad.clone()
-        param.sub_(self._lr_for(param) * grad)
+    def _zero_buffers(self) -> tuple[str, ...]:
+        return ("momentum_buffer",) if self.momentum else ()
+
+    def _update(self, name: str, param: Tensor, grad: Tensor, rows: slice) -> None:
+        if self.momentum:  # b starts at 0, so the first step's m·0 + g is exactly g, as torch.optim's b₁ = g
+            grad = self.state["momentum_buffer"][name][rows].mul_(self.momentum).add_(grad)
+        self._descend(param, rows, grad)
 
 
 class StackedAdam(StackedOptimizer):
@@ -527,29 +575,41 @@ class StackedAdam(StackedOptimizer):
     buffers = ("exp_avg", "exp_avg_sq", "step")  # step (S,): per parameter and silo, as torch.optim.Adam counts
 
     def __init__(self, lr: float | Tensor = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8, weight_decay: float = 0.0) -> None:
-        super().__init__(lr, weight_decay)
+                 eps: float = 1e-8, weight_decay: float = 0.0, block_elements: int | None = CPU_BLOCK_ELEMENTS
+                 ) -> None:
+        super().__init__(lr, weight_decay, block_elements)
         self.betas = betas
         self.eps = eps
+        self._one_clock = True  # whether every silo has taken as many steps (set per parameter by `_begin`)
 
-    def _update(self, name: str, param: Tensor, grad: Tensor) -> None:
+    def _zero_buffers(self) -> tuple[str, ...]:
+        return ("exp_avg", "exp_avg_sq")
+
+    def _begin(self, name: str, param: Tensor) -> None:
+        super()._begin(name, param)
+        steps = self._silo_steps(name, param.shape[0]).add_(1)  # (S,), once per step of every silo
+        # decided over all silos, not per block, so that blocks never change which arithmetic a silo gets
+        self._one_clock = bool((steps == steps[0]).all())
+
+    def _update(self, name: str, param: Tensor, grad: Tensor, rows: slice) -> None:
         beta1, beta2 = self.betas
-        exp_avg = self._buffer("exp_avg", name, param)
-        exp_avg_sq = self._buffer("exp_avg_sq", name, param)
+        exp_avg = self.state["exp_avg"][name][rows]
+        exp_avg_sq = self.state["exp_avg_sq"][name][rows]
         exp_avg.lerp_(grad, 1 - beta1)
         exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        steps = self._silo_steps(name, param.shape[0]).add_(1)  # (S,)
-        if bool((steps == steps[0]).all()):  # every silo on the same clock: plain floats, as torch.optim
+        steps = self.state["step"][name][rows]  # (k,)
+        lr = self._lr_for(param, rows)
+        if self._one_clock:  # every silo on the same clock: plain floats, as torch.optim
             t = int(steps[0])
-            step_size = self._lr_for(param) / (1 - beta1 ** t)
+            step_size = lr / (1 - beta1 ** t)
             denom = (exp_avg_sq.sqrt() / (1 - beta2 ** t) ** 0.5).add_(self.eps)
         else:  # silos that skipped steps (absent from rounds) correct with their own t
             shape = (-1, *[1] * (param.dim() - 1))
             bias1 = torch.tensor([1 - beta1 ** int(t) for t in steps], dtype=torch.float64).reshape(shape)
             bias2 = torch.tensor([(1 - beta2 ** int(t)) ** 0.5 for t in steps], dtype=torch.float64).reshape(shape)
-            step_size = (self._lr_for(param) / bias1.to(param.device)).to(param.dtype)
+            step_size = (lr / bias1.to(param.device)).to(param.dtype)
             denom = (exp_avg_sq.sqrt() / bias2.to(dtype=param.dtype, device=param.device)).add_(self.eps)
-        param.sub_(step_size * exp_avg / denom)
+        self._descend(param, rows, exp_avg, denom, scale=step_size)
 
     def _silo_steps(self, name: str, n_silos: int) -> Tensor:
         """The (S,) step counter of parameter `name` (a state saved with one shared counter is spread to S)."""
@@ -570,19 +630,25 @@ class StackedRMSprop(StackedOptimizer):
     buffers = ("square_avg", "momentum_buffer")
 
     def __init__(self, lr: float | Tensor = 1e-2, alpha: float = 0.99, eps: float = 1e-8,
-                 momentum: float = 0.0, weight_decay: float = 0.0) -> None:
-        super().__init__(lr, weight_decay)
+                 momentum: float = 0.0, weight_decay: float = 0.0, block_elements: int | None = CPU_BLOCK_ELEMENTS
+                 ) -> None:
+        super().__init__(lr, weight_decay, block_elements)
         self.alpha = alpha
         self.eps = eps
         self.momentum = momentum
 
-    def _update(self, name: str, param: Tensor, grad: Tensor) -> None:
-        square_avg = self._buffer("square_avg", name, param)
+    def _zero_buffers(self) -> tuple[str, ...]:
+        return ("square_avg", "momentum_buffer") if self.momentum else ("square_avg",)
+
+    def _update(self, name: str, param: Tensor, grad: Tensor, rows: slice) -> None:
+        square_avg = self.state["square_avg"][name][rows]
         square_avg.mul_(self.alpha).addcmul_(grad, grad, value=1 - self.alpha)
-        direction = grad / square_avg.sqrt().add_(self.eps)
+        avg = square_avg.sqrt().add_(self.eps)
         if self.momentum:
-            direction = self._buffer("momentum_buffer", name, param).mul_(self.momentum).add_(direction)
-        param.sub_(self._lr_for(param) * direction)
+            direction = self.state["momentum_buffer"][name][rows].mul_(self.momentum).addcdiv_(grad, avg)
+            self._descend(param, rows, direction)
+        else:
+            self._descend(param, rows, grad, avg)
 
 
 OPTIMIZERS: dict[str, type[StackedOptimizer]] = {
