@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import platform
+import resource
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -114,3 +119,46 @@ def test_bf16_training_runs_its_products_in_bfloat16_and_keeps_an_fp32_loss_and_
     result = train_model(model, world, None, train, progress=False)
     assert all(p.dtype == torch.float32 for p in model.parameters())
     assert torch.isfinite(torch.tensor(result.history[-1]["train_loss"]))
+
+
+HEAP_PROBE = """
+import resource, sys
+import torch
+from ltfed.devices import configure_cpu_heap
+retained = configure_cpu_heap(sys.argv[1])
+faults = []
+for _ in range(8):  # a step's large tensors (40 to 80 MiB) allocated, written and freed together, as training's
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    step = [torch.empty(n << 20).fill_(1.0) for n in (10, 16, 20)]
+    del step
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(retained, sum(faults[1:]))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+                    reason="train.cpu_heap acts on glibc's malloc only")
+def test_a_retained_cpu_heap_reuses_freed_large_blocks_instead_of_faulting_in_fresh_pages():
+    """glibc unmaps each freed block above 32 MiB and maps fresh zero pages for the next (a page fault per 4
+    KiB, every step); with train.cpu_heap = retain later steps reuse the freed memory (not all of it: an
+    aligned block does not always fit the hole a freed one left)."""
+    counts = {}
+    for mode in ("system", "retain"):
+        out = subprocess.run([sys.executable, "-c", HEAP_PROBE, mode], capture_output=True, text=True, check=True)
+        retained, faults = out.stdout.split()
+        counts[mode] = int(faults)
+        assert retained == str(mode == "retain")
+    pages = 7 * (46 << 20) * 4 // resource.getpagesize()  # 7 steps of 46 Mi floats
+    assert counts["system"] > pages * 0.9  # the premise: every block faulted in again
+    assert counts["retain"] < counts["system"] / 2
+
+
+def test_cpu_heap_is_retain_or_system():
+    from ltfed.devices import configure_cpu_heap
+
+    assert TrainConfig().cpu_heap == "retain"
+    with pytest.raises(ConfigError, match="train.cpu_heap"):
+        TrainConfig(cpu_heap="jemalloc")
+    with pytest.raises(ConfigError, match="train.cpu_heap"):
+        configure_cpu_heap("never")
+    assert configure_cpu_heap("system") in (False, True)  # "system" changes nothing: the earlier state stays

@@ -12,6 +12,16 @@ torch.distributed rank trains on `rank_device`: cuda:LOCAL_RANK, one GPU per loc
 or saved (checkpoints, federation and vehicle states, Flower messages) is copied to the CPU first, so
 it loads anywhere; the consensus matrices stay float64 on the CPU and are cast where they are applied.
 
+The CPU heap (`train.cpu_heap = "retain" | "system"`, `configure_cpu_heap`): glibc's malloc hands every block
+above its mmap threshold (at most 32 MiB) back to the OS when it is freed and maps fresh, zero-filled pages for
+the next. Training allocates and frees such blocks every step (the batched engine's stacked gradients and
+activations: about 1 GB a step over 79 silos), and the page faults cost 45 % of a round there (README
+"Benchmarks"). "retain" (the default) lets blocks up to 1 GiB come from the process heap and keeps up to
+1 GiB of freed memory for reuse; a training process's resident memory then stays near its high-water mark
+instead of shrinking between steps. It is set once per process, on Linux with glibc (elsewhere, or under
+another allocator such as a preloaded jemalloc, it changes nothing), and "system" leaves glibc's defaults (it
+does not undo an earlier "retain" in the same process).
+
 Determinism: on the CPU a seed gives bit-identical runs on every path (the tests rely on it: the same
 parameters whether `train.device` is cpu or auto on a machine without a GPU, and after a kill and
 resume). On CUDA the same seed gives the same data, split, initialisation, batches, silo draws and
@@ -26,7 +36,9 @@ a resumed CUDA run continues the same dropout stream.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+import platform
 import re
 from pathlib import Path
 
@@ -36,6 +48,7 @@ from torch import Tensor, nn
 from ltfed.errors import ConfigError
 
 DEVICE_SYNTAX = re.compile(r"auto|cpu|cuda(:\d+)?")
+CPU_HEAPS = ("retain", "system")
 TORCH_PRECISIONS = ("fp32", "bf16")
 PRECISIONS = (*TORCH_PRECISIONS, "auto")
 
@@ -147,3 +160,33 @@ def autocast(precision: str, device: torch.device | str = "cpu"):
         raise ConfigError(f"--precision: the torch backend runs {list(TORCH_PRECISIONS)}, got {precision!r}")
     device_type = torch.device(device).type
     return contextlib.nullcontext() if precision == "fp32" else torch.autocast(device_type, dtype=torch.bfloat16)
+
+
+# mallopt's parameters (glibc's <malloc.h>) and the sizes "retain" sets them to
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+RETAINED_BLOCK_BYTES = 1 << 30
+_heap_retained = False
+
+
+def configure_cpu_heap(mode: str, field: str = "train.cpu_heap") -> bool:
+    """Apply `train.cpu_heap` to this process (module docstring): "retain" raises glibc's mmap and trim
+    thresholds to `RETAINED_BLOCK_BYTES`, so the large blocks training frees every step are reused rather than
+    unmapped and faulted in again; "system" changes nothing. True when this call (or an earlier one) retained
+    the heap; False for "system" and where glibc's mallopt is not there (not Linux/glibc)."""
+    global _heap_retained
+    if mode not in CPU_HEAPS:
+        raise ConfigError(f"{field}: {mode!r} is not a CPU heap mode; use one of {list(CPU_HEAPS)}")
+    if mode == "system" or _heap_retained:
+        return _heap_retained
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    # mallopt returns 1 on success; the mmap threshold is the one that matters (the trim threshold only
+    # keeps the heap's freed top for the next step)
+    _heap_retained = bool(mallopt(_M_MMAP_THRESHOLD, RETAINED_BLOCK_BYTES))
+    mallopt(_M_TRIM_THRESHOLD, RETAINED_BLOCK_BYTES)
+    return _heap_retained

@@ -79,7 +79,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.devices import local_ranks, training_device
+from ltfed.devices import configure_cpu_heap, local_ranks, training_device
 from ltfed.errors import CheckpointError, ConfigError, TransportError
 from ltfed.federated.algorithms import FlatSpec, flatten, mask_consensus, mix_one, unflatten
 from ltfed.federated.config import FederationConfig, TransportConfig
@@ -464,6 +464,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     live there; the steering statistics and the least-squares fit are computed on the CPU first.
     """
     device = training_device(train.device, distributed=True)
+    configure_cpu_heap(train.cpu_heap)
     n = mixing.matrix.shape[0] if mixing.matrix is not None else (
         dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
     # checks A's shape; its rng: the same on every rank

@@ -25,7 +25,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.devices import resolve_device
+from ltfed.devices import configure_cpu_heap, resolve_device
 from ltfed.errors import CheckpointError
 from ltfed.federated.algorithms import consensus_distance, fedavg
 from ltfed.federated.config import FederationConfig
@@ -64,6 +64,7 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     the CPU (numpy), each batch copied to the device.
     """
     device = resolve_device(train.device)  # a missing CUDA device: one line, before any work
+    configure_cpu_heap(train.cpu_heap)
     weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
     protocol = RoundProtocol(fed, train, len(silo_data), mixing=mixing, weights=weights, stragglers=stragglers)
     torch.manual_seed(fed.seed)

@@ -20,7 +20,8 @@ from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
 from ltfed.checks import check_at_least, check_between, check_choice, check_positive
-from ltfed.devices import PRECISIONS, autocast, check_device_name, resolve_device, resolve_precision
+from ltfed.devices import (CPU_HEAPS, PRECISIONS, autocast, check_device_name, configure_cpu_heap, resolve_device,
+                           resolve_precision)
 from ltfed.errors import DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
@@ -65,6 +66,10 @@ class TrainConfig:
     # fp32 | bf16 (torch.autocast: matrix products and convolutions in bfloat16, optimiser state and loss in
     # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): every scenario
     precision: str = "fp32"
+    # retain | system (`ltfed.devices.configure_cpu_heap`): "retain" keeps the large blocks training frees every
+    # step in the process heap for reuse, instead of glibc unmapping them and faulting fresh pages in (1.9x a
+    # round of the batched engine on 79 silos); "system": glibc's defaults. Process-wide, Linux/glibc only
+    cpu_heap: str = "retain"
 
     def __post_init__(self) -> None:
         check_choice("train.optimizer", self.optimizer, OPTIMIZERS)
@@ -81,6 +86,7 @@ class TrainConfig:
         check_choice("train.history_rollout_start", self.history_rollout_start, ROLLOUT_STARTS)
         check_device_name("train.device", self.device)
         check_choice("train.precision", self.precision, PRECISIONS)
+        check_choice("train.cpu_heap", self.cpu_heap, CPU_HEAPS)
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -222,6 +228,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     device = resolve_device(config.device)  # refuses a missing CUDA device before any work
+    configure_cpu_heap(config.cpu_heap)
     precision = resolve_precision(config.precision, device)
     model.set_steering_statistics(float(np.mean(train.steering_rad)), float(np.std(train.steering_rad)))
     start_time = time.perf_counter()

@@ -63,7 +63,7 @@ from ltfed.data.features import load_or_encode
 from ltfed.data.readers import read_source
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig
-from ltfed.devices import resolve_device
+from ltfed.devices import configure_cpu_heap, resolve_device
 from ltfed.errors import CheckpointError, ConfigError, RunFolderError, TransportError
 from ltfed.federated.algorithms import consensus_distance, stack_states, unstack_state
 from ltfed.federated.flower import (GRID_POLL_S, changed_keys, check_packed, check_silo_record, check_state,
@@ -250,6 +250,7 @@ def client_train(msg: Message, context: Context) -> Message:
     state and the vehicle's state file are CPU copies)."""
     run = run_config_of(context)
     device = resolve_device(run.train.device)  # a GPU this vehicle lacks: one line, before any work
+    configure_cpu_heap(run.train.cpu_heap)
     fed = run.federation
     recording, silo, cache = _local_silo(context, run)
     config = msg.content["config"]
