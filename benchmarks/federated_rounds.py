@@ -12,7 +12,14 @@ implementation's way). Prints ratios measured in the same run; asserts nothing.
 matmul peak at the same thread count at the start of the run (`_common.measure_peaks`), and prints
 each engine's achieved GFLOP/s as a fraction of the fp32 peak. The load average, torch's threads
 and the cores are printed at the start and the end, with a warning when the machine is
-oversubscribed. Where the reference loop already runs near the matmul
+oversubscribed.
+
+`--compare-before` also times both engines on the code path before this project's round speed-ups, kept as
+flags, in a child process (the heap setting is process-wide): glibc's default heap (`--cpu-heap system`, not
+`train.cpu_heap = retain`) and the stacked optimisers updating each whole tensor at once (`--optimizer-blocks
+none`, not cache-sized blocks of silos), and prints how much faster each engine's round is now.
+
+Where the reference loop already runs near the matmul
 rate, no batching can make a round much faster than FLOPs / matmul rate; the batched engine's
 edge is the per-silo overhead it removes, which dominates for small heads (the small-head rows).
 """
@@ -20,8 +27,11 @@ edge is the per-silo overhead it removes, which dominates for small heads (the s
 from __future__ import annotations
 
 import argparse
+import json
 import resource
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (count_flops, fraction_text, machine_load, measure_peaks, peak_fraction, print_load,  # noqa: E402
                      print_peaks, print_table, random_feature_silos, write_json)
 
+from ltfed.devices import CPU_HEAPS, configure_cpu_heap  # noqa: E402
 from ltfed.federated.algorithms import mix  # noqa: E402
 from ltfed.federated.engines import ENGINES  # noqa: E402
 from ltfed.federated.silo import BatchStream, federation_steering_statistics  # noqa: E402
@@ -63,7 +74,10 @@ def make_engine(name: str, n: int, args: argparse.Namespace):
     template.set_steering_statistics(*federation_steering_statistics(recordings))
     streams = [BatchStream(r, train, HISTORY, np.random.default_rng([0, i]), True, f)
                for i, (r, f) in enumerate(zip(recordings, features))]
-    return ENGINES[name](template.to(getattr(args, "device", "cpu")), streams, train)
+    engine = ENGINES[name](template.to(getattr(args, "device", "cpu")), streams, train)
+    if name == "batched" and getattr(args, "optimizer_blocks", "cpu") == "none":  # the path before: whole tensors
+        engine.optimizer.block_elements = None
+    return engine
 
 
 def round_seconds(engine, A: torch.Tensor, args: argparse.Namespace, rounds: int) -> float:
@@ -104,6 +118,31 @@ def mixing_loop(states: list[dict[str, torch.Tensor]], A: torch.Tensor) -> list[
     return out
 
 
+def compare_before(args: argparse.Namespace, now: list[dict]) -> list[dict]:
+    """Both engines' round times on the path before (glibc's default heap, optimisers over whole tensors),
+    timed in a child process with this run's arguments; prints now / before per engine and silo count."""
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "before.json"
+        command = [sys.executable, str(Path(__file__).resolve()), "--engines-only", "--cpu-heap", "system",
+                   "--optimizer-blocks", "none", "--json", str(out), "--threads", str(args.threads), "--device",
+                   args.device, "--local-steps", str(args.local_steps), "--runs-per-batch", str(args.runs_per_batch),
+                   "--hidden-dim", str(args.hidden_dim), "--joint-dim", str(args.joint_dim)]
+        subprocess.run(command + (["--quick"] if args.quick else []), check=True, stdout=subprocess.DEVNULL)
+        before = json.loads(out.read_text())["engines"]
+    rows, entries = [], []
+    for a, b in zip(now, before):
+        entries.append({"silos": a["silos"], "loop_before_s": b["loop_s"], "batched_before_s": b["batched_s"],
+                        "loop_speedup": b["loop_s"] / a["loop_s"], "batched_speedup": b["batched_s"] / a["batched_s"],
+                        "loop_before_over_batched_now": b["loop_s"] / a["batched_s"]})
+        rows.append([a["silos"], b["loop_s"] * 1e3, a["loop_s"] * 1e3, b["loop_s"] / a["loop_s"],
+                     b["batched_s"] * 1e3, a["batched_s"] * 1e3, b["batched_s"] / a["batched_s"],
+                     b["loop_s"] / a["batched_s"]])
+    print("\nthe path before (child process: --cpu-heap system --optimizer-blocks none) against now")
+    print_table(["silos", "loop before ms", "loop now ms", "loop now/before", "batched before ms", "batched now ms",
+                 "batched now/before", "loop before/batched now"], rows)
+    return entries
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="11 and 79 silos, 1 timed round (well under a minute)")
@@ -117,8 +156,17 @@ def main() -> None:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--no-small-head", dest="small_head", action="store_false",
                    help="skip the small-head rows (h=32, d_z=64)")
+    p.add_argument("--cpu-heap", choices=CPU_HEAPS, default="retain",
+                   help="train.cpu_heap for this process (default retain, as a run)")
+    p.add_argument("--optimizer-blocks", choices=("cpu", "none"), default="cpu",
+                   help="the batched engine's optimiser: cache-sized blocks of silos on the CPU (default, as a run) "
+                        "or each whole stacked tensor at once (the path before)")
+    p.add_argument("--compare-before", action="store_true",
+                   help="also time both engines with --cpu-heap system --optimizer-blocks none (child process)")
+    p.add_argument("--engines-only", action="store_true", help=argparse.SUPPRESS)  # the child's table alone
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    heap_retained = configure_cpu_heap(args.cpu_heap)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit(f"--device cuda: no CUDA device is available to this torch {torch.__version__}; "
                          f"run with --device cpu")
@@ -126,7 +174,8 @@ def main() -> None:
     rounds = 1 if args.quick else 4
     print(f"federated round time: LTTD head h={args.hidden_dim} d_z={args.joint_dim} on cached features, "
           f"{args.runs_per_batch} runs x 8 targets per step, u={args.local_steps}, threads={args.threads}, "
-          f"device={args.device}")
+          f"device={args.device}, cpu heap {args.cpu_heap} ({'retained' if heap_retained else 'glibc defaults'}), "
+          f"optimiser blocks {args.optimizer_blocks}")
     load = {"at_start": machine_load()}
     print_load(load["at_start"])
     peaks = measure_peaks(device, quick=args.quick)
@@ -141,6 +190,11 @@ def main() -> None:
         rows.append([n, loop * 1e3, batched * 1e3, loop / batched])
         results["engines"].append({"silos": n, "loop_s": loop, "batched_s": batched})
     print_table(["silos", "loop ms/round", "batched ms/round", "loop/batched"], rows)
+    if args.engines_only:
+        write_json(args.json, results)
+        return
+    if args.compare_before:
+        results["before"] = compare_before(args, results["engines"])
 
     # the limit: FLOPs of a round against this CPU's matmul peak
     step_gflop, peak = silo_step_gflop(args), peaks["fp32_matmul_gflops"]

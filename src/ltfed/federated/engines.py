@@ -129,7 +129,7 @@ class _LossOnTokens(nn.Module):
                                                rollout))
 
 
-SILOS_PER_PASS = 64  # silos in one vmap pass (more only grows the working set beyond the caches)
+SILOS_PER_PASS = 128  # silos in one vmap pass
 
 
 class BatchedEngine:
