@@ -191,7 +191,7 @@ def test_doubly_stochastic_mixing_preserves_the_mean():
         torch.testing.assert_close(mixed[name].mean(0), stacked[name].mean(0))
 
 
-def test_one_matmul_mix_equals_the_per_parameter_per_neighbour_loop():
+def test_the_matmul_mix_equals_the_per_parameter_per_neighbour_loop():
     n = 5
     stacked = random_stacked(n_silos=n, seed=3)
     g = torch.Generator().manual_seed(1)
@@ -209,6 +209,20 @@ def test_one_matmul_mix_equals_the_per_parameter_per_neighbour_loop():
             rows.append(acc)
         reference[name] = torch.stack(rows)
     assert_states_close(mix(stacked, A), reference, rtol=1e-6, atol=1e-6)
+
+
+def test_mix_keeps_each_entry_dtype_and_leaves_an_entry_shared_by_every_silo_as_it_is():
+    """An entry broadcast to every silo (the batched engine's frozen weights, stride 0 over the silos) is
+    the same in every silo: mixing would only round it; a float64 entry mixes in float64."""
+    n = 4
+    stacked = random_stacked(n_silos=n)
+    shared = torch.randn(3, 3).unsqueeze(0).expand(n, 3, 3)
+    stacked["frozen"] = shared
+    A = ring_matrix(n)
+    mixed = mix(stacked, A)
+    assert mixed["frozen"] is shared
+    assert mixed["scale"].dtype == torch.float64 and mixed["w"].dtype == torch.float32
+    torch.testing.assert_close(mixed["scale"], A.double() @ stacked["scale"], rtol=0, atol=1e-15)
 
 
 def test_mix_rejects_a_matrix_of_the_wrong_size():

@@ -296,17 +296,29 @@ def fedprox_penalty(params: dict[str, Tensor], global_params: dict[str, Tensor],
 # ---------------------------------------------------------------------------------------------
 
 def mix(stacked: StackedState, A: Tensor) -> StackedState:
-    """Gossip: θ_i ← Σ_j A_ij θ_j for every silo, as ONE matmul `A (S, S) @ Θ (S, P)`.
+    """Gossip: θ_i ← Σ_j A_ij θ_j for every silo: per floating-point entry one matmul `A (S, S) @ θ (S, numel)`.
 
     A's row i holds silo i's weights over its in-neighbours and itself (zero elsewhere); a silo
     with no in-neighbour has row e_i and keeps its model, which is `eq:skipbatch_DFL`'s
-    `|N_i^+| > 1` condition. Integer/bool entries keep each silo's own value.
+    `|N_i^+| > 1` condition. Integer/bool entries keep each silo's own value, and so does an entry that is
+    one tensor broadcast to every silo (stride 0 over the silos: the batched engine's frozen weights), which
+    any row-stochastic A leaves as it is. Each entry is mixed in its own dtype (A cast to it). The same sums
+    as one `A @ Θ` over `flatten`'s `(S, P)` buffer, without first copying every parameter into that buffer
+    (at 79 silos of the paper-size head the copy cost a third of the mixing).
     """
-    flat, spec = flatten(stacked)  # (S, P)
-    n = flat.shape[0]
+    n = n_silos_of(stacked)
     if tuple(A.shape) != (n, n):
         raise ValueError(f"consensus matrix must have shape ({n}, {n}) for {n} silos, got {tuple(A.shape)}")
-    return unflatten(A.to(dtype=flat.dtype, device=flat.device) @ flat, spec)
+    mixed, cast = {}, {}
+    for name, value in stacked.items():
+        if not _is_mixable(value) or (n > 1 and value.stride(0) == 0):
+            mixed[name] = value
+            continue
+        key = (value.dtype, value.device)
+        if key not in cast:
+            cast[key] = A.to(dtype=value.dtype, device=value.device)
+        mixed[name] = (cast[key] @ value.reshape(n, -1)).reshape(value.shape)
+    return mixed
 
 
 def mask_consensus(A: Tensor, present: Tensor) -> Tensor:
