@@ -67,12 +67,13 @@ def read_run_config(run_dir: str | Path, file_name: str = "config.json") -> RunC
         raise CheckpointError(f"{path}: {error}") from None
 
 
-# What a resumed run may change: where it is written, which models it trains, on which device, how long
+# What a resumed run may change: where it is written, which models it trains, on which device (and with which
+# CPU heap: it changes no number), how long
 # and how it federates (rounds, transport), how often it saves, where its cache lives. Everything else would
 # change the training half-way through. The backbone's frame size is derived from the data.
-RESUMABLE_KEYS = ("name", "out_dir", "models", "train.device", "federation.rounds", "federation.transport",
-                  "federation.monitor.checkpoint_every", "data.cache_dir", "model.backbone.image_height",
-                  "model.backbone.image_width")
+RESUMABLE_KEYS = ("name", "out_dir", "models", "train.device", "train.cpu_heap", "federation.rounds",
+                  "federation.transport", "federation.monitor.checkpoint_every", "data.cache_dir",
+                  "model.backbone.image_height", "model.backbone.image_width")
 
 
 def resume_changes(stored: RunConfig | dict, new: RunConfig) -> list[str]:

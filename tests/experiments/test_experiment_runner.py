@@ -73,6 +73,15 @@ def test_a_run_directory_of_another_config_is_refused_naming_the_field(tmp_path)
         finished_summary(CellRun(other.cell, other.seed, other.run))
 
 
+def test_a_finished_cell_is_matched_whatever_device_and_cpu_heap_it_ran_with(tmp_path):
+    run = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path)[0]
+    elsewhere = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path,
+                     overrides=["train.device=cpu", "train.cpu_heap=system"])[0]
+    run.run_dir.mkdir(parents=True)
+    record_cell(run, "table2")
+    assert finished_summary(CellRun(elsewhere.cell, elsewhere.seed, elsewhere.run)) is None  # matched, unfinished
+
+
 def test_decomposition_rows_are_lttds_parameter_report():
     rows = decomposition_rows(sweep=[(32, 1024, 256), (8, 128, 64)])
 

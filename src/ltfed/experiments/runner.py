@@ -135,6 +135,7 @@ def _comparable(run: RunConfig) -> dict[str, Any]:
     values.pop("name")
     values.pop("out_dir")
     values["train"].pop("device")  # where it ran, not what it is (cells written before the key match too)
+    values["train"].pop("cpu_heap")  # how the process allocated memory: no number depends on it
     return values
 
 
