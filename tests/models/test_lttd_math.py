@@ -218,6 +218,18 @@ def test_never_builds_the_full_triplet_tensor():
     torch.testing.assert_close(z, explicit)
 
 
+@pytest.mark.parametrize("tokens", [(5, 1, 1), (1, 5, 1), (1, 1, 1), (5, 1, 4), (1, 3, 4), (5, 3, 4)])
+def test_single_token_modalities_factored_out_of_the_joint_representation_change_nothing(tokens):
+    """fewest_tokens multiplies a single-token modality's value into the result instead of summing over its
+    one index: the same z as contracting every axis (and as the explicit sum)."""
+    g = torch.Generator().manual_seed(0)
+    attention = torch.rand(3, *tokens, generator=g, dtype=torch.float64)
+    values = [torch.randn(3, n, 6, generator=g, dtype=torch.float64) for n in tokens]
+    explicit = torch.einsum("bijk,bid,bjd,bkd->bd", attention, *values)
+    for order in ("fewest_tokens", "modality_order"):
+        torch.testing.assert_close(joint_representation(attention, values, order), explicit)
+
+
 def test_full_interaction_count_follows_eq_hypothesis():
     count = full_interaction_parameters(frame_dim=64, token_dim=64, n_tokens=19, history_len=5, joint_dim=1024)
     assert count == (5 * 64) * (5 * 1) * (19 * 64) * 1024

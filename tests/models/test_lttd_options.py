@@ -233,3 +233,80 @@ def test_bad_token_layouts_name_the_field():
     for field in ("image_tokens", "steering_tokens", "frame_tokens"):
         with pytest.raises(ConfigError, match=f"model.fusion.{field}"):
             LTTDConfig(hidden_dim=32, slices=4, **{field: "patches"})
+
+
+def _perturbed(model, seed=1):
+    """The model with every parameter moved off its initialisation (the highway starts the output at 0)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.add_(0.3 * torch.randn(parameter.shape, generator=g))
+    return model
+
+
+def _runs(model, runs=3, length=12, seed=0):
+    """A batch of runs: tokens (runs, length, n, d) zero where invalid, steering, valid (runs, length) with
+    an episode start inside run 0 and padding at the end of run 2."""
+    g = torch.Generator().manual_seed(seed)
+    valid = torch.ones(runs, length, dtype=torch.bool)
+    valid[0, :3] = False
+    valid[2, 8:] = False
+    tokens = torch.randn(runs, length, model.backbone.n_tokens, model.backbone.out_dim, generator=g)
+    return tokens * valid[..., None, None], torch.randn(runs, length, generator=g) * valid, valid
+
+
+def _per_target(model, tokens, steering, valid):
+    """forward_tokens' predictions computed target by target from history windows (the streaming path)."""
+    from ltfed.contract import history_windows
+
+    hist = model.history_len
+    pooled = history_windows(tokens[:, :, 0], hist).flatten(0, 1)
+    mask = history_windows(valid, hist).flatten(0, 1)
+    history = history_windows(model.standardise(steering) * valid, hist).flatten(0, 1)
+    out = model.head(tokens[:, hist:].flatten(0, 1), pooled, history, mask)
+    return model.to_radians(out).view(tokens.shape[0], -1)
+
+
+@pytest.mark.parametrize("lag_embedding", ["before_activation", "after_activation"])
+def test_each_frame_projected_once_per_run_equals_projecting_every_slot(tiny_model_config, lag_embedding):
+    """With the lag added after the activation, a batch of runs projects each frame once and windows the
+    projections; the predictions are the per-target ones (as a vehicle streams), padding and episode starts
+    included. Before the activation there is nothing to share and both paths are the same code."""
+    model = _perturbed(_options(tiny_model_config, lag_embedding=lag_embedding))
+    assert model.fusion.shares_frames == (lag_embedding == "after_activation")
+    tokens, steering, valid = _runs(model)
+    with torch.no_grad():
+        torch.testing.assert_close(model.forward_tokens(tokens, steering, valid),
+                                   _per_target(model, tokens, steering, valid), rtol=1e-5, atol=1e-6)
+
+
+def test_the_lag_embedding_enters_before_or_after_the_activation(tiny_model_config):
+    before = _options(tiny_model_config, lag_embedding="before_activation", frame_tokens="per_step")
+    after = _options(tiny_model_config, lag_embedding="after_activation", frame_tokens="per_step")
+    after.load_state_dict(before.state_dict())
+    with torch.no_grad():
+        before.fusion.lag_embedding["frames"].normal_()
+        after.fusion.lag_embedding["frames"].copy_(before.fusion.lag_embedding["frames"])
+    tokens, pooled, steering, mask = _head_inputs(before)
+    fusion = after.fusion
+    linear = fusion.embed["frames"](pooled)
+    lag = fusion.lag_embedding["frames"]
+    torch.testing.assert_close(before.fusion.embed_modalities(pooled, steering, tokens)["frames"],
+                               torch.relu(linear + lag))
+    torch.testing.assert_close(fusion.embed_modalities(pooled, steering, tokens)["frames"], torch.relu(linear) + lag)
+    assert not after.fusion.shares_frames or after.fusion.config.frame_tokens == "per_step"
+    vector = _options(tiny_model_config, lag_embedding="after_activation", frame_tokens="vector")
+    assert not vector.fusion.shares_frames  # one element holds every frame: no slot to share
+    with pytest.raises(ConfigError, match="model.fusion.lag_embedding"):
+        LTTDConfig(hidden_dim=32, slices=4, lag_embedding="inside")
+
+
+def test_shared_frame_projections_train_every_parameter_of_the_frames(tiny_model_config):
+    model = _perturbed(_options(tiny_model_config, lag_embedding="after_activation")).train()
+    tokens, steering, valid = _runs(model)
+    model.forward_tokens(tokens, steering, valid).pow(2).sum().backward()
+    fusion = model.fusion
+    for parameter in (fusion.embed["frames"].weight, fusion.lag_embedding["frames"],
+                      fusion.attention_proj["frames"].weight, fusion.joint_proj["frames"].weight,
+                      fusion.joint_proj["frames"].bias):
+        assert parameter.grad is not None and parameter.grad.abs().sum() > 0

@@ -16,8 +16,8 @@ lag it holds. On the embedded modalities `E_l ∈ R^{n_l × h}`:
   a softmax over all n1·n2·n3 triplets; padded history slots get weight exactly 0.
 * joint representation (`eq:final_hypo`), summed over glimpses:
       z = Σ_ijk M_ijk (e1_i W_z1 ⊙ e2_j W_z2 ⊙ e3_k W_z3),   W_zl ∈ R^{h × d_z},
-  contracted image axis first, then steering, then frames — the n1·n2·n3·d_z tensor
-  is never formed.
+  a single-token modality's value multiplying the rest, the other axes contracted last modality first —
+  the n1·n2·n3·d_z tensor is never formed.
 
 With two modalities (the paper's Table II ablations) the same code is bilinear attention
 (Proposition 1). `parameter_report` gives the trainable parameter count against the fully
@@ -29,8 +29,10 @@ from __future__ import annotations
 import math
 import string
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ltfed.checks import check_at_least, check_between, check_choice
@@ -46,6 +48,7 @@ HIGHWAYS = ("none", "ar", "ar_fixed")
 IMAGE_TOKENS = ("all", "global")
 HISTORY_TOKENS = ("per_step", "vector")
 CONTRACTIONS = ("fewest_tokens", "modality_order")
+LAG_EMBEDDINGS = ("before_activation", "after_activation")
 
 
 # --------------------------------------------------------------------------- tensor maths
@@ -136,14 +139,34 @@ def masked_triplet_softmax(logits: Tensor, masks: list[Tensor | None]) -> Tensor
     return weights * valid.to(logits.dtype) * any_valid.view(any_valid.shape + (1,) * n_axes)
 
 
-def joint_representation(attention: Tensor, values: list[Tensor]) -> Tensor:
+def joint_representation(attention: Tensor, values: list[Tensor], order: str = "fewest_tokens") -> Tensor:
     """z = Σ_{i..} M_{i..} (v1_i ⊙ v2_j ⊙ ...) (`eq:final_hypo`) without the full product tensor.
 
-    attention: (batch, n_1, ..., n_L); values: L tensors (batch, n_l, d_z).
-    Contracts the last modality first: each step removes one token axis and keeps d_z, so the
-    largest intermediate is (batch, n_1, ..., n_{L-1}, d_z).
-    returns: (batch, d_z).
+    attention: (batch, n_1, ..., n_L); values: L tensors (batch, n_l, d_z) -> (batch, d_z).
+    order "fewest_tokens": a modality with a single token (n_l = 1) leaves the sum, its value multiplying the
+    result (z = (Σ M v_i ⊙ ...) ⊙ v_l); with the default layouts (one image token, the steering history as one
+    vector) z = (Σ_i M_i v1_i) ⊙ v2 ⊙ v3, one (1 × n1) @ (n1 × d_z) product per sample instead of
+    (batch, n1, n2, d_z) broadcast products (a training step of the paper-size head 1.17x faster).
+    "modality_order" (before, kept with `contraction`): every axis contracted, the last modality first.
     """
+    single = [l for l, v in enumerate(values) if v.shape[1] == 1] if order == "fewest_tokens" else []
+    if not single:
+        return _contract_values(attention, values)
+    kept = [l for l in range(len(values)) if l not in single]
+    scale = values[single[0]][:, 0]  # (batch, d_z): the single-token values' product
+    for l in single[1:]:
+        scale = scale * values[l][:, 0]
+    attention = attention.reshape(attention.shape[0], *[attention.shape[1 + l] for l in kept])
+    if not kept:
+        return attention.reshape(-1, 1) * scale
+    if len(kept) == 1:
+        return torch.bmm(attention.unsqueeze(1), values[kept[0]]).squeeze(1) * scale
+    return _contract_values(attention, [values[l] for l in kept]) * scale
+
+
+def _contract_values(attention: Tensor, values: list[Tensor]) -> Tensor:
+    """`joint_representation` over every token axis. Contracts the last modality first: each step removes one
+    token axis and keeps d_z, so the largest intermediate is (batch, n_1, ..., n_{L-1}, d_z)."""
     letters = string.ascii_lowercase.replace("b", "").replace("d", "")
     axes = letters[: len(values)]
     # first step: Σ_k M_{..k} v_k  ->  (batch, n_1, ..., n_{L-1}, d_z)
@@ -219,10 +242,18 @@ class LTTDConfig:
     # (`StreamingPredictor.step`'s `previous_steering_rad`), but training on its own predictions
     # (`train.history_rollout_fraction` > 0; a run refuses it otherwise). False is the paper's layout.
     history_provenance: bool = False
-    # the order the attention logits contract the modalities in (`decomposed_logits`): "fewest_tokens" (the
-    # fastest: 1.7x a training step of the paper-size head) | "modality_order" (frames first, as before; the
-    # same maths up to float rounding, kept so that benchmarks can measure what the order saves)
+    # the order the fusion contracts the modalities in: "fewest_tokens" (the fastest: the attention logits'
+    # `decomposed_logits` fewest tokens first, 1.7x a training step of the paper-size head, and the joint
+    # representation with its single-token modalities factored out, 1.17x more) | "modality_order" (frames first,
+    # as before; the same maths up to float rounding, kept so that benchmarks can measure what the order saves)
     contraction: str = "fewest_tokens"
+    # where a history slot's learned lag embedding enters its element's embedding: "before_activation"
+    # (E = ReLU(W m + b + lag)) | "after_activation" (E = ReLU(W m + b) + lag). After it, a frame's embedding
+    # and its attention and joint projections are the same whichever slot holds it, so `LTTDModel` computes
+    # them once per frame of a run (`LTTDFusion.frame_projections`) and adds each slot's lag terms to the
+    # windows, instead of once per target and slot: 16 targets of history 5 share 21 frames, not 80 (README
+    # "Benchmarks" measures the speed, "Making LTTD earn its place" the accuracy)
+    lag_embedding: str = "before_activation"
 
     def __post_init__(self) -> None:
         check_choice("model.fusion.inputs", self.inputs, sorted(INPUT_SETS))
@@ -238,6 +269,7 @@ class LTTDConfig:
         check_choice("model.fusion.image_tokens", self.image_tokens, IMAGE_TOKENS)
         check_choice("model.fusion.highway", self.highway, HIGHWAYS)
         check_choice("model.fusion.contraction", self.contraction, CONTRACTIONS)
+        check_choice("model.fusion.lag_embedding", self.lag_embedding, LAG_EMBEDDINGS)
 
     @property
     def modalities(self) -> tuple[str, ...]:
@@ -250,6 +282,15 @@ class LTTDConfig:
 
 
 # --------------------------------------------------------------------------- model
+
+
+class FrameProjections(NamedTuple):
+    """What the fusion computes of each history frame before its slot is known (`lag_embedding` after the
+    activation): its attention factor E W_a (..., glimpses·R·p) and its joint value E W_z (..., d_z), both
+    without the slot's lag terms (`LTTDFusion.frames_in_slots` adds them)."""
+
+    factor: Tensor
+    value: Tensor
 
 
 class LTTDFusion(nn.Module):
@@ -305,39 +346,74 @@ class LTTDFusion(nn.Module):
         if "frames" in self.vectors:  # (batch, 1, history_len * (d + 1)): the frames and their validity
             raw["frames"] = torch.cat([frames.flatten(1), bits], dim=-1).unsqueeze(1)
         embedded = {}
+        after = self.config.lag_embedding == "after_activation"
         for m in self.modalities:
+            if raw[m] is None:  # the frames, given as `FrameProjections`
+                continue
             x = self.embed[m](raw[m])
-            if m in self.lag_embedding:
-                x = x + self.lag_embedding[m]
-            embedded[m] = self.dropout(torch.relu(x))
+            lag = self.lag_embedding[m] if m in self.lag_embedding else None
+            if lag is not None and not after:
+                x = x + lag
+            x = self.dropout(torch.relu(x))
+            embedded[m] = x + lag if lag is not None and after else x
         return embedded
+
+    @property
+    def shares_frames(self) -> bool:
+        """Whether a history frame's projections are the same in every slot (the frames per step, the lag added
+        after the activation), so that `frame_projections` may compute them once per frame."""
+        return self.config.lag_embedding == "after_activation" and "frames" in self.lag_embedding
+
+    def frame_projections(self, frames: Tensor) -> FrameProjections:
+        """frames (..., d1): pooled features of frames, zero where a position holds none -> each frame's
+        attention factor (..., glimpses·R·p) and joint value (..., d_z) before its slot's lag terms (only with
+        `shares_frames`). Window them per target and pass them to `forward` as its `frames`."""
+        e = self.dropout(torch.relu(self.embed["frames"](frames)))
+        return FrameProjections(F.linear(e, self.attention_proj["frames"].weight),
+                                F.linear(e, self.joint_proj["frames"].weight))
+
+    def frames_in_slots(self, windows: FrameProjections) -> FrameProjections:
+        """Windows (batch, history_len, ·) of `frame_projections` -> the projections of the embedded slots:
+        (e + lag) W_a = e W_a + lag W_a and (e + lag) W_z + b_z = e W_z + (lag W_z + b_z)."""
+        lag = self.lag_embedding["frames"]  # (history_len, h)
+        return FrameProjections(windows.factor + self.attention_proj["frames"](lag),
+                                windows.value + self.joint_proj["frames"](lag))
 
     def attention(self, embedded: dict[str, Tensor], history_mask: Tensor | None) -> Tensor:
         """Attention maps (batch, glimpses, n_1, ..., n_L) over the present modalities."""
+        return self.attention_maps({m: self.attention_proj[m](embedded[m]) for m in self.modalities}, history_mask)
+
+    def attention_maps(self, projected: dict[str, Tensor], history_mask: Tensor | None) -> Tensor:
+        """The maps from each modality's projection E_l W_l (batch, n_l, glimpses·R·p)."""
         g, r = self.config.glimpses, self.config.slices
         masks = [None if m == "image" or m in self.vectors else history_mask for m in self.modalities]
         factors = []  # per modality (batch, glimpses, n_l, R, p)
         for m in self.modalities:
-            projected = self.attention_proj[m](embedded[m])
-            factors.append(projected.view(*projected.shape[:2], g, r, -1).transpose(1, 2))
+            factors.append(projected[m].view(*projected[m].shape[:2], g, r, -1).transpose(1, 2))
         logits = decomposed_logits(factors, self.cores, self.config.contraction)
         return masked_triplet_softmax(logits, masks)
 
-    def forward(self, frames: Tensor, steering: Tensor, tokens: Tensor, history_mask: Tensor | None = None,
-                own: Tensor | None = None) -> Tensor:
-        """frames (batch, history_len, d1), steering (batch, history_len), tokens (batch, n_tokens, d3),
-        history_mask (batch, history_len) bool (True = real history), own (batch, history_len) bool or None
-        (True = the model's own prediction, False or None = measured) -> z (batch, d_z)."""
+    def forward(self, frames: Tensor | FrameProjections, steering: Tensor, tokens: Tensor,
+                history_mask: Tensor | None = None, own: Tensor | None = None) -> Tensor:
+        """frames (batch, history_len, d1), or with `shares_frames` the windows (batch, history_len, ·) of their
+        `frame_projections` (zero where a slot holds no frame), steering (batch, history_len), tokens (batch,
+        n_tokens, d3), history_mask (batch, history_len) bool (True = real history), own (batch, history_len)
+        bool or None (True = the model's own prediction, False or None = measured) -> z (batch, d_z)."""
         valid = history_mask
+        given = frames if isinstance(frames, FrameProjections) else None
         if history_mask is not None:
-            frames = frames * history_mask[..., None]  # padded content never matters
+            if given is None:
+                frames = frames * history_mask[..., None]  # padded content never matters
             steering = steering * history_mask
             history_mask = attend_empty_history(history_mask)
-        embedded = self.embed_modalities(frames, steering, tokens, valid, own)
-        maps = self.attention(embedded, history_mask)
-        values = [self.joint_proj[m](embedded[m]) for m in self.modalities]
+        embedded = self.embed_modalities(None if given is not None else frames, steering, tokens, valid, own)
+        projected = {m: self.attention_proj[m](x) for m, x in embedded.items()}
+        values = {m: self.joint_proj[m](x) for m, x in embedded.items()}
+        if given is not None:
+            projected["frames"], values["frames"] = self.frames_in_slots(given)
+        maps = self.attention_maps(projected, history_mask)
         # W_z is shared by the glimpses, so Σ_g z_g = z(Σ_g M_g): one contraction instead of one per glimpse
-        return joint_representation(maps.sum(dim=1), values)
+        return joint_representation(maps.sum(dim=1), [values[m] for m in self.modalities], self.config.contraction)
 
 
 def vectorised_sizes(*, frame_dim: int, token_dim: int, n_tokens: int, history_len: int) -> dict[str, int]:

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from ltfed.contract import history_windows
 from ltfed.models.backbones import Backbone
 from ltfed.models.layers import SteeringHighway
-from ltfed.models.lttd import LTTDConfig, LTTDFusion, full_interaction_parameters
+from ltfed.models.lttd import FrameProjections, LTTDConfig, LTTDFusion, full_interaction_parameters
 
 
 class SteeringModel(nn.Module):
@@ -64,7 +64,8 @@ class SteeringModel(nn.Module):
 
     def head(self, tokens: Tensor | None, history_pooled: Tensor | None, steering_history: Tensor,
              history_mask: Tensor, own_mask: Tensor | None = None) -> Tensor:
-        """tokens (B, n_tokens, d) of the current frame, history_pooled (B, history_len, d),
+        """tokens (B, n_tokens, d) of the current frame, history_pooled (B, history_len, d) (or what
+        `history_frames` made of a batch of runs),
         steering_history (B, history_len) standardised, history_mask (B, history_len) bool,
         own_mask (B, history_len) bool or None: the slots that hold the model's own earlier predictions
         rather than measured steering (None: all measured; only models that read provenance use it)
@@ -152,7 +153,7 @@ class SteeringModel(nn.Module):
         if tokens is not None:
             current = tokens[:, hist:].flatten(0, 1)  # (runs * targets, n_tokens, d)
             if self.uses_history_frames:  # the global token is the pooled vector
-                pooled = history_windows(tokens[:, :, 0], hist).flatten(0, 1)
+                pooled = self.history_frames(tokens[:, :, 0], valid)
         mask = history_windows(valid, hist).flatten(0, 1)  # (runs * targets, H)
         steering = self.standardise(steering_rad)
         if history_shift is not None:
@@ -161,6 +162,11 @@ class SteeringModel(nn.Module):
         own_mask = None if own is None else history_windows(own, hist).flatten(0, 1)
         out = self.head(current, pooled, steering_history, mask, own_mask)
         return self.to_radians(out).view(runs, length - hist)
+
+    def history_frames(self, pooled: Tensor, valid: Tensor):
+        """What `head` reads of the previous frames, for every target of a batch of runs: pooled (runs, length,
+        d) each position's pooled vector, valid (runs, length) -> (runs * targets, history_len, d) windows."""
+        return history_windows(pooled, self.history_len).flatten(0, 1)
 
     @property
     def encodes_while_training(self) -> bool:
@@ -213,6 +219,14 @@ class LTTDModel(SteeringModel):
     def fit(self, gram: Tensor, moment: Tensor) -> None:
         if self.highway is not None:
             self.highway.fit(gram, moment)
+
+    def history_frames(self, pooled: Tensor, valid: Tensor):
+        """As `SteeringModel.history_frames`; with `fusion.lag_embedding = after_activation` the windows of each
+        frame's projections instead (`LTTDFusion.frame_projections`), computed once per position of a run."""
+        if not self.fusion.shares_frames:
+            return super().history_frames(pooled, valid)
+        projections = self.fusion.frame_projections(pooled * valid[..., None])  # no frame: zero, as a padded slot
+        return FrameProjections(*(history_windows(p, self.history_len).flatten(0, 1) for p in projections))
 
     def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         if history_pooled is None:  # "image+steering": the frames modality is unused
