@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import replace
 import platform
 import time
 from collections.abc import Callable
@@ -23,7 +24,7 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.io import write_json as atomic_write_json
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BACKBONES, BackboneConfig
-from ltfed.models.lttd import LTTDConfig
+from ltfed.models.lttd import LAG_EMBEDDINGS, LTTDConfig
 from ltfed.models.steering import SteeringModel
 
 HISTORY_LEN = 5
@@ -57,6 +58,9 @@ def parser(description: str) -> argparse.ArgumentParser:
                    help="the authors' released LTTD: frozen MobileNetV2 at 224x224, h 512, R 32, d_z 1024, "
                         "2 glimpses, history 2 and 10 (sets --backbone, --height, --width)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default=None,
+                   help="model.fusion.lag_embedding (default: the library's, before_activation); after_activation "
+                        "projects each history frame once per run")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     return p
 
@@ -82,6 +86,8 @@ def parse_args(p: argparse.ArgumentParser, argv: list[str] | None = None) -> arg
         args.width = args.width or DEFAULT_WIDTH
         args.fusion, args.frozen_backbone, args.reference = LTTDConfig(), False, None
         default_lens = [HISTORY_LEN]
+    if args.lag_embedding is not None:
+        args.fusion = replace(args.fusion, lag_embedding=args.lag_embedding)
     try:
         args.history_lens = ([int(h) for h in args.history_len.split(",")] if args.history_len is not None
                              else list(default_lens))
@@ -118,6 +124,8 @@ def config_label(args: argparse.Namespace, history_len: int) -> str:
     R 32, d_z 1024, 2 glimpses), history_len 10"."""
     f = getattr(args, "fusion", None) or LTTDConfig()
     fusion = f"h {f.hidden_dim}, R {f.slices}, d_z {f.joint_dim}, {f.glimpses} glimpses"
+    if f.lag_embedding != LTTDConfig().lag_embedding:
+        fusion += f", lag {f.lag_embedding.replace('_', ' ')}"
     if getattr(args, "reference", None):
         return f"reference config (frozen MobileNetV2 {args.height}x{args.width}, {fusion}), history_len {history_len}"
     return f"{args.backbone} {args.height}x{args.width}, {fusion}, history_len {history_len}"

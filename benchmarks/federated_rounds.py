@@ -16,8 +16,10 @@ oversubscribed.
 
 `--compare-before` also times both engines on the code path before this project's round speed-ups, kept as
 flags, in a child process (the heap setting is process-wide): glibc's default heap (`--cpu-heap system`, not
-`train.cpu_heap = retain`) and the stacked optimisers updating each whole tensor at once (`--optimizer-blocks
-none`, not cache-sized blocks of silos), and prints how much faster each engine's round is now.
+`train.cpu_heap = retain`), the stacked optimisers updating each whole tensor at once (`--optimizer-blocks
+none`, not cache-sized blocks of silos) and each history frame projected in every slot (`--lag-embedding
+before_activation`, which matters when this run passes after_activation), and prints how much faster each
+engine's round is now.
 
 Where the reference loop already runs near the matmul
 rate, no batching can make a round much faster than FLOPs / matmul rate; the batched engine's
@@ -48,7 +50,7 @@ from ltfed.federated.engines import ENGINES  # noqa: E402
 from ltfed.federated.silo import BatchStream, federation_steering_statistics  # noqa: E402
 from ltfed.models import ModelConfig, build  # noqa: E402
 from ltfed.models.backbones import BackboneConfig  # noqa: E402
-from ltfed.models.lttd import LTTDConfig  # noqa: E402
+from ltfed.models.lttd import LAG_EMBEDDINGS, LTTDConfig  # noqa: E402
 from ltfed.train.loop import TrainConfig, masked_mse  # noqa: E402
 
 N_TOKENS, DIM, HISTORY = 19, 64, 5
@@ -66,7 +68,8 @@ def make_engine(name: str, n: int, args: argparse.Namespace):
     torch.manual_seed(0)
     config = ModelConfig(name="lttd", history_len=HISTORY,
                          backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=DIM, frozen=True),
-                         fusion=LTTDConfig(hidden_dim=args.hidden_dim, joint_dim=args.joint_dim, dropout=0.0))
+                         fusion=LTTDConfig(hidden_dim=args.hidden_dim, joint_dim=args.joint_dim, dropout=0.0,
+                                           lag_embedding=getattr(args, "lag_embedding", "before_activation")))
     template = build(config)
     train = TrainConfig(runs_per_batch=args.runs_per_batch, targets_per_run=8, augment_flip=False,
                         augment_shift_px=0)
@@ -126,7 +129,8 @@ def compare_before(args: argparse.Namespace, now: list[dict]) -> list[dict]:
         command = [sys.executable, str(Path(__file__).resolve()), "--engines-only", "--cpu-heap", "system",
                    "--optimizer-blocks", "none", "--json", str(out), "--threads", str(args.threads), "--device",
                    args.device, "--local-steps", str(args.local_steps), "--runs-per-batch", str(args.runs_per_batch),
-                   "--hidden-dim", str(args.hidden_dim), "--joint-dim", str(args.joint_dim)]
+                   "--hidden-dim", str(args.hidden_dim), "--joint-dim", str(args.joint_dim),
+                   "--lag-embedding", "before_activation"]
         subprocess.run(command + (["--quick"] if args.quick else []), check=True, stdout=subprocess.DEVNULL)
         before = json.loads(out.read_text())["engines"]
     rows, entries = [], []
@@ -161,6 +165,8 @@ def main() -> None:
     p.add_argument("--optimizer-blocks", choices=("cpu", "none"), default="cpu",
                    help="the batched engine's optimiser: cache-sized blocks of silos on the CPU (default, as a run) "
                         "or each whole stacked tensor at once (the path before)")
+    p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default="before_activation",
+                   help="model.fusion.lag_embedding (after_activation projects each history frame once per run)")
     p.add_argument("--compare-before", action="store_true",
                    help="also time both engines with --cpu-heap system --optimizer-blocks none (child process)")
     p.add_argument("--engines-only", action="store_true", help=argparse.SUPPRESS)  # the child's table alone
@@ -175,7 +181,7 @@ def main() -> None:
     print(f"federated round time: LTTD head h={args.hidden_dim} d_z={args.joint_dim} on cached features, "
           f"{args.runs_per_batch} runs x 8 targets per step, u={args.local_steps}, threads={args.threads}, "
           f"device={args.device}, cpu heap {args.cpu_heap} ({'retained' if heap_retained else 'glibc defaults'}), "
-          f"optimiser blocks {args.optimizer_blocks}")
+          f"optimiser blocks {args.optimizer_blocks}, lag embedding {args.lag_embedding}")
     load = {"at_start": machine_load()}
     print_load(load["at_start"])
     peaks = measure_peaks(device, quick=args.quick)

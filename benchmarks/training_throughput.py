@@ -10,8 +10,11 @@
     re-encodes its history_len + 1 frames (what the run layout saves).
 
 `--setups a,b` picks set-ups (default all three). `--compare-before` also runs (a) and (b) on the code path
-before this project's training speed-ups, kept as flags: the attention logits contracted in modality order
-(`model.fusion.contraction = modality_order`, not fewest tokens first) and every batch of frames through the
+before this project's training speed-ups, kept as flags: the fusion contracted in modality order
+(`model.fusion.contraction = modality_order`: the attention logits not fewest tokens first, the joint
+representation over every token axis), each history frame projected in every slot that holds it
+(`model.fusion.lag_embedding = before_activation`; matters with `--lag-embedding after_activation`) and every
+batch of frames through the
 backbone at once (`Backbone.chunk_frames` unbounded; in eval mode, e.g. a frozen backbone, it now runs in
 chunks that fit the caches), and prints how much faster the defaults are, measured in the same run.
 `--history-len 2,10` measures one model per length;
@@ -174,7 +177,8 @@ def the_path_before(args):
     import dataclasses
 
     return argparse.Namespace(**{**vars(args), "unchunked": True,
-                                 "fusion": dataclasses.replace(args.fusion, contraction="modality_order")})
+                                 "fusion": dataclasses.replace(args.fusion, contraction="modality_order",
+                                                               lag_embedding="before_activation")})
 
 
 def parse_setups(text: str) -> list[str]:

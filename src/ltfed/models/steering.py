@@ -226,7 +226,11 @@ class LTTDModel(SteeringModel):
         if not self.fusion.shares_frames:
             return super().history_frames(pooled, valid)
         projections = self.fusion.frame_projections(pooled * valid[..., None])  # no frame: zero, as a padded slot
-        return FrameProjections(*(history_windows(p, self.history_len).flatten(0, 1) for p in projections))
+        hist, targets = self.history_len, valid.shape[1] - self.history_len
+        # windows as a stack of history_len shifted slices, not `history_windows`' unfold: under torch.func.vmap
+        # (the batched engine) unfold's backward has no batching rule and falls back to a loop over the silos
+        return FrameProjections(*(torch.stack([p[:, k:k + targets] for k in range(hist)], dim=2).flatten(0, 1)
+                                  for p in projections))
 
     def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         if history_pooled is None:  # "image+steering": the frames modality is unused
