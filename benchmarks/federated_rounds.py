@@ -3,8 +3,8 @@
 Both engines train the same LTTD head on cached frozen-backbone features (random tokens with
 the compact CNN's shape: 19 tokens x 64), DFL on a ring, one round = `--local-steps` steps
 per silo + the mixing. Silo counts 11 (Gaia), 22 (NWS), 79 (Exodus), then 200 and 500 for
-scaling (batched only, with peak RSS). Also times the mixing step alone: one `A @ Θ` matmul
-over the flattened buffer versus a per-parameter, per-neighbour Python loop (the reference
+scaling (batched only, with peak RSS). Also times the mixing step alone: `mix` (one `A @ θ` matmul
+per stacked entry) versus a per-parameter, per-neighbour Python loop (the reference
 implementation's way). Prints ratios measured in the same run; asserts nothing.
 
 "Know the limit": the script also counts the FLOPs of one silo step (forward + backward, by
@@ -257,7 +257,7 @@ def main() -> None:
         worst = max(float((fast[k][i] - slow[i][k]).abs().max()) for i in range(n) for k in slow[i])
         rows.append([n, matmul * 1e3, looped * 1e3, looped / matmul, worst])
         results["mixing"].append({"silos": n, "matmul_s": matmul, "loop_s": looped, "max_abs_diff": worst})
-    print("\nmixing step alone: A @ Θ on one flat buffer versus per-parameter, per-neighbour loop")
+    print("\nmixing step alone: `mix` (one A @ θ matmul per stacked entry) versus a per-parameter, per-neighbour loop")
     print_table(["silos", "matmul ms", "loop ms", "loop/matmul", "max |diff|"], rows)
     print("  (the mixing is memory-bound, not FLOP-bound: no fraction of the matmul peak for it)")
     load["at_end"] = machine_load()

@@ -5,11 +5,12 @@ silo i's copy. Every algorithm here is a few lines over such dicts; the transpor
 in-process simulator, Flower, torch.distributed) only move tensors and never appear here.
 
 - layout: `stack_states` / `unstack_state`, `broadcast`, and `flatten` / `unflatten` (all
-  floating-point entries in one contiguous `(S, P)` buffer, so mixing is one matmul);
+  floating-point entries in one contiguous `(S, P)` buffer: what a transport sends, and what a silo mixes
+  with `mix_one`);
 - server-based FL (SFL): `fedavg` (`eq:aggr_model`, with participation λ_i ∈ {0, 1} and optional
   data-size weights), `fedavg_round`, and FedProx's proximal term (`fedprox_gradient`,
   `fedprox_penalty`);
-- decentralised FL (DFL): `mix` (gossip θ_i ← Σ_j A_ij θ_j) and `dpasgd_should_mix`, the
+- decentralised FL (DFL): `mix` (gossip θ_i ← Σ_j A_ij θ_j, one matmul per stacked entry) and `dpasgd_should_mix`, the
   schedule of DPASGD (`eq:skipbatch_DFL`); `consensus_distance` measures how far silos disagree;
 - who takes part in a round: `draw_availability` (each silo up independently) and
   `mask_consensus` (A restricted to the silos present: absent rows e_i, present rows renormalised);
