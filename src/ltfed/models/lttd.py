@@ -333,7 +333,8 @@ class LTTDFusion(nn.Module):
         own: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Embedded modalities E_l, each (batch, n_l, h); valid (batch, history_len): the real history slots;
-        own (batch, history_len): the slots holding the model's own predictions (read with `history_provenance`)."""
+        own (batch, history_len): the slots holding the model's own predictions (read with `history_provenance`).
+        frames None (they came as `FrameProjections`): the frames are left out of the result."""
         bits = torch.ones_like(steering) if valid is None else valid.to(steering.dtype)  # which slots are real
         provenance = []  # with `history_provenance`: 1 where the slot holds the model's own prediction
         if self.config.history_provenance:
