@@ -23,6 +23,7 @@ from ltfed.federated.algorithms import (
     fedprox_penalty,
     flatten,
     mask_consensus,
+    held_alike,
     mix,
     silo_blocks,
     stack_states,
@@ -211,18 +212,32 @@ def test_the_matmul_mix_equals_the_per_parameter_per_neighbour_loop():
     assert_states_close(mix(stacked, A), reference, rtol=1e-6, atol=1e-6)
 
 
-def test_mix_keeps_each_entry_dtype_and_leaves_an_entry_shared_by_every_silo_as_it_is():
-    """An entry broadcast to every silo (the batched engine's frozen weights, stride 0 over the silos) is
-    the same in every silo: mixing would only round it; a float64 entry mixes in float64."""
-    n = 4
+def test_mix_keeps_each_entry_dtype_and_leaves_an_entry_every_silo_holds_alike_as_it_is():
+    """An entry every silo holds alike (broadcast: the batched engine's frozen weights; or equal rows: the
+    steering statistics) stays bit for bit: on the complete overlay of 11 silos the weighted sum of 0.1s is
+    not 0.1 in float32. A float64 entry mixes in float64."""
+    n = 11
     stacked = random_stacked(n_silos=n)
     shared = torch.randn(3, 3).unsqueeze(0).expand(n, 3, 3)
     stacked["frozen"] = shared
-    A = ring_matrix(n)
+    stacked["steering_std"] = torch.full((n,), 0.1)
+    stacked["bias"] = torch.full((n, 300), 0.1)
+    A = torch.full((n, n), 1 / n, dtype=torch.float64)
+    assert not torch.equal(A.float() @ stacked["bias"], stacked["bias"])  # what mixing would do to it
     mixed = mix(stacked, A)
     assert mixed["frozen"] is shared
+    assert torch.equal(mixed["steering_std"], stacked["steering_std"]) and torch.equal(mixed["bias"], stacked["bias"])
     assert mixed["scale"].dtype == torch.float64 and mixed["w"].dtype == torch.float32
-    torch.testing.assert_close(mixed["scale"], A.double() @ stacked["scale"], rtol=0, atol=1e-15)
+    torch.testing.assert_close(mixed["scale"], A @ stacked["scale"], rtol=0, atol=1e-15)
+    torch.testing.assert_close(mixed["w"], (A.float() @ stacked["w"].reshape(n, -1)).view_as(stacked["w"]))
+
+
+def test_held_alike_is_equal_rows_or_a_broadcast():
+    assert held_alike(torch.ones(3, 4)) and held_alike(torch.randn(1, 5)) and held_alike(torch.zeros(4, 0))
+    assert held_alike(torch.randn(2).unsqueeze(0).expand(6, 2))
+    rows = torch.ones(3, 40)
+    rows[2, 39] = 2.0  # differs after the probed elements
+    assert not held_alike(rows) and not held_alike(torch.randn(3, 4))
 
 
 def test_mix_rejects_a_matrix_of_the_wrong_size():

@@ -301,18 +301,19 @@ def mix(stacked: StackedState, A: Tensor) -> StackedState:
 
     A's row i holds silo i's weights over its in-neighbours and itself (zero elsewhere); a silo
     with no in-neighbour has row e_i and keeps its model, which is `eq:skipbatch_DFL`'s
-    `|N_i^+| > 1` condition. Integer/bool entries keep each silo's own value, and so does an entry that is
-    one tensor broadcast to every silo (stride 0 over the silos: the batched engine's frozen weights), which
-    any row-stochastic A leaves as it is. Each entry is mixed in its own dtype (A cast to it). The same sums
-    as one `A @ Θ` over `flatten`'s `(S, P)` buffer, without first copying every parameter into that buffer
-    (at 79 silos of the paper-size head the copy cost a third of the mixing).
+    `|N_i^+| > 1` condition. Integer/bool entries keep each silo's own value, and an entry every silo holds
+    alike (`held_alike`: the steering statistics, frozen weights, or one tensor broadcast to every silo) is
+    returned as it is: a row-stochastic A leaves it unchanged, but in floating point its weighted sum would
+    round it a little every round (0.1 mixed over 11 silos is not 0.1). Each entry is mixed in its own dtype
+    (A cast to it). The same maths as one `A @ Θ` over `flatten`'s `(S, P)` buffer, without first copying
+    every parameter into that buffer (at 79 silos of the paper-size head the copy cost a third of the mixing).
     """
     n = n_silos_of(stacked)
     if tuple(A.shape) != (n, n):
         raise ValueError(f"consensus matrix must have shape ({n}, {n}) for {n} silos, got {tuple(A.shape)}")
     mixed, cast = {}, {}
     for name, value in stacked.items():
-        if not _is_mixable(value) or (n > 1 and value.stride(0) == 0):
+        if not _is_mixable(value) or held_alike(value):
             mixed[name] = value
             continue
         key = (value.dtype, value.device)
@@ -320,6 +321,18 @@ def mix(stacked: StackedState, A: Tensor) -> StackedState:
             cast[key] = A.to(dtype=value.dtype, device=value.device)
         mixed[name] = (cast[key] @ value.reshape(n, -1)).reshape(value.shape)
     return mixed
+
+
+def held_alike(value: Tensor) -> bool:
+    """Whether every silo holds the same tensor: `value (S, ...)` broadcast over the silos (stride 0) or with
+    equal rows. A few leading elements are compared first, so an entry that differs (any trained weight) costs
+    almost nothing to reject."""
+    n = value.shape[0]
+    if n < 2 or value.stride(0) == 0 or value[0].numel() == 0:
+        return True
+    rows = value.reshape(n, -1)
+    probe = rows[:, :8]
+    return bool((probe == probe[:1]).all()) and bool((rows == rows[:1]).all())
 
 
 def mask_consensus(A: Tensor, present: Tensor) -> Tensor:
