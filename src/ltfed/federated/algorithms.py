@@ -368,7 +368,8 @@ def mix_one(buffers: dict[int, Tensor], weights: Tensor) -> Tensor:
     buffers: silo j -> its flat buffer `(P,)` (`flatten`'s row j), for every j with weights[j] ≠ 0
              (the silo itself and its in-neighbours); weights: the silo's row of A, `(S,)`.
     The weights are cast to the buffers' dtype, as `mix` does, so the result is `mix`'s row i up to
-    the summation order of the matmul. Returns `(P,)`.
+    the summation order of the matmul (and to the rounding of an entry every silo holds alike, which `mix`
+    leaves as it is and a silo, seeing only its neighbours, mixes). Returns `(P,)`.
     """
     needed = torch.nonzero(torch.as_tensor(weights) != 0).squeeze(1).tolist()
     missing = sorted(set(needed) - set(buffers))
