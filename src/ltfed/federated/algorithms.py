@@ -330,6 +330,8 @@ def held_alike(value: Tensor) -> bool:
     n = value.shape[0]
     if n < 2 or value.stride(0) == 0 or value[0].numel() == 0:
         return True
+    if value.device.type == "meta":  # no values to compare (the device checks run the algorithms on it)
+        return False
     rows = value.reshape(n, -1)
     probe = rows[:, :8]
     return bool((probe == probe[:1]).all()) and bool((rows == rows[:1]).all())
