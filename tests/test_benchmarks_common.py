@@ -129,3 +129,19 @@ def test_the_path_before_differs_only_in_the_contraction_order_and_the_unchunked
     assert _common.build_lttd(args, device).backbone.chunk_frames < 10**6
     reference = tt.the_path_before(_common.parse_args(_common.parser("t"), ["--reference-config"]))
     assert _common.model_config(reference).fusion.hidden_dim == 512  # the rest of the configuration is kept
+
+
+@pytest.mark.parametrize("lag_embedding", ["before_activation", "after_activation"])
+def test_the_flops_of_an_lttd_forward_are_counted_under_inference_mode(lag_embedding):
+    """What streaming_latency.py counts: a forward over a full history in inference mode. torch's module tracker
+    used to fail on a module called with a parameter as its input there (the lag terms of after_activation)."""
+    torch.manual_seed(0)
+    model = build(ModelConfig(backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=16),
+                              fusion=LTTDConfig(hidden_dim=32, slices=4, joint_dim=32,
+                                                lag_embedding=lag_embedding))).eval()
+    history = model.history_len
+    images, steering = torch.rand(1, history + 1, 3, 16, 32), torch.zeros(1, history + 1)
+    valid = torch.ones(1, history + 1, dtype=torch.bool)
+    with torch.inference_mode():
+        flops = _common.count_flops(lambda: model.forward_runs(images, steering, valid))
+    assert flops > 0

@@ -173,3 +173,28 @@ def test_a_description_of_the_wrong_shape_raises_checkpoint_error(saved, text):
         load_model(saved)
 
     assert str(meta_path) in str(caught.value)
+
+
+def test_a_checkpoint_written_before_a_default_changed_keeps_its_meaning(tiny_model_config, tiny_recording, tmp_path):
+    """`model.fusion.lag_embedding` became "after_activation" by default; a checkpoint written before the key
+    existed has no such key. Its weights would load under either meaning, so the description must say which:
+    it reads as "before_activation" (`LTTDConfig.STORED_DEFAULTS`) and predicts exactly as it did."""
+    from conftest import make_model
+
+    config = replace(tiny_model_config, fusion=replace(tiny_model_config.fusion, lag_embedding="before_activation"))
+    model = make_model(config)
+    with torch.no_grad():  # a trained lag embedding: the two meanings give different predictions
+        model.fusion.lag_embedding["frames"].normal_(generator=torch.Generator().manual_seed(5))
+    stem = tmp_path / "old"
+    save_model(model, config, stem)
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    del meta["model"]["fusion"]["lag_embedding"]  # as an ltfed before the key wrote it
+    stem.with_suffix(".json").write_text(json.dumps(meta))
+
+    loaded, loaded_config, _ = load_model(stem)
+
+    assert loaded_config.fusion.lag_embedding == "before_activation" and loaded_config == config
+    np.testing.assert_array_equal(predict(loaded, tiny_recording), predict(model, tiny_recording))
+    other = build(replace(config, fusion=replace(config.fusion, lag_embedding="after_activation")))
+    other.load_state_dict(model.state_dict())  # the same weights, today's default meaning
+    assert not np.allclose(predict(other.eval(), tiny_recording), predict(model, tiny_recording))

@@ -258,3 +258,24 @@ def test_differences_name_every_changed_leaf_and_nothing_else():
     assert differences(old, {"a": {"b": 5, "c": 2}, "d": [2]}) == ["a.b: 1 -> 5", "d: [1, 2] -> [2]"]
     assert differences(old, json.loads(json.dumps(old))) == []
     assert differences({"a": 1}, {}) == ["a: 1 -> null"]
+
+
+def test_a_stored_config_that_predates_a_key_reads_it_with_the_default_it_was_written_with(tmp_path):
+    from ltfed.models.lttd import LTTDConfig
+    from ltfed.runs import read_run_config
+
+    assert LTTDConfig().lag_embedding == "after_activation"  # today's default, for new configs
+    assert load_config(RunConfig).model.fusion.lag_embedding == "after_activation"
+    old = to_dict(RunConfig())
+    del old["model"]["fusion"]["lag_embedding"]  # a run written before the key existed
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert read_run_config(tmp_path).model.fusion.lag_embedding == "before_activation"
+    # a stored key is kept, whichever it is
+    for value in ("before_activation", "after_activation"):
+        old["model"]["fusion"]["lag_embedding"] = value
+        (tmp_path / "config.json").write_text(json.dumps(old))
+        assert read_run_config(tmp_path).model.fusion.lag_embedding == value
+    # a whole section missing predates the key as well
+    del old["model"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert read_run_config(tmp_path).model.fusion.lag_embedding == "before_activation"

@@ -11,7 +11,7 @@ from typing import Any
 
 from safetensors.torch import load_file, save_file
 
-from ltfed.config import from_dict, to_dict
+from ltfed.config import from_dict, to_dict, upgrade_stored
 from ltfed.errors import CheckpointError, ConfigError
 from ltfed.io import atomic_path, write_json
 from ltfed.models import ModelConfig, SteeringModel, build
@@ -51,7 +51,7 @@ def load_model(stem: str | Path) -> tuple[SteeringModel, ModelConfig, dict[str, 
         meta = json.loads(meta_path.read_text())
         if not isinstance(meta, dict) or not isinstance(meta.get("model"), dict):
             raise KeyError("a JSON object with a 'model' table")
-        config = from_dict(ModelConfig, meta["model"], prefix="model")
+        config = from_dict(ModelConfig, upgrade_stored(ModelConfig, meta["model"]), prefix="model")
     except (json.JSONDecodeError, KeyError, ConfigError) as error:
         raise CheckpointError(f"{meta_path}: not a valid ltfed checkpoint description ({error})") from None
     model = build(config)

@@ -93,9 +93,16 @@ def from_dict(cls: type[C], values: dict[str, Any], prefix: str = "") -> C:
         raise
 
 
-def rename_moved_keys(cls: type, values: dict[str, Any]) -> dict[str, Any]:
-    """`values` (a dict for dataclass `cls`, nested) with every key a class lists in `MOVED_KEYS`
-    (old name -> "section.key") moved to its new place: configs written before a rename still load."""
+def upgrade_stored(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """`values` of a config an earlier ltfed wrote (a run's config.json, a checkpoint's model table; a dict
+    for dataclass `cls`, nested) in today's terms, so that it still loads and still means what it meant:
+
+    - every key a class lists in `MOVED_KEYS` (old name -> "section.key") moved to its new place;
+    - every key a class lists in `STORED_DEFAULTS` (name -> value) that is missing given that value: the
+      default it had when the config was written, where today's default differs. ltfed writes every key of
+      every section, so a stored config lacks a key only if it predates the key.
+
+    User configs (TOML, --set) do not go through this: a new config takes today's defaults."""
     out = dict(values)
     hints = typing.get_type_hints(cls)
     moves = getattr(cls, "MOVED_KEYS", {})
@@ -104,10 +111,23 @@ def rename_moved_keys(cls: type, values: dict[str, Any]) -> dict[str, Any]:
         if old in out and not isinstance(out[old], dict):
             value, (section, key) = out.pop(old), new.split(".", 1)
             out[section] = {**(out[section] if isinstance(out.get(section), dict) else {}), key: value}
-    for name, value in out.items():
-        if isinstance(value, dict) and name in hints and dataclasses.is_dataclass(hints[name]):
-            out[name] = rename_moved_keys(hints[name], value)
+    for key, value in getattr(cls, "STORED_DEFAULTS", {}).items():
+        out.setdefault(key, value)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    for name, hint in hints.items():
+        if name not in fields or not dataclasses.is_dataclass(hint):
+            continue
+        if isinstance(out.get(name), dict):
+            out[name] = upgrade_stored(hint, out[name])
+        elif name not in out and _has_stored_defaults(hint):
+            out[name] = upgrade_stored(hint, {})  # a whole section missing: it too predates today's defaults
     return out
+
+
+def _has_stored_defaults(cls: type) -> bool:
+    if getattr(cls, "STORED_DEFAULTS", None):
+        return True
+    return any(dataclasses.is_dataclass(h) and _has_stored_defaults(h) for h in typing.get_type_hints(cls).values())
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ltfed.checks import check_choice
-from ltfed.config import differences, from_dict, rename_moved_keys, to_dict
+from ltfed.config import differences, from_dict, to_dict, upgrade_stored
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig, Splits, load_recording, split_episodes, windowed_splits
 from ltfed.errors import CheckpointError, ConfigError
@@ -62,7 +62,7 @@ def read_run_config(run_dir: str | Path, file_name: str = "config.json") -> RunC
     if not isinstance(values, dict):
         raise CheckpointError(f"{path}: expected a JSON object of config sections, got {type(values).__name__}")
     try:
-        return from_dict(RunConfig, rename_moved_keys(RunConfig, values))  # older runs' keys in today's places
+        return from_dict(RunConfig, upgrade_stored(RunConfig, values))  # an older run's config in today's terms
     except ConfigError as error:
         raise CheckpointError(f"{path}: {error}") from None
 

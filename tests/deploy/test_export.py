@@ -203,8 +203,15 @@ def test_int8_export_quantises_the_image_path_only_and_is_scored_like_fp32(run_d
     fp32_scores, int8_scores = _scores(fp32), _scores(int8)
     assert "onnxruntime int8" in int8
     assert int8_scores["steering_ar"] == pytest.approx(fp32_scores["steering_ar"], abs=1e-7)
-    assert int8_scores["lttd"] == pytest.approx(fp32_scores["lttd"], rel=0.5)  # close, not equal
-    assert int8_scores["lttd"] != fp32_scores["lttd"]
+    assert int8_scores["lttd"] == pytest.approx(fp32_scores["lttd"], rel=0.5)  # close
+    # and not the fp32 graph again: its angles differ (the printed RMSE, 5 digits, may not show it)
+    export = run_dir / "export"
+    if not (export / "lttd.onnx").is_file():
+        assert _cli("export", str(run_dir), "--no-progress")[0] == 0
+    graphs = [OnnxStreamingPredictor(export / name) for name in ("lttd.onnx", "lttd.int8.onnx")]
+    frames = np.random.default_rng(0).integers(0, 256, size=(8, *graphs[0].frame_shape), dtype=np.uint8)
+    angles = np.array([[graph.step(frame, 0.01) for graph in graphs] for frame in frames])
+    assert np.abs(angles[:, 0] - angles[:, 1]).max() > 0
 
 
 def test_each_backend_refuses_a_precision_it_does_not_run(tmp_path):

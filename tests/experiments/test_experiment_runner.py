@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import math
 
 import numpy as np
@@ -80,6 +82,24 @@ def test_a_finished_cell_is_matched_whatever_device_and_cpu_heap_it_ran_with(tmp
     run.run_dir.mkdir(parents=True)
     record_cell(run, "table2")
     assert finished_summary(CellRun(elsewhere.cell, elsewhere.seed, elsewhere.run)) is None  # matched, unfinished
+
+
+def test_a_cell_recorded_before_a_default_changed_is_matched_on_what_it_ran(tmp_path):
+    """A cell.json written before `model.fusion.lag_embedding` existed ran before_activation: it matches that
+    config and is refused for today's default, after_activation (a different model)."""
+    today = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path)[0]
+    before = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path,
+                  overrides=["model.fusion.lag_embedding=before_activation"])[0]
+    today.run_dir.mkdir(parents=True)
+    record_cell(before, "table2")
+    cell_file = before.run_dir / "cell.json"
+    stored = json.loads(cell_file.read_text())
+    del stored["config"]["model"]["fusion"]["lag_embedding"]
+    cell_file.write_text(json.dumps(stored))
+
+    assert finished_summary(CellRun(before.cell, before.seed, before.run)) is None  # matched, unfinished
+    with pytest.raises(ConfigError, match='lag_embedding: "before_activation" -> "after_activation"'):
+        finished_summary(CellRun(today.cell, today.seed, today.run))
 
 
 def test_decomposition_rows_are_lttds_parameter_report():

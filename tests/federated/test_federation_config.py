@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from ltfed.config import from_dict, load_config, rename_moved_keys
+from ltfed.config import from_dict, load_config, upgrade_stored
 from ltfed.errors import ConfigError
 from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, TransportConfig
 
@@ -21,7 +21,7 @@ def test_the_availability_section_loads_from_overrides_and_is_part_of_the_algori
 def test_a_flat_availability_names_its_new_place():
     with pytest.raises(ConfigError, match="federation.availability is now federation.availability.probability"):
         from_dict(FederationConfig, {"availability": 0.7}, prefix="federation")
-    assert rename_moved_keys(FederationConfig, {"availability": 0.7}) == {"availability": {"probability": 0.7}}
+    assert upgrade_stored(FederationConfig, {"availability": 0.7}) == {"availability": {"probability": 0.7}}
 
 
 @pytest.mark.parametrize("values, message", [

@@ -174,8 +174,12 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
                                engine=engine, participation=0.75)
         finals[engine] = final_parameters(run_federation(build_copy(template), silos, None, fed, train,
                                                          mixing=Mixing(matrix=ring), features=features, progress=False))
+    # atol: the engines sum in different orders, and RMSprop's normalisation amplifies that rounding: the largest
+    # difference measured is 2.6e-5 with the lag embedding before the activation and 3.8e-5 after it (the
+    # default since it projects each frame once, in other sums), where the median parameter moves by 9e-4 and
+    # 3e-3 in these 6 steps (sfl fedprox, rmsprop 0.5): a wrong update would differ by about that much
     for name in finals["loop"]:
-        torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-5, msg=name)
+        torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=5e-5, msg=name)
     initial = final_parameters(template)
     moved = [k for k, p in template.named_parameters() if p.requires_grad
              and not torch.allclose(finals["batched"][k], initial[k])]

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ltfed.config import differences, load_config, to_dict
+from ltfed.config import differences, load_config, to_dict, upgrade_stored
 from ltfed.errors import ConfigError
 from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, METHODS, METRICS, Cell,
                                        Table, budget_overrides)
@@ -145,7 +145,7 @@ def finished_summary(cell_run: CellRun) -> dict[str, Any] | None:
     run_dir = cell_run.run_dir
     cell_path = run_dir / CELL_FILE
     if cell_path.is_file():
-        stored = json.loads(cell_path.read_text())["config"]
+        stored = upgrade_stored(RunConfig, json.loads(cell_path.read_text())["config"])
         diff = differences(stored, json.loads(json.dumps(_comparable(cell_run.run))))
         if diff:
             raise ConfigError(f"{run_dir} was run with another config ({diff[0]}); pass --out to write the "

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import string
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -251,9 +251,15 @@ class LTTDConfig:
     # (E = ReLU(W m + b + lag)) | "after_activation" (E = ReLU(W m + b) + lag). After it, a frame's embedding
     # and its attention and joint projections are the same whichever slot holds it, so `LTTDModel` computes
     # them once per frame of a run (`LTTDFusion.frame_projections`) and adds each slot's lag terms to the
-    # windows, instead of once per target and slot: 16 targets of history 5 share 21 frames, not 80 (README
-    # "Benchmarks" measures the speed, "Making LTTD earn its place" the accuracy)
-    lag_embedding: str = "before_activation"
+    # windows, instead of once per target and slot: 16 targets of history 5 share 21 frames, not 80; a training
+    # step of the head 3.1x fewer FLOPs at history 10 (README "Benchmarks" measures the speed, "Making LTTD earn
+    # its place" the accuracy: the same over both regimes, 3 seeds). The default since 2026-12-17; a stored
+    # config without the key predates it and reads as "before_activation" (STORED_DEFAULTS)
+    lag_embedding: str = "after_activation"
+
+    # what a stored config (a run's config.json, a checkpoint) that lacks a key was written with, where today's
+    # default differs: `ltfed.config.upgrade_stored` fills them in, so an old checkpoint keeps its meaning
+    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"lag_embedding": "before_activation"}
 
     def __post_init__(self) -> None:
         check_choice("model.fusion.inputs", self.inputs, sorted(INPUT_SETS))
@@ -377,8 +383,11 @@ class LTTDFusion(nn.Module):
         """Windows (batch, history_len, ·) of `frame_projections` -> the projections of the embedded slots:
         (e + lag) W_a = e W_a + lag W_a and (e + lag) W_z + b_z = e W_z + (lag W_z + b_z)."""
         lag = self.lag_embedding["frames"]  # (history_len, h)
-        return FrameProjections(windows.factor + self.attention_proj["frames"](lag),
-                                windows.value + self.joint_proj["frames"](lag))
+        # F.linear, not the modules: a module called on a parameter trips torch's module tracker (FLOP
+        # counting) under no_grad, where that input requires grad yet has no autograd node
+        attention, joint = self.attention_proj["frames"], self.joint_proj["frames"]
+        return FrameProjections(windows.factor + F.linear(lag, attention.weight, attention.bias),
+                                windows.value + F.linear(lag, joint.weight, joint.bias))
 
     def attention(self, embedded: dict[str, Tensor], history_mask: Tensor | None) -> Tensor:
         """Attention maps (batch, glimpses, n_1, ..., n_L) over the present modalities."""
