@@ -59,8 +59,8 @@ def parser(description: str) -> argparse.ArgumentParser:
                         "2 glimpses, history 2 and 10 (sets --backbone, --height, --width)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default=None,
-                   help="model.fusion.lag_embedding (default: the library's, before_activation); after_activation "
-                        "projects each history frame once per run")
+                   help=f"model.fusion.lag_embedding (default: the library's, {LTTDConfig().lag_embedding}: each "
+                        "history frame projected once per run; before_activation: in every slot)")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     return p
 

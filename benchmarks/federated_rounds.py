@@ -18,7 +18,7 @@ oversubscribed.
 flags, in a child process (the heap setting is process-wide): glibc's default heap (`--cpu-heap system`, not
 `train.cpu_heap = retain`), the stacked optimisers updating each whole tensor at once (`--optimizer-blocks
 none`, not cache-sized blocks of silos) and each history frame projected in every slot (`--lag-embedding
-before_activation`, which matters when this run passes after_activation), and prints how much faster each
+before_activation`, where the default is after_activation), and prints how much faster each
 engine's round is now.
 
 Where the reference loop already runs near the matmul
@@ -69,7 +69,7 @@ def make_engine(name: str, n: int, args: argparse.Namespace):
     config = ModelConfig(name="lttd", history_len=HISTORY,
                          backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=DIM, frozen=True),
                          fusion=LTTDConfig(hidden_dim=args.hidden_dim, joint_dim=args.joint_dim, dropout=0.0,
-                                           lag_embedding=getattr(args, "lag_embedding", "before_activation")))
+                                           lag_embedding=getattr(args, "lag_embedding", LTTDConfig().lag_embedding)))
     template = build(config)
     train = TrainConfig(runs_per_batch=args.runs_per_batch, targets_per_run=8, augment_flip=False,
                         augment_shift_px=0)
@@ -165,8 +165,9 @@ def main() -> None:
     p.add_argument("--optimizer-blocks", choices=("cpu", "none"), default="cpu",
                    help="the batched engine's optimiser: cache-sized blocks of silos on the CPU (default, as a run) "
                         "or each whole stacked tensor at once (the path before)")
-    p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default="before_activation",
-                   help="model.fusion.lag_embedding (after_activation projects each history frame once per run)")
+    p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default=LTTDConfig().lag_embedding,
+                   help=f"model.fusion.lag_embedding (default the library's, {LTTDConfig().lag_embedding}: each "
+                        "history frame projected once per run; before_activation: in every slot, the path before)")
     p.add_argument("--compare-before", action="store_true",
                    help="also time both engines with --cpu-heap system --optimizer-blocks none (child process)")
     p.add_argument("--engines-only", action="store_true", help=argparse.SUPPRESS)  # the child's table alone

@@ -65,19 +65,25 @@ NO_DEVICE = "takes no --device"
 def plan(device: str, quick: bool) -> list[Job]:
     """The benchmarks in the order they run (the issue's reference rows first), with their limits.
 
-    device: "cuda" | "cpu"; quick: every script with --quick (and the torch.compile row left out)."""
+    device: "cuda" | "cpu"; quick: every script with --quick (and the torch.compile row left out). On the CPU
+    the reference configuration always runs --quick: its full runs take about 15 minutes per script on 2 cores.
+    The scripts that keep the code path before as flags run with --compare-before, so that every ratio against
+    it is measured in the suite's own run."""
     q = ("--quick",) if quick else ()
+    reference_q = ("--quick",) if quick or device == "cpu" else ()
     # (c) of the reference configuration encodes 256 x (history + 1) frames of 224x224 at once per step (2816
     # at history 10, 1.7 GB of float images per batch, and the backbone's activations over them): on a GPU only
     reference_setups = "a,b,c" if device == "cuda" else "a,b"
     jobs = [
-        Job("streaming_latency_reference", "streaming_latency.py", (*q, "--reference-config"), 120),
+        Job("streaming_latency_reference", "streaming_latency.py", (*reference_q, "--reference-config"), 120),
         Job("training_throughput_reference", "training_throughput.py",
-            (*q, "--reference-config", "--setups", reference_setups), 240),
+            (*reference_q, "--reference-config", "--setups", reference_setups, "--compare-before"), 360),
         Job("streaming_latency", "streaming_latency.py", q, 60),
-        Job("training_throughput", "training_throughput.py", q, 120),
+        Job("training_throughput", "training_throughput.py", (*q, "--compare-before"), 180),
         Job("deploy_latency", "deploy_latency.py", q if quick else ("--threads", "2", "--no-compile"), 150),
-        Job("federated_rounds", "federated_rounds.py", ("--quick",), 150),
+        Job("federated_rounds", "federated_rounds.py", ("--quick", "--compare-before"), 150),
+        Job("federated_rounds_paper_head", "federated_rounds.py",
+            ("--quick", "--hidden-dim", "256", "--joint-dim", "1024", "--no-small-head", "--compare-before"), 180),
         Job("distributed_rounds", "distributed_rounds.py", ("--quick",), 120, device_flag=False,
             why_cpu=f"{NO_DEVICE}: torch.distributed (gloo) and the simulator on this machine's CPU, the DFL rows "
                     "(--quick, no Flower rows)"),
@@ -211,6 +217,9 @@ def arguments(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--logs", type=Path, default=None, help="each benchmark's output (default: <out>_logs/)")
     p.add_argument("--budget-s", type=float, default=570.0,
                    help="the whole suite's wall-clock budget in seconds (default 570: under 10 minutes)")
+    p.add_argument("--limit-scale", type=float, default=1.0,
+                   help="multiply every job's time limit (default 1; the limits were sized for a GPU and --quick: "
+                        "a full run on a small CPU needs about 3, with --budget-s to match)")
     p.add_argument("--threads", type=int, default=None,
                    help="passed as --threads to every benchmark that takes one (default: each script's own)")
     p.add_argument("--only", default=None, help="comma-separated job names (see --list)")
@@ -220,6 +229,8 @@ def arguments(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.budget_s <= 0:
         p.error(f"--budget-s must be > 0, got {args.budget_s}")
+    if args.limit_scale <= 0:
+        p.error(f"--limit-scale must be > 0, got {args.limit_scale}")
     if args.threads is not None and args.threads < 1:
         p.error(f"--threads must be >= 1, got {args.threads}")
     if args.only is not None:
@@ -239,11 +250,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.list:
         for job in jobs:
             where = args.device if job.device_flag else f"cpu, {job.why_cpu}"
-            print(f"{job.name:30s} limit {job.limit_s:3d} s  python {' '.join(command(job, args.device, args.threads))}"
+            argv_text = " ".join(command(job, args.device, args.threads))
+            print(f"{job.name:30s} limit {job.limit_s * args.limit_scale:4.0f} s  python {argv_text}"
                   f"  [{where}]")
         return 0
     refuse_without_cuda(args.device)
     env = environment(args.device)
+    env["suite_command"] = " ".join(["benchmarks/gpu_suite.py", *(sys.argv[1:] if argv is None else argv)])
+    env["limit_scale"] = args.limit_scale
     logs = args.logs or args.out.with_name(args.out.stem + "_logs")
     logs.mkdir(parents=True, exist_ok=True)
     started_at, start, load_at_start = now(), time.perf_counter(), loadavg()
@@ -270,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
                                                      f"{args.budget_s:.0f} s left)")
                 else:
                     record = run_job(command(job, args.device, args.threads), Path(scratch) / f"{job.name}.json",
-                                     logs / f"{job.name}.log", min(job.limit_s, left))
+                                     logs / f"{job.name}.log", min(job.limit_s * args.limit_scale, left))
                     record["device"] = args.device if job.device_flag else "cpu"
                     if job.why_cpu:
                         record["why_cpu"] = job.why_cpu

@@ -13,9 +13,8 @@
 before this project's training speed-ups, kept as flags: the fusion contracted in modality order
 (`model.fusion.contraction = modality_order`: the attention logits not fewest tokens first, the joint
 representation over every token axis), each history frame projected in every slot that holds it
-(`model.fusion.lag_embedding = before_activation`; matters with `--lag-embedding after_activation`) and every
-batch of frames through the
-backbone at once (`Backbone.chunk_frames` unbounded; in eval mode, e.g. a frozen backbone, it now runs in
+(`model.fusion.lag_embedding = before_activation`; the default is after_activation) and every batch of frames
+through the backbone at once (`Backbone.chunk_frames` unbounded; in eval mode, e.g. a frozen backbone, it now runs in
 chunks that fit the caches), and prints how much faster the defaults are, measured in the same run.
 `--history-len 2,10` measures one model per length;
 `--reference-config` measures the authors' released configuration (a frozen MobileNetV2 at 224x224, h 512,

@@ -45,6 +45,18 @@ def test_the_plan_puts_every_device_benchmark_on_the_device_and_the_rest_on_the_
     assert all("--quick" in job.args for job in gpu_suite.plan("cpu", quick=True))
 
 
+def test_the_ratios_against_the_path_before_and_the_cpu_plan_of_the_reference_configuration():
+    for device in ("cuda", "cpu"):
+        jobs = {job.name: job for job in gpu_suite.plan(device, quick=False)}
+        # every script that keeps the code path before as a flag measures it in the suite's own run
+        assert {n for n, j in jobs.items() if "--compare-before" in j.args} == {
+            "training_throughput", "training_throughput_reference", "federated_rounds", "federated_rounds_paper_head"}
+        assert "--joint-dim" in jobs["federated_rounds_paper_head"].args
+        reference = [j for n, j in jobs.items() if n.endswith("_reference")]
+        # on the CPU the reference configuration's full runs would take ~15 minutes each: --quick there only
+        assert all(("--quick" in j.args) == (device == "cpu") for j in reference)
+
+
 def test_threads_are_passed_only_to_scripts_that_take_them_and_never_twice():
     jobs = {job.name: job for job in gpu_suite.plan("cuda", quick=False)}
     assert gpu_suite.command(jobs["decode_cache"], "cuda", threads=1)[-1] == "--quick"
@@ -82,6 +94,10 @@ def test_main_merges_every_record_into_one_json(tmp_path, monkeypatch):
     assert device["result"]["argv"] == ["--quick", "--device", "cpu", "--json", device["result"]["argv"][-1]]
     assert device["device"] == "cpu" and (tmp_path / "suite_logs" / "fake_device.log").is_file()
     assert "--cpu-only skip" in merged["benchmarks"]["fake_cpu"]["why"]
+    assert merged["suite_command"] == f"benchmarks/gpu_suite.py --device cpu --out {out} --cpu-only skip"
+    assert device["limit_s"] == 30 and merged["limit_scale"] == 1.0
+    assert gpu_suite.main(["--device", "cpu", "--out", str(out), "--cpu-only", "skip", "--limit-scale", "2.5"]) == 0
+    assert json.loads(out.read_text())["benchmarks"]["fake_device"]["limit_s"] == 75
     # a budget too short for any benchmark: every one is skipped, and says why
     assert gpu_suite.main(["--device", "cpu", "--out", str(out), "--budget-s", "1"]) == 0
     assert {r["status"] for r in json.loads(out.read_text())["benchmarks"].values()} == {"skipped"}
@@ -94,10 +110,13 @@ def test_a_failed_benchmark_makes_the_exit_status_2(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "s.json").read_text())["benchmarks"]["bad"]["returncode"] == 3
 
 
-def test_unknown_job_names_are_refused(capsys):
+def test_unknown_job_names_and_a_limit_scale_not_above_0_are_refused(capsys):
     with pytest.raises(SystemExit):
         gpu_suite.arguments(["--only", "streaming_latency,nope"])
     assert "'nope'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        gpu_suite.arguments(["--limit-scale", "0"])
+    assert "--limit-scale must be > 0" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present: nothing to refuse")
