@@ -162,3 +162,49 @@ def test_cpu_heap_is_retain_or_system():
     with pytest.raises(ConfigError, match="train.cpu_heap"):
         configure_cpu_heap("never")
     assert configure_cpu_heap("system") in (False, True)  # "system" changes nothing: the earlier state stays
+
+
+# ----------------------------------------------------------------------------- train.compile
+
+
+def test_compile_is_off_or_on_and_off_leaves_the_step_as_it_is():
+    from ltfed.devices import compiled
+
+    assert TrainConfig().compile == "off"
+    with pytest.raises(ConfigError, match="train.compile"):
+        TrainConfig(compile="yes")
+    step = lambda x: x + 1  # noqa: E731
+    assert compiled(step, "off", "cpu", "the step") is step
+
+
+def test_compile_on_gives_the_eager_values():
+    from ltfed.devices import compiled, compiler_works
+
+    x = torch.randn(4, 8)
+    step = lambda x: torch.softmax(x, dim=-1) * torch.sigmoid(x)  # noqa: E731
+    fast = compiled(step, "on", "cpu", "the step")
+    assert fast is not step and compiler_works("cpu") is None  # this machine has gcc
+    torch.testing.assert_close(fast(x), step(x))
+
+
+NO_COMPILER = """
+import warnings, torch, torch._inductor.config as inductor_config
+inductor_config.cpp.cxx = ("/nonexistent/c++",)  # as on a machine with no C++ compiler
+from ltfed.devices import compiled
+step = lambda x: x + 1
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    assert compiled(step, "on", "cpu", "the step") is step
+    assert compiled(step, "on", "cpu", "the other step") is step  # probed once: the same answer
+print("|".join(str(w.message) for w in caught if str(w.message).startswith("train.compile")))
+"""
+
+
+def test_without_a_working_compiler_compile_on_warns_and_runs_the_step_eagerly():
+    """In a process of its own: inductor remembers a compiler it found broken."""
+    out = subprocess.run([sys.executable, "-c", NO_COMPILER], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    first, second = out.stdout.strip().split("|")
+    assert first.startswith("train.compile: torch.compile does not work here (InvalidCxxCompiler: No working "
+                            "C++ compiler found") and first.endswith("the step runs eagerly")
+    assert second.endswith("the other step runs eagerly")

@@ -1,5 +1,5 @@
 """Where tensors run, and in which precision: `train.device = "auto" | "cpu" | "cuda" | "cuda:N"`,
-`train.precision = "fp32" | "bf16" | "auto"`.
+`train.precision = "fp32" | "bf16" | "auto"`, and whether the training step is compiled: `train.compile`.
 
 `auto` is the first CUDA device when torch sees one, else the CPU. Asking for CUDA where there is none
 is one clear error. Frames and labels are built on the CPU and copied to the device from pinned memory
@@ -22,6 +22,13 @@ instead of shrinking between steps. It is set once per process, on Linux with gl
 another allocator such as a preloaded jemalloc, it changes nothing), and "system" leaves glibc's defaults (it
 does not undo an earlier "retain" in the same process).
 
+Compiled training steps (`train.compile = "off" | "on"`, `compiled`): "on" runs the step's forward pass and loss
+through `torch.compile` (inductor: generated C++ on the CPU, Triton on CUDA), so its element-wise work (masks,
+softmax, activations, normalisation) is fused into few kernels. It compiles at the first step (30-100 s on the
+2-core VM) and again where shapes change. Whether a compiler works is probed once per process and device type
+with a one-line function: where it does not (no C++ compiler on the CPU), one warning says so and the step runs
+eagerly. Compiled sums are ordered differently: a compiled run agrees with an eager one closely, not bit for bit.
+
 Determinism: on the CPU a seed gives bit-identical runs on every path (the tests rely on it: the same
 parameters whether `train.device` is cpu or auto on a machine without a GPU, and after a kill and
 resume). On CUDA the same seed gives the same data, split, initialisation, batches, silo draws and
@@ -37,20 +44,25 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import os
 import platform
 import re
+import warnings
 from pathlib import Path
+from typing import Callable, TypeVar
 
 import torch
 from torch import Tensor, nn
 
+from ltfed.checks import check_choice
 from ltfed.errors import ConfigError
 
 DEVICE_SYNTAX = re.compile(r"auto|cpu|cuda(:\d+)?")
 CPU_HEAPS = ("retain", "system")
 TORCH_PRECISIONS = ("fp32", "bf16")
 PRECISIONS = (*TORCH_PRECISIONS, "auto")
+COMPILE_MODES = ("off", "on")
 
 
 def check_device_name(field: str, value: str) -> None:
@@ -190,3 +202,35 @@ def configure_cpu_heap(mode: str, field: str = "train.cpu_heap") -> bool:
     _heap_retained = bool(mallopt(_M_MMAP_THRESHOLD, RETAINED_BLOCK_BYTES))
     mallopt(_M_TRIM_THRESHOLD, RETAINED_BLOCK_BYTES)
     return _heap_retained
+
+
+StepFn = TypeVar("StepFn", bound=Callable)
+
+
+def compiled(fn: StepFn, mode: str, device: torch.device | str, what: str, field: str = "train.compile") -> StepFn:
+    """`fn` through `torch.compile` when `mode` is "on" and a compiler works on `device` (`compiler_works`), else
+    `fn` itself (module docstring); `what` names the step in the warning when the compiler does not work."""
+    check_choice(field, mode, COMPILE_MODES)
+    if mode == "off":
+        return fn
+    reason = compiler_works(torch.device(device).type)
+    if reason is not None:
+        warnings.warn(f"{field}: torch.compile does not work here ({reason}); {what} runs eagerly",
+                      RuntimeWarning, stacklevel=2)
+        return fn
+    return torch.compile(fn)
+
+
+@functools.lru_cache(maxsize=None)
+def compiler_works(device_type: str) -> str | None:
+    """None when torch.compile compiles and runs a one-line function on `device_type` in this process; else
+    why not, in one line (e.g. no working C++ compiler). Probed once per process and device type."""
+    try:
+        probe = torch.compile(lambda x: x * 2 + 1, dynamic=False)
+        ok = bool((probe(torch.zeros(2, device=device_type)) == 1).all())
+    except Exception as error:  # any failure to compile means: run eagerly (the reason is warned)
+        while getattr(error, "inner_exception", None) is not None:  # the backend's own error, not dynamo's wrapper
+            error = error.inner_exception
+        lines = str(error).strip().splitlines()
+        return f"{type(error).__name__}: {lines[0] if lines else ''}"
+    return None if ok else "the probe computed a wrong value"

@@ -68,10 +68,10 @@ def read_run_config(run_dir: str | Path, file_name: str = "config.json") -> RunC
 
 
 # What a resumed run may change: where it is written, which models it trains, on which device (and with which
-# CPU heap: it changes no number), how long
+# CPU heap: it changes no number; compiled or not: numbers agree to rounding, as across devices), how long
 # and how it federates (rounds, transport), how often it saves, where its cache lives. Everything else would
 # change the training half-way through. The backbone's frame size is derived from the data.
-RESUMABLE_KEYS = ("name", "out_dir", "models", "train.device", "train.cpu_heap", "federation.rounds",
+RESUMABLE_KEYS = ("name", "out_dir", "models", "train.device", "train.cpu_heap", "train.compile", "federation.rounds",
                   "federation.transport", "federation.monitor.checkpoint_every", "data.cache_dir",
                   "model.backbone.image_height", "model.backbone.image_width")
 

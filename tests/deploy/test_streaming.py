@@ -88,3 +88,16 @@ def test_bf16_streaming_stays_close_to_fp32_and_an_unknown_precision_is_refused(
     np.testing.assert_allclose(bf16, fp32, rtol=0, atol=0.02)  # ... 8 bits of mantissa, not a different model
     with pytest.raises(ConfigError, match="--precision"):
         StreamingPredictor(model, precision="fp16")
+
+
+def test_a_compiled_streaming_step_predicts_as_the_eager_one(model_factory, tiny_recording):
+    """StreamingPredictor(compiled=True): the step through torch.compile (`ltfed.devices.compiled`, which falls
+    back to the eager step where no compiler works), the same angles to rounding in both history modes."""
+    from torch._dynamo.eval_frame import OptimizedModule
+
+    model = model_factory("lttd")
+    fast = StreamingPredictor(model, compiled=True)
+    assert isinstance(fast._step, OptimizedModule)  # compiled here: this machine has a C++ compiler
+    for mode in ("ground_truth", "closed_loop"):
+        eager = stream_recording(StreamingPredictor(model), tiny_recording, history_mode=mode)
+        np.testing.assert_allclose(stream_recording(fast, tiny_recording, history_mode=mode), eager, atol=1e-6)

@@ -560,3 +560,49 @@ def test_a_state_saved_before_availability_existed_resumes_and_a_changed_availab
                                 availability=AvailabilityConfig(probability=0.5))
     with pytest.raises(CheckpointError, match="availability"):
         run_federation(build(TINY), silos, None, dropping, TRAIN, progress=False, state_path=path, resume=True)
+
+
+def test_a_compiled_step_federates_as_the_eager_one():
+    """train.compile = on: the batched engine's vmapped gradients, compiled, give the eager run's parameters, to
+    rounding (SGD: no normalisation to amplify it). About 45 s of compilation on a fresh machine."""
+    from dataclasses import replace
+
+    from torch._dynamo.utils import counters
+
+    from ltfed.data.features import encode_recording
+
+    silos = brightness_world(4)
+    torch.manual_seed(0)
+    template = build(FROZEN)
+    features = [encode_recording(template, s) for s in silos]
+    train = replace(TRAIN, optimizer="sgd", lr=0.05)
+    fed = FederationConfig(scenario="dfl", rounds=2, local_steps=2, engine="batched")
+    finals = {}
+    for mode in ("off", "on"):
+        counters.clear()
+        ring = torch.tensor([[0.5, 0, 0, 0.5], [0.5, 0.5, 0, 0], [0, 0.5, 0.5, 0], [0, 0, 0.5, 0.5]])
+        finals[mode] = final_parameters(run_federation(build_copy(template), silos, None, fed,
+                                                       replace(train, compile=mode), mixing=Mixing(matrix=ring),
+                                                       features=features, progress=False))
+        graphs = counters["stats"]["unique_graphs"]
+        assert graphs == 0 if mode == "off" else graphs > 0
+    initial = final_parameters(template)
+    for name, value in finals["off"].items():
+        torch.testing.assert_close(finals["on"][name], value, rtol=1e-5, atol=1e-6, msg=name)
+    assert not all(torch.equal(finals["on"][k], initial[k]) for k in initial)
+
+
+def test_the_loop_engine_computes_every_silos_loss_through_one_compiled_step(monkeypatch):
+    """One `compiled(masked_mse)` for all silos: torch.compile takes a module's parameters as inputs, so the silos'
+    modules share its graphs (checked by hand: 79 silos, one graph) instead of compiling once per silo."""
+    from dataclasses import replace
+
+    import ltfed.federated.engines as engines
+
+    calls = []
+    monkeypatch.setattr(engines, "compiled", lambda fn, mode, device, what: (calls.append((fn, mode)), fn)[1])
+    silos = brightness_world(3)
+    run_federation(build(TINY), silos, None, FederationConfig(scenario="sfl", rounds=1, local_steps=1,
+                                                                    engine="loop"),
+                   replace(TRAIN, compile="on"), progress=False)
+    assert calls == [(engines.masked_mse, "on")]

@@ -458,3 +458,18 @@ def test_rolled_out_runs_train_on_their_own_histories_the_others_on_the_recorded
 
     torch.testing.assert_close(mixed[[1, 3]], plain[[1, 3]])
     assert not torch.allclose(mixed[[0, 2]], plain[[0, 2]])
+
+
+def test_train_compile_sends_the_training_step_through_torch_compile(model_factory, task, monkeypatch):
+    """train.compile reaches the step: the loss every step computes is `ltfed.devices.compiled(masked_mse, ...)`'s
+    (compiling itself is tested on the batched engine, tests/federated/test_simulator.py: it takes a minute)."""
+    asked, steps = [], []
+
+    def fake_compiled(fn, mode, device, what):
+        asked.append((fn, mode, what))
+        return lambda *args: (steps.append(1), fn(*args))[1]
+
+    monkeypatch.setattr(loop, "compiled", fake_compiled)
+    train_model(model_factory("lttd"), task.train, None, TrainConfig(epochs=1, compile="on", **FAST), progress=False)
+
+    assert asked == [(loop.masked_mse, "on", "the training step")] and len(steps) > 1

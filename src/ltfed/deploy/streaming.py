@@ -14,6 +14,7 @@ from torch import Tensor
 
 from ltfed.deploy.step import StreamingStep, initial_state
 from ltfed.devices import autocast
+from ltfed.devices import compiled as compiled_where_possible
 from ltfed.models.steering import SteeringModel
 
 class StreamingPredictor:
@@ -22,14 +23,16 @@ class StreamingPredictor:
     def __init__(self, model: SteeringModel, *, precision: str = "fp32", compiled: bool = False) -> None:
         """Puts `model` in eval mode (streaming is inference); buffers live on the model's device;
         precision "bf16" runs each step under bfloat16 autocast (`autocast`); compiled: the step through
-        `torch.compile` (it compiles at the first frame; needs a C++ compiler on the CPU)."""
+        `torch.compile` (it compiles at the first frame; without a working compiler, e.g. no C++ compiler on the
+        CPU, one warning and the eager step)."""
         self.model = model.eval()
         self.device = model.steering_mean.device
         autocast(precision, self.device)  # refuses an unknown precision now, not at the first frame
         self.precision = precision
         self.history_len = model.history_len
         step = StreamingStep(model)
-        self._step = torch.compile(step, dynamic=False) if compiled else step
+        self._step = compiled_where_possible(step, "on" if compiled else "off", self.device, "the streaming step",
+                                             field="StreamingPredictor(compiled=True)")
         self.reset()
 
     def reset(self) -> None:

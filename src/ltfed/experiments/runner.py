@@ -136,6 +136,7 @@ def _comparable(run: RunConfig) -> dict[str, Any]:
     values.pop("out_dir")
     values["train"].pop("device")  # where it ran, not what it is (cells written before the key match too)
     values["train"].pop("cpu_heap")  # how the process allocated memory: no number depends on it
+    values["train"].pop("compile")  # how the step ran (numbers agree to rounding), as the device
     return values
 
 

@@ -20,8 +20,8 @@ from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
 from ltfed.checks import check_at_least, check_between, check_choice, check_positive
-from ltfed.devices import (CPU_HEAPS, PRECISIONS, autocast, check_device_name, configure_cpu_heap, resolve_device,
-                           resolve_precision)
+from ltfed.devices import (COMPILE_MODES, CPU_HEAPS, PRECISIONS, autocast, check_device_name, compiled,
+                           configure_cpu_heap, resolve_device, resolve_precision)
 from ltfed.errors import DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
 from ltfed.train.evaluate import evaluate
@@ -70,6 +70,11 @@ class TrainConfig:
     # step in the process heap for reuse, instead of glibc unmapping them and faulting fresh pages in (1.9x a
     # round of the batched engine on 79 silos); "system": glibc's defaults. Process-wide, Linux/glibc only
     cpu_heap: str = "retain"
+    # off | on (`ltfed.devices.compiled`): each training step's forward pass and loss through torch.compile, in
+    # every scenario (CLL's step, the loop engine's, the batched engine's vmapped per-silo gradients). Off by
+    # default: on the 2-core VM it compiles for 30-100 s and then gives 1.1-1.5x (README "Benchmarks"), which
+    # pays off only for long runs; where no compiler works, one warning and eager steps
+    compile: str = "off"
 
     def __post_init__(self) -> None:
         check_choice("train.optimizer", self.optimizer, OPTIMIZERS)
@@ -87,6 +92,7 @@ class TrainConfig:
         check_device_name("train.device", self.device)
         check_choice("train.precision", self.precision, PRECISIONS)
         check_choice("train.cpu_heap", self.cpu_heap, CPU_HEAPS)
+        check_choice("train.compile", self.compile, COMPILE_MODES)
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -243,6 +249,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
     model.to(device)  # after the closed-form fit, which runs on the CPU
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(config, parameters)
+    loss_of = compiled(masked_mse, config.compile, device, "the training step")
     # tile every epoch up front so the schedule knows the exact number of steps
     schedule_rng = np.random.default_rng(rng.integers(2**63))
     all_runs = [epoch_runs(train, config, schedule_rng) for _ in range(config.epochs)]
@@ -264,7 +271,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * learning_rate_factor(config, step, total_steps)
             with autocast(precision, device):
-                loss = masked_mse(model, batch)
+                loss = loss_of(model, batch)
             losses.append(loss.item())
             check_finite_loss(losses[-1], f"{label}: epoch {epoch + 1}, step {step + 1}", group["lr"])
             gradient_step(optimizer, loss, parameters, config.grad_clip)
