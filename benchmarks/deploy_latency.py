@@ -38,6 +38,7 @@ import torch
 from _common import (HISTORY_LEN, bf16_is_fast, count_flops, fraction_text, machine_load, measure_peaks,
                      peak_fraction, percentile_ms, print_load, print_peaks, print_table, random_frames, synchronize,
                      write_json)
+from ltfed.devices import compiler_works
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BackboneConfig
 from ltfed.models.lttd import LTTDConfig
@@ -82,6 +83,8 @@ def build_runtimes(model_config: ModelConfig, args, threads: int, device: torch.
         notes["torch eager bf16"] = "skipped: no fast bf16 on this device (AMX / a bf16 GPU)"
     if args.quick:
         notes["torch.compile"] = "skipped: --quick"
+    elif not args.no_compile and compiler_works(device.type) is not None:  # else StreamingPredictor runs eagerly
+        notes["torch.compile"] = f"unavailable: {compiler_works(device.type)}"
     elif not args.no_compile:
         start = time.perf_counter()
         try:

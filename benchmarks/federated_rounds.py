@@ -44,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (count_flops, fraction_text, machine_load, measure_peaks, peak_fraction, print_load,  # noqa: E402
                      print_peaks, print_table, random_feature_silos, write_json)
 
-from ltfed.devices import CPU_HEAPS, configure_cpu_heap  # noqa: E402
+from ltfed.devices import COMPILE_MODES, CPU_HEAPS, configure_cpu_heap  # noqa: E402
 from ltfed.federated.algorithms import mix  # noqa: E402
 from ltfed.federated.engines import ENGINES  # noqa: E402
 from ltfed.federated.silo import BatchStream, federation_steering_statistics  # noqa: E402
@@ -72,7 +72,7 @@ def make_engine(name: str, n: int, args: argparse.Namespace):
                                            lag_embedding=getattr(args, "lag_embedding", LTTDConfig().lag_embedding)))
     template = build(config)
     train = TrainConfig(runs_per_batch=args.runs_per_batch, targets_per_run=8, augment_flip=False,
-                        augment_shift_px=0)
+                        augment_shift_px=0, compile=getattr(args, "compile", "off"))
     recordings, features = random_feature_silos(n, 2 * 40, seed=n, n_tokens=N_TOKENS, dim=DIM)
     template.set_steering_statistics(*federation_steering_statistics(recordings))
     streams = [BatchStream(r, train, HISTORY, np.random.default_rng([0, i]), True, f)
@@ -168,6 +168,8 @@ def main() -> None:
     p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default=LTTDConfig().lag_embedding,
                    help=f"model.fusion.lag_embedding (default the library's, {LTTDConfig().lag_embedding}: each "
                         "history frame projected once per run; before_activation: in every slot, the path before)")
+    p.add_argument("--compile", choices=COMPILE_MODES, default="off",
+                   help="train.compile for both engines (on: each engine's first round compiles, untimed)")
     p.add_argument("--compare-before", action="store_true",
                    help="also time both engines with --cpu-heap system --optimizer-blocks none (child process)")
     p.add_argument("--engines-only", action="store_true", help=argparse.SUPPRESS)  # the child's table alone
