@@ -108,3 +108,14 @@ def make_model(config: ModelConfig, name: str | None = None, *, seed: int = 0) -
 def model_factory(tiny_model_config) -> Callable[..., SteeringModel]:
     """`model_factory(name, seed=0)` -> a tiny model of that registered name, in eval mode."""
     return lambda name="lttd", seed=0: make_model(tiny_model_config, name, seed=seed)
+
+
+@pytest.fixture
+def compile_without_codegen(monkeypatch):
+    """torch.compile with the "aot_eager" backend for the test: dynamo's capture and AOT autograd's joint graph,
+    what inductor is handed, run by torch's own kernels. What the train.compile tests check is how compiling
+    composes with vmap, autograd and the steps; inductor's C++ code generation costs about a minute per model on
+    a fresh machine and is exercised by tests/test_devices.py on a small function."""
+    import functools
+
+    monkeypatch.setattr(torch, "compile", functools.partial(torch.compile, backend="aot_eager"))

@@ -90,7 +90,8 @@ def test_bf16_streaming_stays_close_to_fp32_and_an_unknown_precision_is_refused(
         StreamingPredictor(model, precision="fp16")
 
 
-def test_a_compiled_streaming_step_predicts_as_the_eager_one(model_factory, tiny_recording):
+def test_a_compiled_streaming_step_predicts_as_the_eager_one(model_factory, tiny_recording,
+                                                             compile_without_codegen):
     """StreamingPredictor(compiled=True): the step through torch.compile (`ltfed.devices.compiled`, which falls
     back to the eager step where no compiler works), the same angles to rounding in both history modes."""
     from torch._dynamo.eval_frame import OptimizedModule

@@ -562,9 +562,10 @@ def test_a_state_saved_before_availability_existed_resumes_and_a_changed_availab
         run_federation(build(TINY), silos, None, dropping, TRAIN, progress=False, state_path=path, resume=True)
 
 
-def test_a_compiled_step_federates_as_the_eager_one():
+def test_a_compiled_step_federates_as_the_eager_one(compile_without_codegen):
     """train.compile = on: the batched engine's vmapped gradients, compiled, give the eager run's parameters, to
-    rounding (SGD: no normalisation to amplify it). About 45 s of compilation on a fresh machine."""
+    rounding (SGD: no normalisation to amplify it). Captured and differentiated as for inductor, run by torch's
+    kernels (`compile_without_codegen`): inductor itself took 45 s here on a fresh machine."""
     from dataclasses import replace
 
     from torch._dynamo.utils import counters
