@@ -65,7 +65,7 @@ NO_DEVICE = "takes no --device"
 def plan(device: str, quick: bool) -> list[Job]:
     """The benchmarks in the order they run (the issue's reference rows first), with their limits.
 
-    device: "cuda" | "cpu"; quick: every script with --quick (and the torch.compile row left out). On the CPU
+    device: "cuda" | "cpu"; quick: every script with --quick (and the torch.compile rows left out). On the CPU
     the reference configuration always runs --quick: its full runs take about 15 minutes per script on 2 cores.
     The scripts that keep the code path before as flags run with --compare-before, so that every ratio against
     it is measured in the suite's own run."""
@@ -93,6 +93,9 @@ def plan(device: str, quick: bool) -> list[Job]:
     if not quick:
         jobs.append(Job("deploy_latency_compile", "deploy_latency.py",
                         ("--configs", "mobilenet_v2_224", "--threads", "2"), 180))
+        jobs.append(Job("federated_rounds_compile", "federated_rounds.py",
+                        ("--quick", "--hidden-dim", "256", "--joint-dim", "1024", "--no-small-head", "--compile",
+                         "on"), 300))
     return jobs
 
 

@@ -74,6 +74,10 @@ def test_every_benchmark_gives_rows_whose_ratio_is_the_baseline_over_ltfed():
     assert federated[1][4].startswith("2.00×") and "5.00×" in federated[1][4]
     assert federated[2][4] == "2.00×"  # per silo-round: 20 ms at 10 silos, 10 ms at 100
     assert federated[3][4] == "4.00×" and federated[3][5] == report.NOT_FLOP_BOUND
+    assert "compiled" not in federated[0][1]  # a result without train.compile ran eagerly
+    compiled = report.rows_of(suite(c=ok("federated_rounds.py", {**FEDERATED, "config": {
+        **FEDERATED["config"], "compile": "on"}})))
+    assert all("both engines compiled (train.compile = on)" in row[1] for row in compiled[:4])
     # deploy: the fastest runtime other than eager sets the ratio; a bf16 fraction says so; eager (again) is
     # the machine's drift, not a runtime
     (deploy,) = by_name["d"]

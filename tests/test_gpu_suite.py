@@ -33,8 +33,9 @@ def test_the_plan_puts_every_device_benchmark_on_the_device_and_the_rest_on_the_
     cuda = gpu_suite.plan("cuda", quick=False)
     names = [job.name for job in cuda]
     assert names[:2] == ["streaming_latency_reference", "training_throughput_reference"]
-    assert "deploy_latency_compile" in names and "deploy_latency_compile" not in {
-        job.name for job in gpu_suite.plan("cuda", quick=True)}
+    quick_names = {job.name for job in gpu_suite.plan("cuda", quick=True)}
+    for compiled in ("deploy_latency_compile", "federated_rounds_compile"):  # minutes of compiling: not --quick
+        assert compiled in names and compiled not in quick_names
     for job in cuda:
         argv = gpu_suite.command(job, "cuda", threads=None)
         assert argv[0] == f"benchmarks/{job.script}" and (ROOT / argv[0]).is_file()
