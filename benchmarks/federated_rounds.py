@@ -3,9 +3,10 @@
 Both engines train the same LTTD head on cached frozen-backbone features (random tokens with
 the compact CNN's shape: 19 tokens x 64), DFL on a ring, one round = `--local-steps` steps
 per silo + the mixing. Silo counts 11 (Gaia), 22 (NWS), 79 (Exodus), then 200 and 500 for
-scaling (batched only, with peak RSS). Also times the mixing step alone: `mix` (one `A @ θ` matmul
-per stacked entry) versus a per-parameter, per-neighbour Python loop (the reference
-implementation's way). Prints ratios measured in the same run; asserts nothing.
+scaling (batched only, with peak RSS). Also times the mixing step alone, on silos whose parameters differ (as
+after local steps): `mix` as a run mixes (`mix_method` auto: neighbour by neighbour on the ring), `mix` as one
+`A @ θ` matmul per stacked entry (the path before), and a per-parameter, per-neighbour Python loop (the
+reference implementation's way). Prints ratios measured in the same run; asserts nothing.
 
 "Know the limit": the script also counts the FLOPs of one silo step (forward + backward, by
 `torch.utils.flop_counter`, once, outside the timed rounds), measures this CPU's fp32 (and bf16)
@@ -17,9 +18,10 @@ oversubscribed.
 `--compare-before` also times both engines on the code path before this project's round speed-ups, kept as
 flags, in a child process (the heap setting is process-wide): glibc's default heap (`--cpu-heap system`, not
 `train.cpu_heap = retain`), the stacked optimisers updating each whole tensor at once (`--optimizer-blocks
-none`, not cache-sized blocks of silos) and each history frame projected in every slot (`--lag-embedding
-before_activation`, where the default is after_activation), and prints how much faster each
-engine's round is now.
+none`, not cache-sized blocks of silos), each history frame projected in every slot (`--lag-embedding
+before_activation`, where the default is after_activation) and the gossip as one matmul per entry (`--mix
+matmul`, where a run sums a sparse A neighbour by neighbour), and prints how much faster each engine's round is
+now.
 
 Where the reference loop already runs near the matmul
 rate, no batching can make a round much faster than FLOPs / matmul rate; the batched engine's
@@ -45,7 +47,7 @@ from _common import (count_flops, fraction_text, machine_load, measure_peaks, pe
                      print_peaks, print_table, random_feature_silos, write_json)
 
 from ltfed.devices import COMPILE_MODES, CPU_HEAPS, configure_cpu_heap  # noqa: E402
-from ltfed.federated.algorithms import mix  # noqa: E402
+from ltfed.federated.algorithms import MIX_METHODS, mix, mix_method  # noqa: E402
 from ltfed.federated.engines import ENGINES  # noqa: E402
 from ltfed.federated.silo import BatchStream, federation_steering_statistics  # noqa: E402
 from ltfed.models import ModelConfig, build  # noqa: E402
@@ -89,7 +91,7 @@ def round_seconds(engine, A: torch.Tensor, args: argparse.Namespace, rounds: int
     for r in range(rounds + 1):
         start = time.perf_counter()
         engine.local_steps(args.local_steps, 1e-3, None)
-        engine.load_stacked(mix(engine.stacked_state(), A))
+        engine.load_stacked(mix(engine.stacked_state(), A, getattr(args, "mix", "auto")))
         if torch.device(getattr(args, "device", "cpu")).type == "cuda":
             torch.cuda.synchronize()
         if r:  # the first round warms up
@@ -121,6 +123,26 @@ def mixing_loop(states: list[dict[str, torch.Tensor]], A: torch.Tensor) -> list[
     return out
 
 
+def diverged(stacked: dict[str, torch.Tensor], seed: int = 0) -> dict[str, torch.Tensor]:
+    """The trained entries of a fresh engine's state, each silo moved by its own seeded noise (as after local
+    steps): silos that all hold the same entry are returned as they are by `mix` (`held_alike`), so timing a
+    fresh state would time that check, not the mixing."""
+    g = torch.Generator().manual_seed(seed)
+    return {k: v + 1e-3 * torch.randn(v.shape, generator=g, dtype=v.dtype) if v.is_floating_point() and v.stride(0)
+            else v for k, v in stacked.items()}
+
+
+def timed_mix(stacked: dict[str, torch.Tensor], A: torch.Tensor, method: str) -> tuple[dict, float]:
+    """`mix(stacked, A, method)` and its best time of 3 (after one untimed call)."""
+    mix(stacked, A, method)
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        mixed = mix(stacked, A, method)
+        times.append(time.perf_counter() - start)
+    return mixed, min(times)
+
+
 def compare_before(args: argparse.Namespace, now: list[dict]) -> list[dict]:
     """Both engines' round times on the path before (glibc's default heap, optimisers over whole tensors),
     timed in a child process with this run's arguments; prints now / before per engine and silo count."""
@@ -130,7 +152,7 @@ def compare_before(args: argparse.Namespace, now: list[dict]) -> list[dict]:
                    "--optimizer-blocks", "none", "--json", str(out), "--threads", str(args.threads), "--device",
                    args.device, "--local-steps", str(args.local_steps), "--runs-per-batch", str(args.runs_per_batch),
                    "--hidden-dim", str(args.hidden_dim), "--joint-dim", str(args.joint_dim),
-                   "--lag-embedding", "before_activation"]
+                   "--lag-embedding", "before_activation", "--mix", "matmul"]
         subprocess.run(command + (["--quick"] if args.quick else []), check=True, stdout=subprocess.DEVNULL)
         before = json.loads(out.read_text())["engines"]
     rows, entries = [], []
@@ -141,7 +163,8 @@ def compare_before(args: argparse.Namespace, now: list[dict]) -> list[dict]:
         rows.append([a["silos"], b["loop_s"] * 1e3, a["loop_s"] * 1e3, b["loop_s"] / a["loop_s"],
                      b["batched_s"] * 1e3, a["batched_s"] * 1e3, b["batched_s"] / a["batched_s"],
                      b["loop_s"] / a["batched_s"]])
-    print("\nthe path before (child process: --cpu-heap system --optimizer-blocks none) against now")
+    print("\nthe path before (child process: --cpu-heap system --optimizer-blocks none --lag-embedding "
+          "before_activation --mix matmul) against now")
     print_table(["silos", "loop before ms", "loop now ms", "loop now/before", "batched before ms", "batched now ms",
                  "batched now/before", "loop before/batched now"], rows)
     return entries
@@ -168,10 +191,14 @@ def main() -> None:
     p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default=LTTDConfig().lag_embedding,
                    help=f"model.fusion.lag_embedding (default the library's, {LTTDConfig().lag_embedding}: each "
                         "history frame projected once per run; before_activation: in every slot, the path before)")
+    p.add_argument("--mix", choices=MIX_METHODS, default="auto",
+                   help="the gossip's `mix` method (default auto, as a run: neighbour by neighbour for the ring; "
+                        "matmul: one A @ θ per entry, the path before)")
     p.add_argument("--compile", choices=COMPILE_MODES, default="off",
                    help="train.compile for both engines (on: each engine's first round compiles, untimed)")
     p.add_argument("--compare-before", action="store_true",
-                   help="also time both engines with --cpu-heap system --optimizer-blocks none (child process)")
+                   help="also time both engines on the path before: --cpu-heap system --optimizer-blocks none "
+                        "--lag-embedding before_activation --mix matmul (child process)")
     p.add_argument("--engines-only", action="store_true", help=argparse.SUPPRESS)  # the child's table alone
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -184,7 +211,7 @@ def main() -> None:
     print(f"federated round time: LTTD head h={args.hidden_dim} d_z={args.joint_dim} on cached features, "
           f"{args.runs_per_batch} runs x 8 targets per step, u={args.local_steps}, threads={args.threads}, "
           f"device={args.device}, cpu heap {args.cpu_heap} ({'retained' if heap_retained else 'glibc defaults'}), "
-          f"optimiser blocks {args.optimizer_blocks}, lag embedding {args.lag_embedding}")
+          f"optimiser blocks {args.optimizer_blocks}, lag embedding {args.lag_embedding}, mix {args.mix}")
     load = {"at_start": machine_load()}
     print_load(load["at_start"])
     peaks = measure_peaks(device, quick=args.quick)
@@ -247,21 +274,21 @@ def main() -> None:
 
     rows = []
     for n in (11, 79):
-        engine = make_engine("batched", n, args)
-        stacked = engine.stacked_state()
+        stacked = diverged(make_engine("batched", n, args).stacked_state())
         states = [{k: v[i] for k, v in stacked.items() if v.is_floating_point()} for i in range(n)]
         A = ring_matrix(n)
-        start = time.perf_counter()
-        fast = mix(stacked, A)
-        matmul = time.perf_counter() - start
+        now, now_s = timed_mix(stacked, A, "auto")
+        _, matmul_s = timed_mix(stacked, A, "matmul")
         start = time.perf_counter()
         slow = mixing_loop(states, A)
         looped = time.perf_counter() - start
-        worst = max(float((fast[k][i] - slow[i][k]).abs().max()) for i in range(n) for k in slow[i])
-        rows.append([n, matmul * 1e3, looped * 1e3, looped / matmul, worst])
-        results["mixing"].append({"silos": n, "matmul_s": matmul, "loop_s": looped, "max_abs_diff": worst})
-    print("\nmixing step alone: `mix` (one A @ θ matmul per stacked entry) versus a per-parameter, per-neighbour loop")
-    print_table(["silos", "matmul ms", "loop ms", "loop/matmul", "max |diff|"], rows)
+        worst = max(float((now[k][i] - slow[i][k]).abs().max()) for i in range(n) for k in slow[i])
+        rows.append([n, now_s * 1e3, matmul_s * 1e3, looped * 1e3, matmul_s / now_s, looped / now_s, worst])
+        results["mixing"].append({"silos": n, "method": mix_method(A), "mix_s": now_s, "matmul_s": matmul_s,
+                                  "loop_s": looped, "max_abs_diff": worst})
+    print(f"\nmixing step alone, on silos that differ: `mix` as a run mixes ({mix_method(ring_matrix(79))} on the "
+          "ring), `mix` as one A @ θ matmul per stacked entry (the path before), a per-parameter, per-neighbour loop")
+    print_table(["silos", "mix ms", "matmul ms", "loop ms", "matmul/mix", "loop/mix", "max |diff| vs loop"], rows)
     print("  (the mixing is memory-bound, not FLOP-bound: no fraction of the matmul peak for it)")
     load["at_end"] = machine_load()
     print_load(load["at_end"], "at end")

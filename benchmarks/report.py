@@ -137,10 +137,18 @@ def federated_rows(name: str, result: dict) -> list[Row]:
                      ratio((first["batched_s"] / first["silos"]) / (rest[-1]["batched_s"] / rest[-1]["silos"])),
                      "-"))
     for e in result.get("mixing", []):
-        rows.append((name, f"ms per gossip step, {e['silos']} silos, {head}",
+        if "mix_s" not in e:  # results before the neighbour-by-neighbour gossip: `mix` was the matmul
+            rows.append((name, f"ms per gossip step, {e['silos']} silos, {head}",
+                         f"per-parameter, per-neighbour loop: {number(e['loop_s'] * 1e3)}",
+                         f"`mix`, one matmul per stacked entry: {number(e['matmul_s'] * 1e3)}",
+                         ratio(e["loop_s"] / e["matmul_s"]), NOT_FLOP_BOUND))
+            continue
+        rows.append((name, f"ms per gossip step, {e['silos']} silos on a ring, {head}",
+                     f"one matmul per stacked entry (the path before): {number(e['matmul_s'] * 1e3)}; "
                      f"per-parameter, per-neighbour loop: {number(e['loop_s'] * 1e3)}",
-                     f"`mix`, one matmul per stacked entry: {number(e['matmul_s'] * 1e3)}",
-                     ratio(e["loop_s"] / e["matmul_s"]), NOT_FLOP_BOUND))
+                     f"`mix` ({e['method']}): {number(e['mix_s'] * 1e3)}",
+                     f"{ratio(e['matmul_s'] / e['mix_s'])} (loop / mix {ratio(e['loop_s'] / e['mix_s'])})",
+                     NOT_FLOP_BOUND))
     return rows
 
 

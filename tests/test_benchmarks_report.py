@@ -39,7 +39,8 @@ FEDERATED = {"config": {"hidden_dim": 256, "joint_dim": 1024},
                          "loop_before_over_batched_now": 5.0}],
              "scaling": [{"silos": 10, "batched_s": 0.2, "peak_rss_mb": 1024}, {"silos": 100, "batched_s": 1.0,
                                                                                  "peak_rss_mb": 4096}],
-             "mixing": [{"silos": 79, "loop_s": 0.2, "matmul_s": 0.05}]}
+             "mixing": [{"silos": 79, "loop_s": 0.2, "matmul_s": 0.05},  # a result before `mix_s` existed
+                        {"silos": 79, "method": "neighbours", "loop_s": 0.2, "matmul_s": 0.05, "mix_s": 0.0125}]}
 DEPLOY = {"results": [{"title": "demo model", "threads": 2, "runtimes": {
     "torch eager": {"p50_ms": 2.0, "at_p50": fraction(0.01)},
     "torch eager bf16": {"p50_ms": 8.0, "at_p50": fraction(0.05, "bf16")},
@@ -74,6 +75,8 @@ def test_every_benchmark_gives_rows_whose_ratio_is_the_baseline_over_ltfed():
     assert federated[1][4].startswith("2.00×") and "5.00×" in federated[1][4]
     assert federated[2][4] == "2.00×"  # per silo-round: 20 ms at 10 silos, 10 ms at 100
     assert federated[3][4] == "4.00×" and federated[3][5] == report.NOT_FLOP_BOUND
+    # now: `mix` against the matmul (the path before), and against the loop
+    assert federated[4][4] == "4.00× (loop / mix 16.00×)" and "`mix` (neighbours): 12.5" in federated[4][3]
     assert "compiled" not in federated[0][1]  # a result without train.compile ran eagerly
     compiled = report.rows_of(suite(c=ok("federated_rounds.py", {**FEDERATED, "config": {
         **FEDERATED["config"], "compile": "on"}})))

@@ -25,6 +25,8 @@ from ltfed.federated.algorithms import (
     mask_consensus,
     held_alike,
     mix,
+    mix_method,
+    neighbour_slots,
     silo_blocks,
     stack_states,
     unflatten,
@@ -210,6 +212,66 @@ def test_the_matmul_mix_equals_the_per_parameter_per_neighbour_loop():
             rows.append(acc)
         reference[name] = torch.stack(rows)
     assert_states_close(mix(stacked, A), reference, rtol=1e-6, atol=1e-6)
+
+
+def test_neighbour_slots_list_each_rows_non_zeros_in_column_order_padded_with_the_silo_itself():
+    n = 12  # rows of at most 12 / 4 = 3 non-zeros get slots
+    A = torch.eye(n, dtype=torch.float64)
+    A[3] = 0.0
+    A[3, 1], A[3, 3], A[3, 6] = 0.25, 0.5, 0.25  # three non-zeros: the longest row
+    A[5, 4], A[5, 5] = 0.5, 0.5
+    index, weight = neighbour_slots(A)
+    assert index.shape == weight.shape == (n, 3) and index.dtype == torch.int64
+    assert index[3].tolist() == [1, 3, 6] and weight[3].tolist() == [0.25, 0.5, 0.25]
+    assert index[5].tolist() == [4, 5, 5] and weight[5].tolist() == [0.5, 0.5, 0.0]
+    assert index[0].tolist() == [0, 0, 0] and weight[0].tolist() == [1.0, 0.0, 0.0]
+
+
+def test_auto_mixes_a_sparse_matrix_over_many_silos_by_neighbours_and_the_rest_by_matmul():
+    n = 24  # a ring's 2 non-zeros a row: neighbours from 2 x SPARSE_MIX_MIN_SILOS_PER_NEIGHBOUR = 24 silos
+    assert mix_method(ring_matrix(n)) == "neighbours" and mix_method(ring_matrix(n - 1)) == "matmul"
+    assert mix_method(torch.full((n, n), 1 / n)) == "matmul"  # the complete overlay
+    star = torch.eye(n)
+    star[0] = 1 / n  # one hub row is enough: every row pads to the longest
+    assert mix_method(star) == "matmul"
+    assert mix_method(ring_matrix(n), "matmul") == "matmul" and mix_method(star, "neighbours") == "neighbours"
+    with pytest.raises(ValueError, match="'sparse' is not one of"):
+        mix_method(star, "sparse")
+
+
+def test_a_sparse_matrix_is_mixed_neighbour_by_neighbour_in_column_blocks_as_the_matmul_mixes(monkeypatch):
+    """24 silos on a ring with a chord each (3 non-zeros a row), blocks of 5 columns (monkeypatched: a (3, 7)
+    entry spans 5 blocks, the last one short): the matmul's result, in each entry's dtype."""
+    import ltfed.federated.algorithms as algorithms
+
+    n = 24
+    g = torch.Generator().manual_seed(4)
+    A = torch.eye(n, dtype=torch.float64)
+    A[torch.arange(n), (torch.arange(n) - 1) % n] = 1.0
+    A[torch.arange(n), (torch.arange(n) + 7) % n] = 1.0
+    A = A * (0.5 + torch.rand(n, n, generator=g, dtype=torch.float64))
+    A = A / A.sum(1, keepdim=True)
+    stacked = {"w": torch.randn(n, 3, 7, generator=g), "scale": torch.randn(n, generator=g).double()}
+    monkeypatch.setattr(algorithms, "MIX_BLOCK_ELEMENTS", n * 5)
+    mixed = mix(stacked, A, "neighbours")
+    assert_states_close(mix(stacked, A, "matmul"), mixed, rtol=1e-6, atol=1e-6)
+    assert mixed["scale"].dtype == torch.float64 and mixed["w"].dtype == torch.float32
+    torch.testing.assert_close(mixed["w"], (A.float() @ stacked["w"].reshape(n, -1)).view_as(stacked["w"]),
+                               rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(mixed["scale"], A @ stacked["scale"], rtol=0, atol=1e-15)
+
+
+def test_mixing_neighbour_by_neighbour_reads_only_each_silos_in_neighbours():
+    """A silo whose weights went NaN reaches the silos that mix it in, not the rest of a 12-silo ring (a dense
+    matmul's 0 x NaN would have spread it to every silo)."""
+    n = 12
+    stacked = random_stacked(n_silos=n)
+    stacked["w"][5] = float("nan")
+    A = ring_matrix(n)  # silo i mixes i and i - 1
+    mixed = mix(stacked, A, "neighbours")["w"].reshape(n, -1)
+    nan_rows = torch.isnan(mixed).any(dim=1)
+    assert nan_rows.tolist() == [i in (5, 6) for i in range(n)]
+    assert torch.isnan(mix(stacked, A, "matmul")["w"]).all()
 
 
 def test_mix_keeps_each_entry_dtype_and_leaves_an_entry_every_silo_holds_alike_as_it_is():

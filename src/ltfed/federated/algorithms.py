@@ -10,7 +10,8 @@ in-process simulator, Flower, torch.distributed) only move tensors and never app
 - server-based FL (SFL): `fedavg` (`eq:aggr_model`, with participation λ_i ∈ {0, 1} and optional
   data-size weights), `fedavg_round`, and FedProx's proximal term (`fedprox_gradient`,
   `fedprox_penalty`);
-- decentralised FL (DFL): `mix` (gossip θ_i ← Σ_j A_ij θ_j, one matmul per stacked entry) and `dpasgd_should_mix`, the
+- decentralised FL (DFL): `mix` (gossip θ_i ← Σ_j A_ij θ_j per stacked entry: neighbour by neighbour for a sparse
+  A, one matmul for a dense one) and `dpasgd_should_mix`, the
   schedule of DPASGD (`eq:skipbatch_DFL`); `consensus_distance` measures how far silos disagree;
 - who takes part in a round: `draw_availability` (each silo up independently) and
   `mask_consensus` (A restricted to the silos present: absent rows e_i, present rows renormalised);
@@ -296,8 +297,11 @@ def fedprox_penalty(params: dict[str, Tensor], global_params: dict[str, Tensor],
 # decentralised FL: gossip mixing and DPASGD (eq:skipbatch_DFL)
 # ---------------------------------------------------------------------------------------------
 
-def mix(stacked: StackedState, A: Tensor) -> StackedState:
-    """Gossip: θ_i ← Σ_j A_ij θ_j for every silo: per floating-point entry one matmul `A (S, S) @ θ (S, numel)`.
+MIX_METHODS = ("auto", "neighbours", "matmul")
+
+
+def mix(stacked: StackedState, A: Tensor, method: str = "auto") -> StackedState:
+    """Gossip: θ_i ← Σ_j A_ij θ_j for every silo, per floating-point entry `θ (S, numel)`.
 
     A's row i holds silo i's weights over its in-neighbours and itself (zero elsewhere); a silo
     with no in-neighbour has row e_i and keeps its model, which is `eq:skipbatch_DFL`'s
@@ -305,12 +309,19 @@ def mix(stacked: StackedState, A: Tensor) -> StackedState:
     alike (`held_alike`: the steering statistics, frozen weights, or one tensor broadcast to every silo) is
     returned as it is: a row-stochastic A leaves it unchanged, but in floating point its weighted sum would
     round it a little every round (0.1 mixed over 11 silos is not 0.1). Each entry is mixed in its own dtype
-    (A cast to it). The same maths as one `A @ Θ` over `flatten`'s `(S, P)` buffer, without first copying
-    every parameter into that buffer (at 79 silos of the paper-size head the copy cost a third of the mixing).
+    (A cast to it), without first copying every parameter into `flatten`'s `(S, P)` buffer.
+
+    method (`mix_method`): "neighbours" sums each row's non-zeros neighbour by neighbour (`neighbour_slots`,
+    `mix_by_neighbours`), "matmul" takes one matmul `A @ θ` per entry, "auto" the first for a sparse A over
+    many silos (a ring, a tree or a matching over Exodus's 79) and the second otherwise (a few silos, a star's
+    hub, the complete overlay). The same sums over the same non-zeros (the matmul adds the zeros too and may
+    order the terms otherwise, so the two agree to rounding); at 79 silos on a ring the neighbour sums are
+    3-4x the matmul's speed.
     """
     n = n_silos_of(stacked)
     if tuple(A.shape) != (n, n):
         raise ValueError(f"consensus matrix must have shape ({n}, {n}) for {n} silos, got {tuple(A.shape)}")
+    slots = neighbour_slots(A) if mix_method(A, method) == "neighbours" else None
     mixed, cast = {}, {}
     for name, value in stacked.items():
         if not _is_mixable(value) or held_alike(value):
@@ -318,9 +329,66 @@ def mix(stacked: StackedState, A: Tensor) -> StackedState:
             continue
         key = (value.dtype, value.device)
         if key not in cast:
-            cast[key] = A.to(dtype=value.dtype, device=value.device)
-        mixed[name] = (cast[key] @ value.reshape(n, -1)).reshape(value.shape)
+            cast[key] = (A.to(dtype=value.dtype, device=value.device) if slots is None else
+                         (slots[0].to(value.device), slots[1].to(dtype=value.dtype, device=value.device)))
+        rows = value.reshape(n, -1)
+        if slots is None:
+            mixed[name] = (cast[key] @ rows).reshape(value.shape)
+        else:
+            mixed[name] = mix_by_neighbours(rows, *cast[key]).reshape(value.shape)
     return mixed
+
+
+# "auto" mixes neighbour by neighbour when no row of A has more than S / this many non-zeros. Measured (2
+# threads, the paper-size head: 1.26 M parameters per silo; `mix` neighbours / matmul): a ring (2 non-zeros a
+# row) 0.78x at 11 silos, 0.98x at 22, 1.18x at 32, 3.81x at 79; 3 non-zeros a row 0.93x at 32, 3.04x at 79.
+SPARSE_MIX_MIN_SILOS_PER_NEIGHBOUR = 12
+# Columns of (S, P) mixed per pass on the CPU: S x columns = MIX_BLOCK_ELEMENTS elements (4 MiB of float32), so
+# each neighbour's row of the block is read from the cache, not from memory (1.9x over whole rows at 79 silos).
+MIX_BLOCK_ELEMENTS = 1 << 20
+
+
+def mix_method(A: Tensor, method: str = "auto") -> str:
+    """The way `mix` sums with A (S, S): `method` itself unless "auto", which is "neighbours" when no row has
+    more than S / `SPARSE_MIX_MIN_SILOS_PER_NEIGHBOUR` non-zeros and "matmul" otherwise."""
+    if method not in MIX_METHODS:
+        raise ValueError(f"mix method: {method!r} is not one of {list(MIX_METHODS)}")
+    if method != "auto":
+        return method
+    n = A.shape[0]
+    longest = int((torch.as_tensor(A) != 0).sum(dim=1).max()) if n else 0
+    return "neighbours" if longest * SPARSE_MIX_MIN_SILOS_PER_NEIGHBOUR <= n else "matmul"
+
+
+def neighbour_slots(A: Tensor) -> tuple[Tensor, Tensor]:
+    """A (S, S) as slots: `index (S, k)` int64 and `weight (S, k)` float64 (CPU), row i's non-zeros A_ij in
+    increasing j, padded to the longest row's k with (i, 0.0); an all-zero row gets one slot (i, 0.0)."""
+    A = torch.as_tensor(A).detach().to("cpu", torch.float64)
+    n = A.shape[0]
+    nonzero = A != 0
+    k = max(1, int(nonzero.sum(dim=1).max())) if n else 1
+    # a stable sort puts each row's non-zero columns first, in increasing column order
+    order = torch.sort((~nonzero).to(torch.int8), dim=1, stable=True).indices[:, :k]
+    present = torch.gather(nonzero, 1, order)
+    index = torch.where(present, order, torch.arange(n)[:, None].expand(n, k))
+    weight = torch.where(present, torch.gather(A, 1, order), torch.zeros((), dtype=torch.float64))
+    return index, weight
+
+
+def mix_by_neighbours(rows: Tensor, index: Tensor, weight: Tensor) -> Tensor:
+    """out_i = Σ_k weight[i, k] rows[index[i, k]], the slots summed in order (`neighbour_slots`).
+
+    rows: `(S, P)`; index `(S, k)` int64 and weight `(S, k)` in rows' dtype, on rows' device. Returns
+    `(S, P)`. On the CPU in blocks of columns (`MIX_BLOCK_ELEMENTS`), whole rows on a GPU."""
+    n, columns = rows.shape
+    out = torch.empty((n, columns), dtype=rows.dtype, device=rows.device)
+    step = max(1, MIX_BLOCK_ELEMENTS // max(n, 1)) if rows.device.type == "cpu" else max(columns, 1)
+    for start in range(0, columns, step):
+        block, total = rows[:, start:start + step], out[:, start:start + step]
+        torch.mul(block.index_select(0, index[:, 0]), weight[:, :1], out=total)
+        for slot in range(1, index.shape[1]):
+            total.addcmul_(block.index_select(0, index[:, slot]), weight[:, slot:slot + 1])
+    return out
 
 
 def held_alike(value: Tensor) -> bool:
