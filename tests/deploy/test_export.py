@@ -113,9 +113,11 @@ def test_the_runtime_refuses_a_missing_a_corrupt_and_a_foreign_file(tmp_path):
         OnnxStreamingPredictor(corrupt)
     x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
     foreign = tmp_path / "foreign.onnx"
-    onnx.save(helper.make_model(helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x],
-                                                  [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])),
-              str(foreign))
+    # an opset onnxruntime loads: onnx's default follows its own release (onnx 1.24 stamps 29, which
+    # onnxruntime 1.32 refuses), and the file must load for the missing metadata to be what is refused
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(foreign))
     with pytest.raises(ValueError, match="no 'ltfed' metadata"):
         OnnxStreamingPredictor(foreign)
 
