@@ -293,10 +293,14 @@ class LTTDConfig:
 class FrameProjections(NamedTuple):
     """What the fusion computes of each history frame before its slot is known (`lag_embedding` after the
     activation): its attention factor E W_a (..., glimpses·R·p) and its joint value E W_z (..., d_z), both
-    without the slot's lag terms (`LTTDFusion.frames_in_slots` adds them)."""
+    without the slot's lag terms, and those lag terms: each slot's lag embedding through the same projections,
+    lag W_a (history_len, glimpses·R·p) and lag W_z + b_z (history_len, d_z) (`LTTDFusion.frames_in_slots`
+    adds them)."""
 
     factor: Tensor
     value: Tensor
+    lag_factor: Tensor
+    lag_value: Tensor
 
 
 class LTTDFusion(nn.Module):
@@ -373,21 +377,29 @@ class LTTDFusion(nn.Module):
 
     def frame_projections(self, frames: Tensor) -> FrameProjections:
         """frames (..., d1): pooled features of frames, zero where a position holds none -> each frame's
-        attention factor (..., glimpses·R·p) and joint value (..., d_z) before its slot's lag terms (only with
-        `shares_frames`). Window them per target and pass them to `forward` as its `frames`."""
+        attention factor (..., glimpses·R·p) and joint value (..., d_z) before its slot's lag terms, and the lag
+        terms (only with `shares_frames`). Window the first two per target and pass them to `forward` as its
+        `frames`.
+
+        The lag embedding's rows go through each projection together with the frames' (one matrix product,
+        split after): under the batched engine's vmap a second product would make a second per-silo weight
+        gradient (K = history_len rows) and a sum of the two, (S, d_z, h) each (1.08-1.14x its step)."""
         e = self.dropout(torch.relu(self.embed["frames"](frames)))
-        return FrameProjections(F.linear(e, self.attention_proj["frames"].weight),
-                                F.linear(e, self.joint_proj["frames"].weight))
+        # F.linear, not the modules: a module called on a parameter trips torch's module tracker (FLOP
+        # counting) under no_grad, where that input requires grad yet has no autograd node
+        attention, joint = self.attention_proj["frames"], self.joint_proj["frames"]
+        lag = self.lag_embedding["frames"]  # (history_len, h)
+        rows = torch.cat([e.reshape(-1, e.shape[-1]), lag.to(e.dtype)])
+        split = rows.shape[0] - lag.shape[0]
+        factor, value = F.linear(rows, attention.weight), F.linear(rows, joint.weight)
+        lag_value = value[split:] if joint.bias is None else value[split:] + joint.bias
+        return FrameProjections(factor[:split].view(*e.shape[:-1], -1), value[:split].view(*e.shape[:-1], -1),
+                                factor[split:], lag_value)
 
     def frames_in_slots(self, windows: FrameProjections) -> FrameProjections:
         """Windows (batch, history_len, ·) of `frame_projections` -> the projections of the embedded slots:
         (e + lag) W_a = e W_a + lag W_a and (e + lag) W_z + b_z = e W_z + (lag W_z + b_z)."""
-        lag = self.lag_embedding["frames"]  # (history_len, h)
-        # F.linear, not the modules: a module called on a parameter trips torch's module tracker (FLOP
-        # counting) under no_grad, where that input requires grad yet has no autograd node
-        attention, joint = self.attention_proj["frames"], self.joint_proj["frames"]
-        return FrameProjections(windows.factor + F.linear(lag, attention.weight, attention.bias),
-                                windows.value + F.linear(lag, joint.weight, joint.bias))
+        return windows._replace(factor=windows.factor + windows.lag_factor, value=windows.value + windows.lag_value)
 
     def attention(self, embedded: dict[str, Tensor], history_mask: Tensor | None) -> Tensor:
         """Attention maps (batch, glimpses, n_1, ..., n_L) over the present modalities."""
@@ -420,7 +432,8 @@ class LTTDFusion(nn.Module):
         projected = {m: self.attention_proj[m](x) for m, x in embedded.items()}
         values = {m: self.joint_proj[m](x) for m, x in embedded.items()}
         if given is not None:
-            projected["frames"], values["frames"] = self.frames_in_slots(given)
+            slots = self.frames_in_slots(given)
+            projected["frames"], values["frames"] = slots.factor, slots.value
         maps = self.attention_maps(projected, history_mask)
         # W_z is shared by the glimpses, so Σ_g z_g = z(Σ_g M_g): one contraction instead of one per glimpse
         return joint_representation(maps.sum(dim=1), [values[m] for m in self.modalities], self.config.contraction)

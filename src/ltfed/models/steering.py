@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from ltfed.contract import history_windows
 from ltfed.models.backbones import Backbone
 from ltfed.models.layers import SteeringHighway
-from ltfed.models.lttd import FrameProjections, LTTDConfig, LTTDFusion, full_interaction_parameters
+from ltfed.models.lttd import LTTDConfig, LTTDFusion, full_interaction_parameters
 
 
 class SteeringModel(nn.Module):
@@ -229,8 +229,9 @@ class LTTDModel(SteeringModel):
         hist, targets = self.history_len, valid.shape[1] - self.history_len
         # windows as a stack of history_len shifted slices, not `history_windows`' unfold: under torch.func.vmap
         # (the batched engine) unfold's backward has no batching rule and falls back to a loop over the silos
-        return FrameProjections(*(torch.stack([p[:, k:k + targets] for k in range(hist)], dim=2).flatten(0, 1)
-                                  for p in projections))
+        windows = [torch.stack([p[:, k:k + targets] for k in range(hist)], dim=2).flatten(0, 1)
+                   for p in (projections.factor, projections.value)]
+        return projections._replace(factor=windows[0], value=windows[1])  # the lag terms are the slots' own
 
     def head(self, tokens, history_pooled, steering_history, history_mask, own_mask=None):
         if history_pooled is None:  # "image+steering": the frames modality is unused
