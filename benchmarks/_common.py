@@ -18,9 +18,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
+from torch.utils.flop_counter import FlopCounterMode, flop_registry
 
 from ltfed.data.recording import DrivingRecording
+from ltfed.devices import CPU_HEAPS, configure_cpu_heap
 from ltfed.io import write_json as atomic_write_json
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BACKBONES, BackboneConfig
@@ -61,6 +64,9 @@ def parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--lag-embedding", choices=LAG_EMBEDDINGS, default=None,
                    help=f"model.fusion.lag_embedding (default: the library's, {LTTDConfig().lag_embedding}: each "
                         "history frame projected once per run; before_activation: in every slot)")
+    p.add_argument("--cpu-heap", choices=CPU_HEAPS, default="retain",
+                   help="train.cpu_heap for this process (default retain, as `ltfed train` runs; system: glibc's "
+                        "defaults, the path before)")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     return p
 
@@ -99,11 +105,13 @@ def parse_args(p: argparse.ArgumentParser, argv: list[str] | None = None) -> arg
 
 
 def setup(args: argparse.Namespace) -> torch.device:
-    """Threads, seeds and the device; exits with a clear message if CUDA is asked for but absent."""
+    """Threads, seeds, the CPU heap (`--cpu-heap`) and the device; exits with a clear message if CUDA is asked
+    for but absent."""
     if args.threads < 1:
         raise SystemExit(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    args.heap_retained = configure_cpu_heap(args.cpu_heap)  # process-wide, as a run sets it
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit(f"--device cuda: no CUDA device is available to this torch {torch.__version__} "
                          f"(built with CUDA {torch.version.cuda}); run with --device cpu")
@@ -295,6 +303,57 @@ def fraction_text(fraction: dict[str, float]) -> str:
             f"{fraction['peak_dtype']} matmul peak ({fraction['peak_gflops']:,.1f} GFLOP/s)")
 
 
+def copy_bandwidth_gbs(device: torch.device, *, megabytes: int = 256, best_of: int = 5) -> float:
+    """Memory bandwidth in GB/s of copying a `megabytes` fp32 tensor into another (bytes read + written over
+    the best time), at this thread count: what an element-wise pass over tensors larger than the caches gets."""
+    source = torch.ones(megabytes * 2**20 // 4, device=device)
+    target = torch.empty_like(source)
+    target.copy_(source)  # the first touch of target's pages is not timed
+    best = min(timed(lambda: target.copy_(source), device)[1] for _ in range(best_of))
+    return 2 * source.numel() * source.element_size() / best / 1e9
+
+
+class OpTimes(TorchDispatchMode):
+    """Every aten op run under it (on the physical tensors: under `torch.func.vmap` the silos' batched ops),
+    timed by wall clock (the device synchronised around each op), with its FLOPs (`torch.utils.flop_counter`'s
+    registry: matrix products and convolutions) and the bytes of its tensor inputs and outputs (views and other
+    aliasing ops move none): `rows[(op, shapes)] = {"calls", "seconds", "flops", "bytes"}`.
+
+    Unlike torch.profiler's self time, which misattributes work under vmap on the CPU, the sum of these times
+    is the step's time less this mode's own overhead (a few %)."""
+
+    def __init__(self, device: torch.device) -> None:
+        super().__init__()
+        self.device = device
+        self.rows: dict[tuple[str, tuple], dict[str, float]] = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        synchronize(self.device)
+        start = time.perf_counter()
+        out = func(*args, **kwargs)
+        synchronize(self.device)
+        seconds = time.perf_counter() - start
+        inputs = [a for a in tree_leaves((args, kwargs)) if isinstance(a, torch.Tensor)]
+        key = (str(func.overloadpacket), tuple(tuple(t.shape) for t in inputs[:3]))
+        row = self.rows.setdefault(key, {"calls": 0, "seconds": 0.0, "flops": 0, "bytes": 0})
+        row["calls"] += 1
+        row["seconds"] += seconds
+        if func.overloadpacket in flop_registry:
+            row["flops"] += flop_registry[func.overloadpacket](*args, **kwargs, out_val=out)
+        if not func.is_view:
+            outputs = [t for t in tree_leaves(out) if isinstance(t, torch.Tensor)]
+            row["bytes"] += sum(t.numel() * t.element_size() for t in inputs + outputs)
+        return out
+
+
+def op_roofline_seconds(row: dict[str, float], peak_gflops: float, bandwidth_gbs: float) -> float:
+    """An op's `row` (`OpTimes`) on a roofline: its FLOPs at the matmul peak or its bytes at the copy bandwidth,
+    whichever takes longer. A lower bound for an op whose tensors come from memory; not for one whose tensors
+    stay in the caches (the stacked optimisers' cache-sized blocks, `mix`'s column blocks), which may beat it."""
+    return max(row["flops"] / (peak_gflops * 1e9), row["bytes"] / (bandwidth_gbs * 1e9))
+
+
 NOT_FLOP_BOUND = "not FLOP-bound: no fraction of the matmul peak is reported"
 
 
@@ -318,6 +377,7 @@ def machine_info(args: argparse.Namespace, device: torch.device) -> dict:
         "reference_config": getattr(args, "reference", None),
         "quick": args.quick,
         "seed": args.seed,
+        "cpu_heap": f"{args.cpu_heap} ({'retained' if getattr(args, 'heap_retained', False) else 'glibc defaults'})",
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)

@@ -15,7 +15,10 @@ before this project's training speed-ups, kept as flags: the fusion contracted i
 representation over every token axis), each history frame projected in every slot that holds it
 (`model.fusion.lag_embedding = before_activation`; the default is after_activation) and every batch of frames
 through the backbone at once (`Backbone.chunk_frames` unbounded; in eval mode, e.g. a frozen backbone, it now runs in
-chunks that fit the caches), and prints how much faster the defaults are, measured in the same run.
+chunks that fit the caches), with glibc's default heap (`--cpu-heap system`; a run, and this script by default,
+retains the heap: `train.cpu_heap = retain`, which spares (b) tens of thousands of page faults a step), and
+prints how much faster the defaults are, measured in the same run. The path before runs in a child process
+(the heap setting is process-wide) right after this one's set-ups.
 `--history-len 2,10` measures one model per length;
 `--reference-config` measures the authors' released configuration (a frozen MobileNetV2 at 224x224, h 512,
 R 32, d_z 1024, 2 glimpses) at history 2 and 10, (a) and (b) by default: (c) then encodes 256 x
@@ -42,6 +45,14 @@ fraction of the fp32 matmul peak measured in this run at the same thread count.
 """
 
 from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -119,9 +130,9 @@ def feature_batches(tokens: Tensor, recording: DrivingRecording, seed: int, devi
     return batches
 
 
-def train_steps(model: SteeringModel, batches: list[RunBatch], *, warmup: int, steps: int,
-                device: torch.device) -> dict:
-    """Time `steps` optimiser steps (after `warmup`), cycling over `batches`."""
+def optimiser_step(model: SteeringModel, batches: list[RunBatch]) -> Callable[[int], None]:
+    """Step i: zero_grad + `masked_mse` on `batches[i % len(batches)]` + backward + gradient clipping (1.0) +
+    RMSprop, as in `ltfed.train.loop.train_model`, on the model's trainable parameters (the model in train mode)."""
     config = TrainConfig()
     model.train()
     parameters = [p for p in model.parameters() if p.requires_grad]
@@ -134,6 +145,13 @@ def train_steps(model: SteeringModel, batches: list[RunBatch], *, warmup: int, s
         nn.utils.clip_grad_norm_(parameters, config.grad_clip)
         optimizer.step()
 
+    return step
+
+
+def train_steps(model: SteeringModel, batches: list[RunBatch], *, warmup: int, steps: int,
+                device: torch.device) -> dict:
+    """Time `steps` optimiser steps (after `warmup`), cycling over `batches`."""
+    step = optimiser_step(model, batches)
     # the first warm-up step, its FLOPs counted: forward + backward of the first batch (clipping and the
     # optimiser are element-wise work, which the counter does not count)
     flops = count_flops(lambda: step(0))
@@ -151,33 +169,72 @@ def frames_per_sample(batch: RunBatch) -> float:
     return float(batch.valid.sum() / batch.target_valid.sum())
 
 
-def head_on_cached_features(args, recording, device, warmup, steps, history_len: int) -> dict:
+def cached_features_setup(args, recording, device, history_len: int) -> tuple[SteeringModel, list[RunBatch], float]:
+    """(a)'s model (the frozen backbone replaced by a pass-through), its batches of cached tokens, and the
+    seconds the cache took to fill."""
     model = build_lttd(args, device, frozen=True, history_len=history_len)
     model.set_steering_statistics(float(recording.steering_rad.mean()), float(recording.steering_rad.std()))
     tokens, precompute_s = timed(lambda: precompute_tokens(model, recording, device), device)
     model.backbone = PassThrough()  # the head now reads cached tokens in place of images
-    result = train_steps(model, feature_batches(tokens, recording, args.seed, device, history_len),
-                         warmup=warmup, steps=steps, device=device)
+    return model, feature_batches(tokens, recording, args.seed, device, history_len), precompute_s
+
+
+def end_to_end_setup(args, recording, device, targets_per_run: int,
+                     history_len: int) -> tuple[SteeringModel, list[RunBatch]]:
+    """(b)'s (or with targets_per_run 1, (c)'s) model and its batches of images."""
+    model = build_lttd(args, device, history_len=history_len)
+    model.set_steering_statistics(float(recording.steering_rad.mean()), float(recording.steering_rad.std()))
+    return model, image_batches(recording, targets_per_run, args.seed, device, history_len)
+
+
+def head_on_cached_features(args, recording, device, warmup, steps, history_len: int) -> dict:
+    model, batches, precompute_s = cached_features_setup(args, recording, device, history_len)
+    result = train_steps(model, batches, warmup=warmup, steps=steps, device=device)
     result["frames_encoded_per_sample"] = 0.0  # the cache is filled once: precompute_s
     return {**result, "precompute_s": precompute_s, "precompute_frames": recording.n_frames}
 
 
 def end_to_end(args, recording, device, warmup, steps, targets_per_run: int, history_len: int) -> dict:
-    model = build_lttd(args, device, history_len=history_len)
-    model.set_steering_statistics(float(recording.steering_rad.mean()), float(recording.steering_rad.std()))
-    return train_steps(model, image_batches(recording, targets_per_run, args.seed, device, history_len),
-                       warmup=warmup, steps=steps, device=device)
+    model, batches = end_to_end_setup(args, recording, device, targets_per_run, history_len)
+    return train_steps(model, batches, warmup=warmup, steps=steps, device=device)
 
 
 def the_path_before(args):
     """A copy of the parsed arguments on the code path before the speed-ups: attention logits contracted in
-    modality order, frames through the backbone in one batch."""
-    import argparse
+    modality order, each history frame projected in every slot, frames through the backbone in one batch (the
+    heap, process-wide, is the child process's: `path_before_in_child`)."""
     import dataclasses
 
     return argparse.Namespace(**{**vars(args), "unchunked": True,
                                  "fusion": dataclasses.replace(args.fusion, contraction="modality_order",
                                                                lag_embedding="before_activation")})
+
+
+COMPARED = ("a", "b")  # the set-ups --compare-before runs on the path before
+
+
+def child_argv(argv: list[str], out: Path) -> list[str]:
+    """The arguments of --compare-before's child: this run's `argv` without --json and --compare-before, then
+    `--cpu-heap system --before-only --json out` (a later --cpu-heap overrides an earlier one)."""
+    kept, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--json":
+            skip = True
+        elif not arg.startswith("--json=") and arg != "--compare-before":
+            kept.append(arg)
+    return [*kept, "--cpu-heap", "system", "--before-only", "--json", str(out)]
+
+
+def path_before_in_child(argv: list[str]) -> list[dict]:
+    """The path before's (a) and (b), per history length, measured by this script in a child process with
+    glibc's default heap (`child_argv`). Returns its results, one dict per history length."""
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "before.json"
+        subprocess.run([sys.executable, str(Path(__file__).resolve()), *child_argv(argv, out)], check=True,
+                       stdout=subprocess.DEVNULL)
+        return [run["results"] for run in json.loads(out.read_text())["runs"]]
 
 
 def parse_setups(text: str) -> list[str]:
@@ -219,37 +276,46 @@ def report(results: dict, ratios: dict, skipped: dict[str, str]) -> None:
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--compare-before", action="store_true",
-                   help="also run (a) and (b) on the code path before (modality-order contraction, unchunked frames)")
+                   help="also run (a) and (b) on the code path before (modality-order contraction, the lag embedding "
+                        "before the activation, unchunked frames, glibc's heap; in a child process)")
     p.add_argument("--setups", default=None,
                    help=f"comma-separated, of {list(SETUPS)} (default a,b,c; with --reference-config "
                         f"{REFERENCE_SETUPS})")
+    p.add_argument("--before-only", action="store_true", help=argparse.SUPPRESS)  # --compare-before's child
     args = parse_args(p)
     setups = parse_setups(args.setups or (REFERENCE_SETUPS if args.reference else ",".join(SETUPS)))
     device = setup(args)
     warmup, steps = (1, 3) if args.quick else (3, 20)
+    recording = make_recording(args)
+    if args.before_only:  # --compare-before's child: the path before alone, no peaks, no tables
+        before = the_path_before(args)
+        measure = {"a": lambda h: head_on_cached_features(before, recording, device, warmup, 4 * steps, h),
+                   "b": lambda h: end_to_end(before, recording, device, warmup, steps, 16, h)}
+        write_json(args.json, {"runs": [{"history_len": h, "results": {
+            SETUPS[k] + " [the path before]": measure[k](h) for k in setups if k in COMPARED}}
+            for h in args.history_lens]})
+        return
     info = machine_info(args, device)
     info["setups"] = setups
     print_header("training throughput: LTTD model", info)
     peaks = measure_peaks(device, quick=args.quick)
     print_peaks(peaks)
-    recording = make_recording(args)
-    runs = []
+    measured = []
     for history_len in args.history_lens:
-        label = config_label(args, history_len)
-        print(f"\n{label}")
         measure = {
             "a": lambda: head_on_cached_features(args, recording, device, warmup, 4 * steps, history_len),
             "b": lambda: end_to_end(args, recording, device, warmup, steps, 16, history_len),
             "c": lambda: end_to_end(args, recording, device, warmup, steps, 1, history_len),
         }
-        results = {SETUPS[k]: measure[k]() for k in setups}
-        before = the_path_before(args)
-        compared = {
-            "a": lambda: head_on_cached_features(before, recording, device, warmup, 4 * steps, history_len),
-            "b": lambda: end_to_end(before, recording, device, warmup, steps, 16, history_len),
-        }
-        for k in [k for k in setups if k in compared] if args.compare_before else []:
-            results[SETUPS[k] + " [the path before]"] = compared[k]()
+        measured.append({SETUPS[k]: measure[k]() for k in setups})
+    if args.compare_before and any(k in COMPARED for k in setups):
+        print("(the path before: measuring in a child process with --cpu-heap system)")
+        for results, before in zip(measured, path_before_in_child(sys.argv[1:])):
+            results.update(before)
+    runs = []
+    for history_len, results in zip(args.history_lens, measured):
+        label = config_label(args, history_len)
+        print(f"\n{label}")
         skipped = {SETUPS[k]: "not run (pass --setups " + ",".join(parse_setups(",".join([*setups, k])))
                    + " to run it)" for k in SETUPS if k not in setups}
         for r in results.values():

@@ -145,3 +145,34 @@ def test_the_flops_of_an_lttd_forward_are_counted_under_inference_mode(lag_embed
     with torch.inference_mode():
         flops = _common.count_flops(lambda: model.forward_runs(images, steering, valid))
     assert flops > 0
+
+
+def test_op_times_times_every_op_with_its_flops_and_bytes_and_views_move_nothing():
+    timer = _common.OpTimes(torch.device("cpu"))
+    a, b = torch.randn(64, 32), torch.randn(32, 16)
+    with timer:
+        c = a @ b
+        c.t()
+        torch.relu(c).add_(1.0)
+    rows = {op: row for (op, _), row in timer.rows.items()}
+    assert set(rows) == {"aten.mm", "aten.t", "aten.relu", "aten.add_"}
+    assert rows["aten.mm"]["flops"] == 2 * 64 * 32 * 16
+    assert rows["aten.mm"]["bytes"] == 4 * (64 * 32 + 32 * 16 + 64 * 16)
+    assert rows["aten.t"]["bytes"] == 0 and rows["aten.relu"]["flops"] == 0
+    assert rows["aten.add_"]["bytes"] == 2 * 4 * 64 * 16  # read and written in place
+    assert all(row["calls"] == 1 and row["seconds"] > 0 for row in rows.values())
+    # the floor: the FLOPs at the peak or the bytes at the bandwidth, whichever is longer
+    row = {"flops": 2e9, "bytes": 1e9}
+    assert _common.op_roofline_seconds(row, peak_gflops=100.0, bandwidth_gbs=10.0) == pytest.approx(0.1)
+    assert _common.op_roofline_seconds(row, peak_gflops=10.0, bandwidth_gbs=100.0) == pytest.approx(0.2)
+
+
+def test_the_path_before_runs_in_a_child_with_the_run_arguments_and_glibcs_heap(tmp_path):
+    import training_throughput
+
+    argv = ["--quick", "--json", "out.json", "--setups", "a,b", "--compare-before", "--cpu-heap", "retain"]
+    child = training_throughput.child_argv(argv, tmp_path / "before.json")
+    assert child == ["--quick", "--setups", "a,b", "--cpu-heap", "retain", "--cpu-heap", "system", "--before-only",
+                     "--json", str(tmp_path / "before.json")]
+    known, _ = _common.parser("training throughput").parse_known_args(child)
+    assert known.cpu_heap == "system"  # the later --cpu-heap wins
