@@ -153,9 +153,9 @@ def main() -> None:
     flop_floor_s = flops / (peak * 1e9)
     print(f"\nmeasured {step_s * 1e3:,.1f} ms per step: {flops / 1e9:,.2f} GFLOP, {flops / step_s / 1e9:,.1f} GFLOP/s "
           f"= {100 * flops / step_s / 1e9 / peak:.1f} % of the matmul peak ({peak:,.1f} GFLOP/s)")
-    print(f"FLOP floor (every FLOP at the peak): {flop_floor_s * 1e3:,.1f} ms, {step_s / flop_floor_s:.2f}x under the "
-          f"step; roofline sum (each op at the peak or at the copy bandwidth, {bandwidth:,.1f} GB/s): "
-          f"{floor_s * 1e3:,.1f} ms, {step_s / floor_s:.2f}x under the step")
+    print(f"FLOP floor (every FLOP at the peak): {flop_floor_s * 1e3:,.1f} ms, the step {step_s / flop_floor_s:.2f}x "
+          f"it; roofline sum (each op at the peak or at the copy bandwidth, {bandwidth:,.1f} GB/s): "
+          f"{floor_s * 1e3:,.1f} ms, the step {step_s / floor_s:.2f}x it")
     load["at_end"] = machine_load()
     print_load(load["at_end"], "at end")
     write_json(args.json, {"benchmark": "op_times", "workload": args.workload, "what": what, "load": load,
