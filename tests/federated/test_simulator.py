@@ -176,10 +176,12 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
                                                          mixing=Mixing(matrix=ring), features=features, progress=False))
     # atol: the engines sum in different orders, and RMSprop's normalisation amplifies that rounding: the largest
     # difference measured is 2.6e-5 with the lag embedding before the activation and 3.8e-5 after it (the
-    # default since it projects each frame once, in other sums), where the median parameter moves by 9e-4 and
-    # 3e-3 in these 6 steps (sfl fedprox, rmsprop 0.5): a wrong update would differ by about that much
+    # default since it projects each frame once, in other sums), 6.5e-5 (one element of 1024, in
+    # joint_proj.frames.weight) since the lag rows go through the frames' product with the frames, where the
+    # median parameter moves by 9e-4 and 3e-3 in these 6 steps (sfl fedprox, rmsprop 0.5): a wrong update
+    # would differ by about that much, 30x the tolerance
     for name in finals["loop"]:
-        torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=5e-5, msg=name)
+        torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-4, msg=name)
     initial = final_parameters(template)
     moved = [k for k, p in template.named_parameters() if p.requires_grad
              and not torch.allclose(finals["batched"][k], initial[k])]
