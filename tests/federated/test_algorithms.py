@@ -27,6 +27,7 @@ from ltfed.federated.algorithms import (
     mix,
     mix_method,
     neighbour_slots,
+    rmsprop_update,
     silo_blocks,
     stack_states,
     unflatten,
@@ -427,6 +428,32 @@ def test_an_update_in_blocks_of_silos_equals_one_over_all_silos(stacked_cls, tor
         assert_states_close(blocked_params, params, rtol=0, atol=0)
         assert state.keys() == blocked_state.keys()
         assert_states_close(blocked_state, state, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("momentum", [0.0, 0.5])
+def test_rmsprops_whole_tensor_kernel_steps_as_its_blocked_update(momentum, compile_without_codegen):
+    """train.compile's fused update (`use_kernel`: `rmsprop_update` over whole tensors, here compiled with torch's
+    own kernels) gives the blocked eager update's parameters and state, with per-silo learning rates and idle
+    silos, to rounding (lr * (g / avg) where the eager update divides in addcdiv_)."""
+    start = {k: v.float() for k, v in random_stacked(n_silos=5).items()}
+    idle_first = torch.tensor([True, False, True, True, False])
+    for lr in (0.05, torch.tensor([0.01, 0.05, 0.2, 0.1, 0.02])):
+        results = []
+        for fused in (False, True):
+            opt = StackedRMSprop(lr=lr, momentum=momentum, weight_decay=0.01, block_elements=7)
+            if fused:
+                opt.use_kernel(torch.compile(rmsprop_update))
+                assert opt.block_elements is None
+            params = {k: v.clone() for k, v in start.items()}
+            opt.step(params, quadratic_grads(params, 0), idle_first)
+            run_stacked(opt, params, range(1, 4))
+            results.append((params, opt.state_dict()))
+        # a step moves a parameter by about lr (RMSprop's normalised steps): rounding is 3e-6 relative after four
+        assert_states_close(results[1][0], results[0][0], rtol=1e-5, atol=1e-5)
+        assert_states_close(results[1][1], results[0][1], rtol=1e-5, atol=1e-5)
+        assert not torch.equal(results[1][0]["w"], start["w"])
+    with pytest.raises(ValueError, match="StackedSGD has no whole-tensor update"):
+        StackedSGD(lr=0.1).use_kernel(rmsprop_update)
 
 
 def test_silo_blocks_cover_the_silos_in_order_within_the_budget():

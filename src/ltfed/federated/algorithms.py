@@ -514,6 +514,9 @@ class StackedOptimizer:
     """
 
     buffers: tuple[str, ...] = ()
+    # the class's update of one whole stacked tensor as a pure function that a compiler may fuse (`use_kernel`);
+    # None where the class has none (SGD, Adam: their updates stay eager)
+    kernel_fn = None
 
     def __init__(self, lr: float | Tensor, weight_decay: float, block_elements: int | None = CPU_BLOCK_ELEMENTS
                  ) -> None:
@@ -529,8 +532,19 @@ class StackedOptimizer:
         self.lr = lr
         self.weight_decay = weight_decay
         self.block_elements = block_elements
+        self._kernel = None
         self.n_steps = 0
         self.state: dict[str, dict[str, Tensor]] = {b: {} for b in self.buffers}
+
+    def use_kernel(self, kernel) -> None:
+        """Update each parameter by `kernel`, this class's `kernel_fn` compiled (train.compile = on, the batched
+        engine), over its whole stacked tensor: the compiled kernel makes one pass over memory where the eager
+        update makes one per operation, so the cache-sized blocks go (block_elements None). The arithmetic is
+        the eager update's up to the compiler's rounding."""
+        if self.kernel_fn is None:
+            raise ValueError(f"{type(self).__name__} has no whole-tensor update to compile")
+        self._kernel = kernel
+        self.block_elements = None
 
     def _lr_for(self, param: Tensor, rows: slice) -> float | Tensor:
         """lr of the silos `rows`, broadcastable against their block `param (k, *shape)`: a float or
@@ -718,6 +732,20 @@ class StackedAdam(StackedOptimizer):
         return store[name]
 
 
+def rmsprop_update(param: Tensor, grad: Tensor, square_avg: Tensor, momentum_buffer: Tensor | None, lr: Tensor,
+                   alpha: float, eps: float, momentum: float) -> None:
+    """One RMSprop step (torch.optim.RMSprop's, not centered) in place on stacked tensors `(S, *shape)`, written
+    as one function for a compiler to fuse into a single loop (`StackedRMSprop.kernel_fn`): v ← α v + (1−α) g²;
+    d = g / (√v + ε); with a momentum buffer b ← m b + d and θ ← θ − lr b, else θ ← θ − lr d. lr is a tensor
+    (0-d, or `(S, 1, ..., 1)` per silo), so that a new learning rate is an input, not a recompilation."""
+    square_avg.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)
+    avg = square_avg.sqrt().add_(eps)
+    if momentum_buffer is None:
+        param.sub_(lr * (grad / avg))
+    else:
+        param.sub_(lr * momentum_buffer.mul_(momentum).addcdiv_(grad, avg))
+
+
 class StackedRMSprop(StackedOptimizer):
     """torch.optim.RMSprop (not centered) per silo: the paper's optimiser.
 
@@ -725,6 +753,7 @@ class StackedRMSprop(StackedOptimizer):
     """
 
     buffers = ("square_avg", "momentum_buffer")
+    kernel_fn = staticmethod(rmsprop_update)
 
     def __init__(self, lr: float | Tensor = 1e-2, alpha: float = 0.99, eps: float = 1e-8,
                  momentum: float = 0.0, weight_decay: float = 0.0, block_elements: int | None = CPU_BLOCK_ELEMENTS
@@ -739,6 +768,12 @@ class StackedRMSprop(StackedOptimizer):
 
     def _update(self, name: str, param: Tensor, grad: Tensor, rows: slice) -> None:
         square_avg = self.state["square_avg"][name][rows]
+        if self._kernel is not None:  # train.compile: the fused whole-tensor update
+            lr = self._lr_for(param, rows)
+            lr = lr if isinstance(lr, Tensor) else torch.tensor(lr, dtype=param.dtype, device=param.device)
+            buffer = self.state["momentum_buffer"][name][rows] if self.momentum else None
+            self._kernel(param, grad, square_avg, buffer, lr, self.alpha, self.eps, self.momentum)
+            return
         square_avg.mul_(self.alpha).addcmul_(grad, grad, value=1 - self.alpha)
         avg = square_avg.sqrt().add_(self.eps)
         if self.momentum:

@@ -161,6 +161,10 @@ class BatchedEngine:
         self.device = model_device(template)
         self.precision = resolve_precision(train.precision, self.device)  # bf16: autocast on the forward pass
         self.optimizer = _stacked_optimizer(train)
+        if self.optimizer.kernel_fn is not None:  # train.compile: RMSprop's element-wise passes fused, one per tensor
+            kernel = compiled(self.optimizer.kernel_fn, train.compile, self.device, "the batched engine's optimiser")
+            if kernel is not self.optimizer.kernel_fn:
+                self.optimizer.use_kernel(kernel)
         self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
         # train.compile: the vmapped forward and backward of every silo compiled as one (1.2-1.5x a round on 79 silos)
         per_silo = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0 if self.rollout else None),
