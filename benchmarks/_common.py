@@ -8,7 +8,11 @@ Nothing here asserts a timing: the scripts report numbers and ratios measured in
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
+import tempfile
 from dataclasses import replace
 import platform
 import time
@@ -174,6 +178,16 @@ def random_frames(n: int, height: int, width: int, seed: int) -> tuple[np.ndarra
 
 
 # --------------------------------------------------------------------------- timing
+
+
+def run_child(script: str | Path, argv: list[str]) -> dict:
+    """Run benchmark `script` in a child process (a process-wide setting such as the heap must differ from this
+    one's) with `argv` plus `--json <temporary file>`, its stdout silenced, and return the JSON it wrote."""
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "child.json"
+        subprocess.run([sys.executable, str(Path(script).resolve()), *argv, "--json", str(out)], check=True,
+                       stdout=subprocess.DEVNULL)
+        return json.loads(out.read_text())
 
 
 def synchronize(device: torch.device) -> None:

@@ -31,11 +31,8 @@ edge is the per-silo overhead it removes, which dominates for small heads (the s
 from __future__ import annotations
 
 import argparse
-import json
 import resource
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -44,7 +41,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (count_flops, fraction_text, machine_load, measure_peaks, peak_fraction, print_load,  # noqa: E402
-                     print_peaks, print_table, random_feature_silos, write_json)
+                     print_peaks, print_table, random_feature_silos, run_child, write_json)
 
 from ltfed.devices import COMPILE_MODES, CPU_HEAPS, configure_cpu_heap  # noqa: E402
 from ltfed.federated.algorithms import MIX_METHODS, mix, mix_method  # noqa: E402
@@ -146,15 +143,11 @@ def timed_mix(stacked: dict[str, torch.Tensor], A: torch.Tensor, method: str) ->
 def compare_before(args: argparse.Namespace, now: list[dict]) -> list[dict]:
     """Both engines' round times on the path before (glibc's default heap, optimisers over whole tensors),
     timed in a child process with this run's arguments; prints now / before per engine and silo count."""
-    with tempfile.TemporaryDirectory() as folder:
-        out = Path(folder) / "before.json"
-        command = [sys.executable, str(Path(__file__).resolve()), "--engines-only", "--cpu-heap", "system",
-                   "--optimizer-blocks", "none", "--json", str(out), "--threads", str(args.threads), "--device",
-                   args.device, "--local-steps", str(args.local_steps), "--runs-per-batch", str(args.runs_per_batch),
-                   "--hidden-dim", str(args.hidden_dim), "--joint-dim", str(args.joint_dim),
-                   "--lag-embedding", "before_activation", "--mix", "matmul"]
-        subprocess.run(command + (["--quick"] if args.quick else []), check=True, stdout=subprocess.DEVNULL)
-        before = json.loads(out.read_text())["engines"]
+    command = ["--engines-only", "--cpu-heap", "system", "--optimizer-blocks", "none", "--threads", str(args.threads),
+               "--device", args.device, "--local-steps", str(args.local_steps), "--runs-per-batch",
+               str(args.runs_per_batch), "--hidden-dim", str(args.hidden_dim), "--joint-dim", str(args.joint_dim),
+               "--lag-embedding", "before_activation", "--mix", "matmul"]
+    before = run_child(__file__, command + (["--quick"] if args.quick else []))["engines"]
     rows, entries = [], []
     for a, b in zip(now, before):
         entries.append({"silos": a["silos"], "loop_before_s": b["loop_s"], "batched_before_s": b["batched_s"],

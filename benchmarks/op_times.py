@@ -86,21 +86,17 @@ def summarise(rows: dict, steps: int, step_s: float, peak: float, bandwidth: flo
                 row["bytes"] / row["seconds"] / 1e9 if row["bytes"] else "-", floor]
 
     by_op: dict[str, dict[str, float]] = {}
+    roofline: dict[str, float] = {}  # an op's is the sum of its calls' (one call's FLOPs, another's bytes)
     for (op, _), row in rows.items():
-        total = by_op.setdefault(op, {"calls": 0, "seconds": 0.0, "flops": 0, "bytes": 0, "floor": 0.0})
-        for k in ("calls", "seconds", "flops", "bytes"):
+        total = by_op.setdefault(op, {"calls": 0, "seconds": 0.0, "flops": 0, "bytes": 0})
+        for k in total:
             total[k] += row[k]
-    ops = sorted(by_op.items(), key=lambda kv: -kv[1]["seconds"])
-    # an op's roofline time is the sum of its calls' (one call's FLOPs and another's bytes do not pool)
-    floors = {op: sum(op_roofline_seconds(r, peak, bandwidth) for (o, _), r in rows.items() if o == op) for op in by_op}
-    per_op = []
-    for op, row in ops:
-        values = line(op, row)
-        values[-1] = floors[op] / steps * 1e3
-        per_op.append(values)
+        roofline[op] = roofline.get(op, 0.0) + op_roofline_seconds(row, peak, bandwidth)
+    per_op = [line(op, row)[:-1] + [roofline[op] / steps * 1e3]
+              for op, row in sorted(by_op.items(), key=lambda kv: -kv[1]["seconds"])]
     per_shape = [line(f"{op} {shapes}", row) for (op, shapes), row in
                  sorted(rows.items(), key=lambda kv: -kv[1]["seconds"])]
-    return per_op, per_shape, sum(floors.values()) / steps
+    return per_op, per_shape, sum(roofline.values()) / steps
 
 
 def main() -> None:

@@ -47,12 +47,8 @@ fraction of the fp32 matmul peak measured in this run at the same thread count.
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
-import tempfile
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -60,7 +56,7 @@ from torch import Tensor, nn
 
 from _common import (build_lttd, config_label, count_flops, fraction_text, machine_info, machine_load, measure_peaks,
                      parse_args, parser, peak_fraction, percentile_ms, print_header, print_load, print_peaks,
-                     print_table, random_frames, setup, time_steps, timed, write_json)
+                     print_table, random_frames, run_child, setup, time_steps, timed, write_json)
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, run_indices, tile_runs
@@ -213,9 +209,9 @@ def the_path_before(args):
 COMPARED = ("a", "b")  # the set-ups --compare-before runs on the path before
 
 
-def child_argv(argv: list[str], out: Path) -> list[str]:
+def child_argv(argv: list[str]) -> list[str]:
     """The arguments of --compare-before's child: this run's `argv` without --json and --compare-before, then
-    `--cpu-heap system --before-only --json out` (a later --cpu-heap overrides an earlier one)."""
+    `--cpu-heap system --before-only` (a later --cpu-heap overrides an earlier one; `run_child` adds --json)."""
     kept, skip = [], False
     for arg in argv:
         if skip:
@@ -224,17 +220,13 @@ def child_argv(argv: list[str], out: Path) -> list[str]:
             skip = True
         elif not arg.startswith("--json=") and arg != "--compare-before":
             kept.append(arg)
-    return [*kept, "--cpu-heap", "system", "--before-only", "--json", str(out)]
+    return [*kept, "--cpu-heap", "system", "--before-only"]
 
 
 def path_before_in_child(argv: list[str]) -> list[dict]:
     """The path before's (a) and (b), per history length, measured by this script in a child process with
     glibc's default heap (`child_argv`). Returns its results, one dict per history length."""
-    with tempfile.TemporaryDirectory() as folder:
-        out = Path(folder) / "before.json"
-        subprocess.run([sys.executable, str(Path(__file__).resolve()), *child_argv(argv, out)], check=True,
-                       stdout=subprocess.DEVNULL)
-        return [run["results"] for run in json.loads(out.read_text())["runs"]]
+    return [run["results"] for run in run_child(__file__, child_argv(argv))["runs"]]
 
 
 def parse_setups(text: str) -> list[str]:

@@ -171,8 +171,7 @@ def test_the_path_before_runs_in_a_child_with_the_run_arguments_and_glibcs_heap(
     import training_throughput
 
     argv = ["--quick", "--json", "out.json", "--setups", "a,b", "--compare-before", "--cpu-heap", "retain"]
-    child = training_throughput.child_argv(argv, tmp_path / "before.json")
-    assert child == ["--quick", "--setups", "a,b", "--cpu-heap", "retain", "--cpu-heap", "system", "--before-only",
-                     "--json", str(tmp_path / "before.json")]
+    child = training_throughput.child_argv(argv)
+    assert child == ["--quick", "--setups", "a,b", "--cpu-heap", "retain", "--cpu-heap", "system", "--before-only"]
     known, _ = _common.parser("training throughput").parse_known_args(child)
     assert known.cpu_heap == "system"  # the later --cpu-heap wins
