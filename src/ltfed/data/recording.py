@@ -116,3 +116,24 @@ class DrivingRecording:
         for key, value in self.extras.items():
             if value.shape[:1] != (n,):
                 raise DataError(f"{self.name}: extras[{key!r}] has {value.shape[0]} rows, expected {n}")
+
+
+def concatenate(parts: list[DrivingRecording], name: str = "recording") -> DrivingRecording:
+    """Every episode of `parts`, in order, as one recording: episode ids renumbered 0, 1, ... in storage order
+    (each episode's conditions follow it); the extras every part has are kept, the others dropped."""
+    if not parts:
+        raise DataError(f"{name}: nothing to concatenate")
+    keys = set.intersection(*(set(part.extras) for part in parts))
+    episodes, conditions = [], []
+    for part in parts:
+        for (a, b), eid in zip(part.episode_bounds(), part.episode_ids()):
+            episodes.append(np.full(b - a, len(conditions), dtype=np.int64))
+            conditions.append(part.conditions[eid] if 0 <= eid < len(part.conditions) else {})
+    return DrivingRecording(
+        frames=np.concatenate([np.asarray(part.frames) for part in parts]),
+        steering_rad=np.concatenate([part.steering_rad for part in parts]).astype(np.float32),
+        episode=np.concatenate(episodes) if episodes else np.zeros(0, dtype=np.int64),
+        conditions=conditions,
+        extras={key: np.concatenate([part.extras[key] for part in parts]) for key in sorted(keys)},
+        name=name,
+    )

@@ -28,6 +28,13 @@ from ltfed.devices import to_device
 from ltfed.errors import DataError
 
 TARGET_MASK = "target_mask"  # extras key: (n_frames,) bool, the frames that are training targets
+# extras key: (n_frames,) float32, the label a frame is trained on where it is not the steering recorded with it
+# (an expert's command at the visited state: DAgger's relabelling, `ltfed.train.dagger`); the recorded steering
+# stays what the car executed, which is what later frames read as steering history
+LABEL = "label_rad"
+# extras key: (n_frames,) bool, the frames whose recorded steering is the model's own executed angle (a rollout
+# of the model) rather than a driver's: read as history, these slots carry the provenance bit `own`
+OWN_STEERING = "own_steering"
 
 
 @dataclass
@@ -47,6 +54,11 @@ class RunBatch:
     # (runs,) bool: these runs read the model's own predictions, fed back from their first target on, as
     # steering history (training's `history_rollout_fraction`; `SteeringModel.rollout_history_shift`)
     rollout: Tensor | None = None
+    # (runs, length) float: the training label per position where the recording has one (`LABEL`), else None
+    # (the label is then the recorded steering)
+    labels: Tensor | None = None
+    # (runs, length) bool: positions whose steering is the model's own executed angle (`OWN_STEERING`)
+    own: Tensor | None = None
 
     def start_cold(self, runs: Tensor) -> None:
         """Mask the leading `history_len` positions of the selected runs (runs,) bool, frames and steering, so
@@ -62,7 +74,8 @@ class RunBatch:
         if device.type == "cpu":
             return self
         return dataclasses.replace(self, **{name: to_device(getattr(self, name), device) for name in
-                                            ("images", "steering_rad", "valid", "tokens", "target_mask", "rollout")})
+                                            ("images", "steering_rad", "valid", "tokens", "target_mask", "rollout",
+                                             "labels", "own")})
 
     @property
     def target_valid(self) -> Tensor:
@@ -71,7 +84,9 @@ class RunBatch:
 
     @property
     def targets(self) -> Tensor:
-        return self.steering_rad[:, self.history_len:]
+        """(runs, length - history_len) radians: what each target position is trained towards."""
+        labels = self.steering_rad if self.labels is None else self.labels
+        return labels[:, self.history_len:]
 
 
 def training_targets(recording: DrivingRecording) -> np.ndarray | None:
@@ -131,6 +146,11 @@ def load_runs(recording: DrivingRecording, runs: np.ndarray, *, history_len: int
         selected = torch.from_numpy(np.asarray(target_mask, dtype=bool)[safe[:, history_len:]]
                                     & valid[:, history_len:])
     steering = np.where(valid, recording.steering_rad[safe], 0.0).astype(np.float32)
+    labels = own = None
+    if LABEL in recording.extras:
+        labels = np.where(valid, recording.extras[LABEL][safe], 0.0).astype(np.float32)
+    if OWN_STEERING in recording.extras:
+        own = torch.from_numpy(valid & np.asarray(recording.extras[OWN_STEERING], dtype=bool)[safe])
     images = tokens = None
     if features is not None and with_images:
         if (flip is not None and flip.any()) or (shift_px is not None and np.any(shift_px)):
@@ -143,12 +163,15 @@ def load_runs(recording: DrivingRecording, runs: np.ndarray, *, history_len: int
         images = frames_to_tensor(frames) * torch.from_numpy(valid)[..., None, None, None]
     if flip is not None and flip.any():
         steering[flip] = -steering[flip]
+        if labels is not None:
+            labels[flip] = -labels[flip]
         if images is not None:
             images[torch.from_numpy(flip)] = images[torch.from_numpy(flip)].flip(-1)
     if shift_px is not None and images is not None:
         for run in np.flatnonzero(np.any(shift_px != 0, axis=1)):
             images[run] = _shift(images[run], int(shift_px[run, 0]), int(shift_px[run, 1]))
-    return RunBatch(images, torch.from_numpy(steering), torch.from_numpy(valid), history_len, tokens, selected)
+    return RunBatch(images, torch.from_numpy(steering), torch.from_numpy(valid), history_len, tokens, selected,
+                    labels=None if labels is None else torch.from_numpy(labels), own=own)
 
 
 def _shift(images: Tensor, dy: int, dx: int) -> Tensor:

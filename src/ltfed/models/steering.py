@@ -92,11 +92,13 @@ class SteeringModel(nn.Module):
         """A `ltfed.data.windows.RunBatch` -> (runs, length - history_len) radians, from the cached
         tokens it carries, else from its images."""
         tokens = batch.tokens if batch.tokens is not None else self.encode_runs(batch.images, batch.valid)
-        shift = own = None
+        shift = None
+        own = batch.own  # steering the recording marks as the model's own executed angles (DAgger's rollouts)
         if batch.rollout is not None and self.uses_history_steering:  # training's own-prediction rollouts
             shift = self.rollout_history_shift(tokens, batch.steering_rad, batch.valid) * batch.rollout[:, None]
             positions = torch.arange(batch.valid.shape[1], device=batch.valid.device)
-            own = batch.rollout[:, None] & (positions >= self.history_len) & batch.valid
+            rolled = batch.rollout[:, None] & (positions >= self.history_len) & batch.valid
+            own = rolled if own is None else own | rolled
         return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=shift, own=own)
 
     @torch.no_grad()
