@@ -187,9 +187,9 @@ def test_demo_trains_decentralised_on_gaia_and_reports_every_model(tmp_path, cap
         assert row["rounds"] >= 1 and row["cycle_time_ms"] > 0
     out = capsys.readouterr().out
     assert "| lttd | dfl |" in out
-    # then each model drives a held-out episode in closed loop, beside the recorded driver
+    # then each model drives a held-out episode in closed loop, beside the recorded driver and the expert
     drive = json.loads((tmp_path / "runs" / "demo" / "drive" / "drive.json").read_text())
-    assert set(drive["drivers"]) == {"recorded driver", *(r["model"] for r in rows)}
+    assert set(drive["drivers"]) == {"recorded driver", "noise-free expert", *(r["model"] for r in rows)}
     assert "| recorded driver |" in out and "Closed-loop drive" in (tmp_path / "runs" / "demo" / "report.md").read_text()
 
 

@@ -56,10 +56,10 @@ def test_steering_straight_on_a_curvy_road_leaves_the_lane_and_is_put_back():
     assert len(log.distance_m) == WORLD.frames_per_episode
     assert np.all(np.diff(log.distance_m) > 0)  # the car moves on
     summary = drive_summary([log])
-    assert summary["departures"] >= 1 and summary["departures_per_km"] > 0
+    assert summary["interventions"] >= 1 and summary["interventions_per_km"] > 0
     # every recorded frame is inside the lane: a departure is corrected before the next frame
     assert summary["max_abs_offset_m"] <= limit + 1e-9
-    assert summary["mean_distance_to_first_departure_m"] == pytest.approx(log.departures_at_m[0])
+    assert summary["mean_distance_to_first_intervention_m"] == pytest.approx(log.departures_at_m[0])
 
 
 def test_the_steering_angle_moves_the_car_and_a_mirrored_episode_is_driven_mirrored():
@@ -85,7 +85,40 @@ def test_a_drive_is_deterministic_and_every_model_sees_the_same_streams():
 def test_the_recorded_driver_keeps_its_lane():
     summary = drive_summary([recorded_drive(WORLD, e) for e in range(WORLD.n_episodes)])
 
-    assert summary["departures"] == 0 and summary["mean_abs_offset_m"] < 0.5
+    assert summary["interventions"] == 0 and summary["mean_abs_offset_m"] < 0.5
+
+
+def test_the_noise_free_expert_drives_without_intervention_and_scores_full_autonomy():
+    from ltfed.deploy.drive import ExpertDriver
+
+    logs = [drive_episode(ExpertDriver(), WORLD, e) for e in range(WORLD.n_episodes)]
+    summary = drive_summary(logs)
+
+    assert summary["interventions"] == 0 and summary["autonomy_pct"] == 100.0
+    assert summary["mean_distance_between_interventions_m"] is None  # never needed: no finite mean
+    assert summary["completion_before_first_intervention"] == 1.0
+    assert summary["steering_rmse_vs_pursuit_rad"] < 1e-12  # it is the command the error is measured against
+    assert summary["max_abs_offset_m"] < 0.5
+
+
+def test_the_closed_loop_metrics_follow_their_definitions():
+    from ltfed.deploy.drive import DriveLog
+
+    # 100 frames at 0.5 s over 1 km, interventions at 250 m and 600 m
+    log = DriveLog(episode=0, dt_s=0.5, distance_m=list(np.linspace(0.0, 1000.0, 100)),
+                   lateral_offset_m=[0.1] * 50 + [-0.3] * 50, heading_error_rad=[0.02] * 100,
+                   steering_rad=[0.01 * (k % 2) for k in range(100)], driver_command_rad=[0.0] * 100,
+                   departures_at_m=[250.0, 600.0])
+    summary = drive_summary([log])
+
+    assert summary["interventions_per_km"] == pytest.approx(2.0)
+    assert summary["mean_distance_between_interventions_m"] == pytest.approx(500.0)
+    assert summary["autonomy_pct"] == pytest.approx(100 * (1 - 2 * 6.0 / 50.0))
+    assert summary["completion_before_first_intervention"] == pytest.approx(0.25)
+    assert summary["mean_abs_offset_m"] == pytest.approx(0.2) and summary["max_abs_offset_m"] == pytest.approx(0.3)
+    assert summary["mean_abs_heading_error_rad"] == pytest.approx(0.02)
+    # an angle alternating 0, 0.01 has second differences of 0.02 rad every frame: 0.02 / 0.5² rad/s²
+    assert summary["steering_jerk_rad_s2"] == pytest.approx(0.02 / 0.25)
 
 
 # ------------------------------------------------------------------------------ the command line
@@ -107,9 +140,9 @@ def test_drive_writes_the_report_the_plot_and_an_animation_per_driver(run_dir):
     assert code == 0 and "| recorded driver |" in stdout and "| lttd |" in stdout
     folder = run_dir / "drive"
     report = json.loads((folder / "drive.json").read_text())
-    assert set(report["drivers"]) == {"recorded driver", "lttd", "constant"}
+    assert set(report["drivers"]) == {"recorded driver", "noise-free expert", "lttd", "constant"}
     assert len(report["episodes"]) == 1
-    for name in ("recorded driver", "lttd", "constant"):
+    for name in ("recorded driver", "noise-free expert", "lttd", "constant"):
         assert report["drivers"][name]["summary"]["frames"] == 40
     assert (folder / "lateral_offset.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for name in ("lttd", "constant"):
@@ -131,7 +164,7 @@ def test_driving_on_onnxruntime_matches_driving_on_torch(run_dir, tmp_path):
 
     torch_run, onnx_run = (json.loads((tmp_path / b / "drive.json").read_text())["drivers"]["lttd"]["summary"]
                            for b in ("torch", "onnx"))
-    assert onnx_run["departures"] == torch_run["departures"]
+    assert onnx_run["interventions"] == torch_run["interventions"]
     assert onnx_run["mean_abs_offset_m"] == pytest.approx(torch_run["mean_abs_offset_m"], abs=1e-4)
 
 
@@ -164,8 +197,8 @@ def test_the_departure_threshold_can_be_set_and_is_checked(run_dir, tmp_path):
     lane = json.loads((tmp_path / "lane" / "drive.json").read_text())
 
     assert code == 0 and tight["departure_offset_m"] == 0.5 and lane["departure_offset_m"] == 1.75
-    assert (tight["drivers"]["constant"]["summary"]["departures"]
-            >= lane["drivers"]["constant"]["summary"]["departures"])
+    assert (tight["drivers"]["constant"]["summary"]["interventions"]
+            >= lane["drivers"]["constant"]["summary"]["interventions"])
     assert tight["drivers"]["constant"]["summary"]["max_abs_offset_m"] <= 0.5 + 1e-9
     with pytest.raises(ConfigError, match="--departure-offset"):
         from ltfed.pipeline import drive_run

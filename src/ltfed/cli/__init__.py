@@ -41,16 +41,15 @@ def cmd_demo(args) -> int:
         from ltfed.cli.common import writing_beside
         from ltfed.deploy.drive import drive_table
         from ltfed.io import write_text
-        from ltfed.pipeline import drive_run
+        from ltfed.pipeline import drive_caption, drive_run
 
         run_dir = Path(run.out_dir) / run.name
         with writing_beside(str(run_dir), args):
             report = drive_run(run_dir, episodes=DEMO_DRIVE_EPISODES, progress=False)
             table = drive_table(report["drivers"])
             section = (f"\n## Closed-loop drive (`ltfed drive {run_dir} --episodes {DEMO_DRIVE_EPISODES}`)\n\n"
-                       f"Each model steers the car through test episode {report['episodes']}: the camera renders "
-                       f"where the car is; a departure (|lateral offset| > {report['departure_offset_m']:.2f} m) "
-                       f"puts it back on the lane centre. Plot: drive/lateral_offset.png; animations: "
+                       f"Each model steers the car by itself: the camera renders where the car is. "
+                       f"{drive_caption(report)} Plot: drive/lateral_offset.png; animations: "
                        f"drive/<model>.gif.\n\n{table}\n")
             write_text(run_dir / "report.md", (run_dir / "report.md").read_text() + section)
         print(f"\nclosed-loop drive, test episode {report['episodes']}:\n{table}\nwrote {run_dir}/drive/")

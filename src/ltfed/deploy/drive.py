@@ -2,39 +2,40 @@
 
 Unlike closed-loop *evaluation* (own predictions fed back on recorded frames, while the car follows the
 recording), here the camera renders where the car actually is and the kinematic bicycle integrates the
-model's steering. Choices, named:
+model's steering (`ltfed.data.world_env.WorldEnv`, a Gymnasium environment). Choices, named:
 * the model's angle is the front wheels' angle, held for one frame interval: the label it learned is the
   actuator's angle at the capture instant (`ltfed.data.world`), not a command. Passing it through the
   actuator's lag once more would delay it twice: a noise-free pure-pursuit driver sampled at the frame
   rate keeps its lane when its angle is applied so (mean |offset| 0.006 m at 2 fps, 4 episodes) and
   leaves it 46 times when the lag is added (at 5 and 10 fps both keep it);
 * the model drives on its own history (`previous_steering_rad=None`: its earlier predictions fill it);
-* a lane departure is the rear axle's centre more than `departure_offset_m` (default half a lane, 1.75 m)
+* an intervention is the rear axle's centre more than `departure_offset_m` (default half a lane, 1.75 m)
   from the lane centre: the car has crossed into the next lane or onto the shoulder. Then a safety driver
-  intervenes: the car is put back on the lane centre, aligned with the road, and the model starts a new
-  drive (its history cleared);
+  puts the car back on the lane centre, aligned with the road, and the model starts a new drive (its
+  history cleared);
 * a mirrored episode is driven mirrored: the model sees the flipped frame, and its angle is negated back.
 
-Metrics per drive (and pooled over the drives of a model): mean and max |lateral offset| from the lane
-centre, distance driven until the first departure, departures per km, steering RMSE against the driver's
-noise-free pure-pursuit command at the car's actual state. The recorded driver (the world's pure-pursuit
-driver with its noise and lag, i.e. the recording itself) is scored the same way.
+Metrics (`ltfed.data.drives.drive_summary`): interventions per km, the mean distance between them, NVIDIA's
+autonomy, completion before the first intervention, lateral offset, heading error, steering jerk and the
+steering error against the expert. Two reference drivers are scored the same way: the recorded driver (the
+world's pure-pursuit driver with its noise and lag: what the recording holds) and the noise-free expert (pure
+pursuit, applied as the models' angles are).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
-from ltfed.data.world import (
-    ROAD_DS_M, WorldConfig, bicycle_step, episode_scene, pure_pursuit_command, render_view, simulate_drive,
-    substeps_per_frame,
-)
+from ltfed.data.drives import DriveLog, drive_summary, spread
+from ltfed.data.world import WorldConfig, episode_scene, simulate_drive
+from ltfed.data.world_env import WorldEnv
 
 DRIVER = "recorded driver"
+EXPERT = "noise-free expert"
 
 
 class Predictor(Protocol):
@@ -45,35 +46,17 @@ class Predictor(Protocol):
     def step(self, frame: np.ndarray, previous_steering_rad: float | None = None) -> float: ...
 
 
-@dataclass
-class DriveLog:
-    """One drive of one episode, per frame: where the car was and how it steered."""
+class ExpertDriver:
+    """The world's expert as a driver: the noise-free pure-pursuit command the environment reports for the
+    state it rendered (`info["expert_action_rad"]`)."""
 
-    episode: int
-    distance_m: list[float] = field(default_factory=list)  # arc length along the road
-    lateral_offset_m: list[float] = field(default_factory=list)  # from the lane centre, + left
-    steering_rad: list[float] = field(default_factory=list)  # the model's (un-mirrored) angle
-    driver_command_rad: list[float] = field(default_factory=list)  # pure pursuit at the car's state
-    departures_at_m: list[float] = field(default_factory=list)  # where each intervention happened
-    frames: list[np.ndarray] = field(default_factory=list)  # rendered frames kept for the animation
+    reads_info = True
 
-    def summary(self) -> dict[str, float]:
-        return drive_summary([self])
+    def reset(self) -> None:
+        pass
 
-
-def drive_summary(logs: list[DriveLog]) -> dict[str, float]:
-    """Lane-keeping metrics pooled over drives: offsets over every frame, distances summed."""
-    offsets = np.abs(np.concatenate([np.asarray(log.lateral_offset_m) for log in logs]))
-    error = np.concatenate([np.asarray(log.steering_rad) - np.asarray(log.driver_command_rad) for log in logs])
-    km = sum(log.distance_m[-1] - log.distance_m[0] for log in logs if log.distance_m) / 1000.0
-    departures = sum(len(log.departures_at_m) for log in logs)
-    first = [(log.departures_at_m[0] if log.departures_at_m else log.distance_m[-1]) - log.distance_m[0]
-             for log in logs if log.distance_m]
-    return {"frames": int(offsets.size), "km": km,
-            "mean_abs_offset_m": float(offsets.mean()), "max_abs_offset_m": float(offsets.max()),
-            "departures": departures, "departures_per_km": departures / km if km > 0 else 0.0,
-            "mean_distance_to_first_departure_m": float(np.mean(first)),
-            "steering_rmse_vs_pursuit_rad": float(math.sqrt(np.mean(error**2)))}
+    def act(self, frame: np.ndarray, info: dict[str, Any]) -> float:
+        return float(info["expert_action_rad"])
 
 
 @dataclass(frozen=True)
@@ -84,38 +67,31 @@ class DriveConfig:
     keep_frames: int = 0  # rendered frames kept per drive for the animation (0: none)
 
 
-def drive_episode(predictor: Predictor, world: WorldConfig, episode: int,
-                  config: DriveConfig = DriveConfig()) -> DriveLog:
-    """Let `predictor` steer the car through episode `episode` of `world` for its `frames_per_episode` frames."""
-    scene = episode_scene(world, episode)  # a fresh scene: every model sees the same jitter and noise streams
-    recorded = simulate_drive(scene.road, scene.speed_mps, scene.steering_lag_s, world, scene.driver_rng)
-    substeps, dt = substeps_per_frame(world)
-    lane = -0.5 * world.lane_width_m
-    limit = 0.5 * world.lane_width_m if config.departure_offset_m is None else config.departure_offset_m
-    sign = -1.0 if scene.mirrored else 1.0
-    end_m = (len(scene.road.x) - 1) * ROAD_DS_M - world.max_range_m - 10.0  # keep the modelled road ahead in view
-    s, e, mu = 0.0, float(recorded.offset[0]), float(recorded.heading_error[0])
-    log = DriveLog(episode=int(episode))
+def drive_episode(predictor, world: WorldConfig, episode: int, config: DriveConfig = DriveConfig()) -> DriveLog:
+    """Let `predictor` (a `Predictor`, or a driver with `reads_info` whose `act(frame, info)` reads the
+    environment's info, as `ExpertDriver`) steer the car through episode `episode` of `world` for its
+    `frames_per_episode` frames."""
+    env = WorldEnv(world, departure_offset_m=config.departure_offset_m)
+    frame, info = env.reset(options={"episode": episode})
+    log = DriveLog(episode=int(episode), dt_s=info["dt_s"])
+    sign = -1.0 if info["mirrored"] else 1.0
+    reads_info = getattr(predictor, "reads_info", False)
     predictor.reset()
-    for frame_index in range(world.frames_per_episode):
-        if s > end_m:
-            break
-        frame = render_view(scene, s, e, mu, world)
-        angle = sign * predictor.step(frame)
-        log.distance_m.append(s)
-        log.lateral_offset_m.append(e - lane)
-        log.steering_rad.append(angle)
-        log.driver_command_rad.append(pure_pursuit_command(scene.road, s, e, mu, world))
-        if frame_index < config.keep_frames:
+    while True:
+        angle = predictor.act(frame, info) if reads_info else predictor.step(frame)
+        log.distance_m.append(info["distance_m"])
+        log.lateral_offset_m.append(info["lateral_offset_m"])
+        log.heading_error_rad.append(info["heading_error_rad"])
+        log.steering_rad.append(sign * angle)
+        log.driver_command_rad.append(sign * info["expert_action_rad"])
+        if len(log.frames) < config.keep_frames:
             log.frames.append(frame)
-        wheels = min(max(angle, -world.max_steering_rad), world.max_steering_rad)
-        for _ in range(substeps):
-            s, e, mu = bicycle_step(scene.road, s, e, mu, wheels, scene.speed_mps, dt, world)
-        if abs(e - lane) > limit:  # intervention: back to the lane centre, aligned with the road, a new drive
-            log.departures_at_m.append(s)
-            e, mu = lane, 0.0
+        frame, _, terminated, truncated, info = env.step(angle)
+        if info["intervention"]:  # the car is back on the lane centre: a new drive, with no history
+            log.departures_at_m.append(info["distance_m"])
             predictor.reset()
-    return log
+        if terminated or truncated:
+            return log
 
 
 def recorded_drive(world: WorldConfig, episode: int) -> DriveLog:
@@ -123,28 +99,40 @@ def recorded_drive(world: WorldConfig, episode: int) -> DriveLog:
     scene = episode_scene(world, episode)
     recorded = simulate_drive(scene.road, scene.speed_mps, scene.steering_lag_s, world, scene.driver_rng)
     lane = -0.5 * world.lane_width_m
-    return DriveLog(episode=int(episode), distance_m=recorded.s.tolist(),
-                    lateral_offset_m=(recorded.offset - lane).tolist(), steering_rad=recorded.steering.tolist(),
+    return DriveLog(episode=int(episode), dt_s=1.0 / world.fps, distance_m=recorded.s.tolist(),
+                    lateral_offset_m=(recorded.offset - lane).tolist(),
+                    heading_error_rad=recorded.heading_error.tolist(), steering_rad=recorded.steering.tolist(),
                     driver_command_rad=recorded.command.tolist())
 
 
 def drive_report(logs: dict[str, list[DriveLog]]) -> dict[str, Any]:
-    """JSON-ready: per model the pooled summary and each drive's summary."""
-    return {name: {"summary": drive_summary(runs),
-                   "drives": [{"episode": log.episode, **log.summary()} for log in runs]}
-            for name, runs in logs.items()}
+    """JSON-ready: per driver the pooled summary, each drive's summary, and mean ± std over the drives."""
+    report = {}
+    for name, runs in logs.items():
+        drives = [{"episode": log.episode, **log.summary()} for log in runs]
+        report[name] = {"summary": drive_summary(runs), "drives": drives, "spread": spread(drives)}
+    return report
 
 
 def drive_table(report: dict[str, Any]) -> str:
-    """Markdown table of the pooled summaries."""
-    lines = ["| driver | km | mean abs offset (m) | max abs offset (m) | departures | departures / km "
-             "| mean distance to first departure (m) | steering RMSE vs pure pursuit (rad) |",
-             "|---|---|---|---|---|---|---|---|"]
+    """Markdown table: pooled distance and interventions; per-drive metrics as mean ± std over the drives."""
+    lines = ["| driver | km | interventions | interventions / km | mean km between | autonomy % "
+             "| completion before 1st | mean abs offset (m) | max abs offset (m) | mean abs heading (deg) "
+             "| steering jerk (rad/s²) | steering RMSE vs expert (rad) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, entry in report.items():
-        r = entry["summary"]
-        lines.append(f"| {name} | {r['km']:.2f} | {r['mean_abs_offset_m']:.3f} | {r['max_abs_offset_m']:.2f} | "
-                     f"{r['departures']} | {r['departures_per_km']:.1f} | "
-                     f"{r['mean_distance_to_first_departure_m']:.0f} | {r['steering_rmse_vs_pursuit_rad']:.4f} |")
+        r, s = entry["summary"], entry.get("spread") or spread([entry["summary"]])
+
+        def cell(metric: str, fmt: str, scale: float = 1.0) -> str:
+            return f"{s[metric]['mean'] * scale:{fmt}} ± {s[metric]['std'] * scale:{fmt}}"
+
+        between = r["mean_distance_between_interventions_m"]
+        between = f"{between / 1000:.2f}" if between is not None else f"> {r['km']:.2f}"
+        lines.append(f"| {name} | {r['km']:.2f} | {r['interventions']} | {cell('interventions_per_km', '.2f')} | "
+                     f"{between} | {cell('autonomy_pct', '.1f')} | {cell('completion_before_first_intervention', '.2f')} "
+                     f"| {cell('mean_abs_offset_m', '.3f')} | {cell('max_abs_offset_m', '.2f')} | "
+                     f"{cell('mean_abs_heading_error_rad', '.2f', 180 / math.pi)} | "
+                     f"{cell('steering_jerk_rad_s2', '.2f')} | {r['steering_rmse_vs_pursuit_rad']:.4f} |")
     return "\n".join(lines)
 
 
