@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -24,6 +24,7 @@ from ltfed.devices import (COMPILE_MODES, CPU_HEAPS, PRECISIONS, autocast, check
                            configure_cpu_heap, resolve_device, resolve_precision)
 from ltfed.errors import DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
+from ltfed.train.dagger import DaggerConfig
 from ltfed.train.evaluate import evaluate
 
 OPTIMIZERS = ("rmsprop", "adam", "sgd")
@@ -75,6 +76,8 @@ class TrainConfig:
     # default: on the 2-core VM it compiles for 30-100 s and then gives 1.1-1.5x (README "Benchmarks"), which
     # pays off only for long runs; where no compiler works, one warning and eager steps
     compile: str = "off"
+    # DAgger after behaviour cloning, where the data come from a world with an expert (`ltfed.train.dagger`)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
 
     def __post_init__(self) -> None:
         check_choice("train.optimizer", self.optimizer, OPTIMIZERS)
@@ -229,16 +232,20 @@ def check_finite_loss(loss: float, where: str, lr: float) -> None:
 
 def train_model(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None,
                 config: TrainConfig, *, progress: bool = True, log: Callable[[dict], None] | None = None,
-                label: str = "train") -> TrainResult:
-    """Train `model` in place; on return it holds the weights of the best validation epoch."""
+                label: str = "train", warm: bool = False) -> TrainResult:
+    """Train `model` in place; on return it holds the weights of the best validation epoch.
+
+    warm: go on from the model's weights, steering statistics and closed-form fit as they are (DAgger's
+    retraining on a grown data set), instead of setting the statistics and the fit from `train` first."""
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     device = resolve_device(config.device)  # refuses a missing CUDA device before any work
     configure_cpu_heap(config.cpu_heap)
     precision = resolve_precision(config.precision, device)
-    model.set_steering_statistics(float(np.mean(train.steering_rad)), float(np.std(train.steering_rad)))
     start_time = time.perf_counter()
-    fit_closed_form(model, [train])
+    if not warm:
+        model.set_steering_statistics(float(np.mean(train.steering_rad)), float(np.std(train.steering_rad)))
+        fit_closed_form(model, [train])
     if model.fitted_in_closed_form:
         val = evaluate(model, validation).rmse if validation is not None else float("nan")
         entry = {"epoch": 0, "train_loss": float("nan"), "val_rmse": val, "seconds": time.perf_counter() - start_time}

@@ -1,0 +1,318 @@
+"""DAgger (Ross, Gordon and Bagnell, AISTATS 2011): learn to recover from the states one's own errors lead to.
+
+Behaviour cloning trains on the states the recorded driver visited, who never strays far from the lane centre:
+no frame shows how to come back from a metre off. And a model that reads its own past angles learns to repeat
+them (the copycat problem, Wen et al. 2020). DAgger fixes both where an expert can name the right command at
+any state (the embedded world: pure pursuit at the car's actual pose, `ltfed.data.world_env.WorldEnv`):
+
+    start from the behaviour-cloned model; for iteration i = 1 .. `iterations`:
+      roll out, in the training episodes, the mixture that executes the expert's command with probability
+      beta_i = `beta_decay` ** i and the model's otherwise, each step (the car reset at each departure);
+      label every visited state with the expert's label for that state (`label`, below);
+      aggregate the new frames with all before, and retrain the model warm on the aggregate.
+
+What the rollouts record, per frame: the rendered frame, the executed angle as the steering the later frames
+read as history (the model's own where it drove, marked by `OWN_STEERING`: the provenance bit), and the
+expert's label (`LABEL`). Each drive between two interventions is an episode of its own (the
+history is cleared at a reset, as when the car drives). Choices, named:
+* the label (`label`): "actuator", the angle the recorded driver's wheels would show at the visited state had
+  its noise-free command driven them along this drive (`WorldEnv`'s `expert_actuator_rad`: the command through
+  the episode's actuator lag). That is what the recorded steering means, so the recorded frames keep their
+  labels and the model still predicts what a recording measures; or "command", the pure-pursuit command
+  itself, with the recorded frames relabelled by the command the world records for them (`driver_command_rad`):
+  one target the car can follow without lag, further from the recorded steering (README "How the models drive"
+  measures both);
+* rollouts start perturbed (`start_offset_m`, `start_heading_rad`: about twice the recorded spread), and
+  the expert's executed steps may carry DART's noise (`expert_noise_rad`; the label stays clean);
+* each iteration's model is scored by how it drives the validation episodes (interventions per km, from the
+  recorded start, the model alone), and the best iteration's weights are kept (`select = "best_drive"`;
+  the behaviour-cloned model is iteration 0 and competes too).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields, replace
+from typing import Any, Callable, ClassVar
+
+import numpy as np
+import torch
+
+from ltfed.checks import check_at_least, check_between, check_choice
+from ltfed.contract import frames_to_tensor
+from ltfed.data.drives import DriveLog, drive_summary
+from ltfed.data.recording import DrivingRecording, concatenate
+from ltfed.data.windows import LABEL, OWN_STEERING
+from ltfed.data.world import WorldConfig
+from ltfed.data.world_env import WorldEnv
+from ltfed.devices import model_device
+from ltfed.errors import DataError
+from ltfed.models.steering import SteeringModel
+
+LABELS = ("actuator", "command")
+SELECTIONS = ("best_drive", "last")
+EXPERT_COMMAND = "driver_command_rad"  # the world's extra: the expert's command at each recorded frame's state
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """DAgger after behaviour cloning, where the data come from a world with an expert (the embedded world)."""
+
+    iterations: int = 0  # 0: behaviour cloning alone
+    beta_decay: float = 0.5  # the expert's share of executed steps in iteration i is beta_decay ** i (0: none)
+    episodes_per_iteration: int = 0  # training episodes rolled out per iteration (0: every one)
+    epochs_per_iteration: int = 2  # warm retraining on the aggregate after each collection
+    expert_noise_rad: float = 0.0  # DART: std of the noise on the expert's executed command (labels stay clean)
+    start_offset_m: float = 0.6  # a rollout starts up to this far from the lane centre (uniform)
+    start_heading_rad: float = 0.02  # ... and up to this far from the road's heading (uniform)
+    # what the expert labels a visited state with (module docstring): "actuator" (the noise-free recorded driver's
+    # wheel angle there, the recorded steering's meaning: recorded frames keep their label) | "command" (its
+    # pure-pursuit command: recorded frames are relabelled with the command the world records for them)
+    label: str = "actuator"
+    parallel_episodes: int = 16  # cars driven at once (one batched model step for all of them)
+    select: str = "best_drive"  # which iteration's weights to keep: the best validation drive | the last
+
+    # a stored config without this section (older ltfed) trained without DAgger: today's defaults, no iterations
+    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {}
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "episodes_per_iteration"):
+            check_at_least(f"train.dagger.{name}", getattr(self, name), 0)
+        for name in ("epochs_per_iteration", "parallel_episodes"):
+            check_at_least(f"train.dagger.{name}", getattr(self, name), 1)
+        check_between("train.dagger.beta_decay", self.beta_decay, 0, 1, include_high=True)
+        for name in ("expert_noise_rad", "start_offset_m", "start_heading_rad"):
+            check_between(f"train.dagger.{name}", getattr(self, name), 0, math.inf)
+        check_choice("train.dagger.label", self.label, LABELS)
+        check_choice("train.dagger.select", self.select, SELECTIONS)
+
+
+DaggerConfig.STORED_DEFAULTS = {f.name: f.default for f in fields(DaggerConfig)} | {"iterations": 0}
+
+
+class BatchedDriver:
+    """`model` driving `cars` cars at once: per car the history a drive keeps (the previous frames' pooled
+    features, standardised executed angles, validity, provenance), as `ltfed.deploy.step.StreamingStep` keeps it
+    for one car. `predict` reads the history, `record` appends the angle the car executed."""
+
+    def __init__(self, model: SteeringModel, cars: int) -> None:
+        self.model = model.eval()
+        self.device = model_device(model)
+        hist = model.history_len
+        backbone = model.image_backbone
+        dim = backbone.out_dim if model.uses_images and backbone is not None else 1
+        self.pooled = torch.zeros(cars, hist, dim, device=self.device)
+        self.steering = torch.zeros(cars, hist, device=self.device)
+        self.valid = torch.zeros(cars, hist, dtype=torch.bool, device=self.device)
+        self.own = torch.zeros(cars, hist, dtype=torch.bool, device=self.device)
+        self._current: torch.Tensor | None = None
+
+    def reset(self, rows: np.ndarray) -> None:
+        """Clear the history of cars `rows` (a drive's start, or after an intervention)."""
+        for buffer in (self.pooled, self.steering, self.valid, self.own):
+            buffer[torch.as_tensor(rows, dtype=torch.long)] = 0
+
+    @torch.no_grad()
+    def predict(self, frames: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """frames (len(rows), height, width, 3) uint8 of cars `rows` -> their angles (len(rows),) radians."""
+        model, index = self.model, torch.as_tensor(rows, dtype=torch.long)
+        tokens = history_pooled = None
+        if model.uses_images:
+            tokens, self._current = model.encode(frames_to_tensor(frames).to(self.device))
+            if model.uses_history_frames:
+                history_pooled = self.pooled[index]
+        valid = self.valid[index]
+        prediction = model.head(tokens, history_pooled, self.steering[index] * valid, valid, self.own[index] & valid)
+        return model.to_radians(prediction).float().cpu().numpy().astype(np.float64)
+
+    def record(self, rows: np.ndarray, executed_rad: np.ndarray, own: np.ndarray) -> None:
+        """Append what cars `rows` executed after the last `predict` (radians; own: the model's angle)."""
+        index = torch.as_tensor(rows, dtype=torch.long)
+        if self._current is not None:
+            self.pooled[index] = torch.cat([self.pooled[index, 1:], self._current[:, None].to(self.pooled.dtype)], 1)
+        angle = self.model.standardise(torch.as_tensor(executed_rad, dtype=torch.float32, device=self.device))
+        self.steering[index] = torch.cat([self.steering[index, 1:], angle[:, None]], 1)
+        self.valid[index] = torch.cat([self.valid[index, 1:], torch.ones_like(self.valid[index, :1])], 1)
+        own_now = torch.as_tensor(own, dtype=torch.bool, device=self.device)[:, None]
+        self.own[index] = torch.cat([self.own[index, 1:], own_now], 1)
+
+
+@dataclass
+class Rollouts:
+    """What `roll_out` visited: the recording (None when not kept) and a `DriveLog` per episode driven."""
+
+    recording: DrivingRecording | None
+    logs: list[DriveLog]
+    seconds: float
+
+    @property
+    def frames(self) -> int:
+        return sum(len(log.distance_m) for log in self.logs)
+
+    @property
+    def interventions(self) -> int:
+        return sum(len(log.departures_at_m) for log in self.logs)
+
+    @property
+    def interventions_per_km(self) -> float:
+        return drive_summary(self.logs)["interventions_per_km"] if self.logs else 0.0
+
+
+def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, beta: float = 0.0,
+             expert_noise_rad: float = 0.0, start_offset_m: float = 0.0, start_heading_rad: float = 0.0,
+             rng: np.random.Generator | None = None, parallel: int = 16, keep: bool = True, keep_frames: int = 0,
+             departure_offset_m: float | None = None, iteration: int = 0, label: str = "actuator",
+             name: str = "rollouts") -> Rollouts:
+    """Drive `episodes` of `world` with the mixture of the expert (probability `beta` per step, its command plus
+    N(0, expert_noise_rad²)) and `model`, `parallel` cars at once. keep: return the visited frames as a
+    recording (module docstring: executed steering, `LABEL` (the expert's `label`), `OWN_STEERING`, one
+    episode per drive);
+    keep_frames: the first frames of each drive's log, for an animation. Without perturbation (`start_*` 0) a
+    car starts where the recorded driver did; with beta 0 this is the model driving alone, as `ltfed drive` does."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    started = time.perf_counter()
+    parts: list[DrivingRecording] = []
+    logs: list[DriveLog] = []
+    for first in range(0, len(episodes), parallel):
+        group = [int(e) for e in episodes[first:first + parallel]]
+        envs = [WorldEnv(world, departure_offset_m=departure_offset_m) for _ in group]
+        observations, infos = [], []
+        for env, episode in zip(envs, group):
+            options: dict[str, Any] = {"episode": episode}
+            if start_offset_m > 0 or start_heading_rad > 0:
+                options.update(offset_m=float(rng.uniform(-start_offset_m, start_offset_m)),
+                               heading_rad=float(rng.uniform(-start_heading_rad, start_heading_rad)))
+            obs, info = env.reset(options=options)
+            observations.append(obs)
+            infos.append(info)
+        group_logs = [DriveLog(episode=episode, dt_s=info["dt_s"]) for episode, info in zip(group, infos)]
+        driver = BatchedDriver(model, len(group))
+        alive = np.ones(len(group), dtype=bool)
+        drives: list[list[tuple]] = [[] for _ in group]  # per car: the current drive's (frame, executed, label, own)
+        finished: list[list[DrivingRecording]] = [[] for _ in group]  # per car: its drives so far, in order
+        while alive.any():
+            rows = np.flatnonzero(alive)
+            predicted = driver.predict(np.stack([observations[r] for r in rows]), rows)
+            expert = np.array([infos[r]["expert_action_rad"] for r in rows])
+            labels = expert if label == "command" else np.array([infos[r]["expert_actuator_rad"] for r in rows])
+            by_expert = rng.random(len(rows)) < beta
+            noise = rng.standard_normal(len(rows)) * expert_noise_rad if expert_noise_rad > 0 else 0.0
+            executed = np.clip(np.where(by_expert, expert + noise, predicted), -world.max_steering_rad,
+                               world.max_steering_rad)
+            driver.record(rows, executed, ~by_expert)
+            for k, r in enumerate(rows):
+                log, info = group_logs[r], infos[r]
+                sign = -1.0 if info["mirrored"] else 1.0
+                log.distance_m.append(info["distance_m"])
+                log.lateral_offset_m.append(info["lateral_offset_m"])
+                log.heading_error_rad.append(info["heading_error_rad"])
+                log.steering_rad.append(sign * float(executed[k]))
+                log.driver_command_rad.append(sign * float(expert[k]))
+                if len(log.frames) < keep_frames:
+                    log.frames.append(observations[r])
+                if keep:
+                    drives[r].append((observations[r], executed[k], labels[k], not by_expert[k]))
+                obs, _, terminated, truncated, info = envs[r].step(executed[k])
+                observations[r], infos[r] = obs, info
+                ended = terminated or truncated
+                if info["intervention"]:
+                    log.departures_at_m.append(info["distance_m"])
+                    driver.reset(np.array([r]))
+                if (info["intervention"] or ended) and keep and drives[r]:
+                    finished[r].append(_drive_recording(drives[r], envs[r], iteration))
+                    drives[r] = []
+                if ended:
+                    alive[r] = False
+        parts.extend(drive for car in finished for drive in car)  # by episode, each car's drives in time order
+        logs.extend(group_logs)
+    recording = concatenate(parts, name=name) if keep and parts else None
+    return Rollouts(recording, logs, time.perf_counter() - started)
+
+
+def _drive_recording(drive: list[tuple], env: WorldEnv, iteration: int) -> DrivingRecording:
+    """One drive between interventions as a one-episode recording (id 0)."""
+    frames, executed, label, own = zip(*drive)
+    conditions = dict(env.scene.conditions)
+    if env.scene.mirrored:
+        conditions.update(mirrored=True, condition=f"{conditions['condition']}_mirrored")
+    conditions.update(source_episode=int(env.episode), dagger_iteration=int(iteration))
+    n = len(frames)
+    return DrivingRecording(frames=np.stack(frames), steering_rad=np.asarray(executed, dtype=np.float32),
+                            episode=np.zeros(n, dtype=np.int64), conditions=[conditions],
+                            extras={LABEL: np.asarray(label, dtype=np.float32),
+                                    OWN_STEERING: np.asarray(own, dtype=bool)},
+                            name="drive")
+
+
+def with_labels(recording: DrivingRecording, label: str) -> DrivingRecording:
+    """`recording` (frames shared, not copied) with the `LABEL` and `OWN_STEERING` extras DAgger's aggregate
+    holds: the label is the recorded steering ("actuator") or the expert's command recorded with each frame
+    ("command")."""
+    if label == "command":
+        if EXPERT_COMMAND not in recording.extras:
+            raise DataError(f"{recording.name}: train.dagger.label = command needs the expert's command per frame "
+                            f"(extras[{EXPERT_COMMAND!r}], which the embedded world records)")
+        labels = np.asarray(recording.extras[EXPERT_COMMAND], dtype=np.float32)
+    else:
+        labels = recording.steering_rad.astype(np.float32)
+    extras = {**recording.extras, LABEL: labels, OWN_STEERING: np.zeros(recording.n_frames, dtype=bool)}
+    return DrivingRecording(frames=recording.frames, steering_rad=recording.steering_rad, episode=recording.episode,
+                            conditions=recording.conditions, extras=extras, name=recording.name)
+
+
+def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None, world: WorldConfig,
+           config, *, retrain: Callable, log: Callable[[dict], None] | None = None, label: str = "dagger") -> dict[str, Any]:
+    """`config.dagger.iterations` of DAgger on `model` (behaviour-cloned already), in place; `train` and
+    `validation` are recordings of `world`'s episodes (their ids are the world's). `retrain(model, recording,
+    validation, train_config)` trains warm (`ltfed.train.loop.train_model(..., warm=True)`). Returns what the
+    run's summary keeps: per iteration the rollouts' and the validation drive's interventions per km."""
+    settings = config.dagger
+    rng = np.random.default_rng([config.seed, 2011])
+    episodes = train.episode_ids().tolist()
+    val_episodes = validation.episode_ids().tolist() if validation is not None else []
+    parts = [with_labels(train, settings.label)]
+
+    def validation_drive() -> float:
+        if not val_episodes:
+            return float("nan")
+        return roll_out(model, world, val_episodes, keep=False, parallel=settings.parallel_episodes).interventions_per_km
+
+    best_score, best_iteration = validation_drive(), 0
+    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    history = [{"dagger_iteration": 0, "val_drive_interventions_per_km": best_score}]
+    if log:
+        log(history[0])
+    for iteration in range(1, settings.iterations + 1):
+        started = time.perf_counter()
+        beta = settings.beta_decay ** iteration
+        chosen = episodes
+        if 0 < settings.episodes_per_iteration < len(episodes):
+            chosen = sorted(rng.choice(episodes, settings.episodes_per_iteration, replace=False).tolist())
+        rollouts = roll_out(model, world, chosen, beta=beta, expert_noise_rad=settings.expert_noise_rad,
+                            start_offset_m=settings.start_offset_m, start_heading_rad=settings.start_heading_rad,
+                            rng=rng, parallel=settings.parallel_episodes, iteration=iteration, label=settings.label,
+                            name=f"{label} rollouts {iteration}")
+        if rollouts.recording is not None:
+            parts.append(rollouts.recording)
+        aggregate = concatenate(parts, name=f"{train.name} + DAgger {iteration}")
+        retrain(model, aggregate, validation,
+                replace(config, epochs=settings.epochs_per_iteration, seed=config.seed + iteration))
+        score = validation_drive()
+        entry = {"dagger_iteration": iteration, "beta": beta, "aggregate_frames": aggregate.n_frames,
+                 "rollout_frames": rollouts.frames, "rollout_interventions_per_km": rollouts.interventions_per_km,
+                 "rollout_seconds": rollouts.seconds, "val_drive_interventions_per_km": score,
+                 "seconds": time.perf_counter() - started}
+        history.append(entry)
+        if log:
+            log(entry)
+        # one line per iteration, as training prints one per model
+        print(f"  {label}: DAgger iteration {iteration}: beta {beta:.3g}, {rollouts.frames} frames rolled out "
+              f"({rollouts.interventions_per_km:.2f} interventions/km), validation drive "
+              f"{score:.2f} interventions/km", flush=True)
+        if settings.select == "last" or not score > best_score:
+            best_score, best_iteration = score, iteration
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    model.load_state_dict(best_state)
+    return {"dagger_iterations": settings.iterations, "dagger_best_iteration": best_iteration,
+            "dagger_history": history}

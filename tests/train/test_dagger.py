@@ -1,0 +1,149 @@
+"""DAgger: rollouts of the model mixed with the expert, labelled by the expert at the visited states, aggregated,
+and the model retrained warm; the batched driver is the streaming step for many cars."""
+
+from __future__ import annotations
+
+
+import numpy as np
+import pytest
+import torch
+
+from ltfed.data.recording import DrivingRecording, concatenate
+from ltfed.data.windows import LABEL, OWN_STEERING, load_runs, tile_runs
+from ltfed.data.world import WorldConfig, generate_world
+from ltfed.data.world_env import WorldEnv
+from ltfed.deploy.streaming import StreamingPredictor
+from ltfed.errors import ConfigError, DataError
+from ltfed.models import ModelConfig, build
+from ltfed.train.dagger import BatchedDriver, DaggerConfig, dagger, roll_out, with_labels
+from ltfed.train.loop import TrainConfig, train_model
+
+WORLD = WorldConfig(seed=2, n_episodes=4, frames_per_episode=30, height=16, width=32, fps=5.0)
+TINY = {"history_len": 3, "head_hidden_dim": 16,
+        "backbone": {"embed_dim": 16, "cnn_channels": (8, 8, 16, 16), "image_height": 16, "image_width": 32},
+        "fusion": {"hidden_dim": 32, "slices": 4, "joint_dim": 32}}
+
+
+def tiny_model(name: str = "lttd", seed: int = 0):
+    from ltfed.config import from_dict
+
+    torch.manual_seed(seed)
+    model = build(from_dict(ModelConfig, {**TINY, "name": name}))
+    model.set_steering_statistics(0.01, 0.1)
+    return model
+
+
+@pytest.mark.parametrize("name", ["lttd", "gru", "single_frame"])
+def test_the_batched_driver_steers_as_the_streaming_predictor_does_car_by_car(name):
+    model = tiny_model(name)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(2, 9, 16, 32, 3), dtype=np.uint8)  # two cars, nine frames each
+    executed = 0.05 * rng.standard_normal((2, 9))
+    driver = BatchedDriver(model, 2)
+    streams = [StreamingPredictor(model), StreamingPredictor(model)]
+    for t in range(9):
+        batched = driver.predict(frames[:, t], np.arange(2))
+        for car in range(2):
+            # the streaming predictor is told the executed angle of the previous frame, the model's own or not
+            previous = float(executed[car, t - 1]) if t else None
+            alone = streams[car].step(frames[car, t], previous_steering_rad=previous)
+            assert batched[car] == pytest.approx(alone, abs=1e-5)
+        driver.record(np.arange(2), executed[:, t], np.zeros(2, dtype=bool))
+
+
+def test_rollouts_record_the_executed_angle_as_history_and_the_experts_command_as_label():
+    model = tiny_model()
+    by_expert = roll_out(model, WORLD, [0, 1], beta=1.0, label="command")
+    recording = by_expert.recording
+    # the expert alone: it never leaves its lane, executes its own labels and none of it is the model's
+    assert by_expert.interventions == 0 and recording.n_episodes == 2
+    np.testing.assert_allclose(recording.steering_rad, recording.extras[LABEL], atol=1e-7)
+    assert not recording.extras[OWN_STEERING].any()
+    assert [c["source_episode"] for c in recording.conditions] == [0, 1]
+
+    alone = roll_out(model, WORLD, [0, 1], beta=0.0, label="command").recording
+    actuator = roll_out(model, WORLD, [0, 1], beta=0.0).recording  # the default label
+    np.testing.assert_array_equal(actuator.steering_rad, alone.steering_rad)  # the same drives ...
+    assert alone.extras[OWN_STEERING].all()
+    # each label is the expert's command at the state the stored frame was rendered at
+    env = WorldEnv(WORLD)
+    frame, info = env.reset(options={"episode": 0})
+    a, b = alone.episode_bounds()[0]
+    for t in range(a, min(b, a + 6)):
+        np.testing.assert_array_equal(alone.frames[t], frame)
+        assert alone.extras[LABEL][t] == pytest.approx(info["expert_action_rad"], abs=1e-6)
+        assert actuator.extras[LABEL][t] == pytest.approx(info["expert_actuator_rad"], abs=1e-6)  # ... labelled
+        frame, _, _, _, info = env.step(alone.steering_rad[t])
+
+
+def test_a_drive_is_cut_into_episodes_at_each_intervention():
+    model = tiny_model("constant")
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(3.0)  # steer hard to one side: the car leaves its lane again and again
+    rollouts = roll_out(model, WORLD, [0], beta=0.0)
+    assert rollouts.interventions >= 1
+    assert rollouts.recording.n_episodes == rollouts.interventions + 1
+    assert rollouts.recording.n_frames == rollouts.frames == WORLD.frames_per_episode
+
+
+def test_training_reads_the_label_and_the_provenance_the_recording_carries():
+    world = generate_world(WORLD, workers=1)
+    labelled = with_labels(world, "command")
+    runs = tile_runs(labelled, targets_per_run=8)
+    batch = load_runs(labelled, runs, history_len=3, targets_per_run=8, with_images=False)
+    index = runs[:, :1] + np.arange(8)[None, :]
+    keep = batch.target_valid.numpy()
+    np.testing.assert_array_equal(batch.targets.numpy()[keep], world.extras["driver_command_rad"][index[keep]])
+    np.testing.assert_array_equal(batch.steering_rad.numpy()[:, 3:][keep], world.steering_rad[index[keep]])
+    assert batch.own is not None and not batch.own.any()
+    flipped = load_runs(labelled, runs, history_len=3, targets_per_run=8, with_images=False,
+                        flip=np.ones(len(runs), dtype=bool))
+    np.testing.assert_array_equal(flipped.targets.numpy(), -batch.targets.numpy())
+    with pytest.raises(DataError, match="driver_command_rad"):
+        with_labels(DrivingRecording(world.frames, world.steering_rad, world.episode, world.conditions), "command")
+
+
+def test_concatenate_renumbers_the_episodes_and_keeps_the_shared_extras():
+    world = generate_world(WORLD, workers=1)
+    two = concatenate([world.select_episodes([3]), with_labels(world.select_episodes([1, 2]), "actuator")])
+    assert two.episode_ids().tolist() == [0, 1, 2]
+    assert [c["episode"] for c in two.conditions] == [3, 1, 2]
+    assert LABEL not in two.extras and "driver_command_rad" in two.extras
+    np.testing.assert_array_equal(two.frames[:30], world.frames[90:120])
+
+
+@pytest.mark.slow
+def test_dagger_aggregates_rollouts_and_retrains_warm_keeping_the_best_validation_drive():
+    world = generate_world(WORLD, workers=1)
+    train, val = world.select_episodes([0, 1, 2]), world.select_episodes([3])
+    config = TrainConfig(epochs=1, runs_per_batch=4, targets_per_run=8, warmup_steps=0,
+                         dagger=DaggerConfig(iterations=2, epochs_per_iteration=1))
+    model = tiny_model()
+    train_model(model, train, val, config, progress=False)
+    statistics = (float(model.steering_mean), float(model.steering_std))
+    seen = []
+
+    def retrain(m, recording, validation, cfg):
+        seen.append(recording.n_frames)
+        assert recording.extras[OWN_STEERING].any() and LABEL in recording.extras
+        train_model(m, recording, validation, cfg, progress=False, warm=True)
+
+    logged = []
+    summary = dagger(model, train, val, WORLD, config, retrain=retrain, log=logged.append)
+
+    assert seen[0] == train.n_frames + 90 and seen[1] == train.n_frames + 180  # every iteration adds its rollouts
+    assert [e["dagger_iteration"] for e in logged] == [0, 1, 2]
+    assert [e["beta"] for e in logged[1:]] == [0.5, 0.25]
+    assert (float(model.steering_mean), float(model.steering_std)) == statistics  # warm: the statistics are kept
+    scores = [e["val_drive_interventions_per_km"] for e in logged]
+    assert scores[summary["dagger_best_iteration"]] == min(scores)
+
+
+def test_bad_dagger_settings_are_refused_naming_the_field():
+    with pytest.raises(ConfigError, match="train.dagger.beta_decay"):
+        DaggerConfig(beta_decay=1.5)
+    with pytest.raises(ConfigError, match="train.dagger.label"):
+        DaggerConfig(label="oracle")
+    with pytest.raises(ConfigError, match="train.dagger.iterations"):
+        DaggerConfig(iterations=-1)
