@@ -21,6 +21,7 @@ import torch
 from ltfed.checkpoint import load_model, save_model
 from ltfed.config import to_dict
 from ltfed.data.splits import Splits
+from ltfed.data.world import episode_scene
 from ltfed.data.windows import training_targets
 from ltfed.deploy.streaming import StreamingPredictor
 from ltfed.devices import autocast
@@ -127,8 +128,23 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         if model.fitted_in_closed_form:
             # least squares needs only the silos' summed X^T X and X^T y: the same fit in every scenario
             extra["scenario"] = "closed form"
+        elif run.train.dagger.iterations > 0:
+            from ltfed.train.dagger import dagger
+
+            check_dagger_data(run)
+
+            def retrain(m, recording, validation, config):
+                train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
+                            warm=True)
+
+            extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain, log=log,
+                                label=label))
     else:
         from ltfed.federated.run import train_federated  # imports the whole federated layer: only when used
+
+        if run.train.dagger.iterations > 0:
+            raise ConfigError(f"train.dagger.iterations = {run.train.dagger.iterations}: DAgger trains centrally "
+                              f"(--scenario cll) for now; a federated run ({run.federation.scenario}) cannot use it")
 
         state_path = federation_state_path(run_dir, label)
         distributed = run.federation.transport.kind == "distributed"  # its ranks' states: `rank_states_dir`
@@ -161,9 +177,37 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         **{f"test_{mode}": evaluations[mode].as_dict() for mode in HISTORY_MODES},
     }
     summary["parameter_report"] = model.parameter_report()
+    if drives_in_world(run) and run.drive.test_episodes > 0:
+        summary["test_drive"] = test_drive(model, run, splits)
     save_model(model, run.model, run_dir / label, extra={"label": label, "summary": summary})
     np.save(run_dir / f"{label}.test_predictions.npy", evaluations["ground_truth"].predictions_rad)
     return summary
+
+
+def drives_in_world(run: RunConfig) -> bool:
+    """Whether the run's data come from a world a model can drive in (the embedded world, whole episodes)."""
+    return run.data.source == "embedded" and run.data.windowing == "sequence"
+
+
+def test_drive(model: SteeringModel, run: RunConfig, splits: Splits) -> dict[str, Any]:
+    """`model` driving the first `run.drive.test_episodes` test episodes by itself, all at once
+    (`ltfed.train.dagger.roll_out`): the pooled `drive_summary` and the per-drive mean ± std."""
+    from ltfed.data.drives import drive_summary, spread
+    from ltfed.train.dagger import roll_out
+
+    episodes = splits.test.episode_ids()[:run.drive.test_episodes].tolist()
+    logs = roll_out(model, run.data.world, episodes, keep=False, parallel=len(episodes),
+                    departure_offset_m=run.drive.departure_offset_m).logs
+    return {**drive_summary(logs), "episodes": episodes,
+            "spread": spread([log.summary() for log in logs])}
+
+
+def check_dagger_data(run: RunConfig) -> None:
+    """DAgger needs an expert that can label any state: the embedded world, split by whole episodes."""
+    if not drives_in_world(run):
+        raise ConfigError(f"train.dagger.iterations = {run.train.dagger.iterations} needs the embedded world with "
+                          f"data.windowing = sequence (an expert that names the right command at any state); "
+                          f"this run reads {run.data.source!r} with windowing {run.data.windowing!r}")
 
 
 def federation_state_path(run_dir: Path, label: str) -> Path:
@@ -247,7 +291,8 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     the embedded world, beside the recorded driver; writes <out>/drive.json, drive.md, lateral_offset.png
     and <model>.gif (default out: RUN_DIR/drive). Returns the report."""
     from ltfed.deploy.drive import (
-        DRIVER, DriveConfig, drive_episode, drive_report, drive_summary, drive_table, recorded_drive, write_animation,
+        DRIVER, EXPERT, DriveConfig, ExpertDriver, drive_episode, drive_report, drive_summary, drive_table,
+        recorded_drive, write_animation,
     )
     from ltfed.deploy.export import require_exported, select_checkpoints
     from ltfed.plots import plot_lateral_offsets
@@ -269,22 +314,30 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     _, splits = run_splits(run_dir, progress=progress, windowed=False)
     chosen = splits.test.episode_ids()[:episodes].tolist()
     config = DriveConfig(keep_frames=animation_frames, departure_offset_m=limit)
-    logs = {DRIVER: [recorded_drive(world, e) for e in chosen]}
+    logs = {DRIVER: [recorded_drive(world, e) for e in chosen],
+            EXPERT: [drive_episode(ExpertDriver(), world, e, config) for e in chosen]}
     for stem in stems:
-        predictor = open_predictor(stem, backend, precision, exported)
-        logs[stem.name] = [drive_episode(predictor, world, e, config) for e in chosen]
+        if backend == "torch":  # every episode at once, as a run's test drives (`test_drive`) drive them
+            from ltfed.train.dagger import roll_out
+
+            with autocast(precision):
+                logs[stem.name] = roll_out(load_model(stem)[0], world, chosen, keep=False, parallel=len(chosen),
+                                           keep_frames=animation_frames, departure_offset_m=limit).logs
+        else:  # frame by frame through the exported graph, as on the vehicle
+            predictor = open_predictor(stem, backend, precision, exported)
+            logs[stem.name] = [drive_episode(predictor, world, e, config) for e in chosen]
         if progress:
-            print(f"drive: {stem.name}: {drive_summary(logs[stem.name])['departures']} departures in "
+            print(f"drive: {stem.name}: {drive_summary(logs[stem.name])['interventions']} interventions in "
                   f"{len(chosen)} episode(s)", flush=True)
+    speeds = [episode_scene(world, e).speed_mps for e in chosen]
     report = {"episodes": chosen, "backend": f"{backend} {precision}",
-              "departure_offset_m": limit,
+              "departure_offset_m": limit, "fps": world.fps,
+              "speed_mps": {"min": min(speeds), "max": max(speeds)},
               "drivers": drive_report(logs)}
     folder = run_dir / "drive" if out is None else Path(out)
     write_json(folder / "drive.json", report)
     table = drive_table(report["drivers"])
-    write_text(folder / "drive.md", f"# Closed-loop drives of `{run_dir.name}`\n\nTest episodes {chosen} of the "
-               f"embedded world, {report['backend']} backend; a departure is |lateral offset| > "
-               f"{report['departure_offset_m']:.2f} m (then the car is put back on the lane centre).\n\n{table}\n")
+    write_text(folder / "drive.md", f"# Closed-loop drives of `{run_dir.name}`\n\n{drive_caption(report)}\n\n{table}\n")
     plot_lateral_offsets({name: (runs[0].distance_m, runs[0].lateral_offset_m, runs[0].departures_at_m)
                           for name, runs in logs.items()}, report["departure_offset_m"],
                          folder / "lateral_offset.png", title=f"closed-loop drive, test episode {chosen[0]}")
@@ -294,6 +347,16 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
                 write_animation(runs[0], folder / f"{name}.gif", fps=world.fps,
                                 max_steering_rad=world.max_steering_rad, name=name)
     return report
+
+
+def drive_caption(report: dict[str, Any]) -> str:
+    """What a drive table's numbers mean: the episodes, the speed (autonomy depends on it), the threshold."""
+    speed = report["speed_mps"]
+    return (f"Test episodes {report['episodes']} of the embedded world at {report['fps']:g} fps, "
+            f"{speed['min']:.1f}-{speed['max']:.1f} m/s, {report['backend']} backend. An intervention is "
+            f"|lateral offset| > {report['departure_offset_m']:.2f} m (then the car is put back on the lane "
+            f"centre); autonomy = 100 (1 - interventions x 6 s / elapsed s); cells with ± are mean ± std over "
+            f"the drives. Offline RMSE does not predict these numbers: rank drivers by how they drive.")
 
 
 def results_table(rows: list[dict[str, Any]]) -> str:

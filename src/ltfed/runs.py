@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ltfed.checks import check_choice
 from ltfed.config import differences, from_dict, to_dict, upgrade_stored
+from ltfed.data.drives import DriveTestConfig
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig, Splits, load_recording, split_episodes, windowed_splits
 from ltfed.errors import CheckpointError, ConfigError
@@ -27,6 +28,7 @@ class RunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     federation: FederationConfig = field(default_factory=FederationConfig)
+    drive: DriveTestConfig = field(default_factory=DriveTestConfig)
 
     def __post_init__(self) -> None:
         check_run_name(self.name)

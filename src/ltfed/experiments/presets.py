@@ -120,6 +120,10 @@ METRICS: dict[str, tuple[str, tuple[str, ...], int]] = {
     "latency_ms": ("inference ms/frame (p50)", ("latency", "p50_ms"), 2),
     "cycle_time_ms": ("avg cycle time (ms, simulated)", ("cycle_time_ms",), 1),
     "train_seconds": ("train wall-clock (s)", ("train_seconds",), 0),
+    # closed-loop test drives (`drive.test_episodes` of the embedded world, the model driving by itself)
+    "drive_ipk": ("interventions / km (test drives)", ("test_drive", "interventions_per_km"), 2),
+    "autonomy": ("autonomy % (test drives)", ("test_drive", "autonomy_pct"), 1),
+    "drive_offset": ("mean abs offset m (test drives)", ("test_drive", "mean_abs_offset_m"), 3),
 }
 CLOSED_LOOP_METRICS = {"rmse_cl": "rmse_gt", "mae_cl": "mae_gt"}
 
@@ -236,7 +240,38 @@ REGIME_TABLE = Table(
              "the training by k, so the seeds are different worlds, not only different initialisations."),
 )
 
-TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE)}
+# ------------------------------------------------------------------------- driving: behaviour cloning against DAgger
+
+# DAgger where the world's expert can label any state: 2 iterations (beta 0.5, then 0.25) of rollouts in half
+# the training episodes, each followed by one epoch on the aggregate (`ltfed.train.dagger.DaggerConfig`)
+DAGGER_RECIPE = {"train.dagger.iterations": 2, "train.dagger.episodes_per_iteration": 16,
+                 "train.dagger.epochs_per_iteration": 1}
+DRIVING_RECIPES = (("behaviour cloning", {}), ("DAgger", DAGGER_RECIPE))
+DRIVING_MODELS = (("LTTD (ours)", "lttd"), ("GRU (temporal)", "gru"), ("Single-frame CNN", "single_frame"))
+# 10 fps episodes cover a fifth of the road a 2 fps one does: drive more of them for the same distance
+DRIVING_REGIMES = (("2 fps", {"drive.test_episodes": 3}), ("10 fps", {"data.world.fps": 10.0, "drive.test_episodes": 10}))
+DRIVING_TABLE = Table(
+    name="driving",
+    title="How the models drive: behaviour cloning against DAgger, in both regimes of the world",
+    row_header="model, training", column_header="regime",
+    cells=tuple(Cell(f"{label}, {recipe}", regime, model, "cll", {**recipe_sets, **regime_sets})
+                for regime, regime_sets in DRIVING_REGIMES
+                for label, model in DRIVING_MODELS
+                for recipe, recipe_sets in DRIVING_RECIPES)
+    # the steering-only baselines drive too (and show how far steering without looking gets)
+    + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
+            for regime, regime_sets in DRIVING_REGIMES for c in trivial_cells(regime)),
+    metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
+    caption=("Closed-loop test drives in the embedded world: each model steers the car by itself through held-out "
+             "test episodes (3 at 2 fps, 10 at 10 fps, where an episode covers a fifth of the distance); an "
+             "intervention is the car more than half a lane from the lane centre, then it is put back. Behaviour "
+             "cloning trains on the recorded driver's frames only; DAgger (`train.dagger.*`) then rolls the model "
+             "out in the training episodes, mixed with the world's expert, labels every visited state with the "
+             "expert's command, and retrains on the aggregate. Offline RMSE is given beside the drives: it does not "
+             "predict them."),
+)
+
+TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE, DRIVING_TABLE)}
 
 # ------------------------------------------------------------------------- decomposition (no training)
 
@@ -314,7 +349,9 @@ MEDIUM = Budget(
     },
     # learning to drive on its own predictions is a late phase of training: 8 epochs (README "Closed-loop
     # training, measured")
-    per_table={"regimes": {"train.epochs": 8}},
+    # driving: the demo's world (48 x 400 frames: 33 train episodes, 10 test episodes of about 1.5 km at 2 fps)
+    per_table={"regimes": {"train.epochs": 8},
+               "driving": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400}},
     note=("`--budget medium` (3 seeds; the `regimes` table takes about 22 minutes on 2 CPU cores with --jobs 2): "
           "a 30 x 240-frame world at 48x96, the demo's networks (h = 128, R = 32, d_z = 256) trained end to end, "
           "4 epochs of data in every scenario, 8 for `regimes` (federated: the rounds that match, 1 local step, "
