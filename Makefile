@@ -25,6 +25,7 @@ bench: install
 	$(BIN)/python benchmarks/streaming_latency.py
 	$(BIN)/python benchmarks/training_throughput.py
 	$(BIN)/python benchmarks/deploy_latency.py
+	$(BIN)/python benchmarks/closed_loop.py
 
 clean:
 	rm -rf $(VENV) runs .ltfed_cache

@@ -92,7 +92,7 @@ def test_the_table3_world_leaves_a_train_episode_for_each_of_exoduss_79_silos(bu
 
 
 @pytest.mark.parametrize("budget", ["small", "medium", "full", "tiny"])
-@pytest.mark.parametrize("name", ["table1", "table2", "regimes"])
+@pytest.mark.parametrize("name", ["table1", "table2", "regimes", "driving"])
 def test_every_cell_resolves_and_fits_its_topology(name, budget, tmp_path):
     runs = plan(TABLES[name], budget=budget, seeds=2, out=tmp_path)
 
@@ -161,3 +161,19 @@ def test_the_small_budget_trains_end_to_end_with_the_data_budget_of_its_epochs()
     assert small["federation.rounds"] == 0 and small["train.epochs"] == 6  # federated: the epochs' data budget
     assert "end to end" in BUDGETS["small"].note
     assert all(c.model in TRIVIAL_MODELS for c in trivial_cells("x"))
+
+
+def test_the_driving_table_drives_each_model_after_behaviour_cloning_and_after_dagger_in_both_regimes():
+    from ltfed.experiments.presets import DRIVING_TABLE
+
+    trained = [c for c in DRIVING_TABLE.cells if c.model not in TRIVIAL_MODELS]
+    assert {(c.model, c.column) for c in trained} == {(m, r) for m in ("lttd", "gru", "single_frame")
+                                                      for r in ("2 fps", "10 fps")}
+    for c in DRIVING_TABLE.cells:
+        run = resolve_cell(c, table="driving", budget="medium")
+        assert run.data.world.fps == (10.0 if c.column == "10 fps" else 2.0)
+        # at least 4 km of held-out test drives per seed in each regime
+        assert run.drive.test_episodes == (10 if c.column == "10 fps" else 3)
+        assert run.train.dagger.iterations == (2 if c.row.endswith("DAgger") else 0)
+        assert run.federation.scenario == "cll"
+    assert {"drive_ipk", "autonomy", "rmse_gt"} <= set(DRIVING_TABLE.metrics)

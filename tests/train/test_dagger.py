@@ -61,8 +61,8 @@ def test_rollouts_record_the_executed_angle_as_history_and_the_experts_command_a
     assert not recording.extras[OWN_STEERING].any()
     assert [c["source_episode"] for c in recording.conditions] == [0, 1]
 
-    alone = roll_out(model, WORLD, [0, 1], beta=0.0, label="command").recording
-    actuator = roll_out(model, WORLD, [0, 1], beta=0.0).recording  # the default label
+    alone = roll_out(model, WORLD, [0, 1], beta=0.0).recording  # the default label: the command
+    actuator = roll_out(model, WORLD, [0, 1], beta=0.0, label="actuator").recording
     np.testing.assert_array_equal(actuator.steering_rad, alone.steering_rad)  # the same drives ...
     assert alone.extras[OWN_STEERING].all()
     # each label is the expert's command at the state the stored frame was rendered at
@@ -138,6 +138,25 @@ def test_dagger_aggregates_rollouts_and_retrains_warm_keeping_the_best_validatio
     assert (float(model.steering_mean), float(model.steering_std)) == statistics  # warm: the statistics are kept
     scores = [e["val_drive_interventions_per_km"] for e in logged]
     assert scores[summary["dagger_best_iteration"]] == min(scores)
+
+
+@pytest.mark.parametrize("relabel_recorded", [False, True])
+def test_recorded_frames_keep_their_steering_as_label_unless_relabelled_by_the_command(relabel_recorded):
+    world = generate_world(WORLD, workers=1)
+    train = world.select_episodes([0, 1])
+    config = TrainConfig(dagger=DaggerConfig(iterations=1, label="command", relabel_recorded=relabel_recorded))
+    aggregates = []
+    dagger(tiny_model(), train, None, WORLD, config, retrain=lambda m, rec, val, cfg: aggregates.append(rec))
+
+    labels = aggregates[0].extras[LABEL]
+    recorded = train.extras["driver_command_rad"] if relabel_recorded else train.steering_rad
+    np.testing.assert_array_equal(labels[:train.n_frames], recorded)
+    assert not aggregates[0].extras[OWN_STEERING][:train.n_frames].any()
+    # the rolled-out frames are labelled by the expert, not by the angle the model executed there
+    own = aggregates[0].extras[OWN_STEERING][train.n_frames:]
+    assert own.any()
+    executed = aggregates[0].steering_rad[train.n_frames:]
+    assert not np.allclose(labels[train.n_frames:][own], executed[own])
 
 
 def test_bad_dagger_settings_are_refused_naming_the_field():

@@ -242,10 +242,10 @@ REGIME_TABLE = Table(
 
 # ------------------------------------------------------------------------- driving: behaviour cloning against DAgger
 
-# DAgger where the world's expert can label any state: 2 iterations (beta 0.5, then 0.25) of rollouts in half
-# the training episodes, each followed by one epoch on the aggregate (`ltfed.train.dagger.DaggerConfig`)
-DAGGER_RECIPE = {"train.dagger.iterations": 2, "train.dagger.episodes_per_iteration": 16,
-                 "train.dagger.epochs_per_iteration": 1}
+# DAgger where the world's expert can label any state: 2 iterations (beta 0.5, then 0.25) of rollouts in every
+# training episode, each followed by 2 epochs on the aggregate (`ltfed.train.dagger.DaggerConfig`)
+DAGGER_RECIPE = {"train.dagger.iterations": 2, "train.dagger.episodes_per_iteration": 0,
+                 "train.dagger.epochs_per_iteration": 2}
 DRIVING_RECIPES = (("behaviour cloning", {}), ("DAgger", DAGGER_RECIPE))
 DRIVING_MODELS = (("LTTD (ours)", "lttd"), ("GRU (temporal)", "gru"), ("Single-frame CNN", "single_frame"))
 # 10 fps episodes cover a fifth of the road a 2 fps one does: drive more of them for the same distance
@@ -267,8 +267,8 @@ DRIVING_TABLE = Table(
              "intervention is the car more than half a lane from the lane centre, then it is put back. Behaviour "
              "cloning trains on the recorded driver's frames only; DAgger (`train.dagger.*`) then rolls the model "
              "out in the training episodes, mixed with the world's expert, labels every visited state with the "
-             "expert's command, and retrains on the aggregate. Offline RMSE is given beside the drives: it does not "
-             "predict them."),
+             "expert's command (the recorded frames keep their recorded steering), and retrains on the aggregate. "
+             "Offline RMSE is given beside the drives: it does not predict them."),
 )
 
 TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE, DRIVING_TABLE)}

@@ -15,13 +15,15 @@ What the rollouts record, per frame: the rendered frame, the executed angle as t
 read as history (the model's own where it drove, marked by `OWN_STEERING`: the provenance bit), and the
 expert's label (`LABEL`). Each drive between two interventions is an episode of its own (the
 history is cleared at a reset, as when the car drives). Choices, named:
-* the label (`label`): "actuator", the angle the recorded driver's wheels would show at the visited state had
-  its noise-free command driven them along this drive (`WorldEnv`'s `expert_actuator_rad`: the command through
-  the episode's actuator lag). That is what the recorded steering means, so the recorded frames keep their
-  labels and the model still predicts what a recording measures; or "command", the pure-pursuit command
-  itself, with the recorded frames relabelled by the command the world records for them (`driver_command_rad`):
-  one target the car can follow without lag, further from the recorded steering (README "How the models drive"
-  measures both);
+* the label (`label`): "command", the expert's pure-pursuit command at the visited state (`WorldEnv`'s
+  `expert_action_rad`), which the car executes without lag, as it executes the model's angle; or "actuator",
+  the angle the recorded driver's wheels would show there had its noise-free command driven them along this
+  drive (`expert_actuator_rad`: the command through the episode's actuator lag), which is what the recorded
+  steering means but lags the state: a model taught it steers late and, executed directly, weaves (README "How
+  the models drive" measures both). The recorded frames keep their recorded steering as label
+  (`relabel_recorded = False`: a model that reads its history's provenance bits then still predicts what a
+  recording measures where its history is recorded), or are relabelled with the command the world records for
+  them (`driver_command_rad`);
 * rollouts start perturbed (`start_offset_m`, `start_heading_rad`: about twice the recorded spread), and
   the expert's executed steps may carry DART's noise (`expert_noise_rad`; the label stays clean);
 * each iteration's model is scored by how it drives the validation episodes (interventions per km, from the
@@ -69,7 +71,12 @@ class DaggerConfig:
     # what the expert labels a visited state with (module docstring): "actuator" (the noise-free recorded driver's
     # wheel angle there, the recorded steering's meaning: recorded frames keep their label) | "command" (its
     # pure-pursuit command: recorded frames are relabelled with the command the world records for them)
-    label: str = "actuator"
+    label: str = "command"
+    # label "command": whether the recorded frames are relabelled with the command the world records for them
+    # (True) or keep their recorded steering (False: a model that reads its history's provenance bits then
+    # still predicts what a recording measures where the history is recorded, and steers by the command where
+    # the history is its own)
+    relabel_recorded: bool = False
     parallel_episodes: int = 16  # cars driven at once (one batched model step for all of them)
     select: str = "best_drive"  # which iteration's weights to keep: the best validation drive | the last
 
@@ -162,7 +169,7 @@ class Rollouts:
 def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, beta: float = 0.0,
              expert_noise_rad: float = 0.0, start_offset_m: float = 0.0, start_heading_rad: float = 0.0,
              rng: np.random.Generator | None = None, parallel: int = 16, keep: bool = True, keep_frames: int = 0,
-             departure_offset_m: float | None = None, iteration: int = 0, label: str = "actuator",
+             departure_offset_m: float | None = None, iteration: int = 0, label: str = "command",
              name: str = "rollouts") -> Rollouts:
     """Drive `episodes` of `world` with the mixture of the expert (probability `beta` per step, its command plus
     N(0, expert_noise_rad²)) and `model`, `parallel` cars at once. keep: return the visited frames as a
@@ -271,7 +278,7 @@ def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRec
     rng = np.random.default_rng([config.seed, 2011])
     episodes = train.episode_ids().tolist()
     val_episodes = validation.episode_ids().tolist() if validation is not None else []
-    parts = [with_labels(train, settings.label)]
+    parts = [with_labels(train, settings.label if settings.relabel_recorded else "actuator")]
 
     def validation_drive() -> float:
         if not val_episodes:
