@@ -123,7 +123,9 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
     started = time.perf_counter()
     extra: dict[str, Any] = {"scenario": run.federation.scenario}
     if run.federation.scenario == "cll" or model.fitted_in_closed_form:
-        result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label)
+        drive_score = validation_drive_score(run, splits)
+        result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label,
+                             drive_score=drive_score)
         extra.update(best_epoch=result.best_epoch, epochs_run=len(result.history))
         if model.fitted_in_closed_form:
             # least squares needs only the silos' summed X^T X and X^T y: the same fit in every scenario
@@ -131,21 +133,16 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         elif run.train.dagger.iterations > 0:
             from ltfed.train.dagger import dagger
 
-            check_dagger_data(run)
-
             def retrain(m, recording, validation, config):
                 train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
-                            warm=True)
+                            warm=True, drive_score=drive_score)
 
             extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain, log=log,
                                 label=label))
     else:
         from ltfed.federated.run import train_federated  # imports the whole federated layer: only when used
 
-        if run.train.dagger.iterations > 0:
-            raise ConfigError(f"train.dagger.iterations = {run.train.dagger.iterations}: DAgger trains centrally "
-                              f"(--scenario cll) for now; a federated run ({run.federation.scenario}) cannot use it")
-
+        check_closed_loop_training(run)  # every transport's entry comes here
         state_path = federation_state_path(run_dir, label)
         distributed = run.federation.transport.kind == "distributed"  # its ranks' states: `rank_states_dir`
 
@@ -202,12 +199,38 @@ def test_drive(model: SteeringModel, run: RunConfig, splits: Splits) -> dict[str
             "spread": spread([log.summary() for log in logs])}
 
 
-def check_dagger_data(run: RunConfig) -> None:
-    """DAgger needs an expert that can label any state: the embedded world, split by whole episodes."""
+def check_closed_loop_training(run: RunConfig) -> None:
+    """ConfigError (one line, before any work) where a run asks for training that drives and cannot have it:
+    DAgger needs an expert that labels any state, selection by validation drives a world to drive in (the
+    embedded world, split by whole episodes), and both train centrally for now."""
+    asks = [f"train.dagger.iterations = {run.train.dagger.iterations}"] if run.train.dagger.iterations > 0 else []
+    if run.train.model_selection == "best_drive":
+        asks.append("train.model_selection = best_drive")
+    if not asks:
+        return
     if not drives_in_world(run):
-        raise ConfigError(f"train.dagger.iterations = {run.train.dagger.iterations} needs the embedded world with "
-                          f"data.windowing = sequence (an expert that names the right command at any state); "
-                          f"this run reads {run.data.source!r} with windowing {run.data.windowing!r}")
+        raise ConfigError(f"{' and '.join(asks)}: training that drives needs the embedded world with data.windowing = sequence (a world "
+                          f"to drive in, with an expert that names the right command at any state); this run "
+                          f"reads {run.data.source!r} with windowing {run.data.windowing!r}")
+    if run.federation.scenario != "cll":
+        raise ConfigError(f"{' and '.join(asks)}: closed-loop training runs centrally (--scenario cll) for now; "
+                          f"a federated run ({run.federation.scenario}) cannot use it")
+
+
+def validation_drive_score(run: RunConfig, splits: Splits):
+    """Where `run.train.model_selection` is "best_drive": a function of a model giving its interventions per km
+    driving the validation episodes by itself, all at once; else None."""
+    if run.train.model_selection != "best_drive" or splits.val is None:
+        return None
+    from ltfed.train.dagger import roll_out
+
+    episodes = splits.val.episode_ids().tolist()
+
+    def score(model: SteeringModel) -> float:
+        return roll_out(model, run.data.world, episodes, keep=False, parallel=len(episodes),
+                        departure_offset_m=run.drive.departure_offset_m).interventions_per_km
+
+    return score
 
 
 def federation_state_path(run_dir: Path, label: str) -> Path:
@@ -399,7 +422,8 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, existing:
     (`ltfed.runfolder`) and nothing in it is written before the data has loaded."""
     started = time.perf_counter()
     run_dir = Path(run.out_dir) / run.name
-    check_fits(run)  # before the folder is locked: a run that cannot work touches nothing
+    check_closed_loop_training(run)  # before the folder is locked: a run that cannot work touches nothing
+    check_fits(run)
     with RunFolder.open(run_dir, command=command, mode=existing) as folder:
         resume = existing == "resume" and folder.holds_run
         if resume:

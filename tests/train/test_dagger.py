@@ -166,3 +166,20 @@ def test_bad_dagger_settings_are_refused_naming_the_field():
         DaggerConfig(label="oracle")
     with pytest.raises(ConfigError, match="train.dagger.iterations"):
         DaggerConfig(iterations=-1)
+
+
+@pytest.mark.parametrize("sets, says", [
+    (["--scenario", "dfl", "--set", "train.dagger.iterations=1"], "runs centrally"),
+    (["--scenario", "dfl", "--set", "train.model_selection=best_drive"], "runs centrally"),
+    (["--scenario", "cll", "--set", "train.dagger.iterations=1", "--set", "data.windowing=reference"],
+     "needs the embedded world"),
+])
+def test_training_that_drives_is_refused_where_it_cannot_before_any_folder_is_made(tmp_path, capsys, sets, says):
+    from tiny import TINY_MODEL, TINY_WORLD, run_cli
+
+    code, _ = run_cli("train", *sets, *TINY_WORLD, *TINY_MODEL, "--models", "lttd", "--out", str(tmp_path / "runs"),
+                      "--set", f"data.cache_dir={tmp_path}/cache", "--no-progress")
+
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and says in err[0], err
+    assert not (tmp_path / "runs").exists()

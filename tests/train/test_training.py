@@ -417,6 +417,30 @@ def test_early_stopping_and_selection_follow_the_validation_score(model_factory,
     assert all("val_closed_loop_rmse" in entry for entry in result.history)
 
 
+def test_best_drive_keeps_the_epoch_that_drives_best_breaking_ties_by_the_validation_score(model_factory, task,
+                                                                                              monkeypatch):
+    seen = _scripted_validation(monkeypatch, [0.1, 0.5, 0.4, 0.2, 0.3])
+    drives = iter([4.0, 0.0, 0.0, 1.0, 0.0])  # interventions per km of epochs 1..5
+    model = model_factory("lttd")
+    config = TrainConfig(epochs=5, patience=5, model_selection="best_drive", **FAST)
+
+    result = train_model(model, task.train, task.val, config, progress=False, drive_score=lambda m: next(drives))
+
+    # epoch 1 has the lowest RMSE but drives worst; of the epochs that never leave the lane, 5 has the lowest RMSE
+    assert result.best_epoch == 5
+    assert [e["val_drive_interventions_per_km"] for e in result.history] == [4.0, 0.0, 0.0, 1.0, 0.0]
+    final = _state(model)
+    assert all(torch.equal(final[k], seen[4][k]) for k in final)
+
+
+def test_best_drive_without_a_world_to_drive_in_is_refused(model_factory, task):
+    with pytest.raises(ConfigError, match="train.model_selection = best_drive"):
+        train_model(model_factory("lttd"), task.train, task.val, TrainConfig(model_selection="best_drive"),
+                    progress=False)
+    with pytest.raises(ConfigError, match="train.model_selection"):
+        TrainConfig(model_selection="fastest")
+
+
 @pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
 def test_a_bad_rollout_fraction_is_refused_naming_the_field(value):
     from ltfed.errors import ConfigError

@@ -22,7 +22,7 @@ from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
 from ltfed.checks import check_at_least, check_between, check_choice, check_positive
 from ltfed.devices import (COMPILE_MODES, CPU_HEAPS, PRECISIONS, autocast, check_device_name, compiled,
                            configure_cpu_heap, resolve_device, resolve_precision)
-from ltfed.errors import DataError, TrainingDiverged
+from ltfed.errors import ConfigError, DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
 from ltfed.train.dagger import DaggerConfig
 from ltfed.train.evaluate import evaluate
@@ -30,6 +30,7 @@ from ltfed.train.evaluate import evaluate
 OPTIMIZERS = ("rmsprop", "adam", "sgd")
 SCHEDULES = ("constant", "cosine", "step")
 ROLLOUT_STARTS = ("recorded", "cold")
+MODEL_SELECTIONS = ("val_score", "best_drive")
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,11 @@ class TrainConfig:
     # default: on the 2-core VM it compiles for 30-100 s and then gives 1.1-1.5x (README "Benchmarks"), which
     # pays off only for long runs; where no compiler works, one warning and eager steps
     compile: str = "off"
+    # which epoch's weights training keeps: "val_score" (the lowest validation score: `validation_scores`) or
+    # "best_drive" (the fewest interventions per km driving the validation episodes in closed loop, ties broken
+    # by the validation score; needs a world to drive in: the embedded world, `ltfed.pipeline`). Early stopping
+    # counts epochs without improvement of the same key
+    model_selection: str = "val_score"
     # DAgger after behaviour cloning, where the data come from a world with an expert (`ltfed.train.dagger`)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
 
@@ -96,6 +102,7 @@ class TrainConfig:
         check_choice("train.precision", self.precision, PRECISIONS)
         check_choice("train.cpu_heap", self.cpu_heap, CPU_HEAPS)
         check_choice("train.compile", self.compile, COMPILE_MODES)
+        check_choice("train.model_selection", self.model_selection, MODEL_SELECTIONS)
 
 
 def make_optimizer(config: TrainConfig, parameters) -> torch.optim.Optimizer:
@@ -232,11 +239,18 @@ def check_finite_loss(loss: float, where: str, lr: float) -> None:
 
 def train_model(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None,
                 config: TrainConfig, *, progress: bool = True, log: Callable[[dict], None] | None = None,
-                label: str = "train", warm: bool = False) -> TrainResult:
+                label: str = "train", warm: bool = False,
+                drive_score: Callable[[SteeringModel], float] | None = None) -> TrainResult:
     """Train `model` in place; on return it holds the weights of the best validation epoch.
 
     warm: go on from the model's weights, steering statistics and closed-form fit as they are (DAgger's
-    retraining on a grown data set), instead of setting the statistics and the fit from `train` first."""
+    retraining on a grown data set), instead of setting the statistics and the fit from `train` first.
+    drive_score: the model's interventions per km driving the validation episodes (lower is better), which
+    `config.model_selection = "best_drive"` selects epochs by."""
+    if config.model_selection == "best_drive" and drive_score is None:
+        raise ConfigError("train.model_selection = best_drive: this training has no world to drive the validation "
+                          "episodes in (the embedded world, split by whole episodes, has one)")
+    driving = config.model_selection == "best_drive" and validation is not None
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     device = resolve_device(config.device)  # refuses a missing CUDA device before any work
@@ -262,7 +276,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
     all_runs = [epoch_runs(train, config, schedule_rng) for _ in range(config.epochs)]
     steps = [math.ceil(len(runs) / config.runs_per_batch) for runs in all_runs]
     total_steps = sum(steps)
-    best_val, best_epoch, best_state, stale = float("inf"), -1, None, 0
+    best_key, best_epoch, best_state, stale = (math.inf, math.inf), -1, None, 0
     history: list[dict] = []
     step = 0
     for epoch in range(config.epochs):
@@ -287,13 +301,16 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
                 bar.set_postfix(loss=f"{np.mean(losses[-10:]):.4f}")
         scores = (validation_scores(model, validation, config) if validation is not None
                   else {"val_rmse": float("nan"), "val_score": float("nan")})
+        if driving:
+            scores["val_drive_interventions_per_km"] = float(drive_score(model))
+        key = (scores.get("val_drive_interventions_per_km", 0.0), scores["val_score"])
         entry = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), **scores,
                  "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - epoch_start}
         history.append(entry)
         if log:
             log(entry)
-        if validation is None or scores["val_score"] < best_val:
-            best_val, best_epoch, stale = scores["val_score"], epoch + 1, 0
+        if validation is None or key < best_key:
+            best_key, best_epoch, stale = key, epoch + 1, 0
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             stale += 1
