@@ -102,6 +102,20 @@ def test_a_cell_recorded_before_a_default_changed_is_matched_on_what_it_ran(tmp_
         finished_summary(CellRun(today.cell, today.seed, today.run))
 
 
+def test_a_cell_recorded_before_a_key_existed_is_matched_with_todays_default_for_it(tmp_path):
+    """A key added since a cell ran, with no stored default (`STORED_DEFAULTS`), means what today's default
+    means: the cell is still the same run."""
+    run = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path)[0]
+    run.run_dir.mkdir(parents=True)
+    record_cell(run, "table2")
+    cell_file = run.run_dir / "cell.json"
+    stored = json.loads(cell_file.read_text())
+    del stored["config"]["train"]["model_selection"]
+    cell_file.write_text(json.dumps(stored))
+
+    assert finished_summary(run) is None  # matched, unfinished
+
+
 def test_decomposition_rows_are_lttds_parameter_report():
     rows = decomposition_rows(sweep=[(32, 1024, 256), (8, 128, 64)])
 

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ltfed.config import differences, load_config, to_dict, upgrade_stored
+from ltfed.config import differences, from_dict, load_config, to_dict, upgrade_stored
 from ltfed.errors import ConfigError
 from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, METHODS, METRICS, Cell,
                                        Table, budget_overrides)
@@ -146,8 +146,10 @@ def finished_summary(cell_run: CellRun) -> dict[str, Any] | None:
     run_dir = cell_run.run_dir
     cell_path = run_dir / CELL_FILE
     if cell_path.is_file():
-        stored = upgrade_stored(RunConfig, json.loads(cell_path.read_text())["config"])
-        diff = differences(stored, json.loads(json.dumps(_comparable(cell_run.run))))
+        # in today's terms: a key the cell predates reads as the default it had (`upgrade_stored`), else today's
+        recorded = json.loads(cell_path.read_text())["config"]
+        stored = _comparable(from_dict(RunConfig, upgrade_stored(RunConfig, recorded)))
+        diff = differences(json.loads(json.dumps(stored)), json.loads(json.dumps(_comparable(cell_run.run))))
         if diff:
             raise ConfigError(f"{run_dir} was run with another config ({diff[0]}); pass --out to write the "
                               f"experiment elsewhere, or delete that folder to re-run it")
