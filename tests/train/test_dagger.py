@@ -159,11 +159,29 @@ def test_recorded_frames_keep_their_steering_as_label_unless_relabelled_by_the_c
     assert not np.allclose(labels[train.n_frames:][own], executed[own])
 
 
+def test_rolled_out_frames_weigh_rollout_weight_in_the_loss_and_recorded_frames_one():
+    from ltfed.data.windows import WEIGHT
+
+    world = generate_world(WORLD, workers=1)
+    train = world.select_episodes([0, 1])
+    aggregates = []
+    for rollout_weight in (1.0, 0.25):
+        config = TrainConfig(dagger=DaggerConfig(iterations=1, rollout_weight=rollout_weight))
+        dagger(tiny_model(), train, None, WORLD, config, retrain=lambda m, rec, val, cfg: aggregates.append(rec))
+
+    assert WEIGHT not in aggregates[0].extras  # equal weights: no weights at all
+    weights = aggregates[1].extras[WEIGHT]
+    assert (weights[:train.n_frames] == 1.0).all() and (weights[train.n_frames:] == 0.25).all()
+    assert len(weights) > train.n_frames
+
+
 def test_bad_dagger_settings_are_refused_naming_the_field():
     with pytest.raises(ConfigError, match="train.dagger.beta_decay"):
         DaggerConfig(beta_decay=1.5)
     with pytest.raises(ConfigError, match="train.dagger.label"):
         DaggerConfig(label="oracle")
+    with pytest.raises(ConfigError, match="train.dagger.rollout_weight"):
+        DaggerConfig(rollout_weight=0.0)
     with pytest.raises(ConfigError, match="train.dagger.iterations"):
         DaggerConfig(iterations=-1)
 

@@ -441,6 +441,28 @@ def test_best_drive_without_a_world_to_drive_in_is_refused(model_factory, task):
         TrainConfig(model_selection="fastest")
 
 
+def test_per_frame_weights_make_the_loss_their_weighted_mean(model_factory, recording_factory):
+    from ltfed.data.recording import DrivingRecording
+    from ltfed.data.windows import WEIGHT, load_runs, tile_runs
+
+    model = model_factory("lttd")
+    plain = recording_factory([12, 10], seed=3)
+    weights = np.where(np.arange(plain.n_frames) % 3 == 0, 0.0, 2.5).astype(np.float32)
+    heavy = DrivingRecording(plain.frames, plain.steering_rad, plain.episode, plain.conditions,
+                             extras={**plain.extras, WEIGHT: weights})
+    runs = tile_runs(plain, targets_per_run=4)
+    batch = load_runs(plain, runs, history_len=model.history_len, targets_per_run=4)
+    weighted_batch = load_runs(heavy, runs, history_len=model.history_len, targets_per_run=4)
+
+    with torch.no_grad():
+        error = (model.standardise(model.forward_batch(batch)) - model.standardise(batch.targets)).pow(2)
+        valid = batch.target_valid
+        w = weighted_batch.weights[:, model.history_len:] * valid
+        assert loop.masked_mse(model, batch).item() == pytest.approx((error * valid).sum().item() / valid.sum().item())
+        assert loop.masked_mse(model, weighted_batch).item() == pytest.approx((error * w).sum().item() / w.sum().item())
+        assert loop.masked_mse(model, weighted_batch).item() != pytest.approx(loop.masked_mse(model, batch).item())
+
+
 @pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
 def test_a_bad_rollout_fraction_is_refused_naming_the_field(value):
     from ltfed.errors import ConfigError

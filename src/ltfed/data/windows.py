@@ -35,6 +35,9 @@ LABEL = "label_rad"
 # extras key: (n_frames,) bool, the frames whose recorded steering is the model's own executed angle (a rollout
 # of the model) rather than a driver's: read as history, these slots carry the provenance bit `own`
 OWN_STEERING = "own_steering"
+# extras key: (n_frames,) float32 >= 0, each frame's weight as a training target (1 where the key is absent):
+# DAgger's rolled-out frames against the recorded ones (`ltfed.train.dagger.DaggerConfig.rollout_weight`)
+WEIGHT = "loss_weight"
 
 
 @dataclass
@@ -59,6 +62,8 @@ class RunBatch:
     labels: Tensor | None = None
     # (runs, length) bool: positions whose steering is the model's own executed angle (`OWN_STEERING`)
     own: Tensor | None = None
+    # (runs, length) float: each position's weight as a target where the recording has one (`WEIGHT`), else None
+    weights: Tensor | None = None
 
     def start_cold(self, runs: Tensor) -> None:
         """Mask the leading `history_len` positions of the selected runs (runs,) bool, frames and steering, so
@@ -75,7 +80,7 @@ class RunBatch:
             return self
         return dataclasses.replace(self, **{name: to_device(getattr(self, name), device) for name in
                                             ("images", "steering_rad", "valid", "tokens", "target_mask", "rollout",
-                                             "labels", "own")})
+                                             "labels", "own", "weights")})
 
     @property
     def target_valid(self) -> Tensor:
@@ -151,6 +156,9 @@ def load_runs(recording: DrivingRecording, runs: np.ndarray, *, history_len: int
         labels = np.where(valid, recording.extras[LABEL][safe], 0.0).astype(np.float32)
     if OWN_STEERING in recording.extras:
         own = torch.from_numpy(valid & np.asarray(recording.extras[OWN_STEERING], dtype=bool)[safe])
+    weights = None
+    if WEIGHT in recording.extras:
+        weights = torch.from_numpy(np.where(valid, recording.extras[WEIGHT][safe], 0.0).astype(np.float32))
     images = tokens = None
     if features is not None and with_images:
         if (flip is not None and flip.any()) or (shift_px is not None and np.any(shift_px)):
@@ -171,7 +179,7 @@ def load_runs(recording: DrivingRecording, runs: np.ndarray, *, history_len: int
         for run in np.flatnonzero(np.any(shift_px != 0, axis=1)):
             images[run] = _shift(images[run], int(shift_px[run, 0]), int(shift_px[run, 1]))
     return RunBatch(images, torch.from_numpy(steering), torch.from_numpy(valid), history_len, tokens, selected,
-                    labels=None if labels is None else torch.from_numpy(labels), own=own)
+                    labels=None if labels is None else torch.from_numpy(labels), own=own, weights=weights)
 
 
 def _shift(images: Tensor, dy: int, dx: int) -> Tensor:

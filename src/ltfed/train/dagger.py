@@ -45,7 +45,7 @@ from ltfed.checks import check_at_least, check_between, check_choice
 from ltfed.contract import frames_to_tensor
 from ltfed.data.drives import DriveLog, drive_summary
 from ltfed.data.recording import DrivingRecording, concatenate
-from ltfed.data.windows import LABEL, OWN_STEERING
+from ltfed.data.windows import LABEL, OWN_STEERING, WEIGHT
 from ltfed.data.world import WorldConfig
 from ltfed.data.world_env import WorldEnv
 from ltfed.devices import model_device
@@ -77,6 +77,9 @@ class DaggerConfig:
     # still predicts what a recording measures where the history is recorded, and steers by the command where
     # the history is its own)
     relabel_recorded: bool = False
+    # the loss weight of each rolled-out frame, a recorded frame weighing 1 (`ltfed.data.windows.WEIGHT`): below 1
+    # the recorded frames keep more of the loss than their share of the aggregate
+    rollout_weight: float = 1.0
     parallel_episodes: int = 16  # cars driven at once (one batched model step for all of them)
     select: str = "best_drive"  # which iteration's weights to keep: the best validation drive | the last
 
@@ -89,6 +92,7 @@ class DaggerConfig:
         for name in ("epochs_per_iteration", "parallel_episodes"):
             check_at_least(f"train.dagger.{name}", getattr(self, name), 1)
         check_between("train.dagger.beta_decay", self.beta_decay, 0, 1, include_high=True)
+        check_between("train.dagger.rollout_weight", self.rollout_weight, 0, math.inf, include_low=False)
         for name in ("expert_noise_rad", "start_offset_m", "start_heading_rad"):
             check_between(f"train.dagger.{name}", getattr(self, name), 0, math.inf)
         check_choice("train.dagger.label", self.label, LABELS)
@@ -268,6 +272,16 @@ def with_labels(recording: DrivingRecording, label: str) -> DrivingRecording:
                             conditions=recording.conditions, extras=extras, name=recording.name)
 
 
+def weighted(recording: DrivingRecording, weight: float, rollout_weight: float) -> DrivingRecording:
+    """`recording` with every frame's loss weight `weight` (`WEIGHT`), where DAgger weighs rollouts other than
+    recorded frames (`rollout_weight` != 1); else `recording` itself, unweighted."""
+    if rollout_weight == 1.0:
+        return recording
+    extras = {**recording.extras, WEIGHT: np.full(recording.n_frames, weight, dtype=np.float32)}
+    return DrivingRecording(frames=recording.frames, steering_rad=recording.steering_rad, episode=recording.episode,
+                            conditions=recording.conditions, extras=extras, name=recording.name)
+
+
 def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None, world: WorldConfig,
            config, *, retrain: Callable, log: Callable[[dict], None] | None = None, label: str = "dagger") -> dict[str, Any]:
     """`config.dagger.iterations` of DAgger on `model` (behaviour-cloned already), in place; `train` and
@@ -278,7 +292,8 @@ def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRec
     rng = np.random.default_rng([config.seed, 2011])
     episodes = train.episode_ids().tolist()
     val_episodes = validation.episode_ids().tolist() if validation is not None else []
-    parts = [with_labels(train, settings.label if settings.relabel_recorded else "actuator")]
+    parts = [weighted(with_labels(train, settings.label if settings.relabel_recorded else "actuator"), 1.0,
+                      settings.rollout_weight)]
 
     def validation_drive() -> float:
         if not val_episodes:
@@ -301,7 +316,7 @@ def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRec
                             rng=rng, parallel=settings.parallel_episodes, iteration=iteration, label=settings.label,
                             name=f"{label} rollouts {iteration}")
         if rollouts.recording is not None:
-            parts.append(rollouts.recording)
+            parts.append(weighted(rollouts.recording, settings.rollout_weight, settings.rollout_weight))
         aggregate = concatenate(parts, name=f"{train.name} + DAgger {iteration}")
         retrain(model, aggregate, validation,
                 replace(config, epochs=settings.epochs_per_iteration, seed=config.seed + iteration))

@@ -137,9 +137,13 @@ def gradient_step(optimizer: torch.optim.Optimizer, objective: torch.Tensor, par
 
 def masked_mse(model: SteeringModel, batch: RunBatch) -> torch.Tensor:
     """MSE of standardised steering over the batch's target positions that count (`target_valid`:
-    real frames, and selected by the batch's `target_mask` when it has one)."""
+    real frames, and selected by the batch's `target_mask` when it has one); where the batch carries per-frame
+    weights (`RunBatch.weights`), the weighted mean."""
     pred = model.forward_batch(batch).float()  # bfloat16 under autocast: the loss is always fp32
     error = (model.standardise(pred) - model.standardise(batch.targets)) * batch.target_valid
+    if batch.weights is not None:
+        weights = batch.weights[:, batch.history_len:] * batch.target_valid
+        return (error.pow(2) * weights).sum() / weights.sum().clamp(min=1e-12)
     return error.pow(2).sum() / batch.target_valid.sum().clamp(min=1)
 
 
