@@ -209,7 +209,8 @@ def check_closed_loop_training(run: RunConfig) -> None:
     if not asks:
         return
     if not drives_in_world(run):
-        raise ConfigError(f"{' and '.join(asks)}: training that drives needs the embedded world with data.windowing = sequence (a world "
+        raise ConfigError(f"{' and '.join(asks)}: training that drives needs the embedded world with "
+                          f"data.windowing = sequence (a world "
                           f"to drive in, with an expert that names the right command at any state); this run "
                           f"reads {run.data.source!r} with windowing {run.data.windowing!r}")
     if run.federation.scenario != "cll":

@@ -93,7 +93,8 @@ class DriveTestConfig:
     each model drives the first `test_episodes` test episodes from the recorded start, by itself."""
 
     test_episodes: int = 3  # 0: no test drives
-    departure_offset_m: float | None = None  # an intervention is the car this far from the lane centre (None: half a lane)
+    # an intervention is the car this far from the lane centre (None: half a lane)
+    departure_offset_m: float | None = None
 
     # a stored run config without this section (older ltfed) drove no test episodes
     STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"test_episodes": 0, "departure_offset_m": None}

@@ -108,7 +108,8 @@ class WorldEnv(gymnasium.Env):
         if "episode" in options:
             episode = int(options["episode"])
             if not 0 <= episode < self.world.n_episodes:
-                raise ConfigError(f"WorldEnv.reset: episode {episode} is not in the world's 0..{self.world.n_episodes - 1}")
+                raise ConfigError(f"WorldEnv.reset: episode {episode} is not in the world's "
+                                  f"0..{self.world.n_episodes - 1}")
         else:
             episode = self.episodes[int(self.np_random.integers(len(self.episodes)))]
         # a fresh scene: every driver of an episode sees the same camera jitter and sensor noise streams

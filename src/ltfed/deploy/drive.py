@@ -129,7 +129,8 @@ def drive_table(report: dict[str, Any]) -> str:
         between = r["mean_distance_between_interventions_m"]
         between = f"{between / 1000:.2f}" if between is not None else f"> {r['km']:.2f}"
         lines.append(f"| {name} | {r['km']:.2f} | {r['interventions']} | {cell('interventions_per_km', '.2f')} | "
-                     f"{between} | {cell('autonomy_pct', '.1f')} | {cell('completion_before_first_intervention', '.2f')} "
+                     f"{between} | {cell('autonomy_pct', '.1f')} | "
+                     f"{cell('completion_before_first_intervention', '.2f')} "
                      f"| {cell('mean_abs_offset_m', '.3f')} | {cell('max_abs_offset_m', '.2f')} | "
                      f"{cell('mean_abs_heading_error_rad', '.2f', 180 / math.pi)} | "
                      f"{cell('steering_jerk_rad_s2', '.2f')} | {r['steering_rmse_vs_pursuit_rad']:.4f} |")

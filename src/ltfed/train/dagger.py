@@ -283,7 +283,8 @@ def weighted(recording: DrivingRecording, weight: float, rollout_weight: float) 
 
 
 def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None, world: WorldConfig,
-           config, *, retrain: Callable, log: Callable[[dict], None] | None = None, label: str = "dagger") -> dict[str, Any]:
+           config, *, retrain: Callable, log: Callable[[dict], None] | None = None,
+           label: str = "dagger") -> dict[str, Any]:
     """`config.dagger.iterations` of DAgger on `model` (behaviour-cloned already), in place; `train` and
     `validation` are recordings of `world`'s episodes (their ids are the world's). `retrain(model, recording,
     validation, train_config)` trains warm (`ltfed.train.loop.train_model(..., warm=True)`). Returns what the
@@ -298,7 +299,8 @@ def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRec
     def validation_drive() -> float:
         if not val_episodes:
             return float("nan")
-        return roll_out(model, world, val_episodes, keep=False, parallel=settings.parallel_episodes).interventions_per_km
+        drives = roll_out(model, world, val_episodes, keep=False, parallel=settings.parallel_episodes)
+        return drives.interventions_per_km
 
     best_score, best_iteration = validation_drive(), 0
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
