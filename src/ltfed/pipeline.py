@@ -327,6 +327,9 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     run_dir = Path(run_dir)
     stems = select_checkpoints(run_dir, models)
     run = read_run_config(run_dir)
+    if not models:  # the order the run trained them in, as its tables list them
+        trained = {name: i for i, name in enumerate(run.models)}
+        stems = sorted(stems, key=lambda stem: trained.get(stem.name, len(trained)))
     if run.data.source != "embedded":
         raise ConfigError(f"ltfed drive needs the embedded world: {run_dir} was trained on {run.data.source!r}, "
                           f"where no simulator can render what a model's own steering leads to")
@@ -379,8 +382,9 @@ def drive_caption(report: dict[str, Any]) -> str:
     return (f"Test episodes {report['episodes']} of the embedded world at {report['fps']:g} fps, "
             f"{speed['min']:.1f}-{speed['max']:.1f} m/s, {report['backend']} backend. An intervention is "
             f"|lateral offset| > {report['departure_offset_m']:.2f} m (then the car is put back on the lane "
-            f"centre); autonomy = 100 (1 - interventions x 6 s / elapsed s); cells with ± are mean ± std over "
-            f"the drives. Offline RMSE does not predict these numbers: rank drivers by how they drive.")
+            f"centre); autonomy = 100 (1 - interventions x 6 s / elapsed s)"
+            f"{'; cells with ± are mean ± std over the drives' if len(report['episodes']) > 1 else ''}. "
+            f"Offline RMSE does not predict these numbers: rank drivers by how they drive.")
 
 
 def results_table(rows: list[dict[str, Any]]) -> str:

@@ -149,6 +149,9 @@ def test_drive_writes_the_report_the_plot_and_an_animation_per_driver(run_dir):
         gif = (folder / f"{name}.gif").read_bytes()
         assert gif[:6] == b"GIF89a"
     assert "| lttd |" in (folder / "drive.md").read_text()
+    # the reference drivers first, then the models in the order the run trained them; one drive: no ± column
+    assert list(report["drivers"]) == ["recorded driver", "noise-free expert", "lttd", "constant"]
+    assert "±" not in (folder / "drive.md").read_text()
 
 
 @pytest.mark.slow

@@ -115,16 +115,19 @@ def drive_report(logs: dict[str, list[DriveLog]]) -> dict[str, Any]:
 
 
 def drive_table(report: dict[str, Any]) -> str:
-    """Markdown table: pooled distance and interventions; per-drive metrics as mean ± std over the drives."""
+    """Markdown table: pooled distance and interventions; per-drive metrics as mean ± std over the drives (the
+    value alone where there is one drive)."""
     lines = ["| driver | km | interventions | interventions / km | mean km between | autonomy % "
              "| completion before 1st | mean abs offset (m) | max abs offset (m) | mean abs heading (deg) "
              "| steering jerk (rad/s²) | steering RMSE vs expert (rad) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, entry in report.items():
         r, s = entry["summary"], entry.get("spread") or spread([entry["summary"]])
+        several = len(entry.get("drives", ())) > 1
 
         def cell(metric: str, fmt: str, scale: float = 1.0) -> str:
-            return f"{s[metric]['mean'] * scale:{fmt}} ± {s[metric]['std'] * scale:{fmt}}"
+            mean = f"{s[metric]['mean'] * scale:{fmt}}"
+            return f"{mean} ± {s[metric]['std'] * scale:{fmt}}" if several else mean
 
         between = r["mean_distance_between_interventions_m"]
         between = f"{between / 1000:.2f}" if between is not None else f"> {r['km']:.2f}"
