@@ -365,7 +365,7 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     write_json(folder / "drive.json", report)
     table = drive_table(report["drivers"])
     write_text(folder / "drive.md", f"# Closed-loop drives of `{run_dir.name}`\n\n{drive_caption(report)}\n\n{table}\n")
-    plot_lateral_offsets({name: (runs[0].distance_m, runs[0].lateral_offset_m, runs[0].departures_at_m)
+    plot_lateral_offsets({name: (runs[0].distance_m, runs[0].lateral_offset_m, runs[0].interventions_at_m)
                           for name, runs in logs.items()}, report["departure_offset_m"],
                          folder / "lateral_offset.png", title=f"closed-loop drive, test episode {chosen[0]}")
     if animation_frames > 0:

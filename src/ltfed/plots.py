@@ -86,7 +86,7 @@ def plot_lateral_offsets(drives: dict[str, tuple[list[float], list[float], list[
                          out: Path, title: str = "") -> None:
     """Lateral offset from the lane centre against distance, one line per driver.
 
-    drives: name -> (distance_m, lateral_offset_m, departures_at_m); limit_m: the departure threshold."""
+    drives: name -> (distance_m, lateral_offset_m, interventions_at_m); limit_m: the departure threshold."""
     fig, ax = subplots(figsize=(10, 3.5))
     for name, (distance, offset, departures) in drives.items():
         line, = ax.plot(distance, offset, label=name, lw=1.2 if name != "recorded driver" else 2.0,

@@ -59,7 +59,7 @@ def test_steering_straight_on_a_curvy_road_leaves_the_lane_and_is_put_back():
     assert summary["interventions"] >= 1 and summary["interventions_per_km"] > 0
     # every recorded frame is inside the lane: a departure is corrected before the next frame
     assert summary["max_abs_offset_m"] <= limit + 1e-9
-    assert summary["mean_distance_to_first_intervention_m"] == pytest.approx(log.departures_at_m[0])
+    assert summary["mean_distance_to_first_intervention_m"] == pytest.approx(log.interventions_at_m[0])
 
 
 def test_the_steering_angle_moves_the_car_and_a_mirrored_episode_is_driven_mirrored():
@@ -79,7 +79,7 @@ def test_a_drive_is_deterministic_and_every_model_sees_the_same_streams():
 
     assert a.lateral_offset_m == b.lateral_offset_m
     np.testing.assert_array_equal(np.stack(first.frames), np.stack(second.frames))
-    assert len(a.frames) == 5 and first.resets == 1 + len(a.departures_at_m)
+    assert len(a.frames) == 5 and first.resets == 1 + len(a.interventions_at_m)
 
 
 def test_the_recorded_driver_keeps_its_lane():
@@ -108,7 +108,7 @@ def test_the_closed_loop_metrics_follow_their_definitions():
     log = DriveLog(episode=0, dt_s=0.5, distance_m=list(np.linspace(0.0, 1000.0, 100)),
                    lateral_offset_m=[0.1] * 50 + [-0.3] * 50, heading_error_rad=[0.02] * 100,
                    steering_rad=[0.01 * (k % 2) for k in range(100)], driver_command_rad=[0.0] * 100,
-                   departures_at_m=[250.0, 600.0])
+                   interventions_at_m=[250.0, 600.0])
     summary = drive_summary([log])
 
     assert summary["interventions_per_km"] == pytest.approx(2.0)

@@ -33,7 +33,7 @@ class DriveLog:
     heading_error_rad: list[float] = field(default_factory=list)  # car heading - road heading, + left
     steering_rad: list[float] = field(default_factory=list)  # the driver's (un-mirrored) angle
     driver_command_rad: list[float] = field(default_factory=list)  # pure pursuit at the car's state
-    departures_at_m: list[float] = field(default_factory=list)  # where each intervention happened
+    interventions_at_m: list[float] = field(default_factory=list)  # where each intervention happened
     frames: list[np.ndarray] = field(default_factory=list)  # rendered frames kept for the animation
 
     def summary(self) -> dict[str, float]:
@@ -44,7 +44,7 @@ def _segments(log: DriveLog) -> list[np.ndarray]:
     """The drive's steering cut at its interventions (a new drive starts after each)."""
     steering = np.asarray(log.steering_rad, dtype=np.float64)
     distance = np.asarray(log.distance_m, dtype=np.float64)
-    cuts = np.searchsorted(distance, np.asarray(log.departures_at_m, dtype=np.float64), side="right")
+    cuts = np.searchsorted(distance, np.asarray(log.interventions_at_m, dtype=np.float64), side="right")
     return [part for part in np.split(steering, cuts) if len(part)]
 
 
@@ -56,8 +56,8 @@ def drive_summary(logs: list[DriveLog]) -> dict[str, float]:
     driven = [log for log in logs if log.distance_m]
     km = sum(log.distance_m[-1] - log.distance_m[0] for log in driven) / 1000.0
     seconds = sum(len(log.distance_m) * log.dt_s for log in driven)
-    interventions = sum(len(log.departures_at_m) for log in logs)
-    first = [(log.departures_at_m[0] if log.departures_at_m else log.distance_m[-1]) - log.distance_m[0]
+    interventions = sum(len(log.interventions_at_m) for log in logs)
+    first = [(log.interventions_at_m[0] if log.interventions_at_m else log.distance_m[-1]) - log.distance_m[0]
              for log in driven]
     completion = [f / max(log.distance_m[-1] - log.distance_m[0], 1e-9) for f, log in zip(first, driven)]
     jerks = [np.diff(part, 2) / log.dt_s**2 for log in driven if log.dt_s > 0 for part in _segments(log)

@@ -88,7 +88,7 @@ def drive_episode(predictor, world: WorldConfig, episode: int, config: DriveConf
             log.frames.append(frame)
         frame, _, terminated, truncated, info = env.step(angle)
         if info["intervention"]:  # the car is back on the lane centre: a new drive, with no history
-            log.departures_at_m.append(info["distance_m"])
+            log.interventions_at_m.append(info["distance_m"])
             predictor.reset()
         if terminated or truncated:
             return log

@@ -163,7 +163,7 @@ class Rollouts:
 
     @property
     def interventions(self) -> int:
-        return sum(len(log.departures_at_m) for log in self.logs)
+        return sum(len(log.interventions_at_m) for log in self.logs)
 
     @property
     def interventions_per_km(self) -> float:
@@ -228,7 +228,7 @@ def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, b
                 observations[r], infos[r] = obs, info
                 ended = terminated or truncated
                 if info["intervention"]:
-                    log.departures_at_m.append(info["distance_m"])
+                    log.interventions_at_m.append(info["distance_m"])
                     driver.reset(np.array([r]))
                 if (info["intervention"] or ended) and keep and drives[r]:
                     finished[r].append(_drive_recording(drives[r], envs[r], iteration))
