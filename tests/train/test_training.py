@@ -463,6 +463,25 @@ def test_per_frame_weights_make_the_loss_their_weighted_mean(model_factory, reco
         assert loop.masked_mse(model, weighted_batch).item() != pytest.approx(loop.masked_mse(model, batch).item())
 
 
+def test_history_noise_perturbs_what_a_model_reads_but_not_what_it_is_trained_towards(recording_factory):
+    from ltfed.data.windows import tile_runs
+
+    recording = recording_factory([30, 25], seed=1)
+    runs = tile_runs(recording, targets_per_run=4)
+    plain = TrainConfig(runs_per_batch=len(runs), targets_per_run=4, augment_flip=False, augment_shift_px=0)
+    noisy_config = TrainConfig(**{**plain.__dict__, "history_noise_rad": 0.05})
+
+    clean = next(loop.sample_batches(recording, runs, plain, 3, np.random.default_rng(0), with_images=False))
+    noisy = next(loop.sample_batches(recording, runs, noisy_config, 3, np.random.default_rng(0), with_images=False))
+
+    assert torch.equal(noisy.targets, clean.targets)  # the labels stay clean
+    moved = (noisy.steering_rad - clean.steering_rad)[clean.valid]
+    assert 0.03 < float(moved.std()) < 0.07  # about N(0, 0.05²) per real position
+    assert (noisy.steering_rad[~clean.valid] == 0).all()  # padding stays padding
+    with pytest.raises(ConfigError, match="train.history_noise_rad"):
+        TrainConfig(history_noise_rad=-0.01)
+
+
 @pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
 def test_a_bad_rollout_fraction_is_refused_naming_the_field(value):
     from ltfed.errors import ConfigError

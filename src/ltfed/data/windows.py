@@ -74,6 +74,13 @@ class RunBatch:
             if frames is not None:
                 frames[runs, :self.history_len] = 0.0
 
+    def perturb_history(self, noise_rad: np.ndarray) -> None:
+        """Add `noise_rad` (runs, length) radians to the steering the batch reads as history, at its real
+        positions; the targets keep the clean angles (`labels`)."""
+        if self.labels is None:
+            self.labels = self.steering_rad.clone()
+        self.steering_rad += torch.from_numpy(np.asarray(noise_rad, dtype=np.float32)) * self.valid
+
     def to(self, device: torch.device) -> "RunBatch":
         """This batch with every tensor on `device` (itself on the CPU; `ltfed.devices.to_device`)."""
         if device.type == "cpu":

@@ -61,6 +61,11 @@ class TrainConfig:
     # or "cold" (none: masked as at an episode's first frame, which is where closed-loop driving starts;
     # README "Closed-loop training, measured" compares the two)
     history_rollout_start: str = "cold"
+    # Noise on the steering history: every training run reads its previous angles plus N(0, this²) radians,
+    # per position (the targets stay clean), so a model that reads its history cannot copy it blindly and must
+    # look at the road (the copycat problem; ChauffeurNet perturbs and drops the past motion for the same
+    # reason). 0: off
+    history_noise_rad: float = 0.0
     seed: int = 0
     # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where every scenario trains,
     # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; README "train.device")
@@ -98,6 +103,7 @@ class TrainConfig:
         check_between("train.grad_clip", self.grad_clip, 0, math.inf)  # 0: no clipping
         check_between("train.history_rollout_fraction", self.history_rollout_fraction, 0, 1, include_high=True)
         check_choice("train.history_rollout_start", self.history_rollout_start, ROLLOUT_STARTS)
+        check_between("train.history_noise_rad", self.history_noise_rad, 0, math.inf)
         check_device_name("train.device", self.device)
         check_choice("train.precision", self.precision, PRECISIONS)
         check_choice("train.cpu_heap", self.cpu_heap, CPU_HEAPS)
@@ -174,6 +180,8 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
             shift = rng.integers(-config.augment_shift_px, config.augment_shift_px + 1, size=(len(chunk), 2))
         batch = load_runs(recording, chunk, history_len=history_len, targets_per_run=config.targets_per_run,
                           with_images=with_images, flip=flip, shift_px=shift, features=features, target_mask=targets)
+        if augment and config.history_noise_rad > 0:
+            batch.perturb_history(rng.standard_normal(tuple(batch.steering_rad.shape)) * config.history_noise_rad)
         if augment and config.history_rollout_fraction > 0:
             batch.rollout = torch.from_numpy(rng.random(len(chunk)) < config.history_rollout_fraction)
             if config.history_rollout_start == "cold":
