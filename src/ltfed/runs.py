@@ -39,9 +39,11 @@ class RunConfig:
             raise ConfigError(f"train.device = {self.train.device}: on torch.distributed each rank trains on its own "
                               f"GPU, cuda:LOCAL_RANK; set train.device = cuda (or auto)")
         trains_lttd = "lttd" in (self.models or (self.model.name,))
-        if trains_lttd and self.model.fusion.history_provenance and self.train.history_rollout_fraction == 0:
-            raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0: "
-                              "a model never trained on its own predictions cannot read them as its own")
+        own_predictions = self.train.history_rollout_fraction > 0 or self.train.dagger.iterations > 0
+        if trains_lttd and self.model.fusion.history_provenance and not own_predictions:
+            raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0 or "
+                              "train.dagger.iterations > 0: a model never trained on its own predictions cannot "
+                              "read them as its own")
 
 
 

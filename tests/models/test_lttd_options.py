@@ -56,13 +56,14 @@ def test_lttd_with_the_highway_starts_exactly_at_the_steering_autoregression(tin
                                    predict(ar, recording, history_mode="closed_loop"), rtol=0, atol=1e-6)
 
 
-def test_provenance_needs_closed_loop_training():
+def test_provenance_needs_training_on_the_models_own_predictions():
     from ltfed.config import load_config
     from ltfed.runs import RunConfig
 
     with pytest.raises(ConfigError, match="train.history_rollout_fraction"):
         load_config(RunConfig, None, ["model.fusion.history_provenance=true"])
     load_config(RunConfig, None, ["model.fusion.history_provenance=true", "train.history_rollout_fraction=0.5"])
+    load_config(RunConfig, None, ["model.fusion.history_provenance=true", "train.dagger.iterations=2"])  # rollouts
     load_config(RunConfig, None, ["model.fusion.history_provenance=true", "models=['gru']"])  # reads no provenance
 
 
