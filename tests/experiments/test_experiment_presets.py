@@ -175,5 +175,7 @@ def test_the_driving_table_drives_each_model_after_behaviour_cloning_and_after_d
         # at least 4 km of held-out test drives per seed in each regime
         assert run.drive.test_episodes == (10 if c.column == "10 fps" else 3)
         assert run.train.dagger.iterations == (2 if c.row.endswith("DAgger") else 0)
+        # LTTD reads its history's provenance where DAgger's rollouts teach it what its own angles are
+        assert run.model.fusion.history_provenance == (c.model == "lttd" and c.row.endswith("DAgger"))
         assert run.federation.scenario == "cll"
     assert {"drive_ipk", "autonomy", "rmse_gt"} <= set(DRIVING_TABLE.metrics)

@@ -247,16 +247,21 @@ REGIME_TABLE = Table(
 DAGGER_RECIPE = {"train.dagger.iterations": 2, "train.dagger.episodes_per_iteration": 0,
                  "train.dagger.epochs_per_iteration": 2}
 DRIVING_RECIPES = (("behaviour cloning", {}), ("DAgger", DAGGER_RECIPE))
-DRIVING_MODELS = (("LTTD (ours)", "lttd"), ("GRU (temporal)", "gru"), ("Single-frame CNN", "single_frame"))
+# (row label, model, what it sets with DAgger): LTTD reads which history angles are its own (the provenance bits
+# its rollouts record), so it can steer by the expert's command on its own history and still predict the
+# recorded steering on a recorded one; the GRU and the single-frame CNN read no provenance
+DRIVING_MODELS = (("LTTD (ours)", "lttd", {"model.fusion.history_provenance": True}), ("GRU (temporal)", "gru", {}),
+                  ("Single-frame CNN", "single_frame", {}))
 # 10 fps episodes cover a fifth of the road a 2 fps one does: drive more of them for the same distance
 DRIVING_REGIMES = (("2 fps", {"drive.test_episodes": 3}), ("10 fps", {"data.world.fps": 10.0, "drive.test_episodes": 10}))
 DRIVING_TABLE = Table(
     name="driving",
     title="How the models drive: behaviour cloning against DAgger, in both regimes of the world",
     row_header="model, training", column_header="regime",
-    cells=tuple(Cell(f"{label}, {recipe}", regime, model, "cll", {**recipe_sets, **regime_sets})
+    cells=tuple(Cell(f"{label}, {recipe}", regime, model, "cll",
+                     {**recipe_sets, **(dagger_sets if recipe_sets else {}), **regime_sets})
                 for regime, regime_sets in DRIVING_REGIMES
-                for label, model in DRIVING_MODELS
+                for label, model, dagger_sets in DRIVING_MODELS
                 for recipe, recipe_sets in DRIVING_RECIPES)
     # the steering-only baselines drive too (and show how far steering without looking gets)
     + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
@@ -267,7 +272,8 @@ DRIVING_TABLE = Table(
              "intervention is the car more than half a lane from the lane centre, then it is put back. Behaviour "
              "cloning trains on the recorded driver's frames only; DAgger (`train.dagger.*`) then rolls the model "
              "out in the training episodes, mixed with the world's expert, labels every visited state with the "
-             "expert's command (the recorded frames keep their recorded steering), and retrains on the aggregate. "
+             "expert's command (the recorded frames keep their recorded steering), and retrains on the aggregate; "
+             "with DAgger LTTD reads which of its history angles are its own (`model.fusion.history_provenance`). "
              "Offline RMSE is given beside the drives: it does not predict them."),
 )
 
