@@ -7,7 +7,7 @@ any state (the embedded world: pure pursuit at the car's actual pose, `ltfed.dat
 
     start from the behaviour-cloned model; for iteration i = 1 .. `iterations`:
       roll out, in the training episodes, the mixture that executes the expert's command with probability
-      beta_i = `beta_decay` ** i and the model's otherwise, each step (the car reset at each departure);
+      beta_i = `beta_decay` ** i and the model's otherwise, each step (the car put back at each intervention);
       label every visited state with the expert's label for that state (`label`, below);
       aggregate the new frames with all before, and retrain the model warm on the aggregate.
 
@@ -21,11 +21,13 @@ history is cleared at a reset, as when the car drives). Choices, named:
   drive (`expert_actuator_rad`: the command through the episode's actuator lag), which is what the recorded
   steering means but lags the state: a model taught it steers late and, executed directly, weaves (README "How
   the models drive" measures both). The recorded frames keep their recorded steering as label
-  (`relabel_recorded = False`: a model that reads its history's provenance bits then still predicts what a
-  recording measures where its history is recorded), or are relabelled with the command the world records for
+  (`relabel_recorded = False`: a model that reads its history's provenance bits, as LTTD does with
+  `model.fusion.history_provenance`, then still predicts what a recording measures where its history is
+  recorded), or are relabelled with the command the world records for
   them (`driver_command_rad`);
 * rollouts start perturbed (`start_offset_m`, `start_heading_rad`: about twice the recorded spread), and
   the expert's executed steps may carry DART's noise (`expert_noise_rad`; the label stays clean);
+* the rolled-out frames may weigh less than the recorded ones in the loss (`rollout_weight`);
 * each iteration's model is scored by how it drives the validation episodes (interventions per km, from the
   recorded start, the model alone), and the best iteration's weights are kept (`select = "best_drive"`;
   the behaviour-cloned model is iteration 0 and competes too).
