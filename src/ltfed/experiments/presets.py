@@ -359,9 +359,9 @@ MEDIUM = Budget(
     per_table={"regimes": {"train.epochs": 8},
                "driving": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400}},
     note=("`--budget medium` (3 seeds; the `regimes` table takes about 22 minutes on 2 CPU cores with --jobs 2): "
-          "a 30 x 240-frame world at 48x96, the demo's networks (h = 128, R = 32, d_z = 256) trained end to end, "
-          "4 epochs of data in every scenario, 8 for `regimes` (federated: the rounds that match, 1 local step, "
-          "the federated recipe's silo batch and lr)."),
+          "a 30 x 240-frame world at 48x96 (`driving`: the demo's 48 x 400), the demo's networks (h = 128, R = 32, "
+          "d_z = 256) trained end to end, 4 epochs of data in every scenario, 8 for `regimes` (federated: the "
+          "rounds that match, 1 local step, the federated recipe's silo batch and lr)."),
 )
 # a registry: a project (or the test suite, with its tiny budget) may add its own Budget under its name
 BUDGETS: dict[str, Budget] = {b.name: b for b in (SMALL, MEDIUM, FULL)}
