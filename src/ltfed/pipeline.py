@@ -190,11 +190,10 @@ def test_drive(model: SteeringModel, run: RunConfig, splits: Splits) -> dict[str
     """`model` driving the first `run.drive.test_episodes` test episodes by itself, all at once
     (`ltfed.train.dagger.roll_out`): the pooled `drive_summary` and the per-drive mean ± std."""
     from ltfed.data.drives import drive_summary, spread
-    from ltfed.train.dagger import roll_out
+    from ltfed.train.dagger import drive_alone
 
     episodes = splits.test.episode_ids()[:run.drive.test_episodes].tolist()
-    logs = roll_out(model, run.data.world, episodes, keep=False, parallel=len(episodes),
-                    departure_offset_m=run.drive.departure_offset_m).logs
+    logs = drive_alone(model, run.data.world, episodes, departure_offset_m=run.drive.departure_offset_m).logs
     return {**drive_summary(logs), "episodes": episodes,
             "spread": spread([log.summary() for log in logs])}
 
@@ -223,13 +222,13 @@ def validation_drive_score(run: RunConfig, splits: Splits):
     driving the validation episodes by itself, all at once; else None."""
     if run.train.model_selection != "best_drive" or splits.val is None:
         return None
-    from ltfed.train.dagger import roll_out
+    from ltfed.train.dagger import drive_alone
 
     episodes = splits.val.episode_ids().tolist()
 
     def score(model: SteeringModel) -> float:
-        return roll_out(model, run.data.world, episodes, keep=False, parallel=len(episodes),
-                        departure_offset_m=run.drive.departure_offset_m).interventions_per_km
+        return drive_alone(model, run.data.world, episodes,
+                           departure_offset_m=run.drive.departure_offset_m).interventions_per_km
 
     return score
 
@@ -345,11 +344,11 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
             EXPERT: [drive_episode(ExpertDriver(), world, e, config) for e in chosen]}
     for stem in stems:
         if backend == "torch":  # every episode at once, as a run's test drives (`test_drive`) drive them
-            from ltfed.train.dagger import roll_out
+            from ltfed.train.dagger import drive_alone
 
             with autocast(precision):
-                logs[stem.name] = roll_out(load_model(stem)[0], world, chosen, keep=False, parallel=len(chosen),
-                                           keep_frames=animation_frames, departure_offset_m=limit).logs
+                logs[stem.name] = drive_alone(load_model(stem)[0], world, chosen, keep_frames=animation_frames,
+                                              departure_offset_m=limit).logs
         else:  # frame by frame through the exported graph, as on the vehicle
             predictor = open_predictor(stem, backend, precision, exported)
             logs[stem.name] = [drive_episode(predictor, world, e, config) for e in chosen]

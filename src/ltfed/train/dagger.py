@@ -243,6 +243,14 @@ def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, b
     return Rollouts(recording, logs, time.perf_counter() - started)
 
 
+def drive_alone(model: SteeringModel, world: WorldConfig, episodes: list[int], *,
+                departure_offset_m: float | None = None, keep_frames: int = 0) -> Rollouts:
+    """`model` driving `episodes` of `world` by itself from the recorded starts, every car at once, nothing
+    recorded (a run's test and validation drives, `ltfed drive`)."""
+    return roll_out(model, world, episodes, keep=False, parallel=max(1, len(episodes)), keep_frames=keep_frames,
+                    departure_offset_m=departure_offset_m)
+
+
 def _drive_recording(drive: list[tuple], env: WorldEnv, iteration: int) -> DrivingRecording:
     """One drive between interventions as a one-episode recording (id 0)."""
     frames, executed, label, own = zip(*drive)
@@ -270,8 +278,7 @@ def with_labels(recording: DrivingRecording, label: str) -> DrivingRecording:
     else:
         labels = recording.steering_rad.astype(np.float32)
     extras = {**recording.extras, LABEL: labels, OWN_STEERING: np.zeros(recording.n_frames, dtype=bool)}
-    return DrivingRecording(frames=recording.frames, steering_rad=recording.steering_rad, episode=recording.episode,
-                            conditions=recording.conditions, extras=extras, name=recording.name)
+    return replace(recording, extras=extras)
 
 
 def weighted(recording: DrivingRecording, weight: float, rollout_weight: float) -> DrivingRecording:
@@ -280,8 +287,7 @@ def weighted(recording: DrivingRecording, weight: float, rollout_weight: float) 
     if rollout_weight == 1.0:
         return recording
     extras = {**recording.extras, WEIGHT: np.full(recording.n_frames, weight, dtype=np.float32)}
-    return DrivingRecording(frames=recording.frames, steering_rad=recording.steering_rad, episode=recording.episode,
-                            conditions=recording.conditions, extras=extras, name=recording.name)
+    return replace(recording, extras=extras)
 
 
 def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None, world: WorldConfig,
@@ -301,8 +307,7 @@ def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRec
     def validation_drive() -> float:
         if not val_episodes:
             return float("nan")
-        drives = roll_out(model, world, val_episodes, keep=False, parallel=settings.parallel_episodes)
-        return drives.interventions_per_km
+        return drive_alone(model, world, val_episodes).interventions_per_km
 
     best_score, best_iteration = validation_drive(), 0
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
