@@ -211,6 +211,40 @@ def test_batched_engine_equals_the_loop_with_rollouts(highway, start):
         torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-5, msg=name)
 
 
+@pytest.mark.parametrize("history_noise_rad", [0.0, 0.05])
+def test_batched_engine_equals_the_loop_with_per_frame_labels_provenance_and_weights(history_noise_rad):
+    """DAgger's aggregate (a label, a provenance bit and a loss weight per frame) trains under vmap as in the loop,
+    also where only some silos carry them, and with noise on the history (whose targets stay clean)."""
+    from dataclasses import replace
+
+    from ltfed.data.features import encode_recording
+    from ltfed.data.windows import LABEL, OWN_STEERING, WEIGHT
+
+    silos = brightness_world(3)
+    rng = np.random.default_rng(4)
+    for s in silos[:2]:  # the third silo carries none: its batches stand for label = steering, own = 0, weight 1
+        s.extras.update({LABEL: s.steering_rad + rng.normal(0, 0.05, s.n_frames).astype(np.float32),
+                         OWN_STEERING: rng.random(s.n_frames) < 0.5,
+                         WEIGHT: rng.uniform(0.2, 1.0, s.n_frames).astype(np.float32)})
+    torch.manual_seed(0)
+    template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, history_provenance=True)))
+    features = [encode_recording(template, s) for s in silos]
+    train = replace(TRAIN, history_noise_rad=history_noise_rad)
+    finals = {}
+    for engine in ("loop", "batched"):
+        fed = FederationConfig(scenario="dfl", rounds=3, local_steps=2, engine=engine)
+        finals[engine] = final_parameters(run_federation(build_copy(template), silos, None, fed, train,
+                                                         mixing=Mixing(matrix=torch.full((3, 3), 1 / 3)),
+                                                         features=features, progress=False))
+    for name in finals["loop"]:
+        torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-5, msg=name)
+    plain = final_parameters(run_federation(build_copy(template), [replace(s, extras={}) for s in silos], None,
+                                            FederationConfig(scenario="dfl", rounds=3, local_steps=2, engine="batched"),
+                                            train, mixing=Mixing(matrix=torch.full((3, 3), 1 / 3)),
+                                            features=features, progress=False))
+    assert any(not torch.allclose(plain[k], finals["batched"][k]) for k in plain)  # the extras change training
+
+
 def test_batched_engine_refuses_a_trainable_backbone():
     silos = brightness_world(2)
     with pytest.raises(ConfigError, match="frozen"):

@@ -118,17 +118,34 @@ class LoopEngine:
 
 
 class _LossOnTokens(nn.Module):
-    """forward(tokens, steering, valid, target_mask, rollout) -> the model's masked MSE: what vmap
-    differentiates per silo."""
+    """forward(tokens, steering, valid, target_mask, rollout, labels, own, weights) -> the model's masked MSE:
+    what vmap differentiates per silo. The last four are None where no silo's batch has them."""
 
     def __init__(self, model: SteeringModel) -> None:
         super().__init__()
         self.model = model
 
     def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor, target_mask: Tensor,
-                rollout: Tensor | None) -> Tensor:
+                rollout: Tensor | None, labels: Tensor | None = None, own: Tensor | None = None,
+                weights: Tensor | None = None) -> Tensor:
         return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens, target_mask,
-                                               rollout))
+                                               rollout, labels=labels, own=own, weights=weights))
+
+
+# the per-frame extras a silo's batch may carry (`RunBatch`), and what a batch without one stands for: its label is
+# its recorded steering, none of its history is the model's own, every target weighs 1
+BATCH_EXTRAS = ("labels", "own", "weights")
+
+
+def _extra_or_default(batch: RunBatch, name: str) -> Tensor:
+    value = getattr(batch, name)
+    if value is not None:
+        return value
+    if name == "labels":
+        return batch.steering_rad
+    if name == "own":
+        return torch.zeros_like(batch.valid)
+    return torch.ones_like(batch.steering_rad)
 
 
 SILOS_PER_PASS = 128  # silos in one vmap pass
@@ -167,30 +184,41 @@ class BatchedEngine:
                 self.optimizer.use_kernel(kernel)
         self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
         # train.compile: the vmapped forward and backward of every silo compiled as one (1.2-1.5x a round on 79 silos)
-        per_silo = vmap(grad_and_value(self._loss), in_dims=(0, None, 0, 0, 0, 0, 0 if self.rollout else None),
-                        randomness="different")
-        self._grad = compiled(per_silo, train.compile, self.device, "the batched engine's step")
+        self._compile = train.compile
+        self._grads: dict[tuple[bool, ...], object] = {}  # per set of extras the batches carry: its vmapped step
+
+    def _grad(self, *args: Tensor | dict | None):
+        """The vmapped gradient and loss over silos, for the optional arguments (rollout and `BATCH_EXTRAS`)
+        that are present: a None one is not mapped."""
+        present = tuple(a is not None for a in args[6:])
+        if present not in self._grads:
+            dims = (0, None, 0, 0, 0, 0) + tuple(0 if p else None for p in present)
+            per_silo = vmap(grad_and_value(self._loss), in_dims=dims, randomness="different")
+            self._grads[present] = compiled(per_silo, self._compile, self.device, "the batched engine's step")
+        return self._grads[present](*args)
 
     def _chunked_grad(self, tokens: Tensor, steering: Tensor, valid: Tensor, targets: Tensor,
-                      rollout: Tensor | None) -> tuple[dict[str, Tensor], Tensor]:
+                      *optional: Tensor | None) -> tuple[dict[str, Tensor], Tensor]:
         """Per-silo gradients and losses, `SILOS_PER_PASS` silos per vmap pass: the working set stays
-        bounded, so the cost of a round grows linearly with the number of silos."""
+        bounded, so the cost of a round grows linearly with the number of silos. optional: rollout and the
+        `BATCH_EXTRAS`, each (S, ...) or None."""
         n = steering.shape[0]
         grads, losses = [], []
         for start in range(0, n, SILOS_PER_PASS):
             part = slice(start, start + SILOS_PER_PASS)
             g, loss = self._grad({k: v[part] for k, v in self.params.items()},
                                  self.shared, tokens[part], steering[part], valid[part], targets[part],
-                                 None if rollout is None else rollout[part])
+                                 *(None if t is None else t[part] for t in optional))
             grads.append(g)
             losses.append(loss)
         if len(grads) == 1:
             return grads[0], losses[0]
         return {k: torch.cat([g[k] for g in grads]) for k in grads[0]}, torch.cat(losses)
 
-    def _loss(self, params, shared, tokens, steering, valid, targets, rollout):
+    def _loss(self, params, shared, tokens, steering, valid, targets, rollout, labels, own, weights):
         with autocast(self.precision, self.device):  # bf16: the matrix products of each silo's forward pass
-            return functional_call(self.module, {**params, **shared}, (tokens, steering, valid, targets, rollout))
+            return functional_call(self.module, {**params, **shared},
+                                   (tokens, steering, valid, targets, rollout, labels, own, weights))
 
     def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
         """`steps` steps of every (active) silo in one vmap pass each. An inactive silo's slot is
@@ -213,9 +241,11 @@ class BatchedEngine:
             steering, valid = stacked("steering_rad"), stacked("valid")
             targets = stacked("target_valid")  # honours each silo's target mask
             rollout = stacked("rollout") if self.rollout else None
+            extras = [to_device(torch.stack([_extra_or_default(b, name) for b in batches]), self.device)
+                      if any(getattr(b, name) is not None for b in batches) else None for name in BATCH_EXTRAS]
             if tokens is None:  # a model that reads no frames: vmap needs a tensor, any will do
                 tokens = torch.zeros(len(batches), 1, device=self.device)
-            grads, loss = self._chunked_grad(tokens, steering, valid, targets, rollout)
+            grads, loss = self._chunked_grad(tokens, steering, valid, targets, rollout, *extras)
             if prox is not None:
                 for k in grads:
                     grads[k] = grads[k] + prox.mu * (self.params[k] - prox.anchor[k.removeprefix("model.")])
