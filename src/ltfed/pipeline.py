@@ -159,7 +159,9 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
             simulated_ms = keep_rounds_until(read_federation_state(state_path)[0]["completed_rounds"])
         model, federated = train_federated(model, run.federation, run.train, splits, cache_dir=run.data.cache_dir,
                                            progress=progress, log=log, state_path=state_path, resume=resume_here,
-                                           simulated_ms=simulated_ms, on_start=keep_rounds_until)
+                                           simulated_ms=simulated_ms, on_start=keep_rounds_until,
+                                           world=run.data.world if run.train.dagger.iterations > 0 else None,
+                                           drive_score=validation_drive_score(run, splits))
         extra.update(federated)
     seconds = time.perf_counter() - started
     evaluations = {mode: evaluate(model, splits.test, history_mode=mode, progress=progress) for mode in HISTORY_MODES}
@@ -201,10 +203,18 @@ def test_drive(model: SteeringModel, run: RunConfig, splits: Splits) -> dict[str
 def check_closed_loop_training(run: RunConfig) -> None:
     """ConfigError (one line, before any work) where a run asks for training that drives and cannot have it:
     DAgger needs an expert that labels any state, selection by validation drives a world to drive in (the
-    embedded world, split by whole episodes), and both train centrally for now."""
+    embedded world, split by whole episodes); a federated run has both on the in-process simulator, and selects
+    its rounds by drives with `federation.monitor.model_selection` (`train.model_selection` selects CLL epochs)."""
+    fed = run.federation
+    federated = fed.scenario != "cll"
     asks = [f"train.dagger.iterations = {run.train.dagger.iterations}"] if run.train.dagger.iterations > 0 else []
     if run.train.model_selection == "best_drive":
+        if federated:
+            raise ConfigError("train.model_selection = best_drive selects CLL epochs; a federated run selects its "
+                              "rounds by validation drives with federation.monitor.model_selection = best_drive")
         asks.append("train.model_selection = best_drive")
+    if federated and fed.monitor.model_selection == "best_drive":
+        asks.append("federation.monitor.model_selection = best_drive")
     if not asks:
         return
     if not drives_in_world(run):
@@ -212,15 +222,17 @@ def check_closed_loop_training(run: RunConfig) -> None:
                           f"data.windowing = sequence (a world "
                           f"to drive in, with an expert that names the right command at any state); this run "
                           f"reads {run.data.source!r} with windowing {run.data.windowing!r}")
-    if run.federation.scenario != "cll":
-        raise ConfigError(f"{' and '.join(asks)}: closed-loop training runs centrally (--scenario cll) for now; "
-                          f"a federated run ({run.federation.scenario}) cannot use it")
+    if federated and fed.transport.kind != "simulator":
+        raise ConfigError(f"{' and '.join(asks)}: closed-loop training runs centrally or on the in-process "
+                          f"simulator (federation.transport.kind = simulator), not over {fed.transport.kind}")
 
 
 def validation_drive_score(run: RunConfig, splits: Splits):
-    """Where `run.train.model_selection` is "best_drive": a function of a model giving its interventions per km
+    """Where `run.train.model_selection` (CLL) or `run.federation.monitor.model_selection` is "best_drive": a function of a model giving its interventions per km
     driving the validation episodes by itself, all at once; else None."""
-    if run.train.model_selection != "best_drive" or splits.val is None:
+    federated = run.federation.scenario != "cll"
+    selects = run.federation.monitor.model_selection if federated else run.train.model_selection
+    if selects != "best_drive" or splits.val is None:
         return None
     from ltfed.train.dagger import drive_alone
 

@@ -187,8 +187,9 @@ def test_bad_dagger_settings_are_refused_naming_the_field():
 
 
 @pytest.mark.parametrize("sets, says", [
-    (["--scenario", "dfl", "--set", "train.dagger.iterations=1"], "runs centrally"),
-    (["--scenario", "dfl", "--set", "train.model_selection=best_drive"], "runs centrally"),
+    (["--scenario", "dfl", "--set", "train.model_selection=best_drive"], "federation.monitor.model_selection"),
+    (["--scenario", "sfl", "--set", "federation.monitor.model_selection=best_drive", "--set", "data.windowing=reference"],
+     "needs the embedded world"),
     (["--scenario", "cll", "--set", "train.dagger.iterations=1", "--set", "data.windowing=reference"],
      "needs the embedded world"),
 ])
@@ -201,3 +202,14 @@ def test_training_that_drives_is_refused_where_it_cannot_before_any_folder_is_ma
     err = capsys.readouterr().err.splitlines()
     assert code == 2 and len(err) == 1 and says in err[0], err
     assert not (tmp_path / "runs").exists()
+
+
+def test_federated_closed_loop_training_is_refused_over_torch_distributed():
+    from ltfed.config import load_config
+    from ltfed.pipeline import check_closed_loop_training
+    from ltfed.runs import RunConfig
+
+    run = load_config(RunConfig, None, ['federation.scenario="dfl"', 'federation.transport.kind="distributed"',
+                                        "train.dagger.iterations=1"])
+    with pytest.raises(ConfigError, match="in-process simulator"):
+        check_closed_loop_training(run)

@@ -40,16 +40,22 @@ def feature_cache_key(model: SteeringModel, recording: DrivingRecording) -> str:
 def encode_recording(model: SteeringModel, recording: DrivingRecording, *, batch_size: int = 256,
                      progress: bool = False) -> np.ndarray:
     """Tokens of every frame: (n_frames, n_tokens, d) float32."""
+    return encode_frames(model, recording.frames, batch_size=batch_size, progress=progress)
+
+
+def encode_frames(model: SteeringModel, frames: np.ndarray, *, batch_size: int = 256,
+                  progress: bool = False) -> np.ndarray:
+    """frames (n, height, width, 3) uint8 -> tokens (n, n_tokens, d) float32, by the frozen backbone."""
     if model.encodes_while_training:
         raise ConfigError("model.backbone.frozen must be true to cache features (a trained backbone changes them)")
     model.backbone.eval()
     device = model_device(model)
     out = None
-    for start in tqdm(range(0, recording.n_frames, batch_size), desc="encode frames", disable=not progress,
+    for start in tqdm(range(0, len(frames), batch_size), desc="encode frames", disable=not progress,
                       leave=False):
-        tokens, _ = model.encode(to_device(frames_to_tensor(recording.frames[start:start + batch_size]), device))
+        tokens, _ = model.encode(to_device(frames_to_tensor(frames[start:start + batch_size]), device))
         if out is None:
-            out = np.empty((recording.n_frames, *tokens.shape[1:]), dtype=np.float32)
+            out = np.empty((len(frames), *tokens.shape[1:]), dtype=np.float32)
         out[start:start + tokens.shape[0]] = tokens.float().cpu().numpy()
     return out if out is not None else np.zeros((0, 1, 1), dtype=np.float32)
 

@@ -19,7 +19,7 @@ LR_SCALINGS = ("auto", "none")
 TRANSPORTS = ("simulator", "distributed")
 SFL_ALGORITHMS = ("fedavg", "fedprox")
 AGGREGATIONS = ("mean", "median", "trimmed_mean")
-MODEL_SELECTIONS = ("best_val", "last")
+MODEL_SELECTIONS = ("best_val", "best_drive", "last")
 ENGINES = ("auto", "loop", "batched")
 BACKENDS = ("auto", "gloo", "nccl")
 
@@ -32,7 +32,8 @@ class MonitorConfig:
     eval_every: int = 1  # rounds between evaluations of the global model (validation and test)
     # which global model a run returns: "best_val" (the evaluated round with the lowest validation RMSE,
     # pooled over the validation episodes; in a real federation each silo scores its own and reports
-    # sums) | "last" (the final round's)
+    # sums) | "best_drive" (the fewest interventions per km driving the validation episodes of a world to
+    # drive in, the embedded world; ties by validation RMSE) | "last" (the final round's)
     model_selection: str = "best_val"
     checkpoint_every: int = 5  # rounds between resumable states (0: none)
 

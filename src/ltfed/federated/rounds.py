@@ -300,12 +300,14 @@ class RoundProtocol:
 
 class BestRound:
     """The global model of the evaluated round with the lowest validation score so far (ties: the earlier;
-    the score is `ltfed.train.loop.validation_scores`'s `val_score`, kept as `val_rmse`)."""
+    the score is `ltfed.train.loop.validation_scores`'s `val_score`, kept as `val_rmse`); under
+    `federation.monitor.model_selection = "best_drive"` the fewest interventions per km driving the
+    validation episodes (`drive`) first, ties broken by the score."""
 
     def __init__(self) -> None:
-        self.round, self.val_rmse, self.state = 0, math.inf, None
+        self.round, self.val_rmse, self.drive, self.state = 0, math.inf, math.inf, None
 
-    def offer(self, round_number: int, val_score: float, model: nn.Module) -> None:
-        if val_score < self.val_rmse:  # a NaN never wins
-            self.round, self.val_rmse = round_number, float(val_score)
+    def offer(self, round_number: int, val_score: float, model: nn.Module, drive: float = 0.0) -> None:
+        if (drive, val_score) < (self.drive, self.val_rmse):  # a NaN never wins
+            self.round, self.val_rmse, self.drive = round_number, float(val_score), float(drive)
             self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}

@@ -22,10 +22,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ltfed.data.features import load_or_encode
+from ltfed.data.features import encode_frames, load_or_encode
+from ltfed.data.recording import DrivingRecording
+from ltfed.data.world import WorldConfig
 from ltfed.devices import model_device, training_device
 from ltfed.errors import ConfigError
 from ltfed.data.splits import Splits
+from ltfed.federated.algorithms import broadcast
 from ltfed.federated.cycle_time import CycleTimeConfig, Stragglers, cycle_time_ms, silo_link_ms
 from ltfed.federated.overlays import build_overlay
 from ltfed.federated.partition import (GIVEN, partition_episodes, partition_summary, resolve_scheme,
@@ -34,7 +37,7 @@ from ltfed.federated.config import FederationConfig
 from ltfed.federated.engines import resolve_engine
 from ltfed.federated.rounds import BestRound, Mixing, read_availability_trace
 from ltfed.federated.silo import BatchStream, rounds_for_epochs, silo_train_config
-from ltfed.federated.simulator import run_federation
+from ltfed.federated.simulator import SiloStates, run_federation
 from ltfed.federated.topology import load_topology
 from ltfed.models.steering import SteeringModel
 from ltfed.train.loop import TrainConfig, gradient_step, make_optimizer, masked_mse
@@ -104,10 +107,29 @@ def rank_states_dir(state_path: Path) -> Path:
     return Path(state_path).parent / RANK_STATES_FOLDER
 
 
+class FederatedLearner:
+    """Federated DAgger's learner (`ltfed.train.dagger.Learner`): each silo rolls out its own model in its own
+    episodes (SFL: the global model every silo received; DFL: its own after the last mixing), and `phase` trains
+    the federation on, warm, each silo on its own aggregate alone; `model` is the global model (the silos'
+    average), the one scored by validation drives and kept."""
+
+    def __init__(self, model: SteeringModel, states: SiloStates, n_silos: int,
+                 phase: Callable[[list[DrivingRecording], TrainConfig], SteeringModel]) -> None:
+        self.model, self.states, self.n_silos, self.phase = model, states, n_silos, phase
+
+    def drivers(self) -> list[SteeringModel]:
+        return [self.states.silo_model(self.model, silo) for silo in range(self.n_silos)]
+
+    def retrain(self, aggregates: list[DrivingRecording], config: TrainConfig) -> None:
+        self.model.load_state_dict(self.phase(aggregates, config).state_dict())
+
+
 def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainConfig, splits: Splits, *,
                     cache_dir: str, progress: bool = True, log: Callable[[dict], None] | None = None,
                     state_path: Path | None = None, resume: bool = False, simulated_ms: float = 0.0,
-                    on_start: Callable[[int], float | None] | None = None) -> tuple[SteeringModel, dict[str, Any]]:
+                    on_start: Callable[[int], float | None] | None = None, world: WorldConfig | None = None,
+                    drive_score: Callable[[SteeringModel], float] | None = None
+                    ) -> tuple[SteeringModel, dict[str, Any]]:
     """Train `model` federated per `fed` on `splits.train` (`train`: the centralised recipe, which
     `silo_train_config` shares out); test on `splits.test`, select on `splits.val`.
 
@@ -116,7 +138,10 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     its own states in `rank_states_dir(state_path)` instead, and on_start(round) is called once the ranks
     have joined and agreed on the rounds already done (`run_dfl_rank`). simulated_ms: under a deadline, the
     simulated time of the rounds a resumed run already did (on torch.distributed: what on_start returns), so
-    that the log's `simulated_ms` goes on from it."""
+    that the log's `simulated_ms` goes on from it.
+    world: the world `splits` were rendered from, where `train.dagger.iterations` > 0 asks for DAgger after the
+    rounds (`federated_dagger`; the in-process simulator); drive_score: the validation drives that
+    `fed.monitor.model_selection = "best_drive"` selects rounds by."""
     # a GPU this machine lacks: one line, before anything else
     device = training_device(train.device, fed.transport.kind == "distributed")
     topology = load_topology(fed.topology)
@@ -194,15 +219,30 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
     else:
+        dagger_after = world is not None and train.dagger.iterations > 0
+        states = SiloStates() if dagger_after else None
         global_model = run_federation(model, silos, splits.test, fed, train,
                                       mixing=mixing,
                                       features=features, test_features=test_features, progress=progress,
                                       log=log_round, state_path=state_path, resume=resume, validation=validation,
-                                      validation_features=val_features, selection=selection, stragglers=stragglers)
+                                      validation_features=val_features, selection=selection, stragglers=stragglers,
+                                      silo_states=states, drive_score=drive_score)
+        if dagger_after:
+            if selection.state is not None:  # DAgger starts from the selected model, in every silo
+                states.stacked = broadcast(global_model.state_dict(), topology.n_nodes)
+            transport.update(federated_dagger(
+                global_model, silos, features, fed, train, world, states, validation=validation,
+                run_phase=lambda data, phase_fed, phase_train, phase_features, phase_log: run_federation(
+                    global_model, data, splits.test, phase_fed, phase_train, mixing=mixing, features=phase_features,
+                    test_features=test_features, progress=progress, log=phase_log, validation=validation,
+                    validation_features=val_features, stragglers=stragglers, silo_states=states),
+                log_round=log_round, log=log))
     chosen = selection.state is not None
-    selected = {"model_selection": "best_val" if chosen else "last",
+    selected = {"model_selection": fed.monitor.model_selection if chosen else "last",
                 "selected_round": selection.round if chosen else fed.rounds,
-                **({"selected_val_score": selection.val_rmse} if chosen else {})}
+                **({"selected_val_score": selection.val_rmse} if chosen else {}),
+                **({"selected_val_drive_interventions_per_km": selection.drive}
+                   if chosen and fed.monitor.model_selection == "best_drive" else {})}
     info = {
         "topology": topology.name, "silos": topology.n_nodes, "overlay": overlay.name, "rounds": fed.rounds,
         "local_steps": fed.local_steps, "silo_runs_per_batch": train.runs_per_batch, "silo_lr": train.lr,
@@ -212,3 +252,48 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
         **selected,
     }
     return global_model, info
+
+
+def federated_dagger(global_model: SteeringModel, silos: list[DrivingRecording], features: list[np.ndarray] | None,
+                     fed: FederationConfig, train: TrainConfig, world: WorldConfig, states: SiloStates, *,
+                     validation: DrivingRecording | None, run_phase: Callable, log_round: Callable[[dict], None],
+                     log: Callable[[dict], None] | None) -> dict[str, Any]:
+    """DAgger after the federation's rounds (`ltfed.train.dagger.dagger` over a `FederatedLearner`), in place on
+    `global_model`: in each iteration every silo rolls out its own model in its own training episodes and keeps
+    the frames it visited, labelled by the world's expert, in its own aggregate (no frame leaves its silo);
+    then the federation trains on, warm, for the rounds that give every silo `train.dagger.epochs_per_iteration`
+    epochs of its aggregate (`rounds_for_epochs`), with the same protocol, overlay and availability.
+
+    Choices, named: a phase returns its last round's global model (`federation.monitor.model_selection`
+    chooses among the behaviour-cloning rounds; the iterations are chosen by their validation drives,
+    `train.dagger.select`); phases are not resumable (a resumed run redoes DAgger from the behaviour-cloned
+    state: the same rollouts, the same result); the rounds go on numbering from the last behaviour-cloning
+    round, each log line naming its `dagger_iteration`. run_phase(silos, fed, train, features, log) runs one
+    phase (`run_federation` with `states`)."""
+    done = [fed.rounds]  # rounds so far, the phases' included
+    encoded = list(features) if features is not None else None
+
+    def phase(aggregates: list[DrivingRecording], config: TrainConfig) -> SteeringModel:
+        iteration = config.seed - train.seed
+        if encoded is not None:  # the frozen backbone's tokens of each silo's new frames, appended to its cache
+            for i, aggregate in enumerate(aggregates):
+                known = len(encoded[i])
+                encoded[i] = np.concatenate([encoded[i], encode_frames(global_model, aggregate.frames[known:])])
+        share = training_share(fed, len(aggregates))
+        rounds = math.ceil(rounds_for_epochs(config, aggregates, fed.local_steps) / share)
+        phase_fed = dataclasses.replace(fed, rounds=rounds, seed=fed.seed + iteration,
+                                        monitor=dataclasses.replace(fed.monitor, model_selection="last",
+                                                                    checkpoint_every=0))
+        offset = done[0]
+        done[0] += rounds
+
+        def phase_log(entry: dict) -> None:
+            log_round({**entry, "round": offset + entry["round"], "dagger_iteration": iteration})
+
+        return run_phase(aggregates, phase_fed, config, encoded, phase_log)
+
+    from ltfed.train.dagger import dagger
+
+    learner = FederatedLearner(global_model, states, len(silos), phase)
+    summary = dagger(learner, silos, validation, world, train, log=log, label=f"{fed.scenario} DAgger")
+    return {**summary, "rounds_with_dagger": done[0]}

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -26,8 +27,8 @@ from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
 from ltfed.devices import configure_cpu_heap, resolve_device
-from ltfed.errors import CheckpointError
-from ltfed.federated.algorithms import consensus_distance, fedavg
+from ltfed.errors import CheckpointError, ConfigError
+from ltfed.federated.algorithms import StackedState, consensus_distance, fedavg, unstack_state
 from ltfed.federated.config import FederationConfig
 from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.engines import ENGINES, resolve_engine
@@ -39,13 +40,31 @@ from ltfed.train.evaluate import evaluate
 from ltfed.train.loop import TrainConfig, fit_closed_form, validation_scores
 
 
+@dataclass
+class SiloStates:
+    """The silos' own models from one federation to the next over the same silos (federated DAgger's phases):
+    `run_federation` starts every silo from `stacked` (name -> (S, ...)) when it is set, warm (the template's
+    steering statistics and closed-form fit kept as they are), and leaves the silos' last-round states in it."""
+
+    stacked: StackedState | None = None
+
+    def silo_model(self, template: SteeringModel, silo: int) -> SteeringModel:
+        """Silo `silo`'s model: a copy of `template` (its architecture and device) with that silo's weights."""
+        if self.stacked is None:
+            raise ValueError("SiloStates.silo_model: no federation has run yet")
+        model = copy.deepcopy(template)
+        model.load_state_dict(unstack_state(self.stacked, silo))
+        return model.eval()
+
+
 def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], test: DrivingRecording | None,
                    fed: FederationConfig, train: TrainConfig, *, mixing: Mixing | None = None,
                    features: list[np.ndarray] | None = None, test_features: np.ndarray | None = None,
                    progress: bool = True, log: Callable[[dict], None] | None = None, state_path: Path | None = None,
                    resume: bool = False, validation: DrivingRecording | None = None,
                    validation_features: np.ndarray | None = None, selection: BestRound | None = None,
-                   stragglers: Stragglers | None = None) -> SteeringModel:
+                   stragglers: Stragglers | None = None, silo_states: SiloStates | None = None,
+                   drive_score: Callable[[SteeringModel], float] | None = None) -> SteeringModel:
     """Train `template`'s architecture across `silo_data`; returns the global model (the silos' average):
     with `validation` and `fed.monitor.model_selection = "best_val"`, that of the evaluated round (every
     `fed.monitor.eval_every` rounds and the last) with the lowest validation RMSE, else the last round's.
@@ -59,6 +78,9 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     validation_features: cached backbone tokens of `validation`, as `test_features`;
     selection: a `BestRound` to fill (the selected round and its validation RMSE) under "best_val".
     stragglers: the silos' round times, for `fed.availability.deadline_ms` (`ltfed.federated.run` builds them).
+    silo_states: where the silos start from and their last round's states are left (`SiloStates`).
+    drive_score: the global model's interventions per km driving the validation episodes, which
+    `fed.monitor.model_selection = "best_drive"` selects rounds by (required then).
     Silos absent from a round (`RoundPlan.present`) do not train in DFL and are not averaged in SFL.
     The rounds run on `train.device`, and so do `template` and the returned model; the features stay on
     the CPU (numpy), each batch copied to the device.
@@ -68,16 +90,25 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
     protocol = RoundProtocol(fed, train, len(silo_data), mixing=mixing, weights=weights, stragglers=stragglers)
     torch.manual_seed(fed.seed)
-    template.cpu()  # the statistics and the least-squares moments are computed on the CPU
-    template.set_steering_statistics(*federation_steering_statistics(silo_data))
-    fit_closed_form(template, silo_data)  # from the silos' summed least-squares moments
+    warm = silo_states is not None and silo_states.stacked is not None
+    if not warm:
+        template.cpu()  # the statistics and the least-squares moments are computed on the CPU
+        template.set_steering_statistics(*federation_steering_statistics(silo_data))
+        fit_closed_form(template, silo_data)  # from the silos' summed least-squares moments
     template.to(device)
     streams = [silo_stream(data, train, template, fed.seed, i, features[i] if features is not None else None)
                for i, data in enumerate(silo_data)]
     engine = ENGINES[resolve_engine(fed, template)](template, streams, train)
+    if warm:
+        engine.load_stacked({k: v.to(device) for k, v in silo_states.stacked.items()})
+        template.load_state_dict(fedavg(engine.stacked_state()))
     global_model = copy.deepcopy(template)
+    selecting = fed.monitor.model_selection
+    if selecting == "best_drive" and drive_score is None:
+        raise ConfigError("federation.monitor.model_selection = best_drive: this run has no world to drive the "
+                          "validation episodes in (the embedded world, split by whole episodes, has one)")
     best = None
-    if validation is not None and fed.monitor.model_selection == "best_val":
+    if validation is not None and selecting in ("best_val", "best_drive"):
         best = selection if selection is not None else BestRound()
     start_round = 0
     if resume:
@@ -98,8 +129,11 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
         if plan.evaluates:
             if validation is not None:
                 entry.update(validation_scores(global_model, validation, train, features=validation_features))
+                if selecting == "best_drive":
+                    entry["val_drive_interventions_per_km"] = float(drive_score(global_model))
                 if best is not None:
-                    best.offer(plan.number, entry["val_score"], global_model)
+                    best.offer(plan.number, entry["val_score"], global_model,
+                               entry.get("val_drive_interventions_per_km", 0.0))
             if test is not None:
                 result = evaluate(global_model, test, features=test_features)
                 entry.update(test_rmse=result.rmse, test_mae=result.mae)
@@ -108,6 +142,8 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
         if state_path is not None and protocol.saves_state(plan.number):
             save_federation_state(Path(state_path), completed_rounds=plan.number, engine=engine, rng=protocol.rng,
                                   streams=streams, fed=fed, best=best)
+    if silo_states is not None:
+        silo_states.stacked = {k: v.detach().clone() for k, v in engine.stacked_state().items()}
     if best is not None and best.state is not None:
         global_model.load_state_dict(best.state)
     return global_model.eval()

@@ -41,7 +41,8 @@ def save_federation_state(path: Path, *, completed_rounds: int, engine: Engine, 
         tensors["rng/cuda"] = torch.cuda.get_rng_state(device)
     meta = {"version": STATE_VERSION, "completed_rounds": completed_rounds, "rng": rng.bit_generator.state,
             "streams": [], "federation": dataclasses.asdict(fed),
-            "best": None if best is None else {"round": best.round, "val_rmse": best.val_rmse}}
+            "best": None if best is None else {"round": best.round, "val_rmse": best.val_rmse,
+                                                  "drive": best.drive}}
     for i, stream in enumerate(streams):
         rng_state, pending = stream.state()
         meta["streams"].append(rng_state)
@@ -93,6 +94,7 @@ def restore_federation_state(path: Path, engine: Engine, rng: np.random.Generato
         stream.load_state(meta["streams"][i], tensors[f"stream/{i}"].numpy())
     if best is not None and meta.get("best") and meta["best"]["round"]:
         best.round, best.val_rmse = int(meta["best"]["round"]), float(meta["best"]["val_rmse"])
+        best.drive = float(meta["best"].get("drive", 0.0))  # a state saved before best_drive: selected by score
         best.state = {k.removeprefix("best/"): v for k, v in tensors.items() if k.startswith("best/")}
     return int(meta["completed_rounds"])
 

@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, fields, replace
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -290,60 +290,112 @@ def weighted(recording: DrivingRecording, weight: float, rollout_weight: float) 
     return replace(recording, extras=extras)
 
 
-def dagger(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None, world: WorldConfig,
-           config, *, retrain: Callable, log: Callable[[dict], None] | None = None,
-           label: str = "dagger") -> dict[str, Any]:
-    """`config.dagger.iterations` of DAgger on `model` (behaviour-cloned already), in place; `train` and
-    `validation` are recordings of `world`'s episodes (their ids are the world's). `retrain(model, recording,
-    validation, train_config)` trains warm (`ltfed.train.loop.train_model(..., warm=True)`). Returns what the
-    run's summary keeps: per iteration the rollouts' and the validation drive's interventions per km."""
+class Learner(Protocol):
+    """What DAgger trains: `model`, the model scored and kept (the one model in CLL; a federation's global model);
+    `drivers()`, per silo the model it rolls out with (CLL: one silo, `model`; DFL: each silo's own);
+    `retrain(aggregates, config)`, warm training on each silo's aggregate (a list, one per silo)."""
+
+    model: SteeringModel
+
+    def drivers(self) -> list[SteeringModel]: ...
+
+    def retrain(self, aggregates: list[DrivingRecording], config) -> None: ...
+
+
+@dataclass
+class CentralLearner:
+    """CLL: one model, retrained warm by `retrain(model, recording, validation, config)`
+    (`ltfed.train.loop.train_model(..., warm=True)`)."""
+
+    model: SteeringModel
+    validation: DrivingRecording | None
+    train_fn: Callable
+
+    def drivers(self) -> list[SteeringModel]:
+        return [self.model]
+
+    def retrain(self, aggregates: list[DrivingRecording], config) -> None:
+        self.train_fn(self.model, aggregates[0], self.validation, config)
+
+
+def recorded_part(recording: DrivingRecording, settings: DaggerConfig) -> DrivingRecording:
+    """The recorded frames as the aggregate holds them: labelled (`with_labels`) and weighted (`weighted`)."""
+    labelled = with_labels(recording, settings.label if settings.relabel_recorded else "actuator")
+    return weighted(labelled, 1.0, settings.rollout_weight)
+
+
+def dagger(learner: Learner | SteeringModel, train: DrivingRecording | list[DrivingRecording],
+           validation: DrivingRecording | None, world: WorldConfig, config, *, retrain: Callable | None = None,
+           log: Callable[[dict], None] | None = None, label: str = "dagger") -> dict[str, Any]:
+    """`config.dagger.iterations` of DAgger on `learner` (behaviour-cloned already), in place; `train` is the
+    recording of each silo (one, or a list: silo i rolls out `learner.drivers()[i]` in its own episodes only, and
+    its rollouts join its own aggregate alone), `validation` a recording of `world`'s episodes (their ids are the
+    world's). A plain model with `retrain(model, recording, validation, train_config)` is a `CentralLearner`.
+    Returns what the run's summary keeps: per iteration the rollouts' and the validation drive's interventions
+    per km."""
+    if isinstance(learner, SteeringModel):
+        learner = CentralLearner(learner, validation, retrain)
+    silos = train if isinstance(train, list) else [train]
     settings = config.dagger
-    rng = np.random.default_rng([config.seed, 2011])
-    episodes = train.episode_ids().tolist()
+    # silo i draws from its own stream (the first silo's is the centralised run's)
+    rngs = [np.random.default_rng([config.seed, 2011, *([silo] if silo else [])]) for silo in range(len(silos))]
+    aggregates = [[recorded_part(silo, settings)] for silo in silos]
     val_episodes = validation.episode_ids().tolist() if validation is not None else []
-    parts = [weighted(with_labels(train, settings.label if settings.relabel_recorded else "actuator"), 1.0,
-                      settings.rollout_weight)]
 
     def validation_drive() -> float:
         if not val_episodes:
             return float("nan")
-        return drive_alone(model, world, val_episodes).interventions_per_km
+        return drive_alone(learner.model, world, val_episodes).interventions_per_km
 
     best_score, best_iteration = validation_drive(), 0
-    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    best_state = {k: v.detach().clone() for k, v in learner.model.state_dict().items()}
     history = [{"dagger_iteration": 0, "val_drive_interventions_per_km": best_score}]
     if log:
         log(history[0])
     for iteration in range(1, settings.iterations + 1):
         started = time.perf_counter()
         beta = settings.beta_decay ** iteration
-        chosen = episodes
-        if 0 < settings.episodes_per_iteration < len(episodes):
-            chosen = sorted(rng.choice(episodes, settings.episodes_per_iteration, replace=False).tolist())
-        rollouts = roll_out(model, world, chosen, beta=beta, expert_noise_rad=settings.expert_noise_rad,
-                            start_offset_m=settings.start_offset_m, start_heading_rad=settings.start_heading_rad,
-                            rng=rng, parallel=settings.parallel_episodes, iteration=iteration, label=settings.label,
-                            name=f"{label} rollouts {iteration}")
-        if rollouts.recording is not None:
-            parts.append(weighted(rollouts.recording, settings.rollout_weight, settings.rollout_weight))
-        aggregate = concatenate(parts, name=f"{train.name} + DAgger {iteration}")
-        retrain(model, aggregate, validation,
-                replace(config, epochs=settings.epochs_per_iteration, seed=config.seed + iteration))
+        drives = [collect(driver, world, silo, settings, iteration, rng, f"{label} rollouts {iteration}")
+                  for driver, silo, rng in zip(learner.drivers(), silos, rngs)]
+        for parts, rollouts in zip(aggregates, drives):
+            if rollouts.recording is not None:
+                parts.append(rollouts.recording)
+        grown = [concatenate(parts, name=f"{silo.name} + DAgger {iteration}")
+                 for parts, silo in zip(aggregates, silos)]
+        learner.retrain(grown, replace(config, epochs=settings.epochs_per_iteration, seed=config.seed + iteration))
         score = validation_drive()
-        entry = {"dagger_iteration": iteration, "beta": beta, "aggregate_frames": aggregate.n_frames,
-                 "rollout_frames": rollouts.frames, "rollout_interventions_per_km": rollouts.interventions_per_km,
-                 "rollout_seconds": rollouts.seconds, "val_drive_interventions_per_km": score,
+        frames = sum(r.frames for r in drives)
+        driven = Rollouts(None, [log for r in drives for log in r.logs], 0.0).interventions_per_km
+        entry = {"dagger_iteration": iteration, "beta": beta, "aggregate_frames": sum(g.n_frames for g in grown),
+                 "rollout_frames": frames, "rollout_interventions_per_km": driven,
+                 "rollout_seconds": sum(r.seconds for r in drives), "val_drive_interventions_per_km": score,
                  "seconds": time.perf_counter() - started}
         history.append(entry)
         if log:
             log(entry)
         # one line per iteration, as training prints one per model
-        print(f"  {label}: DAgger iteration {iteration}: beta {beta:.3g}, {rollouts.frames} frames rolled out "
-              f"({rollouts.interventions_per_km:.2f} interventions/km), validation drive "
-              f"{score:.2f} interventions/km", flush=True)
+        print(f"  {label}: DAgger iteration {iteration}: beta {beta:.3g}, {frames} frames rolled out "
+              f"({driven:.2f} interventions/km), validation drive {score:.2f} interventions/km", flush=True)
         if settings.select == "last" or not score > best_score:
             best_score, best_iteration = score, iteration
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    model.load_state_dict(best_state)
+            best_state = {k: v.detach().clone() for k, v in learner.model.state_dict().items()}
+    learner.model.load_state_dict(best_state)
     return {"dagger_iterations": settings.iterations, "dagger_best_iteration": best_iteration,
             "dagger_history": history}
+
+
+def collect(model: SteeringModel, world: WorldConfig, recording: DrivingRecording, settings: DaggerConfig,
+            iteration: int, rng: np.random.Generator, name: str) -> Rollouts:
+    """One iteration's rollouts of `model` in `recording`'s episodes (`settings.episodes_per_iteration` of them
+    drawn from `rng`, 0: all), mixed with the expert by beta = beta_decay ** iteration; the visited frames
+    (`Rollouts.recording`) labelled and weighted as the aggregate holds them."""
+    episodes = recording.episode_ids().tolist()
+    if 0 < settings.episodes_per_iteration < len(episodes):
+        episodes = sorted(rng.choice(episodes, settings.episodes_per_iteration, replace=False).tolist())
+    rollouts = roll_out(model, world, episodes, beta=settings.beta_decay ** iteration,
+                        expert_noise_rad=settings.expert_noise_rad, start_offset_m=settings.start_offset_m,
+                        start_heading_rad=settings.start_heading_rad, rng=rng, parallel=settings.parallel_episodes,
+                        iteration=iteration, label=settings.label, name=name)
+    if rollouts.recording is not None:
+        rollouts.recording = weighted(rollouts.recording, settings.rollout_weight, settings.rollout_weight)
+    return rollouts
