@@ -188,7 +188,8 @@ def test_bad_dagger_settings_are_refused_naming_the_field():
 
 @pytest.mark.parametrize("sets, says", [
     (["--scenario", "dfl", "--set", "train.model_selection=best_drive"], "federation.monitor.model_selection"),
-    (["--scenario", "sfl", "--set", "federation.monitor.model_selection=best_drive", "--set", "data.windowing=reference"],
+    (["--scenario", "sfl", "--set", "federation.monitor.model_selection=best_drive",
+      "--set", "data.windowing=reference"],
      "needs the embedded world"),
     (["--scenario", "cll", "--set", "train.dagger.iterations=1", "--set", "data.windowing=reference"],
      "needs the embedded world"),
