@@ -229,7 +229,8 @@ def check_closed_loop_training(run: RunConfig) -> None:
 
 def validation_drive_score(run: RunConfig, splits: Splits):
     """Where `run.train.model_selection` (CLL) or `run.federation.monitor.model_selection` is "best_drive": a
-    function of a model giving its interventions per km driving the validation episodes by itself, all at once; else None."""
+    function of a model giving its interventions per km driving the validation episodes by itself, all at once;
+    else None."""
     federated = run.federation.scenario != "cll"
     selects = run.federation.monitor.model_selection if federated else run.train.model_selection
     if selects != "best_drive" or splits.val is None:
