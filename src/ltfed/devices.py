@@ -15,7 +15,7 @@ it loads anywhere; the consensus matrices stay float64 on the CPU and are cast w
 The CPU heap (`train.cpu_heap = "retain" | "system"`, `configure_cpu_heap`): glibc's malloc hands every block
 above its mmap threshold (at most 32 MiB) back to the OS when it is freed and maps fresh, zero-filled pages for
 the next. Training allocates and frees such blocks every step (the batched engine's stacked gradients and
-activations: about 1 GB a step over 79 silos), and the page faults cost 45 % of a round there (README
+activations: about 1 GB a step over 79 silos), and the page faults cost 45 % of a round there (docs/benchmarks.md
 "Benchmarks"). "retain" (the default) lets blocks up to 1 GiB come from the process heap and keeps up to
 1 GiB of freed memory for reuse; a training process's resident memory then stays near its high-water mark
 instead of shrinking between steps. It is set once per process, on Linux with glibc (elsewhere, or under
@@ -24,8 +24,8 @@ does not undo an earlier "retain" in the same process).
 
 Compiled training steps (`train.compile = "off" | "on"`, `compiled`): "on" runs the step's forward pass and loss
 through `torch.compile` (inductor: generated C++ on the CPU, Triton on CUDA), so its element-wise work (masks,
-softmax, activations, normalisation) is fused into few kernels. It compiles at the first step (30-100 s on the
-2-core VM) and again where shapes change. Whether a compiler works is probed once per process and device type
+softmax, activations, normalisation) is fused into few kernels. It compiles at the first step (30-100 s on
+2 CPU cores) and again where shapes change. Whether a compiler works is probed once per process and device type
 with a one-line function: where it does not (no C++ compiler on the CPU), one warning says so and the step runs
 eagerly. Compiled sums are ordered differently: a compiled run agrees with an eager one closely, not bit for bit.
 
@@ -146,7 +146,7 @@ def to_device(tensor: Tensor | None, device: torch.device) -> Tensor | None:
 def has_fast_bf16(device: torch.device) -> bool:
     """Whether bfloat16 matrix products run faster than float32 on `device`: a CUDA device that supports
     bf16, or a CPU with AMX tiles (Linux's `amx_bf16` flag). AVX-512 CPUs without AMX emulate bf16 products
-    more slowly than fp32 (measured on this project's 2-core VM: 19 against 63 GFLOP/s for 2048² matmuls)."""
+    more slowly than fp32 (measured on 2 CPU cores: 19 against 63 GFLOP/s for 2048² matmuls)."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     try:

@@ -47,7 +47,7 @@ def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, fra
     Returns p50_ms, p90_ms, mean_ms, frames, and how the machine stood: torch_threads, cpu_count, the load
     average before and after (1, 5, 15 minutes) and `oversubscribed` (the load average above the CPUs, or more
     threads than CPUs). Oversubscribed with more than one thread, every parallel op waits for a descheduled
-    thread (on a loaded 2-core VM, 2 threads gave 300 ms where 1 thread gave 3 ms): the same frames are then
+    thread (on 2 loaded CPU cores, 2 threads gave 300 ms where 1 thread gave 3 ms): the same frames are then
     timed again at 1 thread, under `single_thread` (p50_ms, p90_ms)."""
     untimed = model.history_len + warmup
     rng = np.random.default_rng(0)
@@ -88,8 +88,23 @@ def measure_latency_ms(model: SteeringModel, image_size: tuple[int, int], *, fra
     return result
 
 
+def cpu_name() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo), else the machine type (x86_64, arm64)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def hardware() -> str:
-    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
+    """What a measured table was made with: ltfed's and torch's versions, the CPU, the cores and threads."""
+    from ltfed import __version__
+
+    return (f"ltfed {__version__}, torch {torch.__version__}, {cpu_name()} ({os.cpu_count()} cores, "
+            f"{torch.get_num_threads()} torch threads)")
 
 
 def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: str | None = None,

@@ -139,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, help="communication rounds (default 0: as many as train.epochs of data)")
     p.add_argument("--local-steps", dest="local_steps", type=int, help="local steps u between aggregations")
     p.add_argument("--transport", choices=["simulator", "distributed"], help="dfl: simulate every silo in this "
-                   "process, or run one torchrun rank per silo (README 'Run a real federation')")
+                   "process, or run one torchrun rank per silo (docs/distributed.md)")
     p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world: ltfed-split | "
                    "udacity | dronet | folder, e.g. folder:my_drives (sets data.source)")
     p.add_argument("--windowing", choices=["sequence", "reference"],

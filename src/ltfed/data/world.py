@@ -65,7 +65,7 @@ class WorldConfig:
 
     Why `fps` = 2: the car covers 2.5-5 m between frames, about the driver's 4 m look-ahead, so
     each frame shows a new stretch of road the steering history cannot extrapolate, while at 10 fps
-    steering is so smooth the history alone predicts it (README "Making LTTD earn its place"
+    steering is so smooth the history alone predicts it (docs/experiments.md "Making LTTD earn its place"
     gives the linear fit's RMSE per frame rate). The 5-frame history then spans 2.5 s, over which the lag and driver-noise state (invisible
     in a single frame) still matter.
     """

@@ -6,7 +6,7 @@ calibrator then fixes the activation ranges. Choices, named: QDQ format, uint8 a
 int8 weights (the pairing onnxruntime's x86 kernels are fastest with); only convolutions and matrix
 products (`QUANTIZED_OPS`, where the FLOPs are) on the image path (the nodes that depend on the frame)
 are quantised: quantising every operator type onnxruntime supports costs far more accuracy, most of it
-in the element-wise products of the joint representation (README "On the vehicle" measures both). The
+in the element-wise products of the joint representation (docs/driving.md "On the vehicle" measures both). The
 steering arithmetic (the autoregressive highway, the steering embedding, the state) stays fp32.
 The metadata is the fp32 graph's plus `"precision": "int8"` and the calibration size.
 """

@@ -214,10 +214,10 @@ REGIMES = (("2 fps", {}), ("10 fps", {"data.world.fps": 10.0}))
 REGIME_MODELS = (("LTTD (ours)", "lttd"), ("GRU (temporal)", "gru"), ("Concat-MLP (temporal)", "concat_mlp"),
                  ("Single-frame CNN", "single_frame"), ("Steering AR (previous angles)", "steering_ar"),
                  ("Previous steering", "previous_steering"), ("Constant (training mean)", "constant"))
-# the closed-loop recipe (README "Closed-loop training, measured"): every trained model also learns on runs fed
+# the closed-loop recipe (docs/experiments.md "Closed-loop training, measured"): every trained model also learns on runs fed
 # its own predictions (started with no history, as a drive starts); LTTD reads which angles are its own
 CLOSED_LOOP_RECIPE = {"train.history_rollout_fraction": 0.5, "model.fusion.history_provenance": True}
-# DFL on the complete overlay: on the ring the own-history mode forms too slowly (README "DFL against CLL")
+# DFL on the complete overlay: on the ring the own-history mode forms too slowly (docs/experiments.md "DFL against CLL")
 REGIME_SCENARIOS = (("CLL", "cll"), ("DFL", "complete_dpasgd"))
 REGIME_TABLE = Table(
     name="regimes",
@@ -277,7 +277,29 @@ DRIVING_TABLE = Table(
              "Offline RMSE is given beside the drives: it does not predict them."),
 )
 
-TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE, DRIVING_TABLE)}
+# the same models and recipes trained decentralised: DPASGD on Gaia's ring overlay (11 silos), DAgger in every silo
+# (each rolls out its own model in its own episodes, `ltfed.federated.run.federated_dagger`)
+DRIVING_DFL_TABLE = Table(
+    name="driving_dfl",
+    title="How the models drive when trained decentralised (DPASGD, Gaia's ring): behaviour cloning against DAgger",
+    row_header="model, training", column_header="regime",
+    cells=tuple(Cell(f"{label}, {recipe}", regime, model, "ring_dpasgd",
+                     {"federation.topology": "gaia", **recipe_sets, **(dagger_sets if recipe_sets else {}),
+                      **regime_sets})
+                for regime, regime_sets in DRIVING_REGIMES
+                for label, model, dagger_sets in DRIVING_MODELS
+                for recipe, recipe_sets in DRIVING_RECIPES),
+    metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
+    caption=("Closed-loop test drives as in the `driving` table, the models trained decentralised: DPASGD on "
+             "the ring overlay of Gaia (11 silos, one per node, the training episodes partitioned by condition), "
+             "the rounds that give 4 epochs of data. With DAgger, every silo then rolls out its own model in its "
+             "own episodes (mixed with the world's expert), keeps the visited states, labelled by the expert, in "
+             "its own aggregate (no frame leaves its silo), and the federation trains on warm for the rounds of "
+             "2 epochs of each aggregate, twice; the global model (the silos' average) drives the tests."),
+)
+
+TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE, DRIVING_TABLE,
+                                                DRIVING_DFL_TABLE)}
 
 # ------------------------------------------------------------------------- decomposition (no training)
 
@@ -353,11 +375,12 @@ MEDIUM = Budget(
         "train.epochs": 4, "federation.rounds": 0, "federation.local_steps": 1, "federation.monitor.eval_every": 10,
         "federation.monitor.checkpoint_every": 10,
     },
-    # learning to drive on its own predictions is a late phase of training: 8 epochs (README "Closed-loop
-    # training, measured")
+    # learning to drive on its own predictions is a late phase of training: 8 epochs (docs/experiments.md
+    # "Closed-loop training, measured")
     # driving: the demo's world (48 x 400 frames: 33 train episodes, 10 test episodes of about 1.5 km at 2 fps)
     per_table={"regimes": {"train.epochs": 8},
-               "driving": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400}},
+               "driving": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400},
+               "driving_dfl": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400}},
     note=("`--budget medium` (3 seeds; the `regimes` table takes about 22 minutes on 2 CPU cores with --jobs 2): "
           "a 30 x 240-frame world at 48x96 (`driving`: the demo's 48 x 400), the demo's networks (h = 128, R = 32, "
           "d_z = 256) trained end to end, 4 epochs of data in every scenario, 8 for `regimes` (federated: the "

@@ -54,7 +54,7 @@ class TransportConfig:
     timeout_s: float = 300.0  # distributed: the bound on every exchange and on joining
     backend: str = "auto"  # distributed: auto (gloo; nccl with a GPU per rank) | gloo | nccl
     # distributed: torch.distributed has no authentication or encryption, so a rendezvous address other
-    # than loopback is refused unless the ranks are inside a private network (README "Security")
+    # than loopback is refused unless the ranks are inside a private network (docs/distributed.md "Security")
     private_network: bool = False
     # distributed: a rank that has not finished its local steps within timeout_s of rank 0 is dropped from the
     # round and from the rest of the run (the others mix over who is left) instead of ending the run
@@ -137,7 +137,7 @@ class FederationConfig:
     overlay: str = "ring"  # dfl: ring | mst | mbst | matcha | complete | star
     rounds: int = 0  # communication rounds (0: the data budget of train.epochs, see `rounds_for_epochs`)
     # u: optimiser steps per silo between aggregations. On the demo world fewer, staler mixes cost more
-    # accuracy than the extra communication rounds cost time (README "Federated learning" measures u)
+    # accuracy than the extra communication rounds cost time (docs/federated.md "Federated learning" measures u)
     local_steps: int = 1
     # a silo's local batch, in runs (0: ceil(train.runs_per_batch / silos), so that all silos'
     # batches together are about the centralised batch); see `silo_train_config`

@@ -145,7 +145,7 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
         missing = [name for name in LAUNCH_ENV if name not in os.environ]
         if missing:
             raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch "
-                              f"every rank with torchrun (README 'Run a real federation'), or use kind = simulator")
+                              f"every rank with torchrun (docs/distributed.md), or use kind = simulator")
         world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
         backend = resolve_backend(transport.backend, *local_ranks())
         check_rendezvous_address(os.environ["MASTER_ADDR"], transport)
@@ -191,8 +191,8 @@ def check_rendezvous_address(address: str, transport: TransportConfig) -> None:
     if not is_loopback(address) and not transport.private_network:
         raise ConfigError(f"federation.transport: MASTER_ADDR={address} is not a loopback address, and "
                           f"torch.distributed has no authentication or encryption (whoever reaches its ports can join, "
-                          f"read or poison the parameters): run every rank inside a private network (README "
-                          f"'Security') and set federation.transport.private_network = true")
+                          f"read or poison the parameters): run every rank inside a private network (docs/"
+                          f"distributed.md, 'Security') and set federation.transport.private_network = true")
 
 
 def shutdown() -> None:

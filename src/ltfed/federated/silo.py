@@ -26,7 +26,7 @@ def silo_train_config(train: TrainConfig, fed: FederationConfig, n_silos: int) -
     noisy batch is mostly noise, so the signal in a silo's normalised step shrinks like sqrt(batch).
     Averaging the silos (FedAvg, or gossip once it has mixed) cancels their noise but keeps that
     shrunken signal; scaling the lr by sqrt(train batch / silo batch) makes the silos' average move
-    like the centralised model (README "Federated learning" measures the rule and the warmup that keeps
+    like the centralised model (docs/federated.md "Federated learning" measures the rule and the warmup that keeps
     the silos from drifting apart early). Plain SGD's step is linear in the gradient, so averaging
     already restores the signal: no scaling.
     """

@@ -244,7 +244,7 @@ def _require_positive_int(name: str, value: Any) -> None:
 
 # On the CPU a large batch of frames runs through the native network in chunks whose largest activation
 # stays within this many bytes: the layers then work in the caches instead of streaming every activation
-# through memory. Measured on this project's 2-core VM (1 thread, frames per chunk -> ms per frame, eval
+# through memory. Measured on 2 CPU cores (1 thread, frames per chunk -> ms per frame, eval
 # mode): MobileNetV2 at 224x224, 96 -> 48.7, 8 -> 23.8, 2 -> 19.8 (its widest activation is 4.8 MB a
 # frame); the compact CNN at 48x96, 336 -> 0.46, 64 -> 0.27, 16 -> 0.30 (110 KB a frame).
 CHUNK_ACTIVATION_BYTES = 8 * 2**20

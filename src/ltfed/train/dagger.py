@@ -19,7 +19,7 @@ history is cleared at a reset, as when the car drives). Choices, named:
   `expert_action_rad`), which the car executes without lag, as it executes the model's angle; or "actuator",
   the angle the recorded driver's wheels would show there had its noise-free command driven them along this
   drive (`expert_actuator_rad`: the command through the episode's actuator lag), which is what the recorded
-  steering means but lags the state: a model taught it steers late and, executed directly, weaves (README "How
+  steering means but lags the state: a model taught it steers late and, executed directly, weaves (docs/driving.md "How
   the models drive" measures both). The recorded frames keep their recorded steering as label
   (`relabel_recorded = False`: a model that reads its history's provenance bits, as LTTD does with
   `model.fusion.history_provenance`, then still predicts what a recording measures where its history is

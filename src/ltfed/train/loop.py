@@ -55,11 +55,11 @@ class TrainConfig:
     # model learns from the very histories it makes when it drives by itself (0: off; costs one extra
     # forward pass of the head per rolled-out run). Validation then scores the same mix (`validation_scores`).
     # Off by default: at the demo's and the medium budget's 4 epochs it costs more measured-history accuracy
-    # than it gains (README "Closed-loop training, measured")
+    # than it gains (docs/experiments.md "Closed-loop training, measured")
     history_rollout_fraction: float = 0.0
     # where a rolled-out run's history begins: "recorded" (the run's leading angles and frames, as recorded)
     # or "cold" (none: masked as at an episode's first frame, which is where closed-loop driving starts;
-    # README "Closed-loop training, measured" compares the two)
+    # docs/experiments.md "Closed-loop training, measured" compares the two)
     history_rollout_start: str = "cold"
     # Noise on the steering history: every training run reads its previous angles plus N(0, this²) radians,
     # per position (the targets stay clean), so a model that reads its history cannot copy it blindly and must
@@ -68,7 +68,7 @@ class TrainConfig:
     history_noise_rad: float = 0.0
     seed: int = 0
     # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where every scenario trains,
-    # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; README "train.device")
+    # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; docs/usage.md "train.device")
     device: str = "auto"
     # fp32 | bf16 (torch.autocast: matrix products and convolutions in bfloat16, optimiser state and loss in
     # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): every scenario
@@ -79,7 +79,7 @@ class TrainConfig:
     cpu_heap: str = "retain"
     # off | on (`ltfed.devices.compiled`): each training step's forward pass and loss through torch.compile, in
     # every scenario (CLL's step, the loop engine's, the batched engine's vmapped per-silo gradients). Off by
-    # default: on the 2-core VM it compiles for 30-100 s and then gives 1.1-1.5x (README "Benchmarks"), which
+    # default: on 2 CPU cores it compiles for 30-100 s and then gives 1.1-1.5x (docs/benchmarks.md "Benchmarks"), which
     # pays off only for long runs; where no compiler works, one warning and eager steps
     compile: str = "off"
     # which epoch's weights training keeps: "val_score" (the lowest validation score: `validation_scores`) or

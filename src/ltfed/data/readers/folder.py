@@ -73,7 +73,7 @@ def read(path: Path, config: ReaderConfig, option: str) -> Listing:
         root = path
         folders = [p.parent for p in find_files(path, (CSV_NAME,))]
         if not folders:
-            raise DataError(f"folder:{path}: no episode folder with a {CSV_NAME}; see the README's 'Bring your data'")
+            raise DataError(f"folder:{path}: no episode folder with a {CSV_NAME}; see docs/data.md, 'Bring your data'")
     episodes = []
     for folder in folders:
         episodes += read_episode(folder, root, config)
