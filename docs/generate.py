@@ -49,7 +49,33 @@ def _field_comments(cls: type) -> dict[str, str]:
         # a comment on the field's line is its meaning; comment lines above it only where there is none (above
         # a commented field they often head a group of fields)
         result[node.target.id] = " ".join(trailing or above)
+    for name, text in _docstring_fields(cls).items():  # the class docstring's "name: meaning" where no comment
+        if not result.get(name):
+            result[name] = text
     return result
+
+
+def _docstring_fields(cls: type) -> dict[str, str]:
+    """`name: meaning` entries of a class docstring (an entry goes on until the next entry or a blank line;
+    `image_height/width: ...` names both fields)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    found: dict[str, str] = {}
+    current: list[str] = []
+    for line in (inspect.getdoc(cls) or "").splitlines():
+        head = line.split(":", 1)[0].strip()
+        first, *others = head.split("/")
+        stem = first.rsplit("_", 1)[0] + "_" if others else ""
+        keys = [first] + [stem + other for other in others]
+        if ":" in line and keys[0] in names:
+            current = [k for k in keys if k in names]
+            for key in current:
+                found[key] = line.split(":", 1)[1].strip()
+        elif current and line.strip():
+            for key in current:
+                found[key] += " " + line.strip()
+        else:
+            current = []
+    return found
 
 
 def _literal(node: ast.AST, namespace: dict[str, Any]) -> Any:

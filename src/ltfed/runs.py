@@ -21,8 +21,8 @@ from ltfed.train.loop import TrainConfig
 
 @dataclass(frozen=True)
 class RunConfig:
-    name: str = "run"
-    out_dir: str = "runs"
+    name: str = "run"  # the run folder's name inside out_dir (one folder name)
+    out_dir: str = "runs"  # where run folders are made
     models: tuple[str, ...] = ()  # models trained in this run, one after another (empty: model.name)
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -33,10 +33,10 @@ class DataConfig:
     source: str = "embedded"
     world: WorldConfig = field(default_factory=WorldConfig)
     reader: ReaderConfig = field(default_factory=ReaderConfig)
-    cache_dir: str = ".ltfed_cache"
-    val_fraction: float = 0.1
-    test_fraction: float = 0.2
-    split_seed: int = 0
+    cache_dir: str = ".ltfed_cache"  # generated worlds, decoded frames and backbone features are cached here
+    val_fraction: float = 0.1  # share of the episodes held out for validation (model selection)
+    test_fraction: float = 0.2  # share of the episodes held out for the test
+    split_seed: int = 0  # fixes which episodes go to which split
     windowing: str = "sequence"
     reference_windowing: ReferenceWindowing = field(default_factory=ReferenceWindowing)
 

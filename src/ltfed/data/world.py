@@ -66,31 +66,31 @@ class WorldConfig:
     Why `fps` = 2: the car covers 2.5-5 m between frames, about the driver's 4 m look-ahead, so
     each frame shows a new stretch of road the steering history cannot extrapolate, while at 10 fps
     steering is so smooth the history alone predicts it (docs/experiments.md "Making LTTD earn its place"
-    gives the linear fit's RMSE per frame rate). The 5-frame history then spans 2.5 s, over which the lag and driver-noise state (invisible
-    in a single frame) still matter.
+    gives the linear fit's RMSE per frame rate). The 5-frame history then spans 2.5 s, over which the lag and
+    driver-noise state (invisible in a single frame) still matter.
     """
 
-    seed: int = 0
-    n_episodes: int = 100
-    frames_per_episode: int = 500
+    seed: int = 0  # fixes every episode (episode k is seeded from (seed, k))
+    n_episodes: int = 100  # episodes generated (split into train / validation / test by whole episodes)
+    frames_per_episode: int = 500  # frames recorded per episode
     height: int = 48  # image rows
     width: int = 96  # image columns
     fps: float = 2.0  # frames recorded per simulated second (see above)
 
     # Road: straights and curves (|radius| >= speed^2 / max_lateral_accel) joined by clothoids.
     lane_width_m: float = 3.5  # two lanes; the road is twice this wide
-    straight_length_m: tuple[float, float] = (0.0, 30.0)
-    curve_radius_m: tuple[float, float] = (10.0, 50.0)
+    straight_length_m: tuple[float, float] = (0.0, 30.0)  # length of a straight (uniform in this range)
+    curve_radius_m: tuple[float, float] = (10.0, 50.0)  # radius of a curve, uniform; at least speed² / max accel
     curve_angle_deg: tuple[float, float] = (5.0, 45.0)  # heading change of one curve
     transition_length_m: tuple[float, float] = (0.0, 3.0)  # curvature ramp into / out of a curve
-    max_lateral_accel_mps2: float = 4.0
+    max_lateral_accel_mps2: float = 4.0  # bounds the curvature at the episode's speed
     dash_length_m: float = 3.0  # centre marking: dash, then gap
-    dash_gap_m: float = 6.0
+    dash_gap_m: float = 6.0  # the gap between two dashes
 
     # Vehicle (kinematic bicycle) and driver (pure pursuit + OU noise through a first-order lag).
     speed_mps: tuple[float, float] = (5.0, 10.0)  # constant within an episode
-    wheelbase_m: float = 2.7
-    max_steering_rad: float = 0.5
+    wheelbase_m: float = 2.7  # the bicycle model's axle distance
+    max_steering_rad: float = 0.5  # the steering angle's bound (executed angles are clipped to it)
     lookahead_m: float = 4.0  # pure-pursuit target distance along the lane centre
     steering_lag_s: tuple[float, float] = (0.1, 0.25)  # actuator time constant
     driver_noise_rad: float = 0.02  # stationary std of the OU noise added to the command
@@ -102,12 +102,12 @@ class WorldConfig:
     camera_height_m: float = 1.4
     camera_forward_m: float = 1.5  # ahead of the rear axle
     camera_pitch_deg: float = 7.0  # downwards
-    horizontal_fov_deg: float = 90.0
+    horizontal_fov_deg: float = 90.0  # the camera's horizontal field of view
     max_range_m: float = 150.0  # the road is modelled this far ahead
 
     # Conditions, drawn per episode (uniformly from these lists).
     times_of_day: tuple[str, ...] = TIMES_OF_DAY
-    weathers: tuple[str, ...] = WEATHERS
+    weathers: tuple[str, ...] = WEATHERS  # clear, fog, rain: fog fades the far road, rain adds streaks and darkens
     camera_jitter_deg: float = 0.6  # per-frame pitch/yaw/roll std is up to this
     sensor_noise_levels: float = 2.0  # std of the per-pixel noise, in 0-255 intensity levels
 

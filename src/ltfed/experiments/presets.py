@@ -214,8 +214,8 @@ REGIMES = (("2 fps", {}), ("10 fps", {"data.world.fps": 10.0}))
 REGIME_MODELS = (("LTTD (ours)", "lttd"), ("GRU (temporal)", "gru"), ("Concat-MLP (temporal)", "concat_mlp"),
                  ("Single-frame CNN", "single_frame"), ("Steering AR (previous angles)", "steering_ar"),
                  ("Previous steering", "previous_steering"), ("Constant (training mean)", "constant"))
-# the closed-loop recipe (docs/experiments.md "Closed-loop training, measured"): every trained model also learns on runs fed
-# its own predictions (started with no history, as a drive starts); LTTD reads which angles are its own
+# the closed-loop recipe (docs/experiments.md "Closed-loop training, measured"): every trained model also learns on
+# runs fed its own predictions (started with no history, as a drive starts); LTTD reads which angles are its own
 CLOSED_LOOP_RECIPE = {"train.history_rollout_fraction": 0.5, "model.fusion.history_provenance": True}
 # DFL on the complete overlay: on the ring the own-history mode forms too slowly (docs/experiments.md "DFL against CLL")
 REGIME_SCENARIOS = (("CLL", "cll"), ("DFL", "complete_dpasgd"))

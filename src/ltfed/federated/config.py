@@ -144,7 +144,7 @@ class FederationConfig:
     silo_runs_per_batch: int = 0
     lr_scaling: str = "auto"  # auto: silo lr = train.lr * sqrt(train batch / silo batch) for rmsprop/adam | none
     partition: str = "condition"  # condition (non-IID, the paper's) | iid | dirichlet | given (the data's silos)
-    dirichlet_alpha: float = 0.5
+    dirichlet_alpha: float = 0.5  # partition = dirichlet: concentration per silo (smaller: more skewed silos)
     # fraction of silos with λ_i = 1 each round (at least one, drawn without replacement). sfl: the server
     # averages them; dfl: the others are absent that round, exactly as silos `availability` finds down
     participation: float = 1.0
@@ -157,7 +157,7 @@ class FederationConfig:
     # loop (the reference) | batched (vmap over silos; frozen backbone) | auto: the same parameters either
     # way (tested), but each keeps its own resumable optimiser state
     engine: str = "auto"
-    seed: int = 0
+    seed: int = 0  # fixes the partition, the batches of every silo and the protocol's draws
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     transport: TransportConfig = field(default_factory=TransportConfig)
     cost: CostConfig = field(default_factory=CostConfig)

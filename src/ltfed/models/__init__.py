@@ -52,11 +52,11 @@ class ModelConfig:
     `concat_mlp` and `gru`. For `dronet`, `mobilenet` and `fadnet`, `backbone.name` is set to
     their fixed backbone (`FIXED_BACKBONES`)."""
 
-    name: str = "lttd"
-    history_len: int = 5
+    name: str = "lttd"  # the model (`ltfed.models.MODELS`): lttd | the baselines
+    history_len: int = 5  # previous frames and steering angles the model reads (the paper's n)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     fusion: LTTDConfig = field(default_factory=LTTDConfig)
-    head_hidden_dim: int = 128
+    head_hidden_dim: int = 128  # hidden width of single_frame's, dronet's, mobilenet's, concat_mlp's, gru's heads
     full_fusion: FullFusionConfig = field(default_factory=FullFusionConfig)
 
     def __post_init__(self) -> None:

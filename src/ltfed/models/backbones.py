@@ -191,11 +191,11 @@ class BackboneConfig:
     cnn_channels: tuple[int, ...] = (24, 32, 48, 64)
     cnn_norm: str = "batch"
     resnet_channels: tuple[int, ...] = (32, 64, 128)
-    vit_patch_size: int = 8
-    vit_depth: int = 4
-    vit_heads: int = 4
-    vit_width: int = 128
-    vit_mlp_ratio: float = 4.0
+    vit_patch_size: int = 8  # vit: patch size in pixels (divides the image size)
+    vit_depth: int = 4  # vit: transformer blocks
+    vit_heads: int = 4  # vit: attention heads
+    vit_width: int = 128  # vit: token width inside the blocks
+    vit_mlp_ratio: float = 4.0  # vit: MLP width / token width
     mobilenet_width_mult: float = 1.0
 
     def __post_init__(self) -> None:

@@ -93,9 +93,9 @@ class FullFusionConfig:
     """
 
     inputs: str = "all"  # "all" | "image+frames" | "image+steering", as LTTD's model.fusion.inputs
-    frames_dim: int = 16
-    steering_dim: int = 5
-    image_dim: int = 32
+    frames_dim: int = 16  # width the flattened previous frames are projected to
+    steering_dim: int = 5  # width the previous steering angles are projected to
+    image_dim: int = 32  # width the current image's tokens are projected to
     joint_dim: int = 256  # d_z
 
     def __post_init__(self) -> None:

@@ -68,7 +68,8 @@ def decomposed_logits(factors: list[Tensor], cores: Tensor, order: str = "fewest
     ran 1.7x faster than with the frames first (docs/benchmarks.md "Benchmarks"): that order made each sample's
     5 x R x p^2 intermediate and thousands of rank-1 products. The glimpses stay one tensor axis: slicing them
     apart makes every backward pass allocate and fill a zero gradient of the whole factor per glimpse.
-    order: "fewest_tokens" | "modality_order" (M1 first: the frames-first reference order, kept for benchmarks and equivalence checks).
+    order: "fewest_tokens" | "modality_order" (M1 first: the frames-first reference order, kept for benchmarks
+    and equivalence checks).
     """
     sequence = contraction_order([f.shape[2] for f in factors], order)
     logits = _contract_in_order([factors[l] for l in sequence], cores.permute(0, 1, *[2 + l for l in sequence]))
@@ -202,7 +203,7 @@ class LTTDConfig:
     slices: int = 32  # R: Tucker slices of the attention tensor; h must be divisible by R
     glimpses: int = 2  # independent attention maps, their joint representations summed
     joint_dim: int = 1024  # d_z
-    dropout: float = 0.1
+    dropout: float = 0.1  # dropout in the fusion and the head (also read by every trained baseline head)
     # W_z with a bias = appending a constant 1 to each embedded modality before the trilinear form
     # (as Tensor Fusion Networks do), so z also holds the unimodal and bimodal terms.
     affine_joint: bool = True
@@ -213,25 +214,27 @@ class LTTDConfig:
     # highway): "ar" (fitted in closed form before training, the fusion's output layer starting at zero, so
     # training starts exactly at the autoregression; then trained with the rest) | "ar_fixed" (the same, but
     # the fit is kept fixed) | "none". It is what lets LTTD match the autoregression where the history
-    # explains most of the variance (10 fps; docs/experiments.md "Making LTTD earn its place" measures each choice). It reads
-    # the steering history, so an input set without it ("image+frames") has no highway.
+    # explains most of the variance (10 fps; docs/experiments.md "Making LTTD earn its place" measures each
+    # choice). It reads the steering history, so an input set without it ("image+frames") has no highway.
     highway: str = "ar"
     # which current-frame tokens form M3: "global" (the global token alone, n3 = 1: a linear map of the whole
     # final feature map, so no spatial detail is lost, and attention runs over the history) | "all" (the
     # backbone's global token and spatial cells, the paper's layout). Attention spread over 19 cells dilutes
-    # the global token (and "global" is 20 % faster; docs/experiments.md "Making LTTD earn its place" measures each choice)
+    # the global token (and "global" is 20 % faster; docs/experiments.md "Making LTTD earn its place" measures
+    # each choice)
     image_tokens: str = "global"
     # how the steering history forms M2: "per_step" (n2 = history_len elements of one angle each) | "vector"
     # (n2 = 1 element holding the whole standardised history and its validity bits, d2 = 2·history_len).
     # Attention mixes the elements of a modality with positive weights that sum to one, so per step the
     # fusion can hardly form a signed combination such as an extrapolation 2·s_{t-1} - s_{t-2}; as one
-    # vector, the embedding MLP forms any such combination directly (docs/experiments.md "Making LTTD earn its place" measures each choice). "per_step" is
-    # the paper's layout.
+    # vector, the embedding MLP forms any such combination directly (docs/experiments.md "Making LTTD earn its
+    # place" measures each choice). "per_step" is the paper's layout.
     steering_tokens: str = "vector"
     # the same choice for the previous frames' pooled features M1: "per_step" (n1 = history_len elements of d
     # each) | "vector" (n1 = 1 element: every previous frame's features concatenated, d1 = history_len·d, so
     # differences between frames, the motion, are one linear map away; it helped at 2 fps with the paper's
-    # layout otherwise, not at 10 fps, where closed loop got worse: docs/experiments.md "Making LTTD earn its place" measures each choice)
+    # layout otherwise, not at 10 fps, where closed loop got worse: docs/experiments.md "Making LTTD earn its
+    # place" measures each choice)
     frame_tokens: str = "per_step"
     # whether M2 also says, per history slot, where the angle comes from: measured (a recording, the car's
     # steering sensor) or the model's own earlier prediction (closed loop, driving by itself), and the highway
@@ -252,9 +255,9 @@ class LTTDConfig:
     # and its attention and joint projections are the same whichever slot holds it, so `LTTDModel` computes
     # them once per frame of a run (`LTTDFusion.frame_projections`) and adds each slot's lag terms to the
     # windows, instead of once per target and slot: 16 targets of history 5 share 21 frames, not 80; a training
-    # step of the head 3.1x fewer FLOPs at history 10 (docs/benchmarks.md "Benchmarks" measures the speed, "Making LTTD earn
-    # its place" the accuracy: the same over both regimes, 3 seeds). The default since 2026-12-17; a stored
-    # config without the key predates it and reads as "before_activation" (STORED_DEFAULTS)
+    # step of the head 3.1x fewer FLOPs at history 10 (docs/benchmarks.md measures the speed, docs/experiments.md
+    # "Making LTTD earn its place" the accuracy: the same over both regimes, 3 seeds). A stored config without
+    # the key was written before this default and reads as "before_activation" (STORED_DEFAULTS)
     lag_embedding: str = "after_activation"
 
     # what a stored config (a run's config.json, a checkpoint) that lacks a key was written with, where today's

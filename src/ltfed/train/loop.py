@@ -37,17 +37,17 @@ MODEL_SELECTIONS = ("val_score", "best_drive")
 class TrainConfig:
     """Optimisation of one model. RMSprop is the paper's optimiser."""
 
-    optimizer: str = "rmsprop"
-    lr: float = 1e-3
+    optimizer: str = "rmsprop"  # rmsprop (the paper's) | adam | sgd
+    lr: float = 1e-3  # peak learning rate (after warmup_steps; the schedule follows)
     momentum: float = 0.0  # rmsprop and sgd (heavy ball, as torch.optim); adam has its own betas
-    weight_decay: float = 0.0
+    weight_decay: float = 0.0  # L2 penalty, as torch.optim applies it
     schedule: str = "cosine"  # per-step learning rate: constant | cosine (to 0 at the last epoch) | step (x0.1 at 2/3)
-    warmup_steps: int = 50
-    epochs: int = 6
-    runs_per_batch: int = 16
-    targets_per_run: int = 16
+    warmup_steps: int = 50  # linear warmup of the learning rate over the first steps (0: none)
+    epochs: int = 6  # passes over the training targets (federated: the rounds that give this data budget)
+    runs_per_batch: int = 16  # runs (contiguous windows of one episode) per batch
+    targets_per_run: int = 16  # target frames per run; the run also carries history_len frames before them
     patience: int = 2  # epochs without validation improvement before stopping
-    grad_clip: float = 1.0
+    grad_clip: float = 1.0  # max gradient norm per step (0: no clipping)
     augment_flip: bool = True  # mirror a run's frames and negate its steering, with probability 1/2
     augment_shift_px: int = 2  # random translation of a run's frames, up to this many pixels
     # Closed-loop training: this fraction of the training runs reads, as steering history from its first
@@ -66,7 +66,7 @@ class TrainConfig:
     # look at the road (the copycat problem; ChauffeurNet perturbs and drops the past motion for the same
     # reason). 0: off
     history_noise_rad: float = 0.0
-    seed: int = 0
+    seed: int = 0  # fixes initialisation, batches, augmentation and DAgger's rollouts
     # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where every scenario trains,
     # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; docs/usage.md "train.device")
     device: str = "auto"

@@ -65,7 +65,7 @@ class ReaderConfig:
     network: str = ""
     allow_pickle: bool = False
     udacity_cameras: tuple[str, ...] = ("center",)
-    side_camera_correction_rad: float = math.radians(5.0)
+    side_camera_correction_rad: float = math.radians(5.0)  # + on a left camera's steering, - on a right one's
     sim_steering_scale_rad: float = math.radians(25.0)
 
     def __post_init__(self) -> None:
