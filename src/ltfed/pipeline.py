@@ -7,6 +7,7 @@ model), TensorBoard event files, `<model>.safetensors` + `<model>.json` (checkpo
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import platform
@@ -107,15 +108,21 @@ def hardware() -> str:
             f"{torch.get_num_threads()} torch threads)")
 
 
+BEHAVIOUR_CLONED = "-bc"  # <label> + this: the behaviour-cloned model DAgger started from, kept beside it
+
+
 def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: str | None = None,
-                       progress: bool = True, resume: bool = False) -> dict[str, Any]:
+                       progress: bool = True, resume: bool = False) -> list[dict[str, Any]]:
     """Train `run.model` (centrally, or federated per `run.federation.scenario`), evaluate on the
-    test split, save the checkpoint; returns the summary row.
+    test split, save the checkpoint; returns its summary row, after the row of the behaviour-cloned
+    model (`<label>-bc`) where DAgger trained on from it and `train.dagger.keep_behaviour_cloned` keeps it.
 
     resume: a model whose checkpoint exists is kept as it is; a federated model with a saved
     federation state continues from it (its log lines after that state are dropped first).
     """
     label = label or run.model.name
+    if not dagger_trains(run):  # DAgger for other models only: this one is behaviour-cloned alone
+        run = replace(run, train=replace(run.train, dagger=replace(run.train.dagger, iterations=0)))
     model = initial_model(run.model, run.train.seed)
     finished = resume and (run_dir / f"{label}.safetensors").is_file()
     if resume and joins_ranks(run, model):  # the other ranks cannot see this folder: they hear it from rank 0
@@ -125,7 +132,9 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         finished = rank0_says(run.federation.transport, topology_size(run.federation.topology), finished,
                               f"resume: whether {label} finished")
     if finished:
-        return load_model(run_dir / label)[2]["summary"]
+        summary = load_model(run_dir / label)[2]["summary"]
+        kept = summary.get("behaviour_cloned")
+        return ([load_model(run_dir / kept)[2]["summary"]] if kept else []) + [summary]
     metrics_path = run_dir / "metrics.jsonl"
     board = ScalarWriter(run_dir / "tensorboard" / label)
 
@@ -137,6 +146,14 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
 
     started = time.perf_counter()
     extra: dict[str, Any] = {"scenario": run.federation.scenario}
+    cloned: list[dict[str, Any]] = []  # the behaviour-cloned model's row, where DAgger keeps it
+
+    def behaviour_cloned(bc_model: SteeringModel) -> None:
+        if run.train.dagger.keep_behaviour_cloned:
+            bc_extra = {**extra, "dagger_iterations": 0}
+            cloned.append(_evaluate_and_save(copy.deepcopy(bc_model), run, splits, run_dir, label + BEHAVIOUR_CLONED,
+                                             time.perf_counter() - started, bc_extra, progress))
+
     if run.federation.scenario == "cll" or model.fitted_in_closed_form:
         drive_score = validation_drive_score(run, splits)
         result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label,
@@ -152,6 +169,7 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
                 train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
                             warm=True, drive_score=drive_score)
 
+            behaviour_cloned(model)
             extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain, log=log,
                                 label=label))
     else:
@@ -176,9 +194,25 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
                                            progress=progress, log=log, state_path=state_path, resume=resume_here,
                                            simulated_ms=simulated_ms, on_start=keep_rounds_until,
                                            world=run.data.world if run.train.dagger.iterations > 0 else None,
-                                           drive_score=validation_drive_score(run, splits))
+                                           drive_score=validation_drive_score(run, splits),
+                                           before_dagger=behaviour_cloned)
         extra.update(federated)
-    seconds = time.perf_counter() - started
+    if cloned:
+        extra["behaviour_cloned"] = cloned[0]["model"]
+    return cloned + [_evaluate_and_save(model, run, splits, run_dir, label, time.perf_counter() - started, extra,
+                                        progress)]
+
+
+def dagger_trains(run: RunConfig) -> bool:
+    """Whether DAgger trains `run.model` on after behaviour cloning (`train.dagger.iterations` and `models`)."""
+    dagger = run.train.dagger
+    return dagger.iterations > 0 and (not dagger.models or run.model.name in dagger.models)
+
+
+def _evaluate_and_save(model: SteeringModel, run: RunConfig, splits: Splits, run_dir: Path, label: str,
+                       seconds: float, extra: dict[str, Any], progress: bool) -> dict[str, Any]:
+    """Evaluate `model` on the test split (both history modes, latency, the test drives), save its checkpoint and
+    test predictions as `label`; its summary row."""
     evaluations = {mode: evaluate(model, splits.test, history_mode=mode, progress=progress) for mode in HISTORY_MODES}
     latency = measure_latency_ms(model, splits.test.image_size)
     summary: dict[str, Any] = {
@@ -356,7 +390,9 @@ def drive_run(run_dir: str | Path, *, models: list[str] | None = None, episodes:
     run = read_run_config(run_dir)
     if not models:  # the order the run trained them in, as its tables list them
         trained = {name: i for i, name in enumerate(run.models)}
-        stems = sorted(stems, key=lambda stem: trained.get(stem.name, len(trained)))
+        # a behaviour-cloned model right before the DAgger model trained on from it
+        stems = sorted(stems, key=lambda stem: (trained.get(stem.name.removesuffix(BEHAVIOUR_CLONED), len(trained)),
+                                                not stem.name.endswith(BEHAVIOUR_CLONED)))
     if run.data.source != "embedded":
         raise ConfigError(f"ltfed drive needs the embedded world: {run_dir} was trained on {run.data.source!r}, "
                           f"where no simulator can render what a model's own steering leads to")
@@ -494,10 +530,11 @@ def _train_every_model(run: RunConfig, recording, splits: Splits, run_dir: Path,
     print(f"data: {recording.n_frames} frames in {recording.n_episodes} episodes "
           f"(train {splits.train.n_episodes}, val {splits.val.n_episodes}, test {splits.test.n_episodes} episodes)")
     for name in run.models or (run.model.name,):
-        model_run = replace(run, model=replace(run.model, name=name))
-        rows.append(train_and_evaluate(model_run, splits, run_dir, label=name, progress=progress, resume=resume))
-        print(f"  {name}: test RMSE {rows[-1]['test_ground_truth']['rmse']:.4f} rad "
-              f"({rows[-1]['train_seconds']:.0f} s)")
+        model_run = replace(run, models=(), model=replace(run.model, name=name))  # this model's run
+        for row in train_and_evaluate(model_run, splits, run_dir, label=name, progress=progress, resume=resume):
+            rows.append(row)
+            print(f"  {row['model']}: test RMSE {row['test_ground_truth']['rmse']:.4f} rad "
+                  f"({row['train_seconds']:.0f} s)")
     plot_training_curves(run_dir / "metrics.jsonl", run_dir / "training_curves.png")
     plot_federated_curves(run_dir / "metrics.jsonl", run_dir / "rmse_vs_simulated_time.png")
     predictions = {r["model"]: np.load(run_dir / f"{r['model']}.test_predictions.npy") for r in rows}

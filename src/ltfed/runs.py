@@ -38,8 +38,12 @@ class RunConfig:
         if distributed and self.train.device.startswith("cuda:"):  # one config for all ranks: no fixed GPU
             raise ConfigError(f"train.device = {self.train.device}: on torch.distributed each rank trains on its own "
                               f"GPU, cuda:LOCAL_RANK; set train.device = cuda (or auto)")
+        for name in self.train.dagger.models:
+            check_choice("train.dagger.models", name, sorted(MODELS))
         trains_lttd = "lttd" in (self.models or (self.model.name,))
-        own_predictions = self.train.history_rollout_fraction > 0 or self.train.dagger.iterations > 0
+        dagger = self.train.dagger
+        lttd_dagger = dagger.iterations > 0 and (not dagger.models or "lttd" in dagger.models)
+        own_predictions = self.train.history_rollout_fraction > 0 or lttd_dagger
         if trains_lttd and self.model.fusion.history_provenance and not own_predictions:
             raise ConfigError("model.fusion.history_provenance = true needs train.history_rollout_fraction > 0 or "
                               "train.dagger.iterations > 0: a model never trained on its own predictions cannot "

@@ -110,7 +110,9 @@ def test_a_federated_run_trains_with_dagger_and_selects_rounds_by_validation_dri
                         "--no-progress")
     assert code == 0, out
     assert f"{scenario} DAgger: DAgger iteration 1" in out
-    summary = json.loads((tmp_path / "runs" / "r" / "results.json").read_text())[0]
+    rows = {r["model"]: r for r in json.loads((tmp_path / "runs" / "r" / "results.json").read_text())}
+    assert set(rows) == {"lttd-bc", "lttd"}  # the behaviour-cloned global model DAgger started from, kept
+    summary = rows["lttd"]
     assert summary["dagger_iterations"] == 1 and len(summary["dagger_history"]) == 2
     assert summary["model_selection"] == "best_drive" and "selected_val_drive_interventions_per_km" in summary
     assert summary["rounds_with_dagger"] > summary["rounds"] and "test_drive" in summary

@@ -214,3 +214,38 @@ def test_federated_closed_loop_training_is_refused_over_torch_distributed():
                                         "train.dagger.iterations=1"])
     with pytest.raises(ConfigError, match="in-process simulator"):
         check_closed_loop_training(run)
+
+
+def test_dagger_trains_the_models_it_names_and_keeps_the_behaviour_cloned_one_beside(tmp_path):
+    import json
+
+    from tiny import TINY_MODEL, TINY_WORLD, run_cli
+
+    args = ["--scenario", "cll", *TINY_WORLD, *TINY_MODEL, "--models", "single_frame,lttd", "--set", "train.epochs=1",
+            "--set", "train.dagger.iterations=1", "--set", "train.dagger.models=['lttd']",
+            "--set", "model.fusion.history_provenance=true", "--set", f"data.cache_dir={tmp_path}/cache",
+            "--no-progress"]
+    code, out = run_cli("train", *args, "--out", str(tmp_path / "runs"), "--name", "r")
+    assert code == 0, out
+    rows = json.loads((tmp_path / "runs" / "r" / "results.json").read_text())
+    assert [r["model"] for r in rows] == ["single_frame", "lttd-bc", "lttd"]
+    by_name = {r["model"]: r for r in rows}
+    assert "dagger_history" not in by_name["single_frame"] and "dagger_history" not in by_name["lttd-bc"]
+    assert by_name["lttd"]["dagger_iterations"] == 1 and by_name["lttd"]["behaviour_cloned"] == "lttd-bc"
+    assert (tmp_path / "runs" / "r" / "lttd-bc.safetensors").is_file()
+    # a resumed run finds both rows of the finished model
+    code, out = run_cli("train", "--resume", str(tmp_path / "runs" / "r"), "--no-progress")
+    assert code == 0, out
+    assert [r["model"] for r in json.loads((tmp_path / "runs" / "r" / "results.json").read_text())] == \
+        ["single_frame", "lttd-bc", "lttd"]
+
+
+def test_dagger_models_must_be_known_and_lttd_provenance_needs_lttd_in_them():
+    from ltfed.config import load_config
+    from ltfed.runs import RunConfig
+
+    with pytest.raises(ConfigError, match="train.dagger.models"):
+        load_config(RunConfig, None, ["train.dagger.models=['lttdd']"])
+    with pytest.raises(ConfigError, match="history_provenance"):
+        load_config(RunConfig, None, ["train.dagger.iterations=1", "train.dagger.models=['gru']",
+                                      "model.fusion.history_provenance=true"])

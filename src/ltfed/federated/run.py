@@ -128,7 +128,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                     cache_dir: str, progress: bool = True, log: Callable[[dict], None] | None = None,
                     state_path: Path | None = None, resume: bool = False, simulated_ms: float = 0.0,
                     on_start: Callable[[int], float | None] | None = None, world: WorldConfig | None = None,
-                    drive_score: Callable[[SteeringModel], float] | None = None
+                    drive_score: Callable[[SteeringModel], float] | None = None,
+                    before_dagger: Callable[[SteeringModel], None] | None = None
                     ) -> tuple[SteeringModel, dict[str, Any]]:
     """Train `model` federated per `fed` on `splits.train` (`train`: the centralised recipe, which
     `silo_train_config` shares out); test on `splits.test`, select on `splits.val`.
@@ -141,7 +142,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     that the log's `simulated_ms` goes on from it.
     world: the world `splits` were rendered from, where `train.dagger.iterations` > 0 asks for DAgger after the
     rounds (`federated_dagger`; the in-process simulator); drive_score: the validation drives that
-    `fed.monitor.model_selection = "best_drive"` selects rounds by."""
+    `fed.monitor.model_selection = "best_drive"` selects rounds by; before_dagger: called with the behaviour-cloned
+    global model before DAgger trains on from it."""
     # a GPU this machine lacks: one line, before anything else
     device = training_device(train.device, fed.transport.kind == "distributed")
     topology = load_topology(fed.topology)
@@ -230,6 +232,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
         if dagger_after:
             if selection.state is not None:  # DAgger starts from the selected model, in every silo
                 states.stacked = broadcast(global_model.state_dict(), topology.n_nodes)
+            if before_dagger is not None:
+                before_dagger(global_model)
             transport.update(federated_dagger(
                 global_model, silos, features, fed, train, world, states, validation=validation,
                 run_phase=lambda data, phase_fed, phase_train, phase_features, phase_log: run_federation(

@@ -83,6 +83,10 @@ class DaggerConfig:
     # the recorded frames keep more of the loss than their share of the aggregate
     rollout_weight: float = 1.0
     parallel_episodes: int = 16  # cars driven at once (one batched model step for all of them)
+    # the models of a run DAgger trains on after behaviour cloning (empty: every trained model of `models`)
+    models: tuple[str, ...] = ()
+    # also keep the behaviour-cloned model DAgger started from, as its own row and checkpoint `<model>-bc`
+    keep_behaviour_cloned: bool = True
     select: str = "best_drive"  # which iteration's weights to keep: the best validation drive | the last
 
     # a stored config without this section (older ltfed) trained without DAgger: today's defaults, no iterations
