@@ -208,3 +208,12 @@ def test_the_light_commands_never_import_torch(argv, tmp_path):
             "    status = e.code\nprint('torch' in sys.modules, 'flwr' in sys.modules, status)")
     result = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
     assert result.stdout.strip().splitlines()[-1] == "False False 0", result.stdout[-2000:] + result.stderr[-2000:]
+
+
+def test_flower_keys_refuses_a_count_below_one_in_one_line(tmp_path, capsys):
+    from tiny import run_cli
+
+    code, _ = run_cli("flower", "keys", str(tmp_path / "keys"), "-1")
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and "at least 1" in err[0], err
+    assert not (tmp_path / "keys").exists()

@@ -241,10 +241,36 @@ def test_the_algorithm_keys_leave_out_what_never_changes_the_parameters():
     assert base.algorithm_keys() != FederationConfig(scenario="dfl", local_steps=2).algorithm_keys()
 
 
-@pytest.mark.parametrize("name", ["../../x", "/abs", "", ".", "..", "a/b", "a\\b", " padded"])
+@pytest.mark.parametrize("name", ["../../x", "/abs", "", ".", "..", "a/b", "a\\b", " padded", "bad\nname", "tab\tbed",
+                                  "bell\x07"])
 def test_a_run_name_must_be_one_folder_inside_out_dir(name):
     with pytest.raises(ConfigError, match="is not a run name"):
         RunConfig(name=name)
+
+
+def test_a_run_name_longer_than_a_folder_name_may_be_is_refused():
+    with pytest.raises(ConfigError, match="too long"):
+        RunConfig(name="r" * 300)
+    RunConfig(name="r" * 200)
+
+
+def test_a_toml_file_that_is_not_utf8_is_a_config_error_naming_it(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_bytes(b'name = "caf\xe9"\n')
+    with pytest.raises(ConfigError, match="not UTF-8") as caught:
+        load_config(RunConfig, path)
+    assert str(path) in str(caught.value)
+
+
+@pytest.mark.parametrize("key", ["train.seed", "federation.seed", "data.split_seed", "data.world.seed"])
+def test_a_negative_seed_is_refused_naming_its_key(key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config(RunConfig, None, [f"{key}=-1"])
+
+
+def test_a_non_finite_world_range_is_refused_naming_it():
+    with pytest.raises(ConfigError, match="speed_mps"):
+        load_config(RunConfig, None, ["data.world.speed_mps=[nan, 5.0]"])
 
 
 def test_every_model_name_is_checked_before_anything_runs():

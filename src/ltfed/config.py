@@ -176,9 +176,13 @@ def load_config(cls: type[C], path: str | Path | None = None, overrides: list[st
         if not path.is_file():
             raise ConfigError(f"config file {path} does not exist")
         try:
-            loaded = tomllib.loads(path.read_text())
+            loaded = tomllib.loads(path.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as error:
             raise ConfigError(f"config file {path}: {error}") from None
+        except UnicodeDecodeError as error:
+            raise ConfigError(f"config file {path}: not UTF-8 text (TOML is UTF-8): byte {error.start}") from None
+        except OSError as error:
+            raise ConfigError(f"config file {path}: cannot read it ({error.strerror or error})") from None
         values = _merge(values, loaded)
     values = apply_overrides(values, overrides or [])
     return from_dict(cls, values)

@@ -12,6 +12,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
+from ltfed.errors import DataError
+
 
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
@@ -44,5 +46,20 @@ def append_jsonl(path: str | Path, record: dict[str, Any]) -> None:
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    """Every record of a JSON-lines log (blank lines skipped)."""
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    """Every record of a JSON-lines log (blank lines skipped). A last line that does not parse is what a kill
+    during an append leaves: it is dropped. A bad line before it is a DataError naming the file and line."""
+    path = Path(path)
+    try:
+        lines = [(n, line) for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1)
+                 if line.strip()]
+    except UnicodeDecodeError as error:
+        raise DataError(f"{path}: not a JSON-lines log (not UTF-8 text at byte {error.start})") from None
+    records = []
+    for k, (number, line) in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as error:
+            if k == len(lines) - 1:
+                break  # torn by a kill mid-append
+            raise DataError(f"{path}, line {number}: not a JSON record ({error.msg})") from None
+    return records

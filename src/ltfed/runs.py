@@ -51,11 +51,19 @@ class RunConfig:
 
 
 
+RUN_NAME_BYTES = 200  # a run's folder name, in UTF-8 bytes: room under the usual 255 for "<name>.replaced-..."
+
+
 def check_run_name(name: str) -> None:
-    """A run's name is one folder inside `out_dir`: not empty, not "." or "..", no path separator."""
-    if not name or name in (".", "..") or any(c in name for c in "/\\\0") or name != name.strip():
+    """A run's name is one folder inside `out_dir`: not empty, not "." or "..", no path separator, no control
+    character (a newline or tab would make a folder no shell command names safely), at most `RUN_NAME_BYTES`."""
+    if not name or name in (".", "..") or any(c in name for c in "/\\\0") or name != name.strip() \
+            or any(ord(c) < 32 or ord(c) == 127 for c in name):
         raise ConfigError(f"name: {name!r} is not a run name: use one folder name inside out_dir (letters, digits, "
-                          f"'-', '_', '.'; no path separators, not '.' or '..')")
+                          f"'-', '_', '.'; no path separators or control characters, not '.' or '..')")
+    if len(name.encode("utf-8")) > RUN_NAME_BYTES:
+        raise ConfigError(f"name: {len(name.encode('utf-8'))} bytes is too long for a run's folder name "
+                          f"(at most {RUN_NAME_BYTES}): {name[:40]!r}...")
 
 
 def read_run_config(run_dir: str | Path, file_name: str = "config.json") -> RunConfig:

@@ -60,6 +60,9 @@ def cmd_flower(args) -> int:
         paths = make_certificates(Path(args.dir), tuple(args.name), tuple(args.ip))
         print("wrote " + ", ".join(str(p) for p in paths.values()))
     elif args.flower_command == "keys":
+        if args.n < 1:
+            raise ConfigError(f"ltfed flower keys: N is the number of vehicles (key pairs) to make, at least 1; "
+                              f"got {args.n}")
         for i in range(args.n):
             print(f"wrote {make_node_key(Path(args.dir) / f'node{i}')}")
     elif args.flower_command == "connection":

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ltfed.checks import check_choice
+from ltfed.checks import check_at_least, check_choice
 from ltfed.data.groups import episode_groups, take_groups
 from ltfed.data.readers import READERS, ReaderConfig, parse_source, read_source
 from ltfed.data.recording import DrivingRecording
@@ -41,6 +41,7 @@ class DataConfig:
     reference_windowing: ReferenceWindowing = field(default_factory=ReferenceWindowing)
 
     def __post_init__(self) -> None:
+        check_at_least("data.split_seed", self.split_seed, 0)
         if self.source != "embedded":
             parse_source(self.source)  # ConfigError listing the valid kinds
         check_choice("data.windowing", self.windowing, WINDOWINGS)

@@ -173,6 +173,8 @@ def validate_config(config: WorldConfig) -> None:
         if (not isinstance(value, tuple) or len(value) != 2
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
             _fail(name, f"must be a (low, high) pair of numbers, got {value!r}")
+        if not all(math.isfinite(v) for v in value):
+            _fail(name, f"must be finite numbers, got {value!r}")
         if value[0] < low or value[1] < value[0]:
             _fail(name, f"needs {low} <= low <= high, got {value!r}")
     check_between("data.world.mirrored_fraction", config.mirrored_fraction, 0, 1, include_high=True)

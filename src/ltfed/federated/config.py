@@ -164,6 +164,7 @@ class FederationConfig:
     availability: AvailabilityConfig = field(default_factory=AvailabilityConfig)
 
     def __post_init__(self) -> None:
+        check_at_least("federation.seed", self.seed, 0)
         check_choice("federation.scenario", self.scenario, SCENARIOS)
         check_choice("federation.algorithm", self.algorithm, SFL_ALGORITHMS)
         check_choice("federation.partition", self.partition, PARTITION_SCHEMES + (GIVEN,))

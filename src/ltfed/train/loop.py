@@ -91,6 +91,7 @@ class TrainConfig:
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
 
     def __post_init__(self) -> None:
+        check_at_least("train.seed", self.seed, 0)
         check_choice("train.optimizer", self.optimizer, OPTIMIZERS)
         check_choice("train.schedule", self.schedule, SCHEDULES)
         for name in ("epochs", "runs_per_batch", "targets_per_run"):
