@@ -198,3 +198,17 @@ def test_a_checkpoint_written_before_a_default_changed_keeps_its_meaning(tiny_mo
     other = build(replace(config, fusion=replace(config.fusion, lag_embedding="after_activation")))
     other.load_state_dict(model.state_dict())  # the same weights, today's default meaning
     assert not np.allclose(predict(other.eval(), tiny_recording), predict(model, tiny_recording))
+
+
+def test_a_checkpoint_with_non_finite_weights_is_refused_naming_the_file(model_factory, tiny_model_config, tmp_path):
+    import torch
+
+    from ltfed.checkpoint import load_model, save_model
+    from ltfed.errors import CheckpointError
+
+    model = model_factory()
+    with torch.no_grad():
+        next(p for p in model.parameters() if p.is_floating_point()).fill_(float("nan"))
+    save_model(model, tiny_model_config, tmp_path / "diverged")
+    with pytest.raises(CheckpointError, match=r"diverged\.safetensors: .*NaN or infinite"):
+        load_model(tmp_path / "diverged")

@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import torch
 from safetensors.torch import load_file, save_file
 
 from ltfed.config import from_dict, to_dict, upgrade_stored
@@ -70,6 +71,10 @@ def load_model(stem: str | Path) -> tuple[SteeringModel, ModelConfig, dict[str, 
     if missing or unexpected:
         raise CheckpointError(f"{weights_path}: weights do not match the model in {meta_path.name} "
                               f"(missing: {missing[:5]}, unexpected: {unexpected[:5]})")
+    broken = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if broken:  # a diverged or damaged model would evaluate, export and drive as NaN with exit 0
+        raise CheckpointError(f"{weights_path}: {len(broken)} tensor(s) hold NaN or infinite values (e.g. {broken[0]}): "
+                              f"the model diverged or the file is damaged; retrain it (a lower train.lr)")
     model.load_state_dict(state)
     model.eval()
     return model, config, meta

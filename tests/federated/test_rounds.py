@@ -213,6 +213,7 @@ def test_a_trace_says_who_is_up_in_each_round_and_repeats(tmp_path):
     ("1,1\n", r"line 1: expected 3 values 0 or 1"),
     ("1,1,1\n1,2,1\n", r"line 2: expected 3 values"),
     ("# nothing\n", "no rounds"),
+    ("0,0,0\n0 0 0\n", "no silo is ever up"),
 ])
 def test_a_bad_trace_is_one_data_error_naming_the_file_and_line(tmp_path, text, message):
     trace = tmp_path / "up.csv"

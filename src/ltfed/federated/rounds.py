@@ -123,7 +123,11 @@ def read_availability_trace(path: str | Path, n_silos: int) -> np.ndarray:
         rows.append([v == "1" for v in text])
     if not rows:
         raise DataError(f"federation.availability.trace {path}: no rounds in it (one line of 0/1 per round)")
-    return np.asarray(rows, dtype=bool)
+    trace = np.asarray(rows, dtype=bool)
+    if not trace.any():  # a model nobody ever trains would be reported as trained
+        raise DataError(f"federation.availability.trace {path}: no silo is ever up (every value is 0): no round "
+                        f"would train anything")
+    return trace
 
 
 @dataclass(frozen=True)
