@@ -74,6 +74,15 @@ def test_overwrite_with_bad_data_fails_before_writing_anything(run_dir, capsys):
     assert snapshot(run_dir) == before  # the old run can still be evaluated
 
 
+def test_an_overwrite_refused_after_it_started_gives_the_old_run_back_byte_for_byte(run_dir, capsys):
+    before = snapshot(run_dir)
+    code = train(run_dir.parent.parent, "--overwrite", "--scenario", "dfl", "--topology", "synthetic:2",
+                 "--set", "federation.availability.trace=nope.csv", models="lttd")
+    assert code == 2 and "nope.csv" in capsys.readouterr().err
+    assert snapshot(run_dir) == before  # the old run as it was, not its config and status alone
+    assert sorted(p.name for p in run_dir.parent.iterdir()) == ["tiny"]  # nothing else left behind
+
+
 def test_overwrite_replaces_the_run(run_dir):
     assert train(run_dir.parent.parent, "--overwrite", models="previous_steering") == 0
     assert not (run_dir / "steering_ar.safetensors").exists() and (run_dir / "previous_steering.safetensors").exists()

@@ -46,7 +46,54 @@ def test_overwrite_clears_the_old_run_only_when_the_new_one_starts(tmp_path):
         assert (folder / "old.safetensors").exists()  # nothing goes before start
         second.start({"v": 2})
         assert not (folder / "old.safetensors").exists() and not (folder / "tensorboard").exists()
+        kept = second.replaced
+        assert (kept / "old.safetensors").exists()  # moved aside, whole, until the new run commits
+        second.finish()
     assert json.loads((folder / "config.json").read_text()) == {"v": 2}
+    assert not kept.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_an_overwrite_that_fails_before_it_commits_gives_the_old_run_back_byte_for_byte(tmp_path):
+    folder = tmp_path / "run"
+    with RunFolder.open(folder, command="first") as first:
+        first.start({"v": 1})
+        (folder / "lttd.safetensors").write_bytes(b"weights")
+        (folder / "export").mkdir()
+        (folder / "export" / "lttd.onnx").write_bytes(b"graph")
+        first.finish()
+    before = {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()
+              and p.name != LOCK_FILE}
+    with pytest.raises(ValueError):
+        with RunFolder.open(folder, command="second", mode="overwrite") as second:
+            second.start({"v": 2})
+            (folder / "half.safetensors").write_bytes(b"?")
+            raise ValueError("federation.availability.trace: nope.csv is not a file")
+    after = {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()
+             and p.name != LOCK_FILE}
+    assert after == before and sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    RunFolder.open(folder, command="third", mode="resume").close()  # and nobody holds its lock
+
+
+def test_overwrite_never_deletes_a_folder_that_holds_no_run(tmp_path):
+    victim = tmp_path / "mydata"
+    victim.mkdir()
+    (victim / "file.txt").write_text("x")
+    with pytest.raises(RunFolderError, match="holds no ltfed run"):
+        RunFolder.open(victim, command="ltfed train --overwrite", mode="overwrite")
+    assert (victim / "file.txt").read_text() == "x"
+
+
+def test_overwrite_refuses_a_run_folder_holding_files_ltfed_did_not_write_naming_them(tmp_path):
+    folder = tmp_path / "run"
+    with RunFolder.open(folder, command="first") as first:
+        first.start({"v": 1})
+        (folder / "lttd.safetensors").write_bytes(b"w")
+        (folder / "lttd.json").write_text("{}")
+        first.finish()
+    (folder / "my_notes.txt").write_text("do not lose me")
+    with pytest.raises(RunFolderError, match="my_notes.txt"):
+        RunFolder.open(folder, command="second", mode="overwrite")
+    assert (folder / "my_notes.txt").read_text() == "do not lose me"
 
 
 def test_a_folder_opened_and_never_started_is_removed_again_but_an_existing_one_stays(tmp_path):

@@ -508,7 +508,7 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, existing:
         rows: list[dict[str, Any]] = []
         try:
             table, extra = _train_every_model(run, recording, splits, run_dir, rows, command=command,
-                                              progress=progress, resume=resume)
+                                              progress=progress, resume=resume, saved=folder.commit)
         except BaseException as error:
             write_report(run_dir, rows, command=command, error=error)
             raise
@@ -518,8 +518,9 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, existing:
 
 
 def _train_every_model(run: RunConfig, recording, splits: Splits, run_dir: Path, rows: list[dict[str, Any]], *,
-                       command: str, progress: bool, resume: bool) -> tuple[str, str]:
-    """`run_models`' work inside the locked folder; appends each model's summary to `rows` as it finishes."""
+                       command: str, progress: bool, resume: bool, saved=lambda: None) -> tuple[str, str]:
+    """`run_models`' work inside the locked folder; appends each model's summary to `rows` as it finishes and
+    calls `saved()` after each (an overwrite commits at the first: `RunFolder.commit`)."""
     from ltfed.plots import plot_federated_curves, plot_test_episode, plot_training_curves
 
     if run.data.windowing == "reference":
@@ -535,6 +536,7 @@ def _train_every_model(run: RunConfig, recording, splits: Splits, run_dir: Path,
             rows.append(row)
             print(f"  {row['model']}: test RMSE {row['test_ground_truth']['rmse']:.4f} rad "
                   f"({row['train_seconds']:.0f} s)")
+        saved()
     plot_training_curves(run_dir / "metrics.jsonl", run_dir / "training_curves.png")
     plot_federated_curves(run_dir / "metrics.jsonl", run_dir / "rmse_vs_simulated_time.png")
     predictions = {r["model"]: np.load(run_dir / f"{r['model']}.test_predictions.npy") for r in rows}

@@ -12,6 +12,13 @@ writes beside a finished run (`ltfed export`, `ltfed drive`) and touches neither
 Nothing inside the folder is written until `start` (after the config is valid and the data loaded),
 so a run that fails early leaves an existing run as it was and no new folder behind.
 
+An overwrite is a transaction. It is refused for a folder that holds no ltfed run (no config.json) but
+other files, and for a run folder holding files ltfed did not write (they are named; nothing is deleted).
+At `start` the old run moves aside, whole, to `<name>.replaced-<time>` (the lock with it) and the new run
+begins in a fresh `<name>`; the old one is deleted only at `commit` (the pipeline commits once the new run
+has saved its first model). A run that fails before that is removed and the old one moved back, byte for
+byte.
+
 The lock is `fcntl.flock` (POSIX; `msvcrt.locking` on Windows): the OS releases it when the process
 dies, so a `kill -9` never leaves a stale lock. On network file systems without lock support
 (some NFS setups) two writers are not detected.
@@ -40,6 +47,19 @@ LOCK_FILE = ".lock"
 STATUS_FILE = "status.json"
 CONFIG_FILE = "config.json"
 MODES = ("new", "overwrite", "resume", "add")
+REPLACED = ".replaced-"  # <name> + this + a UTC time: an overwritten run, kept until the new one commits
+# what ltfed itself writes into a run folder (the names, and the endings of its per-model files)
+LTFED_NAMES = {LOCK_FILE, STATUS_FILE, CONFIG_FILE, "metrics.jsonl", "report.md", "results.json", "log.txt",
+               "cell.json", "tensorboard", "export", "drive", "ranks"}
+LTFED_ENDINGS = (".safetensors", ".test_predictions.npy", ".png", ".federation_state.safetensors")
+
+
+def foreign_entries(path: Path) -> list[str]:
+    """The entries of run folder `path` that ltfed did not write: not one of `LTFED_NAMES`, not a per-model
+    file (`LTFED_ENDINGS`, or `<label>.json` beside `<label>.safetensors`)."""
+    names = {entry.name for entry in path.iterdir()}
+    return sorted(name for name in names if name not in LTFED_NAMES and not name.endswith(LTFED_ENDINGS)
+                  and not (name.endswith(".json") and f"{name[:-5]}.safetensors" in names))
 
 
 def _now() -> str:
@@ -97,6 +117,8 @@ class RunFolder:
         self.path, self.command, self.mode = path, command, mode
         self._fd, self._created, self.started, self.began = fd, created, False, _now()
         self.previous = read_status(path)  # the status of the run before this one (None for a new folder)
+        self.replaced: Path | None = None  # an overwritten run moved aside until `commit`
+        self._replaced_fd = -1  # the lock inside it, still held
 
     @property
     def holds_run(self) -> bool:
@@ -134,20 +156,69 @@ class RunFolder:
             folder.close()
             raise RunFolderError(f"{path} already holds a run ({describe(folder.previous)}): pass --overwrite to "
                                  f"replace it, --resume {path} to continue it, or choose another --name")
+        if mode == "overwrite" and not created:
+            foreign = foreign_entries(path)
+            if not folder.holds_run and any(entry.name != LOCK_FILE for entry in path.iterdir()):
+                folder.close()
+                raise RunFolderError(f"{path} holds no ltfed run (no {CONFIG_FILE}) but other files: --overwrite "
+                                     f"deletes only runs; choose another --name or --out")
+            if foreign:
+                folder.close()
+                listed = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+                raise RunFolderError(f"{path} holds files ltfed did not write ({listed}): move them out first, "
+                                     f"or choose another --name; --overwrite would delete them")
         return folder
 
     def start(self, config: dict[str, Any]) -> None:
-        """The run begins writing: an overwritten run's files go, then config.json and status "running"."""
-        if self.mode == "overwrite":
-            for entry in self.path.iterdir():
-                if entry.name != LOCK_FILE:
-                    shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+        """The run begins writing config.json and status "running"; an overwritten run moves aside first, to
+        `<name>.replaced-<time>`, until `commit`."""
+        if self.mode == "overwrite" and self.holds_run:
+            self._move_old_run_aside()
+        elif self.mode == "overwrite":  # an empty folder (at most a lock): nothing to keep
+            pass
         write_json(self.path / CONFIG_FILE, config)
         self.began = _now()
         self._write_status("running")
         self.started = True
 
+    def _move_old_run_aside(self) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        replaced = self.path.with_name(f"{self.path.name}{REPLACED}{stamp}")
+        fresh = self.path.with_name(f".{self.path.name}.starting-{os.getpid()}")
+        fresh.mkdir()
+        fd = os.open(fresh / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        _try_lock(fd)  # nobody else can know this folder yet
+        os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "command": self.command,
+                                  "started": _now()}).encode(), 0)
+        self.path.rename(replaced)  # the old run, whole, with its lock (still held by this process)
+        fresh.rename(self.path)
+        self.replaced, self._replaced_fd, self._fd = replaced, self._fd, fd
+        print(f"replacing {self.path}: the run before ({describe(self.previous)}) waits in {replaced} until this "
+              f"one has saved its first model")
+
+    def commit(self) -> None:
+        """The new run has saved a model: an overwritten run moved aside is deleted now."""
+        if self.replaced is None:
+            return
+        _unlock(self._replaced_fd)
+        os.close(self._replaced_fd)
+        self._replaced_fd = -1
+        shutil.rmtree(self.replaced, ignore_errors=True)
+        self.replaced = None
+
+    def _restore_old_run(self) -> None:
+        """The new run failed before `commit`: it goes, and the run before comes back as it was."""
+        failed = self.path.with_name(f".{self.path.name}.failed-{os.getpid()}")
+        self.path.rename(failed)
+        self.replaced.rename(self.path)
+        shutil.rmtree(failed, ignore_errors=True)
+        _unlock(self._fd)
+        os.close(self._fd)
+        self._fd, self._replaced_fd, self.replaced = self._replaced_fd, -1, None
+        print(f"the run before is back in {self.path}, as it was")
+
     def finish(self) -> None:
+        self.commit()
         self._write_status("finished", ended=_now())
 
     def fail(self, error: BaseException) -> None:
@@ -158,9 +229,12 @@ class RunFolder:
                                error=None if interrupted else (str(error) or type(error).__name__))
 
     def close(self) -> None:
-        """Release the lock; a folder this process created and never started is removed again."""
+        """Release the lock; a folder this process created and never started is removed again, and a run that
+        replaced another and never committed gives the old one back."""
         if self._fd < 0:
             return
+        if self.replaced is not None:
+            self._restore_old_run()
         if self._created and not self.started:
             (self.path / LOCK_FILE).unlink(missing_ok=True)
             if not any(self.path.iterdir()):
