@@ -173,3 +173,24 @@ def test_export_and_drive_refuse_a_folder_a_run_is_still_writing(run_dir, capsys
         assert "(still running)" in capsys.readouterr().err
     assert not (run_dir / "drive").exists() and not (run_dir / "export").exists()
     assert run_cli("drive", str(run_dir), "--episodes", "1", "--animation-frames", "0", "--no-progress")[0] == 0
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--scenario", "dfl", "--topology", "synthetic:0"], "needs n >= 1 nodes"),
+    (["--scenario", "dfl", "--topology", "synthetic:2", "--set", "federation.availability.trace=nope.csv"],
+     "nope.csv is not a file"),
+    (["--set", "data.cache_dir=CACHEFILE"], "is a file, not a folder"),
+])
+def test_a_refused_run_says_why_in_one_line_and_leaves_no_folder(tmp_path, capsys, args, says):
+    (tmp_path / "cachefile").write_text("x")
+    args = [a.replace("CACHEFILE", str(tmp_path / "cachefile")) for a in args]
+    code, _ = run_cli("train", *TINY_TRAIN, "--out", str(tmp_path / "runs"), "--name", "r", "--models", "lttd", *args)
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and says in err[0], err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_params_refuses_a_model_larger_than_memory_in_one_line(capsys):
+    code, _ = run_cli("params", "--set", "model.fusion.joint_dim=100000000000")
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and "more than this machine's" in err[0], err

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import replace
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -91,12 +92,18 @@ def check_fits(run: RunConfig, splits: Splits | None = None, *, memory_bytes: in
     # a CUDA device this machine lacks (on torch.distributed: a GPU per local rank): refused before anything else
     training_device(run.train.device, run.federation.transport.kind == "distributed")
     memory = physical_memory_bytes() if memory_bytes is None else memory_bytes
+    cache = Path(run.data.cache_dir)
+    if cache.exists() and not cache.is_dir():
+        raise ConfigError(f"data.cache_dir: {cache} is a file, not a folder: choose another --cache-dir")
     fed = run.federation
     n_silos = 1
     if fed.scenario != "cll":
+        from ltfed.federated.rounds import read_availability_trace
         from ltfed.federated.topology import topology_size
 
         n_silos = topology_size(fed.topology)
+        if fed.availability.trace:  # a bad trace: one line before any folder or data work
+            read_availability_trace(fed.availability.trace, n_silos)
         n_train = splits.train.n_episodes if splits is not None else _embedded_train_episodes(run)
         if n_train is not None and n_silos > n_train:
             data = ("the data's split" if splits is not None or run.data.source != "embedded"

@@ -103,7 +103,14 @@ def cmd_params(args) -> int:
     from ltfed.config import to_dict
     from ltfed.models import build
 
+    from ltfed.resources import model_bytes, physical_memory_bytes
+
     run = run_config_from_args(args)
+    needed, largest = model_bytes(run.model)  # counted without allocating: a huge config is one line
+    memory = physical_memory_bytes()
+    if memory is not None and needed > memory:
+        raise ConfigError(f"model {run.model.name}: {needed / 2**30:,.1f} GiB to build (largest parameter {largest}), "
+                          f"more than this machine's {memory / 2**30:,.1f} GiB of memory")
     model = build(run.model)
     report = model.parameter_report()
     print(json.dumps({"model": to_dict(run.model), **report}, indent=2))

@@ -485,6 +485,8 @@ def _synthetic_spec(spec: str) -> tuple[int, int]:
     parts = spec.split(":")[1:]
     if not 1 <= len(parts) <= 2 or not all(p.strip().isdigit() for p in parts):
         raise ConfigError(f"bad synthetic topology {spec!r}: write synthetic:N or synthetic:N:SEED")
+    if int(parts[0]) < 1:
+        raise ConfigError(f"synthetic topology {spec!r} needs n >= 1 nodes, got {int(parts[0])}")
     return int(parts[0]), int(parts[1]) if len(parts) == 2 else 0
 
 
