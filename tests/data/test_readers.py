@@ -181,12 +181,15 @@ def _break_frame(root: Path, how: str) -> Path:
         rd.rewrite_csv(root / "ep1", lambda rows: [[r[0], "nan" if i == 4 else r[1]] for i, r in enumerate(rows)])
     elif how == "inf steering":
         rd.rewrite_csv(root / "ep1", lambda rows: [[r[0], "inf" if i == 4 else r[1]] for i, r in enumerate(rows)])
+    elif how == "duplicate name":  # frame 4 names frame 3's image again
+        rd.rewrite_csv(root / "ep1", lambda rows: [[rows[3][0] if i == 4 else r[0], r[1]] for i, r in enumerate(rows)])
+        target = root / "ep1" / "f_003.png"
     return target
 
 
 @pytest.mark.parametrize("how, needle", [("missing", "not found"), ("corrupt", "corrupt"), ("truncated", "truncated"),
                                          ("wrong size", "80x60"), ("nan steering", "nan"),
-                                         ("inf steering", "inf")])
+                                         ("inf steering", "inf"), ("duplicate name", "listed twice")])
 def test_a_bad_frame_stops_with_one_error_or_is_skipped_and_counted(tmp_path, how, needle):
     root = rd.folder_dataset(tmp_path / "d", episodes=2, frames=10)
     target = _break_frame(root, how)

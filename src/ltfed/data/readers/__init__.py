@@ -27,6 +27,7 @@ cameras, pieces cut by a bad frame; a split keeps a group together); `ltfed-spli
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -135,10 +136,17 @@ def list_source(source: str, config: ReaderConfig, *, bad: _Bad | None = None) -
     check_links(listing.root, (name for spec in listing.episodes for name in spec.files))
     listing.episodes = _reshape(listing.episodes, config)
     bad = bad or _Bad(config.on_bad_frame)
+    first_listed: dict[str, str] = {}  # image file -> where it was listed first: a frame is one moment, once
     for spec in listing.episodes:
         spec.steering = np.asarray(spec.steering, dtype=np.float64) * config.steering_scale
         listed, spec.bad = spec.bad, {}  # the reader's findings go through the policy too
         for i in range(len(spec)):
+            name = os.path.normpath(spec.files[i])
+            if name in first_listed:
+                bad(spec, i, "duplicate", f"image file listed twice (in {spec.info['source']}, first in "
+                                          f"{first_listed[name]}): a frame is one moment of one drive")
+                continue
+            first_listed[name] = str(spec.info["source"])
             if i in listed:
                 bad(spec, i, "timestamp", listed[i])
             elif not np.isfinite(spec.steering[i]):
