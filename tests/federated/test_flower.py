@@ -243,8 +243,10 @@ def test_a_connection_is_added_to_the_flwr_config_not_overwritten(tmp_path):
         import tomli as tomllib
     from ltfed.federated.flower.files import write_connection
 
+    from ltfed.federated.flower.files import make_certificates
+
     write_connection(tmp_path, "a", "127.0.0.1:1", None, insecure_plaintext=True)
-    (tmp_path / "ca.crt").write_text("a CA certificate\n")
+    (tmp_path / "ca.crt").write_bytes(make_certificates(tmp_path / "certs")["ca"].read_bytes())
     write_connection(tmp_path, "b", "10.0.0.1:2", tmp_path / "ca.crt")
     config = tomllib.loads((tmp_path / "config.toml").read_text())["superlink"]
     assert config["default"] == "a" and config["a"] == {"address": "127.0.0.1:1", "insecure": True}

@@ -94,6 +94,10 @@ def test_ltfed_flower_connection_refuses_plain_text_without_a_ca(tmp_path, capsy
     assert not (home / "config.toml").exists()
     assert main(["flower", "connection", str(home), "fleet", "10.0.0.1:9092", "--ca", str(tmp_path / "nope.crt")]) == 2
     assert "nope.crt is not a file" in capsys.readouterr().err
+    (tmp_path / "key.pem").write_text("-----BEGIN PRIVATE KEY-----\nMIIB\n-----END PRIVATE KEY-----\n")
+    assert main(["flower", "connection", str(home), "fleet", "10.0.0.1:9092", "--ca", str(tmp_path / "key.pem")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is not a PEM certificate" in err and not (home / "config.toml").exists()
     assert main(["flower", "connection", str(home), "loop", "127.0.0.1:9092", "--insecure-plaintext"]) == 0
     assert "insecure = true" in (home / "config.toml").read_text()
 

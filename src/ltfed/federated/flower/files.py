@@ -13,6 +13,7 @@ run's, and the app code itself is this installed package, which every node must 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -148,6 +149,23 @@ def make_node_key(path: Path) -> Path:
     return path.with_name(path.name + ".pub")
 
 
+def check_certificate(path: Path, what: str) -> None:
+    """ConfigError unless `path` holds at least one PEM certificate that decodes (a key, a CSR or any other
+    file given where a certificate belongs would make every TLS handshake fail much later)."""
+    import ssl
+
+    try:
+        text = path.read_text(encoding="ascii")
+        blocks = re.findall(r"-----BEGIN CERTIFICATE-----.*?-----END CERTIFICATE-----", text, re.S)
+        for block in blocks:
+            ssl.PEM_cert_to_DER_cert(block)
+    except (UnicodeDecodeError, ValueError, OSError):
+        blocks = []
+    if not blocks:
+        raise ConfigError(f"flower: {what} {path} is not a PEM certificate (a file with -----BEGIN CERTIFICATE-----, "
+                          f"such as the ca.crt of `ltfed flower certs`)")
+
+
 def write_connection(flwr_home: Path, name: str, address: str, root_certificates: Path | None, *,
                      insecure_plaintext: bool = False) -> Path:
     """`$FLWR_HOME/config.toml` with the connection `name`: TLS checked against `root_certificates`;
@@ -161,6 +179,8 @@ def write_connection(flwr_home: Path, name: str, address: str, root_certificates
         raise ConfigError("flower: --ca and --insecure-plaintext exclude each other: keep one")
     if root_certificates is not None and not Path(root_certificates).is_file():
         raise ConfigError(f"flower: --ca {root_certificates} is not a file (the CA certificate, ca.crt)")
+    if root_certificates is not None:
+        check_certificate(Path(root_certificates), "--ca")
     flwr_home = Path(flwr_home)
     flwr_home.mkdir(parents=True, exist_ok=True)
     security = (f"root-certificates = {_toml_string(str(Path(root_certificates).resolve()))}"
