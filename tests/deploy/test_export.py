@@ -105,12 +105,14 @@ def test_the_runtime_refuses_a_missing_a_corrupt_and_a_foreign_file(tmp_path):
     import onnx
     from onnx import TensorProto, helper
 
-    with pytest.raises(FileNotFoundError, match="ltfed export"):
+    from ltfed.errors import CheckpointError  # an LtfedError: the CLI says it in one line
+
+    with pytest.raises(CheckpointError, match="ltfed export"):
         OnnxStreamingPredictor(tmp_path / "missing.onnx")
-    corrupt = tmp_path / "corrupt.onnx"
-    corrupt.write_bytes(b"not a graph")
-    with pytest.raises(ValueError, match="corrupt.onnx"):
-        OnnxStreamingPredictor(corrupt)
+    for name, content in (("corrupt.onnx", b"not a graph"), ("empty.onnx", b"")):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(CheckpointError, match=name):
+            OnnxStreamingPredictor(tmp_path / name)
     x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
     foreign = tmp_path / "foreign.onnx"
     # an opset onnxruntime loads: onnx's default follows its own release (onnx 1.24 stamps 29, which
@@ -118,7 +120,7 @@ def test_the_runtime_refuses_a_missing_a_corrupt_and_a_foreign_file(tmp_path):
     graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x],
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(foreign))
-    with pytest.raises(ValueError, match="no 'ltfed' metadata"):
+    with pytest.raises(CheckpointError, match="no 'ltfed' metadata"):
         OnnxStreamingPredictor(foreign)
 
 

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from ltfed.errors import CheckpointError
+
 METADATA_KEY = "ltfed"  # the graph's metadata entry `ltfed export` writes (defined here: no torch needed)
 DTYPES = {"float32": np.float32, "bool": np.bool_}
 
@@ -34,7 +36,7 @@ class OnnxStreamingPredictor:
             raise ImportError("onnxruntime is not installed: pip install 'ltfed[deploy]' (or onnxruntime)") from None
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"exported model {path} does not exist (write it with `ltfed export RUN_DIR`)")
+            raise CheckpointError(f"exported model {path} does not exist (write it with `ltfed export RUN_DIR`)")
         options = onnxruntime.SessionOptions()
         if threads is not None:
             options.intra_op_num_threads = threads
@@ -43,17 +45,22 @@ class OnnxStreamingPredictor:
             self.session = onnxruntime.InferenceSession(str(path), options,
                                                         providers=providers or ["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime's own error types (corrupt or foreign file)
-            raise ValueError(f"{path}: not a loadable ONNX model ({type(error).__name__}: "
-                             f"{str(error).splitlines()[0] if str(error) else ''})") from None
+            raise CheckpointError(f"{path}: not a loadable ONNX model ({type(error).__name__}: "
+                                  f"{str(error).splitlines()[0] if str(error) else ''})") from None
         raw = self.session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
         if raw is None:
-            raise ValueError(f"{path}: no '{METADATA_KEY}' metadata: not a streaming step written by `ltfed export`")
-        self.metadata: dict[str, Any] = json.loads(raw)
+            raise CheckpointError(f"{path}: no '{METADATA_KEY}' metadata: not a streaming step written by "
+                                  f"`ltfed export`")
+        try:
+            self.metadata: dict[str, Any] = json.loads(raw)
+            self.history_len = int(self.metadata["history_len"])
+            self.frame_shape = (int(self.metadata["image_height"]), int(self.metadata["image_width"]), 3)
+            self._outputs = list(self.metadata["outputs"])
+            self.reset()
+        except (ValueError, KeyError, TypeError) as error:
+            raise CheckpointError(f"{path}: its '{METADATA_KEY}' metadata is not what `ltfed export` writes "
+                                  f"({type(error).__name__}: {error})") from None
         self.path = path
-        self.history_len = int(self.metadata["history_len"])
-        self.frame_shape = (int(self.metadata["image_height"]), int(self.metadata["image_width"]), 3)
-        self._outputs = list(self.metadata["outputs"])
-        self.reset()
 
     def reset(self) -> None:
         """A new drive: no history."""
