@@ -315,6 +315,33 @@ def test_resuming_with_a_different_config_is_refused(tmp_path):
                        progress=False, state_path=path, resume=True)
 
 
+def test_a_damaged_federation_state_is_refused_in_one_error_naming_it(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from ltfed.errors import CheckpointError
+
+    silos = brightness_world(2)
+    torch.manual_seed(0)
+    path = tmp_path / "state.safetensors"
+    fed = FederationConfig(scenario="sfl", rounds=2, monitor=EVERY_ROUND)
+    run_federation(build(TINY), silos, None, fed, TRAIN, progress=False, state_path=path)
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as handle:
+        metadata = handle.metadata()
+    tensors = {k: (v.fill_(float("nan")) if v.is_floating_point() else v) for k, v in load_file(str(path)).items()}
+    save_file(tensors, str(path), metadata=metadata)
+    with pytest.raises(CheckpointError, match=r"state\.safetensors: .*NaN or infinite"):
+        run_federation(build(TINY), silos, None, replace_rounds(fed, 3), TRAIN, progress=False, state_path=path,
+                       resume=True)
+
+
+def replace_rounds(fed, rounds):
+    from dataclasses import replace
+
+    return replace(fed, rounds=rounds)
+
+
 def test_batched_engine_gives_the_same_result_whatever_its_pass_size(monkeypatch):
     """Silos are processed SILOS_PER_PASS at a time; splitting 4 silos into passes of 3 + 1 changes nothing."""
     import ltfed.federated.engines as engines

@@ -83,15 +83,26 @@ def restore_federation_state(path: Path, engine: Engine, rng: np.random.Generato
     if saved != current:
         changed = sorted(k for k in current if saved.get(k) != current[k])
         raise CheckpointError(f"{path}: saved with a different federation config (changed: {changed})")
-    engine.load_stacked({k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")})
-    engine.load_optimizer_state({k.removeprefix("optim/"): v for k, v in tensors.items() if k.startswith("optim/")})
-    torch.set_rng_state(tensors["rng/torch"])
-    device = _state_device(engine.stacked_state())
-    if device.type == "cuda" and "rng/cuda" in tensors:  # a state saved on the CPU: the CUDA generator as seeded
-        torch.cuda.set_rng_state(tensors["rng/cuda"], device)
-    rng.bit_generator.state = meta["rng"]
-    for i, stream in enumerate(streams):
-        stream.load_state(meta["streams"][i], tensors[f"stream/{i}"].numpy())
+    broken = [k for k, v in tensors.items() if k.startswith(("model/", "optim/", "best/")) and v.is_floating_point()
+              and not bool(torch.isfinite(v).all())]
+    if broken:  # a diverged or damaged state would resume into NaN (or fail deep inside numpy's generators)
+        raise CheckpointError(f"{path}: {len(broken)} tensor(s) hold NaN or infinite values (e.g. {broken[0]}): the "
+                              f"federation state is damaged; start the run again (--overwrite)")
+    try:
+        engine.load_stacked({k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")})
+        engine.load_optimizer_state({k.removeprefix("optim/"): v for k, v in tensors.items()
+                                     if k.startswith("optim/")})
+        torch.set_rng_state(tensors["rng/torch"])
+        device = _state_device(engine.stacked_state())
+        if device.type == "cuda" and "rng/cuda" in tensors:  # a state saved on the CPU: the CUDA generator as seeded
+            torch.cuda.set_rng_state(tensors["rng/cuda"], device)
+        rng.bit_generator.state = meta["rng"]
+        for i, stream in enumerate(streams):
+            stream.load_state(meta["streams"][i], tensors[f"stream/{i}"].numpy())
+    except (KeyError, IndexError, ValueError, TypeError, RuntimeError) as error:
+        raise CheckpointError(f"{path}: a federation state this run cannot continue from ({type(error).__name__}: "
+                              f"{str(error).splitlines()[0] if str(error) else ''}); start the run again "
+                              f"(--overwrite)") from None
     if best is not None and meta.get("best") and meta["best"]["round"]:
         best.round, best.val_rmse = int(meta["best"]["round"]), float(meta["best"]["val_rmse"])
         best.drive = float(meta["best"].get("drive", 0.0))  # a state saved before best_drive: selected by score
