@@ -155,6 +155,16 @@ def test_a_diverging_loss_stops_the_run_with_one_line_and_saves_no_model(tmp_pat
     assert read_status(run_dir)["status"] == "failed"
 
 
+@pytest.mark.parametrize("loss", [float("nan"), float("inf"), 1e7])
+def test_a_loss_that_exploded_without_turning_nan_stops_training_too(loss):
+    from ltfed.errors import TrainingDiverged
+    from ltfed.train.loop import check_finite_loss
+
+    with pytest.raises(TrainingDiverged, match="training diverged"):
+        check_finite_loss(loss, "epoch 1, step 9", 1e30)
+    check_finite_loss(3.0, "epoch 1, step 9", 1e-3)  # an untrained model's loss is about 1
+
+
 @pytest.mark.parametrize("garbage", [b"[1, 2]", b'{"data": 5}', b"\xff\xfe{", b"{not json", b'{"train": {"lr": "x"}}'])
 @pytest.mark.parametrize("command", ["eval", "resume"])
 def test_a_garbage_config_json_is_one_line_naming_the_file(run_dir, capsys, garbage, command):

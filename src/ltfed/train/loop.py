@@ -243,9 +243,15 @@ def validation_scores(model: SteeringModel, validation: DrivingRecording, config
     return {**scores, "val_closed_loop_rmse": closed, "val_score": score}
 
 
+# a loss (the MSE of standardised steering, about 1 for an untrained model) above this has exploded: the predictions
+# are a thousand standard deviations off, and the next steps overflow to NaN
+EXPLODED_LOSS = 1e6
+
+
 def check_finite_loss(loss: float, where: str, lr: float) -> None:
-    """TrainingDiverged (one line, and nothing of the model is saved) once the loss is NaN or infinite."""
-    if not math.isfinite(loss):
+    """TrainingDiverged (one line, and nothing of the model is saved) once the loss is NaN, infinite or exploded
+    (`EXPLODED_LOSS`)."""
+    if not math.isfinite(loss) or loss > EXPLODED_LOSS:
         raise TrainingDiverged(f"{where}: the training loss is {loss} at lr {lr:g}: training diverged (lower "
                                f"train.lr, or set train.grad_clip); nothing of this model was saved")
 
