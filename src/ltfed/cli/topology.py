@@ -109,6 +109,9 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+ARROWS_UP_TO = 200  # a directed overlay's edges are drawn as arrows up to this many (else as lines)
+
+
 def plot_overlay(topology: Topology, overlay: Overlay, path: str | Path, *, title: str = "") -> None:
     """A PNG map: underlay links in grey, overlay edges (arrows when directed) in colour; nodes at
     (lon, lat) when known, else a spring layout of the underlay."""
@@ -118,15 +121,20 @@ def plot_overlay(topology: Topology, overlay: Overlay, path: str | Path, *, titl
         pos = np.array([(lon, lat) for lat, lon in topology.coords])
     else:
         pos = spring_layout(topology.n_nodes, [(l.u, l.v) for l in topology.links])
+    from matplotlib.collections import LineCollection
+
     fig, ax = subplots(figsize=(9, 6))
-    for link in topology.links:
-        ax.plot(*pos[[link.u, link.v]].T, color="0.85", linewidth=0.6, zorder=1)
-    for i, j in overlay.edges:
-        if overlay.directed:
+    # one collection per layer: one artist per link costs seconds at a few hundred nodes
+    ax.add_collection(LineCollection([pos[[link.u, link.v]] for link in topology.links], colors="0.85",
+                                     linewidths=0.6, zorder=1))
+    arrows = overlay.directed and len(overlay.edges) <= ARROWS_UP_TO
+    if arrows:
+        for i, j in overlay.edges:
             ax.annotate("", xy=pos[j], xytext=pos[i], zorder=2,
                         arrowprops={"arrowstyle": "-|>", "color": "tab:blue", "lw": 1.2, "shrinkA": 4, "shrinkB": 4})
-        else:
-            ax.plot(*pos[[i, j]].T, color="tab:blue", linewidth=1.0, alpha=0.8, zorder=2)
+    else:
+        ax.add_collection(LineCollection([pos[[i, j]] for i, j in overlay.edges], colors="tab:blue",
+                                         linewidths=1.0, alpha=0.8, zorder=2))
     ax.scatter(*pos.T, s=22, color="tab:red", zorder=3)
     if overlay.server is not None:
         ax.scatter(*pos[overlay.server], s=120, marker="*", color="gold", edgecolor="k", zorder=4)
@@ -138,7 +146,9 @@ def plot_overlay(topology: Topology, overlay: Overlay, path: str | Path, *, titl
         ax.set_ylabel("latitude (deg)")
     else:
         ax.set_axis_off()
-    ax.set_title(title or f"{topology.name}: {overlay.name}")
+    ax.autoscale_view()
+    note = " (directions not drawn)" if overlay.directed and not arrows else ""
+    ax.set_title((title or f"{topology.name}: {overlay.name}") + note)
     save_png(fig, path)
 
 

@@ -111,14 +111,20 @@ def _tour_length(weights: np.ndarray, tour: list[int]) -> float:
     return float(sum(weights[tour[k - 1], tour[k]] for k in range(len(tour))))
 
 
+ALL_STARTS_UP_TO = 100  # nearest-neighbour tours from every start up to this many sites (every real topology)
+SAMPLED_STARTS = 16  # above it, from this many evenly spaced starts: all n starts cost O(n^3)
+
+
 def short_tour(weights: np.ndarray) -> list[int]:
     """A short Hamiltonian tour over symmetric weights (n, n): the best nearest-neighbour tour over
-    all starts, then 2-opt moves until none shortens it."""
+    all starts (`ALL_STARTS_UP_TO` sites; above, `SAMPLED_STARTS` evenly spaced ones), then 2-opt moves
+    until none shortens it."""
     n = weights.shape[0]
     if n <= 3:
         return list(range(n))
     best: list[int] = []
-    for start in range(n):
+    starts = range(n) if n <= ALL_STARTS_UP_TO else np.linspace(0, n - 1, SAMPLED_STARTS).astype(int).tolist()
+    for start in starts:
         tour, seen = [start], np.zeros(n, dtype=bool)
         seen[start] = True
         for _ in range(n - 1):

@@ -221,23 +221,27 @@ class Topology:
         bottleneck = np.full((n, n), np.inf)
         for source in range(n):
             # Dijkstra on (distance, hops): lexicographic weights are still non-negative, so the
-            # first pop of a node is final; zero-length links (Rocketfuel has some) are fine
-            best: dict[int, tuple[float, int]] = {source: (0.0, 0)}
-            capacity = {source: math.inf}
+            # first pop of a node is final; zero-length links (Rocketfuel has some) are fine.
+            # Per-node lists, not dicts: this loop is the cost of a large topology (n Dijkstras).
+            best_d, best_h = [math.inf] * n, [0] * n
+            capacity, done = [math.inf] * n, [False] * n
+            best_d[source] = 0.0
+            row_d, row_h, row_c = dist[source], hops[source], bottleneck[source]
             heap = [(0.0, 0, source)]
-            done = set()
             while heap:
                 d, h, u = heapq.heappop(heap)
-                if u in done:
+                if done[u]:
                     continue
-                done.add(u)
-                dist[source, u], hops[source, u], bottleneck[source, u] = d, h, capacity[u]
+                done[u] = True
+                row_d[u], row_h[u], row_c[u] = d, h, capacity[u]
                 for v, length, cap in neighbours[u]:
-                    key = (d + length, h + 1)
-                    if v not in done and key < best.get(v, (math.inf, 0)):
-                        best[v] = key
+                    if done[v]:
+                        continue
+                    nd, nh = d + length, h + 1
+                    if nd < best_d[v] or (nd == best_d[v] and nh < best_h[v]):
+                        best_d[v], best_h[v] = nd, nh
                         capacity[v] = min(capacity[u], cap)
-                        heapq.heappush(heap, (*key, v))
+                        heapq.heappush(heap, (nd, nh, v))
         # equal-length paths may differ in capacity by direction; keep the matrix symmetric
         bottleneck = np.minimum(bottleneck, bottleneck.T)
         return ShortestPaths(distance_km=dist, hops=hops, bottleneck_bps=bottleneck)
