@@ -265,3 +265,17 @@ def test_a_truncated_cache_file_is_refused_naming_the_cache_folder(tmp_path: Pat
         load_or_generate_world(TINY, tmp_path)
     message = str(excinfo.value)
     assert "\n" not in message and f"{folder}: unreadable world cache" in message and "delete the directory" in message
+
+
+@pytest.mark.parametrize("s", [0.0, 2.0])
+def test_the_camera_sees_where_the_car_is_in_the_first_metres_too(s):
+    """Near an episode's start the camera's view reaches behind the start point: the road is drawn there, so
+    the first frames show the car's lateral offset and heading as every later frame does."""
+    from ltfed.data.world import episode_scene, render_view
+
+    config = WorldConfig(n_episodes=2, frames_per_episode=10, camera_jitter_deg=0.0, sensor_noise_levels=0.0)
+    scene = episode_scene(config, 1)
+    centred = render_view(scene, s, -0.5 * config.lane_width_m, 0.0, config).astype(float)
+    offset = render_view(scene, s, -0.5 * config.lane_width_m + 0.5, 0.0, config).astype(float)
+    turned = render_view(scene, s, -0.5 * config.lane_width_m, 0.1, config).astype(float)
+    assert np.abs(centred - offset).mean() > 1.0 and np.abs(centred - turned).mean() > 1.0

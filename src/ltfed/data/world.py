@@ -45,7 +45,7 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, DataError
 
 # Bump whenever a change to this module changes the generated data (invalidates caches).
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: the road is drawn in the first frames of an episode (s < 4 m) too
 
 TIMES_OF_DAY = ("day", "dusk", "night")
 WEATHERS = ("clear", "fog", "rain")
@@ -429,8 +429,12 @@ def _road_profiles(road: Road, drive: Drive, cam_x: np.ndarray, cam_y: np.ndarra
     grid_s = np.arange(len(road.x)) * ROAD_DS_M
     ahead = np.arange(-4.0, config.max_range_m + 8.0, 0.5)
     s_k = drive.s[:, None] + ahead[None, :]
-    wx = np.interp(s_k, grid_s, road.x) - cam_x[:, None]
-    wy = np.interp(s_k, grid_s, road.y) - cam_y[:, None]
+    # before its start the road goes on straight along its first heading: the camera of a car near s = 0 sees
+    # road behind the start point too (clamped, those samples would coincide and no road would be drawn)
+    before = np.minimum(s_k, 0.0)
+    heading0 = road.heading[0]
+    wx = np.interp(s_k, grid_s, road.x) + before * math.cos(heading0) - cam_x[:, None]
+    wy = np.interp(s_k, grid_s, road.y) + before * math.sin(heading0) - cam_y[:, None]
     rel_heading = np.interp(s_k, grid_s, road.heading) - psi[:, None]
     c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
     xk, yk = c * wx + s * wy, -s * wx + c * wy
