@@ -178,10 +178,12 @@ def test_demo_trains_decentralised_on_gaia_and_reports_every_model(tmp_path, cap
                  "--out", str(tmp_path / "runs"), "--no-progress"])
     assert code == 0
     rows = json.loads((tmp_path / "runs" / "demo" / "results.json").read_text())
-    assert [r["model"] for r in rows] == ["lttd", "gru", "concat_mlp", "single_frame", "steering_ar",
+    # LTTD behaviour-cloned, then trained on by DAgger in every silo; the baselines behaviour-cloned
+    assert [r["model"] for r in rows] == ["lttd-bc", "lttd", "gru", "single_frame", "steering_ar",
                                           "previous_steering", "constant"]
     trained = {r["model"]: r for r in rows if r["scenario"] == "dfl"}
-    assert set(trained) == {"lttd", "gru", "concat_mlp", "single_frame"}
+    assert set(trained) == {"lttd-bc", "lttd", "gru", "single_frame"}
+    assert trained["lttd"]["dagger_iterations"] == 2 and "dagger_history" not in trained["gru"]
     for row in trained.values():
         assert row["topology"] == "gaia" and row["silos"] == 11 and row["overlay"] == "ring"
         assert row["rounds"] >= 1 and row["cycle_time_ms"] > 0

@@ -146,13 +146,11 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
 
     started = time.perf_counter()
     extra: dict[str, Any] = {"scenario": run.federation.scenario}
-    cloned: list[dict[str, Any]] = []  # the behaviour-cloned model's row, where DAgger keeps it
+    cloned: list[tuple[SteeringModel, float]] = []  # the behaviour-cloned model DAgger started from, and when
 
     def behaviour_cloned(bc_model: SteeringModel) -> None:
         if run.train.dagger.keep_behaviour_cloned:
-            bc_extra = {**extra, "dagger_iterations": 0}
-            cloned.append(_evaluate_and_save(copy.deepcopy(bc_model), run, splits, run_dir, label + BEHAVIOUR_CLONED,
-                                             time.perf_counter() - started, bc_extra, progress))
+            cloned.append((copy.deepcopy(bc_model), time.perf_counter() - started))
 
     if run.federation.scenario == "cll" or model.fitted_in_closed_form:
         drive_score = validation_drive_score(run, splits)
@@ -197,10 +195,15 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
                                            drive_score=validation_drive_score(run, splits),
                                            before_dagger=behaviour_cloned)
         extra.update(federated)
-    if cloned:
-        extra["behaviour_cloned"] = cloned[0]["model"]
-    return cloned + [_evaluate_and_save(model, run, splits, run_dir, label, time.perf_counter() - started, extra,
-                                        progress)]
+    seconds = time.perf_counter() - started
+    rows = []
+    if cloned:  # its row: the run's set-up (scenario, topology, rounds, ...), none of DAgger's
+        bc_model, bc_seconds = cloned[0]
+        bc_extra = {k: v for k, v in extra.items() if not k.startswith("dagger_") and k != "rounds_with_dagger"}
+        rows.append(_evaluate_and_save(bc_model, run, splits, run_dir, label + BEHAVIOUR_CLONED, bc_seconds,
+                                       bc_extra, progress))
+        extra["behaviour_cloned"] = rows[0]["model"]
+    return rows + [_evaluate_and_save(model, run, splits, run_dir, label, seconds, extra, progress)]
 
 
 def dagger_trains(run: RunConfig) -> bool:

@@ -16,18 +16,21 @@ from ltfed.errors import ConfigError, LtfedError
 DEMO_CONFIG = {
     # ~19k frames: small enough that the whole demo runs in a few minutes on 2 CPU cores
     "data": {"world": {"n_episodes": 48, "frames_per_episode": 400}},
-    # a CPU-sized fusion (the library default is the paper's h=256, d_z=1024)
-    "model": {"fusion": {"hidden_dim": 128, "joint_dim": 256}},
-    "train": {"epochs": 4},
+    # a CPU-sized fusion (the library default is the paper's h=256, d_z=1024); LTTD reads which of its history
+    # angles are its own (the provenance bits DAgger's rollouts record)
+    "model": {"fusion": {"hidden_dim": 128, "joint_dim": 256, "history_provenance": True}},
+    # behaviour cloning, then, for LTTD, DAgger against the world's expert in every silo (2 iterations; the
+    # behaviour-cloned LTTD is kept beside it as lttd-bc): the demo shows what each does on the road
+    "train": {"epochs": 4, "dagger": {"iterations": 2, "models": ["lttd"]}},
     # decentralised: DPASGD over a ring of the 11 Gaia regions, 1 local step per round, as many
     # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.silo.silo_train_config);
     # the global model is scored on the validation (selection) and test episodes every 30 of the 150 rounds
     "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1,
                    "monitor": {"eval_every": 30}},
 }
-# LTTD, the simple temporal heads (GRU, concat-MLP), a single-frame CNN on the same backbone, and the
-# trivial baselines every table shows
-DEMO_MODELS = ("lttd", "gru", "concat_mlp", "single_frame", "steering_ar", "previous_steering", "constant")
+# LTTD, the GRU (the simple temporal head), a single-frame CNN on the same backbone, and the trivial baselines
+# every table shows (the concat-MLP is in the experiments' tables: the demo's 5 minutes go to DAgger)
+DEMO_MODELS = ("lttd", "gru", "single_frame", "steering_ar", "previous_steering", "constant")
 # held-out episodes every demo model drives in closed loop (about 5 s per model and episode)
 DEMO_DRIVE_EPISODES = 1
 
