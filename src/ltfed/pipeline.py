@@ -167,6 +167,7 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
                 train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
                             warm=True, drive_score=drive_score)
 
+            model.own_from_measured()  # DAgger (and the kept copy) start from the behaviour-cloned driver
             behaviour_cloned(model)
             extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain, log=log,
                                 label=label))

@@ -311,3 +311,33 @@ def test_shared_frame_projections_train_every_parameter_of_the_frames(tiny_model
                       fusion.attention_proj["frames"].weight, fusion.joint_proj["frames"].weight,
                       fusion.joint_proj["frames"].bias):
         assert parameter.grad is not None and parameter.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("steering_tokens", ["vector", "per_step"])
+def test_own_from_measured_makes_an_own_history_read_as_a_measured_one(tiny_model_config, recording_factory,
+                                                                       steering_tokens):
+    """A behaviour-cloned LTTD with provenance bits never saw its own history: before DAgger it reads one as it
+    reads a measured one, so it drives as behaviour cloning taught it (untouched it drives like a constant)."""
+    recording = _smooth_recording(recording_factory)
+    lttd = _with_statistics(_lttd(tiny_model_config, "ar", history_provenance=True, steering_tokens=steering_tokens),
+                            recording)
+    fit_closed_form(lttd, [recording])
+    with torch.no_grad():  # a fusion output that behaviour cloning moved away from zero
+        torch.nn.init.normal_(lttd.output[-1].weight, std=0.1)
+    measured = predict(lttd, recording)
+    closed_before = predict(lttd, recording, history_mode="closed_loop")
+    lttd.own_from_measured()
+    np.testing.assert_allclose(predict(lttd, recording), measured, rtol=0, atol=1e-7)  # measured: unchanged
+    closed_after = predict(lttd, recording, history_mode="closed_loop")
+    assert not np.allclose(closed_after, closed_before, atol=1e-6)  # it no longer falls back to the mean
+    # its closed loop is its measured-history rule fed its own predictions: each step's prediction equals what
+    # it predicts with those same angles marked measured
+    own = torch.ones(1, tiny_model_config.history_len, dtype=torch.bool)
+    history = torch.linspace(-0.5, 0.5, tiny_model_config.history_len)[None]
+    valid = torch.ones_like(own)
+    tokens, _ = lttd.encode(torch.rand(1, 3, 16, 32))
+    pooled = torch.rand(1, tiny_model_config.history_len, lttd.backbone.out_dim)
+    with torch.no_grad():
+        as_own = lttd.head(tokens, pooled, history, valid, own)
+        as_measured = lttd.head(tokens, pooled, history, valid, torch.zeros_like(own))
+    torch.testing.assert_close(as_own, as_measured)

@@ -341,6 +341,15 @@ class LTTDFusion(nn.Module):
         )
         self.out_dim = config.joint_dim
 
+    @torch.no_grad()
+    def forget_provenance_input(self) -> None:
+        """Zero the steering embedding's weights on the provenance bits (the last block of its input: the last
+        history_len columns of the vector layout, the last column per step): the bits then change nothing."""
+        if not self.config.history_provenance or "steering" not in self.embed:
+            return
+        weight = self.embed["steering"].weight  # (h, in)
+        weight[:, -(self.history_len if "steering" in self.vectors else 1):] = 0.0
+
     def embed_modalities(
         self, frames: Tensor, steering: Tensor, tokens: Tensor, valid: Tensor | None = None,
         own: Tensor | None = None,

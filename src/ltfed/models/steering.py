@@ -50,6 +50,10 @@ class SteeringModel(nn.Module):
         gram = XᵀX (history_len + 1, history_len + 1) and moment = Xᵀy (history_len + 1,), sums over
         the training targets (`ltfed.train.loop.history_design_moments`; a federation sums its silos')."""
 
+    def own_from_measured(self) -> None:
+        """Before training on its own predictions: read a history of its own angles as it reads a measured one
+        (a model that cannot tell them apart has nothing to do)."""
+
     @property
     def image_backbone(self) -> Backbone | None:
         """The backbone that encodes frames (the submodule `backbone`), or None for a model without one."""
@@ -221,6 +225,21 @@ class LTTDModel(SteeringModel):
     def fit(self, gram: Tensor, moment: Tensor) -> None:
         if self.highway is not None:
             self.highway.fit(gram, moment)
+
+    @torch.no_grad()
+    def own_from_measured(self) -> None:
+        """Before any training on its own predictions (DAgger after behaviour cloning): the own-history output
+        layer and highway weights take the measured ones' values and the provenance bits' input weights go to
+        zero, so the model drives on its own history as behaviour cloning taught it on a measured one. Left
+        untrained they would predict the training mean in closed loop: a constant driver, from which DAgger's
+        first rollouts would start."""
+        if not self.fusion.config.history_provenance:
+            return
+        self.own_output.weight.copy_(self.output[-1].weight)
+        self.own_output.bias.copy_(self.output[-1].bias)
+        if self.highway is not None and self.highway.own_weights is not None:
+            self.highway.own_weights.copy_(self.highway.weights)
+        self.fusion.forget_provenance_input()
 
     def history_frames(self, pooled: Tensor, valid: Tensor):
         """As `SteeringModel.history_frames`; with `fusion.lag_embedding = after_activation` the windows of each
