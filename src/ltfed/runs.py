@@ -38,6 +38,9 @@ class RunConfig:
         if distributed and self.train.device.startswith("cuda:"):  # one config for all ranks: no fixed GPU
             raise ConfigError(f"train.device = {self.train.device}: on torch.distributed each rank trains on its own "
                               f"GPU, cuda:LOCAL_RANK; set train.device = cuda (or auto)")
+        if self.train.recovery.shift_px > 0 and self.model.backbone.frozen:
+            raise ConfigError("train.recovery.shift_px needs the frames at training time: a frozen backbone "
+                              "(model.backbone.frozen = true) trains on cached features, which cannot be shifted")
         for name in self.train.dagger.models:
             check_choice("train.dagger.models", name, sorted(MODELS))
         trains_lttd = "lttd" in (self.models or (self.model.name,))

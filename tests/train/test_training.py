@@ -538,3 +538,64 @@ def test_train_compile_sends_the_training_step_through_torch_compile(model_facto
     train_model(model_factory("lttd"), task.train, None, TrainConfig(epochs=1, compile="on", **FAST), progress=False)
 
     assert asked == [(loop.masked_mse, "on", "the training step")] and len(steps) > 1
+
+
+def test_recovery_views_shift_a_runs_frames_and_correct_its_labels(recording_factory):
+    """PilotNet's synthetic views: a turned run's frames are all shifted by dx pixels and its targets labelled
+    steering + rad_per_px * dx; the history angles stay as recorded; the other runs are untouched."""
+    from dataclasses import replace
+
+    from ltfed.data.windows import load_runs, tile_runs
+    from ltfed.train.loop import RecoveryViewsConfig, TrainConfig, sample_batches
+
+    recording = recording_factory([30, 30], seed=3)
+    config = TrainConfig(runs_per_batch=8, targets_per_run=4, augment_flip=False, augment_shift_px=0,
+                         recovery=RecoveryViewsConfig(shift_px=3, rad_per_px=-0.02, fraction=0.5, weight=0.5))
+    runs = tile_runs(recording, targets_per_run=4)[:8]
+    batch = next(sample_batches(recording, runs, config, 2, np.random.default_rng(0), with_images=True))
+    plain = load_runs(recording, runs, history_len=2, targets_per_run=4)
+    turned = (batch.weights[:, 0] == 0.5).numpy()
+    assert 0 < turned.sum() < len(runs)
+    correction = (batch.labels - plain.steering_rad)[:, 2:]
+    for run in range(len(runs)):
+        if not turned[run]:
+            assert torch.equal(batch.images[run], plain.images[run]) and torch.allclose(correction[run], torch.zeros(4))
+            continue
+        dx = round(float(correction[run, 0]) / -0.02)
+        assert 1 <= abs(dx) <= 3 and torch.allclose(correction[run], torch.full((4,), -0.02 * dx))
+        shifted = torch.zeros_like(plain.images[run])
+        if dx > 0:
+            shifted[..., dx:] = plain.images[run][..., :-dx]
+        else:
+            shifted[..., :dx] = plain.images[run][..., -dx:]
+        assert torch.equal(batch.images[run], shifted)
+    assert torch.equal(batch.steering_rad, plain.steering_rad)  # the history reads the recorded angles
+    off = next(sample_batches(recording, runs, replace(config, recovery=RecoveryViewsConfig()), 2,
+                              np.random.default_rng(0), with_images=True))
+    assert off.labels is None and off.weights is None
+
+
+def test_the_recovery_correction_per_pixel_is_the_worlds_expert_turning_back():
+    """The default rad_per_px is what the embedded world's expert commands when the view turns by a pixel: the
+    frame rendered at a heading turned by d looks like the frame shifted by dx (the best subpixel match), and
+    over several turns the command changes by rad_per_px per pixel of that shift (within 15 %)."""
+    from ltfed.data.windows import _shift
+    from ltfed.data.world import WorldConfig, episode_scene, pure_pursuit_command, render_view
+    from ltfed.train.loop import RecoveryViewsConfig
+
+    config = WorldConfig(n_episodes=4, frames_per_episode=10, camera_jitter_deg=0.0, sensor_noise_levels=0.0)
+    scene = episode_scene(config, 3)
+    s, e = 20.0, -0.5 * config.lane_width_m
+    base = torch.from_numpy(render_view(scene, s, e, 0.0, config).astype(np.float32)).permute(2, 0, 1)
+    shifts, changes = [], []
+    for turn in (-0.12, -0.08, -0.04, 0.04, 0.08, 0.12):
+        view = render_view(scene, s, e, turn, config).astype(np.float32)
+        error = np.array([float(np.abs(_shift(base, 0, dx).permute(1, 2, 0).numpy() - view)[16:, 12:-12].mean())
+                          for dx in range(-12, 13)])
+        k = int(np.argmin(error))
+        a, b, c = error[k - 1], error[k], error[k + 1]
+        shifts.append(k - 12 + 0.5 * (a - c) / (a - 2 * b + c))  # the parabola through the best three
+        changes.append(pure_pursuit_command(scene.road, s, e, turn, config)
+                       - pure_pursuit_command(scene.road, s, e, 0.0, config))
+    per_px = np.polyfit(shifts, changes, 1)[0]
+    assert per_px == pytest.approx(RecoveryViewsConfig().rad_per_px, rel=0.15)

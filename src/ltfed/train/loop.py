@@ -34,6 +34,30 @@ MODEL_SELECTIONS = ("val_score", "best_drive")
 
 
 @dataclass(frozen=True)
+class RecoveryViewsConfig:
+    """`train.recovery.*`: synthetic recovery views without an expert (PilotNet's shifted views). A share of the
+    training runs is shown turned: every frame of the run shifted horizontally by the same dx pixels (a small
+    yaw rotation of the camera), and each target labelled with its steering plus the correction
+    `rad_per_px` × dx that steers the car back. The history angles stay as recorded."""
+
+    shift_px: int = 0  # largest |dx| in pixels, drawn uniformly from 1..shift_px either way (0: off)
+    # the steering correction per pixel of shift (content moved right by dx: label + rad_per_px * dx). The default
+    # is the embedded world's at its default camera (96 px wide, 90° field of view) and driver (4 m look-ahead,
+    # 2.7 m wheelbase): the expert's command changes by -0.021 rad per pixel the view turns (a test measures it);
+    # another camera or car needs its own
+    rad_per_px: float = -0.021
+    fraction: float = 0.5  # share of training runs shown turned
+    weight: float = 1.0  # their loss weight, a recorded run weighing 1 (below 1: down-weighted synthetic samples)
+
+    def __post_init__(self) -> None:
+        check_at_least("train.recovery.shift_px", self.shift_px, 0)
+        check_between("train.recovery.fraction", self.fraction, 0, 1, include_high=True)
+        check_between("train.recovery.weight", self.weight, 0, math.inf, include_low=False)
+        if not math.isfinite(self.rad_per_px):
+            raise ConfigError(f"train.recovery.rad_per_px must be finite, got {self.rad_per_px}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Optimisation of one model. RMSprop is the paper's optimiser."""
 
@@ -89,6 +113,8 @@ class TrainConfig:
     model_selection: str = "val_score"
     # DAgger after behaviour cloning, where the data come from a world with an expert (`ltfed.train.dagger`)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
+    # recovery views without an expert: shifted frames with a corrective label (`RecoveryViewsConfig`)
+    recovery: RecoveryViewsConfig = field(default_factory=RecoveryViewsConfig)
 
     def __post_init__(self) -> None:
         check_at_least("train.seed", self.seed, 0)
@@ -179,8 +205,13 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
             flip = rng.random(len(chunk)) < 0.5
         if augment_images and config.augment_shift_px > 0:
             shift = rng.integers(-config.augment_shift_px, config.augment_shift_px + 1, size=(len(chunk), 2))
+        turned = None
+        if augment_images and with_images and config.recovery.shift_px > 0:
+            shift, turned = recovery_shifts(config.recovery, len(chunk), rng, shift)
         batch = load_runs(recording, chunk, history_len=history_len, targets_per_run=config.targets_per_run,
                           with_images=with_images, flip=flip, shift_px=shift, features=features, target_mask=targets)
+        if turned is not None and turned.any():
+            label_recovery_views(batch, shift[:, 1], turned, config.recovery)
         if augment and config.history_noise_rad > 0:
             batch.perturb_history(rng.standard_normal(tuple(batch.steering_rad.shape)) * config.history_noise_rad)
         if augment and config.history_rollout_fraction > 0:
@@ -188,6 +219,28 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
             if config.history_rollout_start == "cold":
                 batch.start_cold(batch.rollout)
         yield batch
+
+
+def recovery_shifts(recovery: RecoveryViewsConfig, runs: int, rng: np.random.Generator,
+                    shift: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(shift_px (runs, 2) with the turned runs' (0, dx) in place of any jitter, turned (runs,) bool)."""
+    turned = rng.random(runs) < recovery.fraction
+    dx = rng.integers(1, recovery.shift_px + 1, size=runs) * rng.choice(np.array([-1, 1]), size=runs)
+    shift = np.zeros((runs, 2), dtype=np.int64) if shift is None else shift.copy()
+    shift[turned] = np.stack([np.zeros(int(turned.sum()), dtype=np.int64), dx[turned]], axis=1)
+    return shift, turned
+
+
+def label_recovery_views(batch: RunBatch, dx: np.ndarray, turned: np.ndarray, recovery: RecoveryViewsConfig) -> None:
+    """The turned runs' targets get the correction rad_per_px * dx (radians), and their weight where it is not 1."""
+    if batch.labels is None:
+        batch.labels = batch.steering_rad.clone()
+    correction = torch.from_numpy((np.where(turned, dx, 0) * recovery.rad_per_px).astype(np.float32))
+    batch.labels += correction[:, None] * batch.valid
+    if recovery.weight != 1.0:
+        if batch.weights is None:
+            batch.weights = torch.ones_like(batch.steering_rad)
+        batch.weights[torch.from_numpy(turned)] *= recovery.weight
 
 
 @dataclass
