@@ -298,8 +298,32 @@ DRIVING_DFL_TABLE = Table(
              "2 epochs of each aggregate, twice; the global model (the silos' average) drives the tests."),
 )
 
+# recovery without an expert (recordings, where nobody can relabel a state): the levers on behaviour cloning.
+# Recovery views: half the runs turned by up to 4 pixels (about 0.06 rad) with the corrective label; history
+# noise: the recorded driver's own noise level (0.02 rad) on the angles a run reads
+RECOVERY_LEVERS = (("behaviour cloning", {}),
+                   ("+ recovery views", {"train.recovery.shift_px": 4}),
+                   ("+ recovery views + history noise", {"train.recovery.shift_px": 4,
+                                                         "train.history_noise_rad": 0.02}))
+RECOVERY_TABLE = Table(
+    name="recovery",
+    title="Recovery without an expert: synthetic turned views and history noise on behaviour cloning",
+    row_header="model, training", column_header="regime",
+    cells=tuple(Cell(f"{label}, {lever}", regime, model, "cll", {**lever_sets, **regime_sets})
+                for regime, regime_sets in DRIVING_REGIMES
+                for label, model, _ in DRIVING_MODELS if model != "gru"
+                for lever, lever_sets in RECOVERY_LEVERS
+                if model != "single_frame" or "train.history_noise_rad" not in lever_sets),  # it reads no history
+    metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
+    caption=("Closed-loop test drives as in the `driving` table, every model trained by behaviour cloning on the "
+             "recorded frames alone (CLL), with the levers that need no expert: recovery views "
+             "(`train.recovery.shift_px = 4`: half the training runs shown turned by 1-4 pixels, about 0.015-0.06 "
+             "rad, labelled with the corrective steering -0.021 rad per pixel) and noise on the steering history "
+             "(`train.history_noise_rad = 0.02`, the recorded driver's noise level)."),
+)
+
 TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE, DRIVING_TABLE,
-                                                DRIVING_DFL_TABLE)}
+                                                DRIVING_DFL_TABLE, RECOVERY_TABLE)}
 
 # ------------------------------------------------------------------------- decomposition (no training)
 
@@ -380,7 +404,8 @@ MEDIUM = Budget(
     # driving: the demo's world (48 x 400 frames: 33 train episodes, 10 test episodes of about 1.5 km at 2 fps)
     per_table={"regimes": {"train.epochs": 8},
                "driving": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400},
-               "driving_dfl": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400}},
+               "driving_dfl": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400},
+               "recovery": {"data.world.n_episodes": 48, "data.world.frames_per_episode": 400}},
     note=("`--budget medium` (3 seeds; the `regimes` table takes about 22 minutes on 2 CPU cores with --jobs 2): "
           "a 30 x 240-frame world at 48x96 (`driving`: the demo's 48 x 400), the demo's networks (h = 128, R = 32, "
           "d_z = 256) trained end to end, 4 epochs of data in every scenario, 8 for `regimes` (federated: the "
