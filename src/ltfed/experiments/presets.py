@@ -288,7 +288,10 @@ DRIVING_DFL_TABLE = Table(
                       **regime_sets})
                 for regime, regime_sets in DRIVING_REGIMES
                 for label, model, dagger_sets in DRIVING_MODELS
-                for recipe, recipe_sets in DRIVING_RECIPES),
+                for recipe, recipe_sets in DRIVING_RECIPES)
+    # the steering-only baselines, fitted in closed form (the same fit in every scenario)
+    + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
+            for regime, regime_sets in DRIVING_REGIMES for c in trivial_cells(regime)),
     metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
     caption=("Closed-loop test drives as in the `driving` table, the models trained decentralised: DPASGD on "
              "the ring overlay of Gaia (11 silos, one per node, the training episodes partitioned by condition), "
@@ -313,7 +316,9 @@ RECOVERY_TABLE = Table(
                 for regime, regime_sets in DRIVING_REGIMES
                 for label, model, _ in DRIVING_MODELS if model != "gru"
                 for lever, lever_sets in RECOVERY_LEVERS
-                if model != "single_frame" or "train.history_noise_rad" not in lever_sets),  # it reads no history
+                if model != "single_frame" or "train.history_noise_rad" not in lever_sets)  # it reads no history
+    + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
+            for regime, regime_sets in DRIVING_REGIMES for c in trivial_cells(regime)),
     metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
     caption=("Closed-loop test drives as in the `driving` table, every model trained by behaviour cloning on the "
              "recorded frames alone (CLL), with the levers that need no expert: recovery views "
