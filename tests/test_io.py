@@ -20,3 +20,16 @@ def test_a_bad_line_before_the_last_is_a_data_error_naming_the_file_and_line(tmp
     path.write_text('{"round": 1}\nnot json\n{"round": 3}\n')
     with pytest.raises(DataError, match=r"metrics\.jsonl, line 2"):
         read_jsonl(path)
+
+
+def test_a_folder_to_write_into_is_checked_before_any_work(tmp_path):
+    from ltfed.errors import ConfigError
+    from ltfed.io import check_writable_folder
+
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="--out .*file: is a file"):
+        check_writable_folder(tmp_path / "file", "--out")
+    with pytest.raises(ConfigError, match="--plot /proc/ltfed: cannot write there"):
+        check_writable_folder("/proc/ltfed", "--plot")
+    assert check_writable_folder(tmp_path / "new" / "dir", "--out").is_dir()
+    assert list((tmp_path / "new" / "dir").iterdir()) == []  # the probe leaves nothing behind

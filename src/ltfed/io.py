@@ -12,7 +12,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
-from ltfed.errors import DataError
+from ltfed.errors import ConfigError, DataError
 
 
 @contextmanager
@@ -63,3 +63,18 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
                 break  # torn by a kill mid-append
             raise DataError(f"{path}, line {number}: not a JSON record ({error.msg})") from None
     return records
+
+
+def check_writable_folder(path: str | Path, what: str) -> Path:
+    """`path` as a folder this process can write files into (made if missing), checked before any work is done
+    for it; ConfigError naming `what` (the option) when it is a file or cannot be written."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{what} {path}: is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".ltfed-write-check-"):
+            pass
+    except OSError as error:
+        raise ConfigError(f"{what} {path}: cannot write there ({error.strerror or error})") from None
+    return path

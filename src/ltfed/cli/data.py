@@ -144,6 +144,10 @@ def plot_group(recording: DrivingRecording, ids: list[int], title: str, path: Pa
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
+    if args.plot:
+        from ltfed.io import check_writable_folder
+
+        check_writable_folder(args.plot, "--plot")  # before the source is read
     config = reader_config(args.set)
     recording, report = read_source(args.source, config, args.cache_dir, progress=not args.no_progress)
     info = inspect_report(recording, report)

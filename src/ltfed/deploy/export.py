@@ -26,7 +26,7 @@ from ltfed.config import to_dict
 from ltfed.deploy.graph import ExportError, require_deploy_extra, set_step_metadata
 from ltfed.deploy.step import STEP_INPUTS, STEP_OUTPUTS, StreamingStep, initial_state, pooled_dim
 from ltfed.errors import ConfigError
-from ltfed.io import atomic_path
+from ltfed.io import atomic_path, check_writable_folder
 from ltfed.models import ModelConfig, SteeringModel
 
 EXPORT_FORMAT = "ltfed-streaming-step"
@@ -158,6 +158,7 @@ def export_run(run_dir: str | Path, *, models: list[str] | None = None, out: str
     if target.suffix == ".onnx" and len(stems) != 1:
         raise ConfigError(f"--out {target}: a file holds one model; name it with --model (the run has "
                           f"{[s.name for s in stems]})")
+    check_writable_folder(target.parent if target.suffix == ".onnx" else target, "--out")  # before any work
     written = []
     for stem in stems:
         model, config, meta = load_model(stem)
