@@ -179,3 +179,14 @@ def test_the_driving_table_drives_each_model_after_behaviour_cloning_and_after_d
         assert run.model.fusion.history_provenance == (c.model == "lttd" and c.row.endswith("DAgger"))
         assert run.federation.scenario == "cll"
     assert {"drive_ipk", "autonomy", "rmse_gt"} <= set(DRIVING_TABLE.metrics)
+
+
+def test_a_dagger_cell_reads_its_models_row_not_the_behaviour_cloned_one_kept_before_it():
+    from ltfed.config import load_config
+    from ltfed.experiments.runner import cell_row
+    from ltfed.runs import RunConfig
+
+    run = load_config(RunConfig, None, ['model.name="lttd"'])
+    rows = [{"model": "lttd-bc", "test_drive": 14.0}, {"model": "lttd", "test_drive": 0.5}]
+    assert cell_row(rows, run)["model"] == "lttd"
+    assert cell_row([{"model": "gru"}], load_config(RunConfig, None, ['model.name="gru"']))["model"] == "gru"

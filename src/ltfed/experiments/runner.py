@@ -156,7 +156,13 @@ def finished_summary(cell_run: CellRun) -> dict[str, Any] | None:
     results = run_dir / RESULTS_FILE
     if not (cell_path.is_file() and results.is_file()):
         return None
-    return json.loads(results.read_text())[0]
+    return cell_row(json.loads(results.read_text()), cell_run.run)
+
+
+def cell_row(rows: list[dict[str, Any]], run: RunConfig) -> dict[str, Any]:
+    """A cell's summary among its run's rows: the row of the cell's model (a DAgger run also keeps its
+    behaviour-cloned model's row, `<model>-bc`, before it)."""
+    return next((row for row in rows if row.get("model") == run.model.name), rows[-1])
 
 
 def record_cell(cell_run: CellRun, experiment: str) -> None:
@@ -169,7 +175,7 @@ def record_cell(cell_run: CellRun, experiment: str) -> None:
 def _run_cell(cell_run: CellRun, *, experiment: str, command: str, progress: bool) -> dict[str, Any]:
     cell_run.run_dir.mkdir(parents=True, exist_ok=True)
     record_cell(cell_run, experiment)
-    return run_models(cell_run.run, command=command, progress=progress, existing="resume")[0]
+    return cell_row(run_models(cell_run.run, command=command, progress=progress, existing="resume"), cell_run.run)
 
 
 # ----------------------------------------------------------------------------- aggregation
