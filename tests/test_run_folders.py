@@ -204,3 +204,17 @@ def test_params_refuses_a_model_larger_than_memory_in_one_line(capsys):
     code, _ = run_cli("params", "--set", "model.fusion.joint_dim=100000000000")
     err = capsys.readouterr().err.splitlines()
     assert code == 2 and len(err) == 1 and "more than this machine's" in err[0], err
+
+
+@pytest.mark.parametrize("env, says", [
+    ({"RANK": "0", "WORLD_SIZE": "3", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500"}, "3 processes were launched"),
+    ({"RANK": "0", "WORLD_SIZE": "2", "MASTER_ADDR": "10.1.2.3", "MASTER_PORT": "29500"}, "10.1.2.3"),
+])
+def test_a_torchrun_launch_that_cannot_work_is_refused_before_any_folder(tmp_path, capsys, monkeypatch, env, says):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    code, _ = run_cli("train", *TINY_TRAIN, "--out", str(tmp_path / "runs"), "--name", "r", "--models", "lttd",
+                      "--scenario", "dfl", "--topology", "synthetic:2", "--set", "federation.transport.kind=distributed")
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and says in err[0], err
+    assert not (tmp_path / "runs").exists()

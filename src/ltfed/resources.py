@@ -104,6 +104,10 @@ def check_fits(run: RunConfig, splits: Splits | None = None, *, memory_bytes: in
         n_silos = topology_size(fed.topology)
         if fed.availability.trace:  # a bad trace: one line before any folder or data work
             read_availability_trace(fed.availability.trace, n_silos)
+        if fed.transport.kind == "distributed":  # a torchrun launch that cannot work: before any folder
+            from ltfed.federated.distributed import check_launch
+
+            check_launch(fed.transport, n_silos)
         n_train = splits.train.n_episodes if splits is not None else _embedded_train_episodes(run)
         if n_train is not None and n_silos > n_train:
             data = ("the data's split" if splits is not None or run.data.source != "embedded"

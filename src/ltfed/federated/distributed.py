@@ -133,6 +133,27 @@ def resolve_backend(backend: str, local_rank: int, local_world_size: int = 1) ->
     return "nccl" if local_rank < gpus and local_world_size <= gpus else "gloo"
 
 
+def check_launch(transport: TransportConfig, n_silos: int) -> tuple[int, int]:
+    """(world size, rank) of this torchrun rank, checked without joining anything (a run checks it before its
+    folder is made): the launch variables set, one process per silo, a rendezvous address the transport allows.
+    ConfigError otherwise."""
+    missing = [name for name in LAUNCH_ENV if name not in os.environ]
+    if missing:
+        raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch "
+                          f"every rank with torchrun (docs/distributed.md), or use kind = simulator")
+    world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
+    check_world_size(world, n_silos)
+    check_rendezvous_address(os.environ["MASTER_ADDR"], transport)
+    return world, rank
+
+
+def check_world_size(world: int, n_silos: int) -> None:
+    if world != n_silos:
+        raise ConfigError(f"federation: {world} processes were launched for a topology of {n_silos} silos; start "
+                          f"one process per silo ({n_silos} in total over all hosts, e.g. torchrun --nproc-per-node "
+                          f"{n_silos} on one host) or pick a topology of {world} nodes")
+
+
 def connect(transport: TransportConfig, n_silos: int) -> Peer:
     """Join the process group (once per process) and check it has one process per silo.
 
@@ -141,18 +162,10 @@ def connect(transport: TransportConfig, n_silos: int) -> Peer:
     """
     if dist.is_initialized():
         world, rank, backend = dist.get_world_size(), dist.get_rank(), dist.get_backend()
+        check_world_size(world, n_silos)
     else:
-        missing = [name for name in LAUNCH_ENV if name not in os.environ]
-        if missing:
-            raise ConfigError(f"federation.transport.kind = distributed, but {', '.join(missing)} is not set: launch "
-                              f"every rank with torchrun (docs/distributed.md), or use kind = simulator")
-        world, rank = int(os.environ["WORLD_SIZE"]), int(os.environ["RANK"])
+        world, rank = check_launch(transport, n_silos)
         backend = resolve_backend(transport.backend, *local_ranks())
-        check_rendezvous_address(os.environ["MASTER_ADDR"], transport)
-    if world != n_silos:
-        raise ConfigError(f"federation: {world} processes were launched for a topology of {n_silos} silos; start "
-                          f"one process per silo ({n_silos} in total over all hosts, e.g. torchrun --nproc-per-node "
-                          f"{n_silos} on one host) or pick a topology of {world} nodes")
     if not dist.is_initialized():
         try:
             dist.init_process_group(backend, timeout=timedelta(seconds=transport.timeout_s))
