@@ -73,6 +73,8 @@ def test_a_machine_with_fewer_gpus_than_its_ranks_is_refused_before_anything_is_
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     monkeypatch.setenv("LOCAL_RANK", "0")
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    for key, value in {"RANK": "0", "WORLD_SIZE": "11", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500"}.items():
+        monkeypatch.setenv(key, value)  # a torchrun rank of Gaia's 11
     distributed = ("federation.scenario=dfl", "federation.transport.kind=distributed", "train.device=cuda")
     with pytest.raises(ConfigError, match="train.device"):
         check_fits(run_config(*distributed))  # rank 0 has its GPU; its sibling has none: both stop here

@@ -514,7 +514,7 @@ def test_a_round_nobody_takes_part_in_leaves_every_model_as_it_was(tmp_path, sce
     torch.manual_seed(0)
     template = build(TINY)
     trace = tmp_path / "down.csv"
-    trace.write_text("0,0,0\n")
+    trace.write_text("0,0,0\n0,0,0\n1,1,1\n")  # a trace where nobody ever is up is refused
     fed = FederationConfig(scenario=scenario, rounds=2, local_steps=2,
                            availability=AvailabilityConfig(trace=str(trace)))
     log = []

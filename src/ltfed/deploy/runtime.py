@@ -17,10 +17,16 @@ from typing import Any
 
 import numpy as np
 
-from ltfed.errors import CheckpointError
-
 METADATA_KEY = "ltfed"  # the graph's metadata entry `ltfed export` writes (defined here: no torch needed)
 DTYPES = {"float32": np.float32, "bool": np.bool_}
+
+
+def _refused(message: str) -> Exception:
+    """ltfed's CheckpointError (one line in the CLI), imported only when a graph is refused: a vehicle's runtime
+    loads nothing of ltfed but this module."""
+    from ltfed.errors import CheckpointError
+
+    return CheckpointError(message)
 
 
 class OnnxStreamingPredictor:
@@ -36,7 +42,7 @@ class OnnxStreamingPredictor:
             raise ImportError("onnxruntime is not installed: pip install 'ltfed[deploy]' (or onnxruntime)") from None
         path = Path(path)
         if not path.is_file():
-            raise CheckpointError(f"exported model {path} does not exist (write it with `ltfed export RUN_DIR`)")
+            raise _refused(f"exported model {path} does not exist (write it with `ltfed export RUN_DIR`)")
         options = onnxruntime.SessionOptions()
         if threads is not None:
             options.intra_op_num_threads = threads
@@ -45,12 +51,12 @@ class OnnxStreamingPredictor:
             self.session = onnxruntime.InferenceSession(str(path), options,
                                                         providers=providers or ["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime's own error types (corrupt or foreign file)
-            raise CheckpointError(f"{path}: not a loadable ONNX model ({type(error).__name__}: "
-                                  f"{str(error).splitlines()[0] if str(error) else ''})") from None
+            raise _refused(f"{path}: not a loadable ONNX model ({type(error).__name__}: "
+                           f"{str(error).splitlines()[0] if str(error) else ''})") from None
         raw = self.session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
         if raw is None:
-            raise CheckpointError(f"{path}: no '{METADATA_KEY}' metadata: not a streaming step written by "
-                                  f"`ltfed export`")
+            raise _refused(f"{path}: no '{METADATA_KEY}' metadata: not a streaming step written by "
+                           f"`ltfed export`")
         try:
             self.metadata: dict[str, Any] = json.loads(raw)
             self.history_len = int(self.metadata["history_len"])
@@ -58,8 +64,8 @@ class OnnxStreamingPredictor:
             self._outputs = list(self.metadata["outputs"])
             self.reset()
         except (ValueError, KeyError, TypeError) as error:
-            raise CheckpointError(f"{path}: its '{METADATA_KEY}' metadata is not what `ltfed export` writes "
-                                  f"({type(error).__name__}: {error})") from None
+            raise _refused(f"{path}: its '{METADATA_KEY}' metadata is not what `ltfed export` writes "
+                           f"({type(error).__name__}: {error})") from None
         self.path = path
 
     def reset(self) -> None:

@@ -136,17 +136,19 @@ def list_source(source: str, config: ReaderConfig, *, bad: _Bad | None = None) -
     check_links(listing.root, (name for spec in listing.episodes for name in spec.files))
     listing.episodes = _reshape(listing.episodes, config)
     bad = bad or _Bad(config.on_bad_frame)
-    first_listed: dict[str, str] = {}  # image file -> where it was listed first: a frame is one moment, once
+    # (listing file, image file): a frame is one moment of one drive, so one file lists it once (two split files,
+    # such as an official train and test list, may name the same image: not checked here)
+    listed_in: set[tuple[str, str]] = set()
     for spec in listing.episodes:
         spec.steering = np.asarray(spec.steering, dtype=np.float64) * config.steering_scale
         listed, spec.bad = spec.bad, {}  # the reader's findings go through the policy too
         for i in range(len(spec)):
-            name = os.path.normpath(spec.files[i])
-            if name in first_listed:
-                bad(spec, i, "duplicate", f"image file listed twice (in {spec.info['source']}, first in "
-                                          f"{first_listed[name]}): a frame is one moment of one drive")
+            key = (str(spec.info["source"]), os.path.normpath(spec.files[i]))
+            if key in listed_in:
+                bad(spec, i, "duplicate", f"image file listed twice in {spec.info['source']}: a frame is one "
+                                          f"moment of one drive")
                 continue
-            first_listed[name] = str(spec.info["source"])
+            listed_in.add(key)
             if i in listed:
                 bad(spec, i, "timestamp", listed[i])
             elif not np.isfinite(spec.steering[i]):
