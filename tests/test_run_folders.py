@@ -214,7 +214,8 @@ def test_a_torchrun_launch_that_cannot_work_is_refused_before_any_folder(tmp_pat
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     code, _ = run_cli("train", *TINY_TRAIN, "--out", str(tmp_path / "runs"), "--name", "r", "--models", "lttd",
-                      "--scenario", "dfl", "--topology", "synthetic:2", "--set", "federation.transport.kind=distributed")
+                      "--scenario", "dfl", "--topology", "synthetic:2",
+                      "--set", "federation.transport.kind=distributed")
     err = capsys.readouterr().err.splitlines()
     assert code == 2 and len(err) == 1 and says in err[0], err
     assert not (tmp_path / "runs").exists()

@@ -73,7 +73,8 @@ def load_model(stem: str | Path) -> tuple[SteeringModel, ModelConfig, dict[str, 
                               f"(missing: {missing[:5]}, unexpected: {unexpected[:5]})")
     broken = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if broken:  # a diverged or damaged model would evaluate, export and drive as NaN with exit 0
-        raise CheckpointError(f"{weights_path}: {len(broken)} tensor(s) hold NaN or infinite values (e.g. {broken[0]}): "
+        raise CheckpointError(f"{weights_path}: {len(broken)} tensor(s) hold NaN or infinite values "
+                              f"(e.g. {broken[0]}): "
                               f"the model diverged or the file is damaged; retrain it (a lower train.lr)")
     model.load_state_dict(state)
     model.eval()
