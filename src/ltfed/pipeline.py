@@ -150,7 +150,12 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
 
     def behaviour_cloned(bc_model: SteeringModel) -> None:
         if run.train.dagger.keep_behaviour_cloned:
-            cloned.append((copy.deepcopy(bc_model), time.perf_counter() - started))
+            kept = copy.deepcopy(bc_model)
+            # it never saw its own history: it reads one as measured, as a model without provenance bits does
+            # (untrained, its own-history weights would make it a constant driver). DAgger itself goes on from
+            # the model as trained: starting its own-history weights from the measured ones drove worse
+            kept.own_from_measured()
+            cloned.append((kept, time.perf_counter() - started))
 
     if run.federation.scenario == "cll" or model.fitted_in_closed_form:
         drive_score = validation_drive_score(run, splits)
@@ -167,7 +172,6 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
                 train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
                             warm=True, drive_score=drive_score)
 
-            model.own_from_measured()  # DAgger (and the kept copy) start from the behaviour-cloned driver
             behaviour_cloned(model)
             extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain, log=log,
                                 label=label))

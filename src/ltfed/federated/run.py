@@ -230,9 +230,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                                       validation_features=val_features, selection=selection, stragglers=stragglers,
                                       silo_states=states, drive_score=drive_score)
         if dagger_after:
-            # DAgger starts from the behaviour-cloned global model (the selected round's) in every silo, driving
-            # on its own history as it was taught to on a measured one (`own_from_measured`)
-            global_model.own_from_measured()
+            # DAgger starts from the behaviour-cloned global model (the selected round's) in every silo
             states.stacked = broadcast(global_model.state_dict(), topology.n_nodes)
             if before_dagger is not None:
                 before_dagger(global_model)

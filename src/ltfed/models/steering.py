@@ -228,11 +228,10 @@ class LTTDModel(SteeringModel):
 
     @torch.no_grad()
     def own_from_measured(self) -> None:
-        """Before any training on its own predictions (DAgger after behaviour cloning): the own-history output
-        layer and highway weights take the measured ones' values and the provenance bits' input weights go to
-        zero, so the model drives on its own history as behaviour cloning taught it on a measured one. Left
-        untrained they would predict the training mean in closed loop: a constant driver, from which DAgger's
-        first rollouts would start."""
+        """For a model never trained on its own predictions (behaviour cloning): the own-history output layer and
+        highway weights take the measured ones' values and the provenance bits' input weights go to zero, so the
+        model drives on its own history as it was taught to on a measured one, as a model without provenance
+        bits does. Left untrained they predict the training mean in closed loop: a constant driver."""
         if not self.fusion.config.history_provenance:
             return
         self.own_output.weight.copy_(self.output[-1].weight)
