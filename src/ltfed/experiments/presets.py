@@ -254,18 +254,27 @@ DRIVING_MODELS = (("LTTD (ours)", "lttd", {"model.fusion.history_provenance": Tr
                   ("Single-frame CNN", "single_frame", {}))
 # 10 fps episodes cover a fifth of the road a 2 fps one does: drive more of them for the same distance
 DRIVING_REGIMES = (("2 fps", {"drive.test_episodes": 3}), ("10 fps", {"data.world.fps": 10.0, "drive.test_episodes": 10}))
+
+
+def driving_cells(method: str, models=DRIVING_MODELS, recipes=DRIVING_RECIPES, base: dict | None = None,
+                  skip=lambda model, recipe_sets: False) -> tuple:
+    """Every (regime, model, recipe) cell trained by `method` but those `skip` names (a recipe with settings also
+    applies the model's own settings), then the steering-only baselines in both regimes: they drive too, and
+    show how far steering without looking gets."""
+    learned = tuple(Cell(f"{label}, {recipe}", regime, model, method,
+                         {**(base or {}), **recipe_sets, **(model_sets if recipe_sets else {}), **regime_sets})
+                    for regime, regime_sets in DRIVING_REGIMES
+                    for label, model, model_sets in models
+                    for recipe, recipe_sets in recipes if not skip(model, recipe_sets))
+    return learned + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
+                           for regime, regime_sets in DRIVING_REGIMES for c in trivial_cells(regime))
+
+
 DRIVING_TABLE = Table(
     name="driving",
     title="How the models drive: behaviour cloning against DAgger, in both regimes of the world",
     row_header="model, training", column_header="regime",
-    cells=tuple(Cell(f"{label}, {recipe}", regime, model, "cll",
-                     {**recipe_sets, **(dagger_sets if recipe_sets else {}), **regime_sets})
-                for regime, regime_sets in DRIVING_REGIMES
-                for label, model, dagger_sets in DRIVING_MODELS
-                for recipe, recipe_sets in DRIVING_RECIPES)
-    # the steering-only baselines drive too (and show how far steering without looking gets)
-    + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
-            for regime, regime_sets in DRIVING_REGIMES for c in trivial_cells(regime)),
+    cells=driving_cells("cll"),
     metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
     caption=("Closed-loop test drives in the embedded world: each model steers the car by itself through held-out "
              "test episodes (3 at 2 fps, 10 at 10 fps, where an episode covers a fifth of the distance); an "
@@ -283,15 +292,7 @@ DRIVING_DFL_TABLE = Table(
     name="driving_dfl",
     title="How the models drive when trained decentralised (DPASGD, Gaia's ring): behaviour cloning against DAgger",
     row_header="model, training", column_header="regime",
-    cells=tuple(Cell(f"{label}, {recipe}", regime, model, "ring_dpasgd",
-                     {"federation.topology": "gaia", **recipe_sets, **(dagger_sets if recipe_sets else {}),
-                      **regime_sets})
-                for regime, regime_sets in DRIVING_REGIMES
-                for label, model, dagger_sets in DRIVING_MODELS
-                for recipe, recipe_sets in DRIVING_RECIPES)
-    # the steering-only baselines, fitted in closed form (the same fit in every scenario)
-    + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
-            for regime, regime_sets in DRIVING_REGIMES for c in trivial_cells(regime)),
+    cells=driving_cells("ring_dpasgd", base={"federation.topology": "gaia"}),
     metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
     caption=("Closed-loop test drives as in the `driving` table, the models trained decentralised: DPASGD on "
              "the ring overlay of Gaia (11 silos, one per node, the training episodes partitioned by condition), "
@@ -312,13 +313,10 @@ RECOVERY_TABLE = Table(
     name="recovery",
     title="Recovery without an expert: synthetic turned views and history noise on behaviour cloning",
     row_header="model, training", column_header="regime",
-    cells=tuple(Cell(f"{label}, {lever}", regime, model, "cll", {**lever_sets, **regime_sets})
-                for regime, regime_sets in DRIVING_REGIMES
-                for label, model, _ in DRIVING_MODELS if model != "gru"
-                for lever, lever_sets in RECOVERY_LEVERS
-                if model != "single_frame" or "train.history_noise_rad" not in lever_sets)  # it reads no history
-    + tuple(Cell(c.row, regime, c.model, c.method, regime_sets)
-            for regime, regime_sets in DRIVING_REGIMES for c in trivial_cells(regime)),
+    # behaviour cloning alone (no model's DAgger settings); the single-frame CNN reads no history: no noise cell
+    cells=driving_cells("cll", models=tuple((label, model, {}) for label, model, _ in DRIVING_MODELS if model != "gru"),
+                        recipes=RECOVERY_LEVERS,
+                        skip=lambda model, sets: model == "single_frame" and "train.history_noise_rad" in sets),
     metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
     caption=("Closed-loop test drives as in the `driving` table, every model trained by behaviour cloning on the "
              "recorded frames alone (CLL), with the levers that need no expert: recovery views "
