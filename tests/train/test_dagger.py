@@ -55,10 +55,11 @@ def test_rollouts_record_the_executed_angle_as_history_and_the_experts_command_a
     model = tiny_model()
     by_expert = roll_out(model, WORLD, [0, 1], beta=1.0, label="command")
     recording = by_expert.recording
-    # the expert alone: it never leaves its lane, executes its own labels and none of it is the model's
+    # the expert alone: it never leaves its lane and executes its own labels; its angles are commands the car
+    # followed as given, not a recording's measured (lagged, noisy) steering: they carry the provenance bit too
     assert by_expert.interventions == 0 and recording.n_episodes == 2
     np.testing.assert_allclose(recording.steering_rad, recording.extras[LABEL], atol=1e-7)
-    assert not recording.extras[OWN_STEERING].any()
+    assert recording.extras[OWN_STEERING].all()
     assert [c["source_episode"] for c in recording.conditions] == [0, 1]
 
     alone = roll_out(model, WORLD, [0, 1], beta=0.0).recording  # the default label: the command
@@ -136,8 +137,9 @@ def test_dagger_aggregates_rollouts_and_retrains_warm_keeping_the_best_validatio
     assert [e["dagger_iteration"] for e in logged] == [0, 1, 2]
     assert [e["beta"] for e in logged[1:]] == [0.5, 0.25]
     assert (float(model.steering_mean), float(model.steering_std)) == statistics  # warm: the statistics are kept
-    scores = [e["val_drive_interventions_per_km"] for e in logged]
-    assert scores[summary["dagger_best_iteration"]] == min(scores)
+    # the iteration kept drives the validation episodes with the fewest interventions, then closest to the centre
+    keys = [(e["val_drive_interventions_per_km"], e["val_drive_mean_abs_offset_m"]) for e in logged]
+    assert keys[summary["dagger_best_iteration"]] == min(keys)
 
 
 @pytest.mark.parametrize("relabel_recorded", [False, True])
@@ -249,3 +251,65 @@ def test_dagger_models_must_be_known_and_lttd_provenance_needs_lttd_in_them():
     with pytest.raises(ConfigError, match="history_provenance"):
         load_config(RunConfig, None, ["train.dagger.iterations=1", "train.dagger.models=['gru']",
                                       "model.fusion.history_provenance=true"])
+
+
+def provenance_model(seed: int = 0):
+    """A tiny LTTD reading provenance bits, every weight drawn at random (an untrained one predicts a constant)."""
+    from ltfed.config import from_dict
+
+    torch.manual_seed(seed)
+    model = build(from_dict(ModelConfig, {**TINY, "name": "lttd",
+                                          "fusion": {**TINY["fusion"], "history_provenance": True}}))
+    model.set_steering_statistics(0.01, 0.1)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.add_(0.2 * torch.randn_like(parameter))
+    return model
+
+
+def test_refitting_the_measured_readout_fits_recorded_steering_and_leaves_driving_on_own_history_unchanged():
+    from dataclasses import replace
+
+    from ltfed.train.evaluate import evaluate
+    from ltfed.train.loop import refit_measured_readout
+
+    recording = generate_world(WORLD, workers=1).select_episodes([0, 1])
+    model = provenance_model()
+    runs = tile_runs(recording, targets_per_run=8)
+    batch = load_runs(recording, runs, history_len=model.history_len, targets_per_run=8, with_images=True)
+    own_history = replace(batch, own=batch.valid.clone())  # the same angles, read as the model's own
+
+    def on_own_history():
+        with torch.no_grad():
+            return model.eval().forward_batch(own_history)
+
+    before, own_before = evaluate(model, recording).rmse, on_own_history()
+    assert refit_measured_readout(model, [recording])
+    assert evaluate(model, recording).rmse < 0.9 * before  # the recorded history's read-out, least squares
+    # on a history of its own angles the model reads the own-history read-out, which the refit does not touch;
+    # only a target with no history yet (an episode's first frame) reads the measured one
+    frames = runs[:, :1] + np.arange(8)[None, :]
+    starts = np.isin(frames, [a for a, _ in recording.episode_bounds()])
+    later = batch.target_valid.numpy() & ~starts
+    torch.testing.assert_close(on_own_history()[later], own_before[later], rtol=0, atol=1e-6)
+
+
+def test_a_federation_refits_the_readout_from_its_silos_summed_moments_as_on_their_pooled_frames():
+    from ltfed.train.loop import refit_measured_readout
+
+    world = generate_world(WORLD, workers=1)
+    silos = [world.select_episodes([0]), world.select_episodes([1, 2])]
+    federated, pooled = provenance_model(), provenance_model()
+    refit_measured_readout(federated, silos)
+    refit_measured_readout(pooled, [concatenate(silos)])
+    for (name, a), b in zip(federated.state_dict().items(), pooled.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_a_model_without_a_measured_readout_is_not_refitted():
+    from ltfed.train.loop import refit_measured_readout
+
+    model = tiny_model("lttd")  # no provenance bits: one read-out for every history
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    assert not refit_measured_readout(model, [generate_world(WORLD, workers=1).select_episodes([0])])
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())

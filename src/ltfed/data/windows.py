@@ -32,8 +32,9 @@ TARGET_MASK = "target_mask"  # extras key: (n_frames,) bool, the frames that are
 # (an expert's command at the visited state: DAgger's relabelling, `ltfed.train.dagger`); the recorded steering
 # stays what the car executed, which is what later frames read as steering history
 LABEL = "label_rad"
-# extras key: (n_frames,) bool, the frames whose recorded steering is the model's own executed angle (a rollout
-# of the model) rather than a driver's: read as history, these slots carry the provenance bit `own`
+# extras key: (n_frames,) bool, the frames whose recorded steering is an angle commanded and executed as given (a
+# rollout: the model's own, or in DAgger's mixture the expert's) rather than a recording's measured steering:
+# read as history, these slots carry the provenance bit `own`
 OWN_STEERING = "own_steering"
 # extras key: (n_frames,) float32 >= 0, each frame's weight as a training target (1 where the key is absent):
 # DAgger's rolled-out frames against the recorded ones (`ltfed.train.dagger.DaggerConfig.rollout_weight`)

@@ -237,8 +237,9 @@ class LTTDConfig:
     # place" measures each choice)
     frame_tokens: str = "per_step"
     # whether M2 also says, per history slot, where the angle comes from: measured (a recording, the car's
-    # steering sensor) or the model's own earlier prediction (closed loop, driving by itself), and the highway
-    # then extrapolates measured angles only. Without it one network must serve both histories, and the
+    # steering sensor, lagging the command and noisy) or a command the car followed as given (its own earlier
+    # prediction driving by itself; in DAgger's rollouts the expert's steps too), and the highway then
+    # extrapolates measured angles only. Without it one network must serve both histories, and the
     # history-dominated regime forces a trade: trained on its own rollouts (`train.history_rollout_*`) LTTD
     # drives well but loses ground-truth accuracy to the AR, trained without them it extrapolates its own
     # errors in closed loop. Needs nothing at inference but the caller saying which angles it measured

@@ -9,6 +9,8 @@ pass per sample instead of `history_len + 1`.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 from torch import Tensor, nn
 
@@ -53,6 +55,24 @@ class SteeringModel(nn.Module):
     def own_from_measured(self) -> None:
         """Before training on its own predictions: read a history of its own angles as it reads a measured one
         (a model that cannot tell them apart has nothing to do)."""
+
+    @property
+    def has_measured_readout(self) -> bool:
+        """Whether the model has a linear read-out that only a measured history reaches (LTTD with
+        `history_provenance`: its output layer and the highway's weights on measured angles), which
+        `readout_inputs` and `set_measured_readout` refit in closed form."""
+        return False
+
+    def readout_inputs(self, batch) -> tuple[Tensor, Tensor]:
+        """For a model with `has_measured_readout`: what that read-out reads for every target of `batch`
+        (a `ltfed.data.windows.RunBatch`, runs x targets flattened), (features (N, k), history (N, history_len)
+        standardised, or (N, 0) without a highway)."""
+        raise NotImplementedError(f"{type(self).__name__} has no measured-history read-out")
+
+    def set_measured_readout(self, solution: Tensor) -> None:
+        """Set the measured-history read-out from its least-squares `solution` over the design
+        [features (k), history (history_len or 0), 1] (`readout_inputs`)."""
+        raise NotImplementedError(f"{type(self).__name__} has no measured-history read-out")
 
     @property
     def image_backbone(self) -> Backbone | None:
@@ -239,6 +259,42 @@ class LTTDModel(SteeringModel):
         if self.highway is not None and self.highway.own_weights is not None:
             self.highway.own_weights.copy_(self.highway.weights)
         self.fusion.forget_provenance_input()
+
+    @property
+    def has_measured_readout(self) -> bool:
+        return self.own_output is not None
+
+    @torch.no_grad()
+    def readout_inputs(self, batch) -> tuple[Tensor, Tensor]:
+        """As `SteeringModel.readout_inputs`: the output layer's input features (N, joint_dim) and the highway's
+        steering history (N, history_len), read where `head` computes them (forward hooks, the model in eval
+        mode, the history read as measured)."""
+        seen: dict[str, Tensor] = {}
+
+        def keep(name: str):
+            def hook(_module, args, _output) -> None:  # None: the module's output stays as it is
+                seen[name] = args[0]
+            return hook
+
+        hooks = [self.output[-1].register_forward_hook(keep("features"))]
+        if self.highway is not None:
+            hooks.append(self.highway.register_forward_hook(keep("history")))
+        try:
+            self.eval()
+            self.forward_batch(replace(batch, own=None, rollout=None))
+        finally:
+            for hook in hooks:
+                hook.remove()
+        features = seen["features"].float()
+        return features, seen.get("history", features.new_zeros(features.shape[0], 0)).float()
+
+    @torch.no_grad()
+    def set_measured_readout(self, solution: Tensor) -> None:
+        width = self.output[-1].in_features
+        self.output[-1].weight.copy_(solution[None, :width].to(self.output[-1].weight.dtype))
+        self.output[-1].bias.copy_(solution[-1:].to(self.output[-1].bias.dtype))
+        if self.highway is not None:
+            self.highway.weights.copy_(solution[width:-1].to(self.highway.weights.dtype))
 
     def history_frames(self, pooled: Tensor, valid: Tensor):
         """As `SteeringModel.history_frames`; with `fusion.lag_embedding = after_activation` the windows of each

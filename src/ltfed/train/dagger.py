@@ -12,9 +12,15 @@ any state (the embedded world: pure pursuit at the car's actual pose, `ltfed.dat
       aggregate the new frames with all before, and retrain the model warm on the aggregate.
 
 What the rollouts record, per frame: the rendered frame, the executed angle as the steering the later frames
-read as history (the model's own where it drove, marked by `OWN_STEERING`: the provenance bit), and the
-expert's label (`LABEL`). Each drive between two interventions is an episode of its own (the
-history is cleared at a reset, as when the car drives). Choices, named:
+read as history, marked by `OWN_STEERING` (the provenance bit), and the expert's label (`LABEL`). Each drive
+between two interventions is an episode of its own (the history is cleared at a reset, as when the car
+drives). Choices, named:
+* the provenance bit marks every angle executed in a rollout, the expert's steps of the mixture too: it says
+  that the angle is a command the car followed as given, not a recording's measured wheel angle, which lags the
+  command through the actuator and carries the driver's noise. A model that reads the bits (LTTD with
+  `model.fusion.history_provenance`) then learns the recorded steering's dynamics from recorded histories only.
+  Marking the expert's steps as measured taught that measured-history path the command's dynamics and cost it
+  offline RMSE (docs/driving.md "How the models drive");
 * the label (`label`): "command", the expert's pure-pursuit command at the visited state (`WorldEnv`'s
   `expert_action_rad`), which the car executes without lag, as it executes the model's angle; or "actuator",
   the angle the recorded driver's wheels would show there had its noise-free command driven them along this
@@ -28,9 +34,15 @@ history is cleared at a reset, as when the car drives). Choices, named:
 * rollouts start perturbed (`start_offset_m`, `start_heading_rad`: about twice the recorded spread), and
   the expert's executed steps may carry DART's noise (`expert_noise_rad`; the label stays clean);
 * the rolled-out frames may weigh less than the recorded ones in the loss (`rollout_weight`);
-* each iteration's model is scored by how it drives the validation episodes (interventions per km, from the
-  recorded start, the model alone), and the best iteration's weights are kept (`select = "best_drive"`;
-  the behaviour-cloned model is iteration 0 and competes too).
+* after each retraining the read-out that only a measured history reaches (`has_measured_readout`: LTTD's
+  output layer and highway weights on measured angles) is refitted in closed form on the recorded frames
+  (`ltfed.train.loop.refit_measured_readout`; a federation sums its silos' moments). How the model drives on
+  its own history does not change; where its history is measured (a recording, shadow mode) it predicts the
+  recorded steering as well as the features it learnt allow, so DAgger does not trade offline RMSE for driving;
+* each iteration's model is scored by how it drives the validation episodes (from the recorded start, the model
+  alone): the fewest interventions per km, then the smallest mean |lateral offset| (a model that weaves
+  without leaving its lane drives off the centre), and the best iteration's weights are kept
+  (`select = "best_drive"`; the behaviour-cloned model is iteration 0 and competes too).
 """
 
 from __future__ import annotations
@@ -143,15 +155,16 @@ class BatchedDriver:
         prediction = model.head(tokens, history_pooled, self.steering[index] * valid, valid, self.own[index] & valid)
         return model.to_radians(prediction).float().cpu().numpy().astype(np.float64)
 
-    def record(self, rows: np.ndarray, executed_rad: np.ndarray, own: np.ndarray) -> None:
-        """Append what cars `rows` executed after the last `predict` (radians; own: the model's angle)."""
+    def record(self, rows: np.ndarray, executed_rad: np.ndarray, own: np.ndarray | bool = True) -> None:
+        """Append what cars `rows` executed after the last `predict` (radians; own: the angle was commanded in
+        this drive, the provenance bit, rather than measured by a recording's steering sensor)."""
         index = torch.as_tensor(rows, dtype=torch.long)
         if self._current is not None:
             self.pooled[index] = torch.cat([self.pooled[index, 1:], self._current[:, None].to(self.pooled.dtype)], 1)
         angle = self.model.standardise(torch.as_tensor(executed_rad, dtype=torch.float32, device=self.device))
         self.steering[index] = torch.cat([self.steering[index, 1:], angle[:, None]], 1)
         self.valid[index] = torch.cat([self.valid[index, 1:], torch.ones_like(self.valid[index, :1])], 1)
-        own_now = torch.as_tensor(own, dtype=torch.bool, device=self.device)[:, None]
+        own_now = torch.as_tensor(own, dtype=torch.bool, device=self.device).expand(len(rows))[:, None]
         self.own[index] = torch.cat([self.own[index, 1:], own_now], 1)
 
 
@@ -217,7 +230,7 @@ def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, b
             noise = rng.standard_normal(len(rows)) * expert_noise_rad if expert_noise_rad > 0 else 0.0
             executed = np.clip(np.where(by_expert, expert + noise, predicted), -world.max_steering_rad,
                                world.max_steering_rad)
-            driver.record(rows, executed, ~by_expert)
+            driver.record(rows, executed)
             for k, r in enumerate(rows):
                 log, info = group_logs[r], infos[r]
                 sign = -1.0 if info["mirrored"] else 1.0
@@ -229,7 +242,7 @@ def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, b
                 if len(log.frames) < keep_frames:
                     log.frames.append(observations[r])
                 if keep:
-                    drives[r].append((observations[r], executed[k], labels[k], not by_expert[k]))
+                    drives[r].append((observations[r], executed[k], labels[k]))
                 obs, _, terminated, truncated, info = envs[r].step(executed[k])
                 observations[r], infos[r] = obs, info
                 ended = terminated or truncated
@@ -257,7 +270,7 @@ def drive_alone(model: SteeringModel, world: WorldConfig, episodes: list[int], *
 
 def _drive_recording(drive: list[tuple], env: WorldEnv, iteration: int) -> DrivingRecording:
     """One drive between interventions as a one-episode recording (id 0)."""
-    frames, executed, label, own = zip(*drive)
+    frames, executed, label = zip(*drive)
     conditions = dict(env.scene.conditions)
     if env.scene.mirrored:
         conditions.update(mirrored=True, condition=f"{conditions['condition']}_mirrored")
@@ -266,7 +279,7 @@ def _drive_recording(drive: list[tuple], env: WorldEnv, iteration: int) -> Drivi
     return DrivingRecording(frames=np.stack(frames), steering_rad=np.asarray(executed, dtype=np.float32),
                             episode=np.zeros(n, dtype=np.int64), conditions=[conditions],
                             extras={LABEL: np.asarray(label, dtype=np.float32),
-                                    OWN_STEERING: np.asarray(own, dtype=bool)},
+                                    OWN_STEERING: np.ones(n, dtype=bool)},
                             name="drive")
 
 
@@ -337,6 +350,8 @@ def dagger(learner: Learner | SteeringModel, train: DrivingRecording | list[Driv
     world's). A plain model with `retrain(model, recording, validation, train_config)` is a `CentralLearner`.
     Returns what the run's summary keeps: per iteration the rollouts' and the validation drive's interventions
     per km."""
+    from ltfed.train.loop import refit_measured_readout  # the training loop imports this module's config
+
     if isinstance(learner, SteeringModel):
         learner = CentralLearner(learner, validation, retrain)
     silos = train if isinstance(train, list) else [train]
@@ -346,14 +361,21 @@ def dagger(learner: Learner | SteeringModel, train: DrivingRecording | list[Driv
     aggregates = [[recorded_part(silo, settings)] for silo in silos]
     val_episodes = validation.episode_ids().tolist() if validation is not None else []
 
-    def validation_drive() -> float:
+    def validation_drive() -> dict[str, float]:
+        """What selects an iteration: the validation drive's interventions per km, then mean |offset|."""
         if not val_episodes:
-            return float("nan")
-        return drive_alone(learner.model, world, val_episodes).interventions_per_km
+            return {"val_drive_interventions_per_km": math.nan, "val_drive_mean_abs_offset_m": math.nan}
+        summary = drive_summary(drive_alone(learner.model, world, val_episodes).logs)
+        return {"val_drive_interventions_per_km": summary["interventions_per_km"],
+                "val_drive_mean_abs_offset_m": summary["mean_abs_offset_m"]}
 
-    best_score, best_iteration = validation_drive(), 0
+    def selection_key(scores: dict[str, float]) -> tuple[float, float]:
+        return scores["val_drive_interventions_per_km"], scores["val_drive_mean_abs_offset_m"]
+
+    scores = validation_drive()
+    best_key, best_iteration = selection_key(scores), 0
     best_state = {k: v.detach().clone() for k, v in learner.model.state_dict().items()}
-    history = [{"dagger_iteration": 0, "val_drive_interventions_per_km": best_score}]
+    history = [{"dagger_iteration": 0, **scores}]
     if log:
         log(history[0])
     for iteration in range(1, settings.iterations + 1):
@@ -367,12 +389,14 @@ def dagger(learner: Learner | SteeringModel, train: DrivingRecording | list[Driv
         grown = [concatenate(parts, name=f"{silo.name} + DAgger {iteration}")
                  for parts, silo in zip(aggregates, silos)]
         learner.retrain(grown, replace(config, epochs=settings.epochs_per_iteration, seed=config.seed + iteration))
-        score = validation_drive()
+        refit_measured_readout(learner.model, silos)
+        scores = validation_drive()
+        score = scores["val_drive_interventions_per_km"]
         frames = sum(r.frames for r in drives)
         driven = Rollouts(None, [log for r in drives for log in r.logs], 0.0).interventions_per_km
         entry = {"dagger_iteration": iteration, "beta": beta, "aggregate_frames": sum(g.n_frames for g in grown),
                  "rollout_frames": frames, "rollout_interventions_per_km": driven,
-                 "rollout_seconds": sum(r.seconds for r in drives), "val_drive_interventions_per_km": score,
+                 "rollout_seconds": sum(r.seconds for r in drives), **scores,
                  "seconds": time.perf_counter() - started}
         history.append(entry)
         if log:
@@ -380,8 +404,9 @@ def dagger(learner: Learner | SteeringModel, train: DrivingRecording | list[Driv
         # one line per iteration, as training prints one per model
         print(f"  {label}: DAgger iteration {iteration}: beta {beta:.3g}, {frames} frames rolled out "
               f"({driven:.2f} interventions/km), validation drive {score:.2f} interventions/km", flush=True)
-        if settings.select == "last" or not score > best_score:
-            best_score, best_iteration = score, iteration
+        # ties (and no validation episodes: NaN) go to the later iteration, which has seen more of its own states
+        if settings.select == "last" or not selection_key(scores) > best_key:
+            best_key, best_iteration = selection_key(scores), iteration
             best_state = {k: v.detach().clone() for k, v in learner.model.state_dict().items()}
     learner.model.load_state_dict(best_state)
     return {"dagger_iterations": settings.iterations, "dagger_best_iteration": best_iteration,
