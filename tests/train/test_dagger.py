@@ -271,7 +271,7 @@ def test_refitting_the_measured_readout_fits_recorded_steering_and_leaves_drivin
     from dataclasses import replace
 
     from ltfed.train.evaluate import evaluate
-    from ltfed.train.loop import refit_measured_readout
+    from ltfed.train.readout import refit_measured_readout
 
     recording = generate_world(WORLD, workers=1).select_episodes([0, 1])
     model = provenance_model()
@@ -295,7 +295,7 @@ def test_refitting_the_measured_readout_fits_recorded_steering_and_leaves_drivin
 
 
 def test_a_federation_refits_the_readout_from_its_silos_summed_moments_as_on_their_pooled_frames():
-    from ltfed.train.loop import refit_measured_readout
+    from ltfed.train.readout import refit_measured_readout
 
     world = generate_world(WORLD, workers=1)
     silos = [world.select_episodes([0]), world.select_episodes([1, 2])]
@@ -307,7 +307,7 @@ def test_a_federation_refits_the_readout_from_its_silos_summed_moments_as_on_the
 
 
 def test_a_model_without_a_measured_readout_is_not_refitted():
-    from ltfed.train.loop import refit_measured_readout
+    from ltfed.train.readout import refit_measured_readout
 
     model = tiny_model("lttd")  # no provenance bits: one read-out for every history
     before = {k: v.clone() for k, v in model.state_dict().items()}

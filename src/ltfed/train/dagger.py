@@ -36,7 +36,7 @@ drives). Choices, named:
 * the rolled-out frames may weigh less than the recorded ones in the loss (`rollout_weight`);
 * after each retraining the read-out that only a measured history reaches (`has_measured_readout`: LTTD's
   output layer and highway weights on measured angles) is refitted in closed form on the recorded frames
-  (`ltfed.train.loop.refit_measured_readout`; a federation sums its silos' moments). How the model drives on
+  (`ltfed.train.readout.refit_measured_readout`; a federation sums its silos' moments). How the model drives on
   its own history does not change; where its history is measured (a recording, shadow mode) it predicts the
   recorded steering as well as the features it learnt allow, so DAgger does not trade offline RMSE for driving;
 * each iteration's model is scored by how it drives the validation episodes (from the recorded start, the model
@@ -65,6 +65,7 @@ from ltfed.data.world_env import WorldEnv
 from ltfed.devices import model_device
 from ltfed.errors import DataError
 from ltfed.models.steering import SteeringModel
+from ltfed.train.readout import refit_measured_readout
 
 LABELS = ("actuator", "command")
 SELECTIONS = ("best_drive", "last")
@@ -350,8 +351,6 @@ def dagger(learner: Learner | SteeringModel, train: DrivingRecording | list[Driv
     world's). A plain model with `retrain(model, recording, validation, train_config)` is a `CentralLearner`.
     Returns what the run's summary keeps: per iteration the rollouts' and the validation drive's interventions
     per km."""
-    from ltfed.train.loop import refit_measured_readout  # the training loop imports this module's config
-
     if isinstance(learner, SteeringModel):
         learner = CentralLearner(learner, validation, retrain)
     silos = train if isinstance(train, list) else [train]
