@@ -9,30 +9,12 @@ from safetensors.torch import load, save
 from torch import nn
 from torch.func import functional_call, grad, vmap
 
-from ltfed.federated.algorithms import (
-    StackedAdam,
-    StackedRMSprop,
-    StackedSGD,
-    broadcast,
-    consensus_distance,
-    dpasgd_should_mix,
-    draw_availability,
-    fedavg,
-    fedavg_round,
-    fedprox_gradient,
-    fedprox_penalty,
-    flatten,
-    mask_consensus,
-    held_alike,
-    mix,
-    mix_method,
-    neighbour_slots,
-    rmsprop_update,
-    silo_blocks,
-    stack_states,
-    unflatten,
-    unstack_state,
-)
+from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, broadcast, consensus_distance,
+                                        dpasgd_should_mix, draw_availability, fedavg, fedavg_round, fedprox_gradient,
+                                        fedprox_penalty, flatten, mask_consensus, mix, mix_method, stack_states,
+                                        unflatten, unstack_state)
+from ltfed.federated.algorithms.gossip import held_alike, neighbour_slots
+from ltfed.federated.algorithms.optimizers import rmsprop_update, silo_blocks
 
 
 def random_stacked(n_silos: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -243,7 +225,7 @@ def test_auto_mixes_a_sparse_matrix_over_many_silos_by_neighbours_and_the_rest_b
 def test_a_sparse_matrix_is_mixed_neighbour_by_neighbour_in_column_blocks_as_the_matmul_mixes(monkeypatch):
     """24 silos on a ring with a chord each (3 non-zeros a row), blocks of 5 columns (monkeypatched: a (3, 7)
     entry spans 5 blocks, the last one short): the matmul's result, in each entry's dtype."""
-    import ltfed.federated.algorithms as algorithms
+    import ltfed.federated.algorithms.gossip as gossip
 
     n = 24
     g = torch.Generator().manual_seed(4)
@@ -253,7 +235,7 @@ def test_a_sparse_matrix_is_mixed_neighbour_by_neighbour_in_column_blocks_as_the
     A = A * (0.5 + torch.rand(n, n, generator=g, dtype=torch.float64))
     A = A / A.sum(1, keepdim=True)
     stacked = {"w": torch.randn(n, 3, 7, generator=g), "scale": torch.randn(n, generator=g).double()}
-    monkeypatch.setattr(algorithms, "MIX_BLOCK_ELEMENTS", n * 5)
+    monkeypatch.setattr(gossip, "MIX_BLOCK_ELEMENTS", n * 5)
     mixed = mix(stacked, A, "neighbours")
     assert_states_close(mix(stacked, A, "matmul"), mixed, rtol=1e-6, atol=1e-6)
     assert mixed["scale"].dtype == torch.float64 and mixed["w"].dtype == torch.float32
