@@ -192,10 +192,23 @@ def test_demo_trains_decentralised_on_gaia_and_reports_every_model(tmp_path, cap
     # then each model drives a held-out episode in closed loop, beside the recorded driver and the expert
     drive = json.loads((tmp_path / "runs" / "demo" / "drive" / "drive.json").read_text())
     assert set(drive["drivers"]) == {"recorded driver", "noise-free expert", *(r["model"] for r in rows)}
-    assert "| recorded driver |" in out and "Closed-loop drive" in (tmp_path / "runs" / "demo" / "report.md").read_text()
+    report = (tmp_path / "runs" / "demo" / "report.md").read_text()
+    assert "| recorded driver |" in out and "Closed-loop drive" in report
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["topology", "show", "gaia", "--plot", "{tmp}/ring.png"],
+def test_version_names_ltfed_and_torch(capsys):
+    from importlib.metadata import version
+
+    import ltfed
+    from ltfed.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"ltfed {ltfed.__version__} (torch {version('torch')})"
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["--version"], ["topology", "show", "gaia", "--plot", "{tmp}/ring.png"],
                                   ["flower", "certs", "{tmp}/certs"]])
 def test_the_light_commands_never_import_torch(argv, tmp_path):
     """`ltfed --help`, `ltfed topology show` and `ltfed flower certs` answer without loading torch (seconds)."""

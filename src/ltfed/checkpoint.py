@@ -31,7 +31,8 @@ def checkpoint_stems(folder: Path) -> list[Path]:
     return sorted(s for s in stems if _beside(s, ".json").is_file())
 
 
-def save_model(model: SteeringModel, config: ModelConfig, stem: str | Path, extra: dict[str, Any] | None = None) -> None:
+def save_model(model: SteeringModel, config: ModelConfig, stem: str | Path,
+               extra: dict[str, Any] | None = None) -> None:
     """Write `stem.safetensors` and `stem.json` atomically."""
     stem = Path(stem)
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}

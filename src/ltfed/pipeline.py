@@ -461,8 +461,8 @@ def drive_caption(report: dict[str, Any]) -> str:
 def results_table(rows: list[dict[str, Any]]) -> str:
     """Markdown table of `train_and_evaluate` summaries."""
     lines = [
-        "| model | scenario | test RMSE (gt history) | test MAE (gt history) | test RMSE (closed loop) | trainable params "
-        "| inference ms/frame (p50) | cycle time (ms) |",
+        "| model | scenario | test RMSE (gt history) | test MAE (gt history) | test RMSE (closed loop) "
+        "| trainable params | inference ms/frame (p50) | cycle time (ms) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:

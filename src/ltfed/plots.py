@@ -46,7 +46,8 @@ def plot_training_curves(metrics_path: Path, out: Path) -> None:
     save_png(fig, out)
 
 
-def plot_test_episode(test: DrivingRecording, predictions: dict[str, np.ndarray], out: Path, episode_rank: int = 0) -> None:
+def plot_test_episode(test: DrivingRecording, predictions: dict[str, np.ndarray], out: Path,
+                      episode_rank: int = 0) -> None:
     """True steering and each model's prediction over one test episode."""
     a, b = test.episode_bounds()[episode_rank]
     fig, ax = subplots(figsize=(10, 3.5))

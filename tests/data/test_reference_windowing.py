@@ -1,4 +1,5 @@
-"""`data.windowing = "reference"`: the paper's 100-frame chunks, every 5th frame for training, every frame for testing."""
+"""`data.windowing = "reference"`: the paper's 100-frame chunks, every 5th frame for training, every frame for
+testing."""
 
 from __future__ import annotations
 

@@ -173,7 +173,8 @@ def test_fadnets_input_normalisation_makes_it_blind_to_exposure(model_factory):
 @pytest.mark.parametrize("inputs", ["all", "image+frames", "image+steering"])
 def test_full_fusion_parameter_count_equals_its_formula(tiny_model_config, inputs):
     config = replace(tiny_model_config, name="full_fusion",
-                     full_fusion=FullFusionConfig(inputs=inputs, frames_dim=4, steering_dim=3, image_dim=6, joint_dim=16))
+                     full_fusion=FullFusionConfig(inputs=inputs, frames_dim=4, steering_dim=3, image_dim=6,
+                                                  joint_dim=16))
     model = build(config)
     d, n_tokens, hist = model.backbone.out_dim, model.backbone.n_tokens, config.history_len
     sizes = {"frames": hist * d, "steering": hist, "image": n_tokens * d}

@@ -164,7 +164,8 @@ def test_early_stopping_restores_the_best_epochs_weights(model_factory, task, mo
     seen = _scripted_validation(monkeypatch, [0.5, 0.3, 0.4, 0.45, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1])
     model = model_factory("lttd")
 
-    result = train_model(model, task.train, task.val, TrainConfig(epochs=10, patience=2, history_rollout_fraction=0.0, **FAST), progress=False)
+    config = TrainConfig(epochs=10, patience=2, history_rollout_fraction=0.0, **FAST)
+    result = train_model(model, task.train, task.val, config, progress=False)
 
     assert result.best_epoch == 2
     assert len(result.history) < 10  # it stopped early

@@ -120,8 +120,22 @@ def cmd_params(args) -> int:
     return 0
 
 
+def version_line() -> str:
+    """"ltfed X (torch Y)": the versions a bug report needs, read from the installed metadata (no torch import)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from ltfed import __version__
+
+    try:
+        torch_version = version("torch")
+    except PackageNotFoundError:
+        torch_version = "not installed"
+    return f"ltfed {__version__} (torch {torch_version})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ltfed", description=__doc__)
+    parser.add_argument("--version", action="version", version=version_line())
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(p, run_options=True):

@@ -107,7 +107,8 @@ def format_inspect(info: dict[str, Any]) -> str:
     p = info["problems"]
     problems = []
     if p["skipped"]:
-        problems.append(f"skipped {p['skipped']} bad frames ({', '.join(f'{k} {v}' for k, v in p['by_reason'].items())})")
+        reasons = ", ".join(f"{k} {v}" for k, v in p["by_reason"].items())
+        problems.append(f"skipped {p['skipped']} bad frames ({reasons})")
         problems += [f"  {e}" for e in p["examples"]]
     if p["converted"]:
         problems.append("converted to RGB: " + ", ".join(f"{v} {k} frames" for k, v in p["converted"].items()))

@@ -62,8 +62,8 @@ def register(subparsers) -> None:
     p.add_argument("name", choices=list(EXPERIMENTS),
                    help="table1: methods x {CLL, SFL, DFL}; table2: LTTD vs full fusion per input set; "
                         "table3: Gaia, NWS, Exodus; regimes: LTTD vs GRU, concat-MLP, single-frame and the steering "
-                        "AR at 2 and 10 fps, CLL and DFL; driving: behaviour cloning vs DAgger, closed-loop test drives "
-                        "at 2 and 10 fps; driving_dfl: the same trained decentralised (DPASGD on Gaia's ring); "
+                        "AR at 2 and 10 fps, CLL and DFL; driving: behaviour cloning vs DAgger, closed-loop test "
+                        "drives at 2 and 10 fps; driving_dfl: the same trained decentralised (DPASGD on Gaia's ring); "
                         "recovery: behaviour cloning with recovery views and history noise (no expert); "
                         "decomposition: LTTD's parameters vs the full tensor")
     p.add_argument("--budget", default="small", choices=list(BUDGETS), metavar="small|medium|full",

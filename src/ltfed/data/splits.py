@@ -45,7 +45,8 @@ class DataConfig:
         if self.source != "embedded":
             parse_source(self.source)  # ConfigError listing the valid kinds
         check_choice("data.windowing", self.windowing, WINDOWINGS)
-        if not (0 <= self.val_fraction < 1 and 0 < self.test_fraction < 1 and self.val_fraction + self.test_fraction < 1):
+        fractions_ok = 0 <= self.val_fraction < 1 and 0 < self.test_fraction < 1
+        if not (fractions_ok and self.val_fraction + self.test_fraction < 1):
             raise ConfigError("data.val_fraction and data.test_fraction must be in [0, 1) and sum below 1")
 
 

@@ -253,7 +253,8 @@ DRIVING_RECIPES = (("behaviour cloning", {}), ("DAgger", DAGGER_RECIPE))
 DRIVING_MODELS = (("LTTD (ours)", "lttd", {"model.fusion.history_provenance": True}), ("GRU (temporal)", "gru", {}),
                   ("Single-frame CNN", "single_frame", {}))
 # 10 fps episodes cover a fifth of the road a 2 fps one does: drive more of them for the same distance
-DRIVING_REGIMES = (("2 fps", {"drive.test_episodes": 3}), ("10 fps", {"data.world.fps": 10.0, "drive.test_episodes": 10}))
+DRIVING_REGIMES = (("2 fps", {"drive.test_episodes": 3}),
+                   ("10 fps", {"data.world.fps": 10.0, "drive.test_episodes": 10}))
 
 
 def driving_cells(method: str, models=DRIVING_MODELS, recipes=DRIVING_RECIPES, base: dict | None = None,

@@ -479,8 +479,9 @@ class ResNetTrunk(nn.Module):
     `channels` entry -> ReLU.
 
     (N, 3, H, W) -> the final map (N, C_last, h, w), after the final ReLU; with `every_block`, the output
-    of every residual block, a tuple of (N, C_b, h_b, w_b), the last one that map. At DroNet's 200x200 input: 100 -> 49 -> 25 -> 13 -> 7, so the final map is
-    128 x 7 x 7 = 6272 values. (DroNet reads grayscale; here the stem takes RGB: 1,600 more parameters.)
+    of every residual block, a tuple of (N, C_b, h_b, w_b), the last one that map. At DroNet's 200x200 input:
+    100 -> 49 -> 25 -> 13 -> 7, so the final map is 128 x 7 x 7 = 6272 values. (DroNet reads grayscale; here the
+    stem takes RGB: 1,600 more parameters.)
     """
 
     def __init__(self, *, channels: tuple[int, ...], norm: str = "batch", every_block: bool = False) -> None:
