@@ -150,9 +150,31 @@ def test_a_diverging_loss_stops_the_run_with_one_line_and_saves_no_model(tmp_pat
     assert train(tmp_path, "--set", "train.lr=1e30", "--set", "train.grad_clip=0", models="lttd") == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "training diverged" in err and "train.lr" in err
+    assert "nothing of lttd was saved" in err  # it diverged in its first epoch: no finite epoch to keep
     run_dir = tmp_path / "runs" / "tiny"
-    assert not (run_dir / "lttd.safetensors").exists()
+    assert not (run_dir / "lttd.safetensors").exists() and not (run_dir / "diverged").exists()
     assert read_status(run_dir)["status"] == "failed"
+
+
+def test_a_loss_diverging_after_an_epoch_keeps_that_epochs_weights_apart_and_marked(tmp_path, capsys, monkeypatch):
+    import ltfed.train.loop as loop
+    from ltfed.checkpoint import checkpoint_stems, load_model
+    from ltfed.runfolder import foreign_entries
+
+    real = loop.check_finite_loss
+
+    def diverges_in_epoch_2(loss, where, lr):  # a finite first epoch, then the loss turns NaN
+        real(float("nan") if "epoch 2" in where else loss, where, lr)
+
+    monkeypatch.setattr(loop, "check_finite_loss", diverges_in_epoch_2)
+    assert train(tmp_path, "--set", "train.epochs=2", models="single_frame") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "training diverged" in err and "marked diverged" in err, err
+    run_dir = tmp_path / "runs" / "tiny"
+    model, _, meta = load_model(run_dir / "diverged" / "single_frame")  # finite weights (load_model checks)
+    assert meta["last_finite_epoch"] == 1 and "training diverged" in meta["diverged"]
+    assert not (run_dir / "single_frame.safetensors").exists() and checkpoint_stems(run_dir) == []
+    assert foreign_entries(run_dir) == []  # ltfed's own: an --overwrite may replace this run
 
 
 @pytest.mark.parametrize("loss", [float("nan"), float("inf"), 1e7])

@@ -30,4 +30,10 @@ class RunFolderError(LtfedError):
 
 
 class TrainingDiverged(LtfedError):
-    """The training loss became NaN or infinite: nothing of that model is saved."""
+    """The training loss became NaN, infinite or exploded. `last_finite` is the state dict of the last epoch that
+    ended finite (the best validated one so far) and `last_finite_epoch` its number, where one did; the run keeps
+    it apart from its models (`<run>/diverged/`), marked as diverged."""
+
+    def __init__(self, message: str, *, last_finite: dict | None = None, last_finite_epoch: int = 0) -> None:
+        super().__init__(message)
+        self.last_finite, self.last_finite_epoch = last_finite, last_finite_epoch

@@ -26,7 +26,7 @@ from ltfed.data.world import episode_scene
 from ltfed.data.windows import training_targets
 from ltfed.deploy.streaming import StreamingPredictor
 from ltfed.devices import autocast
-from ltfed.errors import ConfigError, RunFolderError
+from ltfed.errors import CheckpointError, ConfigError, RunFolderError, TrainingDiverged
 from ltfed.federated.rounds import initial_model
 from ltfed.federated.state import read_federation_state
 from ltfed.io import append_jsonl, read_jsonl, write_json, write_text
@@ -159,8 +159,11 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
 
     if run.federation.scenario == "cll" or model.fitted_in_closed_form:
         drive_score = validation_drive_score(run, splits)
-        result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label,
-                             drive_score=drive_score)
+        try:
+            result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label,
+                                 drive_score=drive_score)
+        except TrainingDiverged as error:
+            raise keep_last_finite(error, model, run, run_dir, label) from None
         extra.update(best_epoch=result.best_epoch, epochs_run=len(result.history))
         if model.fitted_in_closed_form:
             # least squares needs only the silos' summed X^T X and X^T y: the same fit in every scenario
@@ -193,12 +196,16 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         simulated_ms = 0.0
         if resume_here and not distributed:
             simulated_ms = keep_rounds_until(read_federation_state(state_path)[0]["completed_rounds"])
-        model, federated = train_federated(model, run.federation, run.train, splits, cache_dir=run.data.cache_dir,
-                                           progress=progress, log=log, state_path=state_path, resume=resume_here,
-                                           simulated_ms=simulated_ms, on_start=keep_rounds_until,
-                                           world=run.data.world if run.train.dagger.iterations > 0 else None,
-                                           drive_score=validation_drive_score(run, splits),
-                                           before_dagger=behaviour_cloned)
+        try:
+            model, federated = train_federated(model, run.federation, run.train, splits,
+                                               cache_dir=run.data.cache_dir, progress=progress, log=log,
+                                               state_path=state_path, resume=resume_here, simulated_ms=simulated_ms,
+                                               on_start=keep_rounds_until,
+                                               world=run.data.world if run.train.dagger.iterations > 0 else None,
+                                               drive_score=validation_drive_score(run, splits),
+                                               before_dagger=behaviour_cloned)
+        except TrainingDiverged as error:  # the federation's last saved state is its last finite checkpoint
+            raise TrainingDiverged(f"{error}; {saved_federation_state(state_path, label, distributed)}") from None
         extra.update(federated)
     seconds = time.perf_counter() - started
     rows = []
@@ -209,6 +216,38 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
                                        bc_extra, progress))
         extra["behaviour_cloned"] = rows[0]["model"]
     return rows + [_evaluate_and_save(model, run, splits, run_dir, label, seconds, extra, progress)]
+
+
+DIVERGED_DIR = "diverged"  # a run folder's sub-folder for the last finite weights of a model whose training diverged
+
+
+def keep_last_finite(error: TrainingDiverged, model: SteeringModel, run: RunConfig, run_dir: Path,
+                     label: str) -> TrainingDiverged:
+    """The one-line error a diverged training ends the run with, after keeping the weights of its last epoch
+    that ended finite (`error.last_finite`) as the checkpoint `<run>/diverged/<label>`, marked diverged in its
+    JSON: apart from the run's models (no command lists or drives it as one), loadable by `load_model`."""
+    if error.last_finite is None:
+        return TrainingDiverged(f"{error}; no epoch ended before it, so nothing of {label} was saved")
+    kept = copy.deepcopy(model)
+    kept.load_state_dict(error.last_finite)
+    stem = run_dir / DIVERGED_DIR / label
+    stem.parent.mkdir(exist_ok=True)
+    save_model(kept, run.model, stem, extra={"label": label, "diverged": str(error),
+                                             "last_finite_epoch": error.last_finite_epoch})
+    return TrainingDiverged(f"{error}; the weights of its last finite epoch ({error.last_finite_epoch}) are kept, "
+                            f"marked diverged, as {stem}.safetensors")
+
+
+def saved_federation_state(state_path: Path, label: str, distributed: bool) -> str:
+    """What a diverged federated run leaves: its last saved (and readable, so finite) federation state, or
+    nothing."""
+    if not distributed and state_path.is_file():
+        try:
+            rounds = read_federation_state(state_path)[0]["completed_rounds"]
+            return f"its last saved federation state (round {rounds}) is kept as {state_path}"
+        except CheckpointError:
+            pass
+    return f"nothing of {label} was saved"
 
 
 def dagger_trains(run: RunConfig) -> bool:

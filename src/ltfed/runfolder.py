@@ -50,7 +50,7 @@ MODES = ("new", "overwrite", "resume", "add")
 REPLACED = ".replaced-"  # <name> + this + a UTC time: an overwritten run, kept until the new one commits
 # what ltfed itself writes into a run folder (the names, and the endings of its per-model files)
 LTFED_NAMES = {LOCK_FILE, STATUS_FILE, CONFIG_FILE, "metrics.jsonl", "report.md", "results.json", "log.txt",
-               "cell.json", "tensorboard", "export", "drive", "ranks"}
+               "cell.json", "tensorboard", "export", "drive", "ranks", "diverged"}
 LTFED_ENDINGS = (".safetensors", ".test_predictions.npy", ".png", ".federation_state.safetensors")
 
 

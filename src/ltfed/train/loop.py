@@ -302,11 +302,10 @@ EXPLODED_LOSS = 1e6
 
 
 def check_finite_loss(loss: float, where: str, lr: float) -> None:
-    """TrainingDiverged (one line, and nothing of the model is saved) once the loss is NaN, infinite or exploded
-    (`EXPLODED_LOSS`)."""
+    """TrainingDiverged (one line) once the loss is NaN, infinite or exploded (`EXPLODED_LOSS`)."""
     if not math.isfinite(loss) or loss > EXPLODED_LOSS:
         raise TrainingDiverged(f"{where}: the training loss is {loss} at lr {lr:g}: training diverged (lower "
-                               f"train.lr, or set train.grad_clip); nothing of this model was saved")
+                               f"train.lr, or set train.grad_clip)")
 
 
 def train_model(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None,
@@ -366,7 +365,10 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
             with autocast(precision, device):
                 loss = loss_of(model, batch)
             losses.append(loss.item())
-            check_finite_loss(losses[-1], f"{label}: epoch {epoch + 1}, step {step + 1}", group["lr"])
+            try:
+                check_finite_loss(losses[-1], f"{label}: epoch {epoch + 1}, step {step + 1}", group["lr"])
+            except TrainingDiverged as error:  # hand on the last finite epoch's weights, for the run to keep
+                raise TrainingDiverged(str(error), last_finite=best_state, last_finite_epoch=best_epoch) from None
             gradient_step(optimizer, loss, parameters, config.grad_clip)
             step += 1
             if len(losses) % 10 == 0:
