@@ -183,7 +183,7 @@ class BatchedEngine:
             if kernel is not self.optimizer.kernel_fn:
                 self.optimizer.use_kernel(kernel)
         self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
-        # train.compile: the vmapped forward and backward of every silo compiled as one (1.2-1.5x a round on 79 silos)
+        # train.compile: the vmapped forward and backward of every silo compiled as one
         self._compile = train.compile
         self._grads: dict[tuple[bool, ...], object] = {}  # per set of extras the batches carry: its vmapped step
 

@@ -64,10 +64,10 @@ def decomposed_logits(factors: list[Tensor], cores: Tensor, order: str = "fewest
     Contracts one modality at a time into the cores, the modality with the fewest tokens first (`contraction_order`),
     so the largest intermediate is (batch, glimpses, n_(1), ..., n_(L-1), R, p_(L)) over the L - 1 smallest n:
     never the (n_1 ... n_L, R, p_1 ... p_L) product. With the default layouts (one image token, the steering
-    history as one vector, 5 history frames) the frames come last, and a training step of the paper-size head
-    ran 1.7x faster than with the frames first (docs/benchmarks.md "Benchmarks"): that order made each sample's
-    5 x R x p^2 intermediate and thousands of rank-1 products. The glimpses stay one tensor axis: slicing them
-    apart makes every backward pass allocate and fill a zero gradient of the whole factor per glimpse.
+    history as one vector, 5 history frames) the frames come last; with the frames first each sample made a
+    5 x R x p^2 intermediate and thousands of rank-1 products (`benchmarks/training_throughput.py
+    --compare-before` measures the difference). The glimpses stay one tensor axis: slicing them apart makes every
+    backward pass allocate and fill a zero gradient of the whole factor per glimpse.
     order: "fewest_tokens" | "modality_order" (M1 first: the frames-first reference order, kept for benchmarks
     and equivalence checks).
     """
@@ -147,7 +147,7 @@ def joint_representation(attention: Tensor, values: list[Tensor], order: str = "
     order "fewest_tokens": a modality with a single token (n_l = 1) leaves the sum, its value multiplying the
     result (z = (Σ M v_i ⊙ ...) ⊙ v_l); with the default layouts (one image token, the steering history as one
     vector) z = (Σ_i M_i v1_i) ⊙ v2 ⊙ v3, one (1 × n1) @ (n1 × d_z) product per sample instead of
-    (batch, n1, n2, d_z) broadcast products (a training step of the paper-size head 1.17x faster).
+    (batch, n1, n2, d_z) broadcast products.
     "modality_order" (before, kept with `contraction`): every axis contracted, the last modality first.
     """
     single = [l for l, v in enumerate(values) if v.shape[1] == 1] if order == "fewest_tokens" else []
@@ -247,16 +247,16 @@ class LTTDConfig:
     # (`train.history_rollout_fraction` > 0; a run refuses it otherwise). False is the paper's layout.
     history_provenance: bool = False
     # the order the fusion contracts the modalities in: "fewest_tokens" (the fastest: the attention logits'
-    # `decomposed_logits` fewest tokens first, 1.7x a training step of the paper-size head, and the joint
-    # representation with its single-token modalities factored out, 1.17x more) | "modality_order" (frames first,
-    # as before; the same maths up to float rounding, kept so that benchmarks can measure what the order saves)
+    # `decomposed_logits` fewest tokens first, and the joint representation with its single-token modalities
+    # factored out; `benchmarks/training_throughput.py --compare-before` measures both) | "modality_order"
+    # (frames first; the same maths up to float rounding, kept so that benchmarks can measure what the order saves)
     contraction: str = "fewest_tokens"
     # where a history slot's learned lag embedding enters its element's embedding: "before_activation"
     # (E = ReLU(W m + b + lag)) | "after_activation" (E = ReLU(W m + b) + lag). After it, a frame's embedding
     # and its attention and joint projections are the same whichever slot holds it, so `LTTDModel` computes
     # them once per frame of a run (`LTTDFusion.frame_projections`) and adds each slot's lag terms to the
-    # windows, instead of once per target and slot: 16 targets of history 5 share 21 frames, not 80; a training
-    # step of the head 3.1x fewer FLOPs at history 10 (docs/benchmarks.md measures the speed, docs/experiments.md
+    # windows, instead of once per target and slot: 16 targets of history 5 share 21 frames, not 80
+    # (`benchmarks/federated_rounds.py --compare-before` measures the speed, docs/experiments.md
     # "Making LTTD earn its place" the accuracy: the same over both regimes, 3 seeds). A stored config without
     # the key was written before this default and reads as "before_activation" (STORED_DEFAULTS)
     lag_embedding: str = "after_activation"
@@ -396,7 +396,7 @@ class LTTDFusion(nn.Module):
 
         The lag embedding's rows go through each projection together with the frames' (one matrix product,
         split after): under the batched engine's vmap a second product would make a second per-silo weight
-        gradient (K = history_len rows) and a sum of the two, (S, d_z, h) each (1.08-1.14x its step)."""
+        gradient (K = history_len rows) and a sum of the two, (S, d_z, h) each."""
         e = self.dropout(torch.relu(self.embed["frames"](frames)))
         # F.linear, not the modules: a module called on a parameter trips torch's module tracker (FLOP
         # counting) under no_grad, where that input requires grad yet has no autograd node

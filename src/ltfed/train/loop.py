@@ -98,13 +98,14 @@ class TrainConfig:
     # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): every scenario
     precision: str = "fp32"
     # retain | system (`ltfed.devices.configure_cpu_heap`): "retain" keeps the large blocks training frees every
-    # step in the process heap for reuse, instead of glibc unmapping them and faulting fresh pages in (1.9x a
-    # round of the batched engine on 79 silos); "system": glibc's defaults. Process-wide, Linux/glibc only
+    # step in the process heap for reuse, instead of glibc unmapping them and faulting fresh pages in (what that
+    # saves: `benchmarks/federated_rounds.py --compare-before`); "system": glibc's defaults. Process-wide,
+    # Linux/glibc only
     cpu_heap: str = "retain"
     # off | on (`ltfed.devices.compiled`): each training step's forward pass and loss through torch.compile, in
     # every scenario (CLL's step, the loop engine's, the batched engine's vmapped per-silo gradients). Off by
-    # default: on 2 CPU cores it compiles for 30-100 s and then gives 1.1-1.5x (docs/benchmarks.md "Benchmarks"), which
-    # pays off only for long runs; where no compiler works, one warning and eager steps
+    # default: compiling takes tens of seconds on a CPU for a modest gain per step (`benchmarks/federated_rounds.py
+    # --compile on`), which pays off only for long runs; where no compiler works, one warning and eager steps
     compile: str = "off"
     # which epoch's weights training keeps: "val_score" (the lowest validation score: `validation_scores`) or
     # "best_drive" (the fewest interventions per km driving the validation episodes in closed loop, ties broken

@@ -55,12 +55,11 @@ def mix(stacked: StackedState, A: Tensor, method: str = "auto") -> StackedState:
     return mixed
 
 
-# "auto" mixes neighbour by neighbour when no row of A has more than S / this many non-zeros. Measured (2
-# threads, the paper-size head: 1.26 M parameters per silo; `mix` neighbours / matmul): a ring (2 non-zeros a
-# row) 0.78x at 11 silos, 0.98x at 22, 1.18x at 32, 3.81x at 79; 3 non-zeros a row 0.93x at 32, 3.04x at 79.
+# "auto" mixes neighbour by neighbour when no row of A has more than S / this many non-zeros: below that a dense
+# matmul is as fast (`benchmarks/federated_rounds.py` times both ways at each silo count).
 SPARSE_MIX_MIN_SILOS_PER_NEIGHBOUR = 12
 # Columns of (S, P) mixed per pass on the CPU: S x columns = MIX_BLOCK_ELEMENTS elements (4 MiB of float32), so
-# each neighbour's row of the block is read from the cache, not from memory (1.9x over whole rows at 79 silos).
+# each neighbour's row of the block is read from the cache, not from memory.
 MIX_BLOCK_ELEMENTS = 1 << 20
 
 

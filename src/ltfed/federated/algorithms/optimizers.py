@@ -15,8 +15,8 @@ def _on(rows: Tensor, like: Tensor) -> Tensor:
 
 # On the CPU the optimisers update each stacked tensor a block of silos at a time, about 1 MiB of fp32 per
 # block: every element-wise pass then reads what the previous one wrote from the cache, not from memory. One
-# pass per operation over a whole (79, 1024, 256) tensor streams 83 MB through memory five or six times; a
-# step of the batched engine's RMSprop on 79 paper-size heads took 3.9x longer that way (docs/benchmarks.md).
+# pass per operation over a whole (79, 1024, 256) tensor streams 83 MB through memory five or six times
+# (`benchmarks/federated_rounds.py --compare-before`, with `--optimizer-blocks none`, measures the difference).
 # On a GPU a block is the whole tensor (more, smaller kernels would only add launches).
 CPU_BLOCK_ELEMENTS = 1 << 18
 
