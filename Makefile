@@ -2,6 +2,8 @@
 # torch is pinned to the CPU wheel (2.13.0) so no multi-GB CUDA build is pulled.
 PYTHON ?= python3
 PYTEST_ARGS ?= -q
+# test processes (pytest-xdist): every test runs on one torch thread, so two workers use both cores
+TEST_WORKERS ?= 2
 VENV ?= .venv
 BIN := $(VENV)/bin
 
@@ -19,7 +21,7 @@ demo: install
 	$(BIN)/ltfed demo
 
 test: install
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 bench: install
 	$(BIN)/python benchmarks/streaming_latency.py

@@ -1,7 +1,7 @@
 """Shared fixtures: one torch thread, tiny recordings and tiny models.
 
-Everything here is small on purpose (16x32 frames, a 20k-parameter LTTD) so the whole suite
-runs in well under a minute on two shared CPU cores.
+Everything here is small on purpose (16x32 frames, a 20k-parameter LTTD) so the whole suite runs in
+minutes on two CPU cores (`make test`: two pytest-xdist workers, one torch thread each).
 """
 
 from __future__ import annotations
