@@ -159,25 +159,25 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
 
     if run.federation.scenario == "cll" or model.fitted_in_closed_form:
         drive_score = validation_drive_score(run, splits)
-        try:
+        try:  # behaviour cloning and DAgger's retrainings alike: a divergence keeps its last finite epoch
             result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label,
                                  drive_score=drive_score)
+            extra.update(best_epoch=result.best_epoch, epochs_run=len(result.history))
+            if model.fitted_in_closed_form:
+                # least squares needs only the silos' summed X^T X and X^T y: the same fit in every scenario
+                extra["scenario"] = "closed form"
+            elif run.train.dagger.iterations > 0:
+                from ltfed.train.dagger import dagger
+
+                def retrain(m, recording, validation, config):
+                    train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
+                                warm=True, drive_score=drive_score)
+
+                behaviour_cloned(model)
+                extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain,
+                                    log=log, label=label))
         except TrainingDiverged as error:
             raise keep_last_finite(error, model, run, run_dir, label) from None
-        extra.update(best_epoch=result.best_epoch, epochs_run=len(result.history))
-        if model.fitted_in_closed_form:
-            # least squares needs only the silos' summed X^T X and X^T y: the same fit in every scenario
-            extra["scenario"] = "closed form"
-        elif run.train.dagger.iterations > 0:
-            from ltfed.train.dagger import dagger
-
-            def retrain(m, recording, validation, config):
-                train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
-                            warm=True, drive_score=drive_score)
-
-            behaviour_cloned(model)
-            extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain, log=log,
-                                label=label))
     else:
         from ltfed.federated.run import train_federated  # imports the whole federated layer: only when used
 
@@ -228,11 +228,10 @@ def keep_last_finite(error: TrainingDiverged, model: SteeringModel, run: RunConf
     JSON: apart from the run's models (no command lists or drives it as one), loadable by `load_model`."""
     if error.last_finite is None:
         return TrainingDiverged(f"{error}; no epoch ended before it, so nothing of {label} was saved")
-    kept = copy.deepcopy(model)
-    kept.load_state_dict(error.last_finite)
+    model.load_state_dict(error.last_finite)  # the diverged weights are of no further use
     stem = run_dir / DIVERGED_DIR / label
     stem.parent.mkdir(exist_ok=True)
-    save_model(kept, run.model, stem, extra={"label": label, "diverged": str(error),
+    save_model(model, run.model, stem, extra={"label": label, "diverged": str(error),
                                              "last_finite_epoch": error.last_finite_epoch})
     return TrainingDiverged(f"{error}; the weights of its last finite epoch ({error.last_finite_epoch}) are kept, "
                             f"marked diverged, as {stem}.safetensors")

@@ -1,6 +1,7 @@
 """Any value of any type for any configuration key gives a run config or one line (ConfigError), never a
 traceback: the keys of `RunConfig`, drawn by hypothesis, with NaN, infinities, huge and negative numbers,
-strings, lists, tables and null, checked as `ltfed train` checks a config before it makes a run folder."""
+strings, lists, tables and null, checked as `ltfed train` checks a config before it makes a run folder (a
+key naming a file, such as `model.backbone.weights`, is refused as the missing file it names)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import typing
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ltfed.errors import ConfigError
+from ltfed.errors import LtfedError
 from ltfed.pipeline import check_closed_loop_training
 from ltfed.resources import check_fits
 from ltfed.runs import RunConfig
@@ -62,7 +63,7 @@ def test_the_fuzz_reaches_every_section_of_the_config():
           suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(st.sampled_from(KEYS), VALUES), min_size=1, max_size=3))
 def test_any_value_of_any_key_is_a_run_config_or_one_line(assignments):
-    from ltfed.config import from_dict
+    from ltfed.config import _merge, from_dict  # the merge `load_config` applies to a TOML file's tables
 
     values: dict = {}
     for key, value in assignments:
@@ -71,14 +72,8 @@ def test_any_value_of_any_key_is_a_run_config_or_one_line(assignments):
         run = from_dict(RunConfig, values)
         check_closed_loop_training(run)
         check_fits(run)
-    except ConfigError as error:
+    except LtfedError as error:  # what the command line prints as one line with exit 2 (a config, a file)
         message = str(error)
         assert message and "\n" not in message.strip(), message
         assert "Traceback" not in message
 
-
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out

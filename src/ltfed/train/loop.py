@@ -369,7 +369,8 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
             try:
                 check_finite_loss(losses[-1], f"{label}: epoch {epoch + 1}, step {step + 1}", group["lr"])
             except TrainingDiverged as error:  # hand on the last finite epoch's weights, for the run to keep
-                raise TrainingDiverged(str(error), last_finite=best_state, last_finite_epoch=best_epoch) from None
+                error.last_finite, error.last_finite_epoch = best_state, best_epoch
+                raise
             gradient_step(optimizer, loss, parameters, config.grad_clip)
             step += 1
             if len(losses) % 10 == 0:

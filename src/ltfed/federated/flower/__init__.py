@@ -42,6 +42,14 @@ from __future__ import annotations
 from typing import Any
 
 from ltfed.errors import ConfigError
+# the plain functions, re-exported: `from ltfed.federated.flower import pack_state` reads as before
+from ltfed.federated.flower.nodes import changed_keys, parse_node_config, silo_order
+from ltfed.federated.flower.trust import (MAX_FRAMES, NODE_KEY_TYPES, check_packed, check_silo_record,
+                                          check_state, check_train_metrics, flag_of, node_keys_of,
+                                          openssh_fingerprint, pem_fingerprint)
+from ltfed.federated.flower.wire import (dtype_name, optimizer_arrays, optimizer_from_arrays, pack_state,
+                                         payload_bytes, pooled_rmse, stream_state_config, stream_state_from_config,
+                                         unpack_state)
 
 FLWR_VERSION = "1.42.0"
 # what every Flower process of a run needs in its environment: no telemetry, no update check,
@@ -65,15 +73,6 @@ def require_flwr() -> Any:
                           f"(flwr=={FLWR_VERSION})") from None
     return flwr
 
-
-# the plain functions, re-exported: `from ltfed.federated.flower import pack_state` reads as before
-from ltfed.federated.flower.nodes import changed_keys, parse_node_config, silo_order  # noqa: E402
-from ltfed.federated.flower.trust import (MAX_FRAMES, NODE_KEY_TYPES, check_packed, check_silo_record,  # noqa: E402
-                                          check_state, check_train_metrics, flag_of, node_keys_of,
-                                          openssh_fingerprint, pem_fingerprint)
-from ltfed.federated.flower.wire import (dtype_name, optimizer_arrays, optimizer_from_arrays, pack_state,  # noqa: E402
-                                         payload_bytes, pooled_rmse, stream_state_config, stream_state_from_config,
-                                         unpack_state)
 
 __all__ = [
     "FLWR_VERSION", "GRID_POLL_S", "MAX_FRAMES", "NODE_KEY_TYPES", "POLL_ENV", "QUIET_ENV", "changed_keys",
