@@ -1,5 +1,6 @@
 """The embedded world as a Gymnasium environment: the frame is rendered where the car is, the expert's command
-in `info` is pure pursuit at exactly that state, a departure is corrected (or ends the episode), and a mirrored
+in `info` is pure pursuit at exactly that state (looking far enough ahead for a car steered once per frame),
+a departure is corrected (or ends the episode), and a mirrored
 episode is steered mirrored."""
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ import numpy as np
 import pytest
 
 from ltfed.data.world import (
-    WorldConfig, bicycle_step, episode_scene, pure_pursuit_command, render_view, substeps_per_frame,
+    WorldConfig, bicycle_step, episode_scene, frame_rate_command, pure_pursuit_command, render_view,
+    substeps_per_frame,
 )
 from ltfed.data.world_env import WorldEnv
 from ltfed.errors import ConfigError
@@ -49,8 +51,8 @@ def test_the_frame_and_the_experts_command_are_those_of_the_state_the_car_is_in(
     for angle in (0.05, -0.02, 0.1, 0.0):
         # what the frame shows and what the expert says are computed here from the state alone
         assert np.abs(frame.astype(int) - render_view(scene, *state, world).astype(int)).max() == 0
-        assert info["expert_action_rad"] == pytest.approx(sign * pure_pursuit_command(scene.road, *state, world),
-                                                          abs=1e-12)
+        expert = frame_rate_command(scene.road, *state, scene.speed_mps, world)
+        assert info["expert_action_rad"] == pytest.approx(sign * expert, abs=1e-12)
         assert info["lateral_offset_m"] == pytest.approx(state[1] - lane)
         assert info["heading_error_rad"] == pytest.approx(state[2])
         frame, _, _, _, info = env.step(np.array([angle], dtype=np.float32))
@@ -129,3 +131,33 @@ def test_bad_options_and_actions_are_refused_with_one_line():
         env.step(float("nan"))
     with pytest.raises(ConfigError, match="departure_offset_m"):
         WorldEnv(WORLD, departure_offset_m=0.0)
+
+
+def _expert_drive(world, episode, expert_lookahead_frames):
+    """(mean |heading error|, max |offset|) of the frame-rate expert driving `episode` alone."""
+    env = WorldEnv(dataclasses.replace(world, expert_lookahead_frames=expert_lookahead_frames))
+    _, info = env.reset(options={"episode": episode})
+    headings, offsets, truncated = [], [], False
+    while not truncated:
+        _, _, _, truncated, info = env.step(info["expert_action_rad"])
+        headings.append(abs(info["heading_error_rad"]))
+        offsets.append(abs(info["lateral_offset_m"]))
+    return float(np.mean(headings)), max(offsets)
+
+
+def test_at_2_fps_the_expert_looks_a_frames_travel_ahead_and_does_not_weave():
+    # a fast car at 2 fps covers 4.75 m per frame, more than the 4 m look-ahead of the recorded driver
+    fast = WorldConfig(seed=1, n_episodes=1, frames_per_episode=120, height=24, width=48, fps=2.0,
+                       speed_mps=(9.5, 9.5))
+    road, off_centre = episode_scene(fast, 0).road, (0.0, -1.45, 0.02)
+    assert abs(frame_rate_command(road, *off_centre, 9.5, fast)) < 0.5 * abs(
+        pure_pursuit_command(road, *off_centre, fast))  # a farther point: a gentler correction
+    weaving_heading, _ = _expert_drive(fast, 0, 0.0)
+    heading, max_offset = _expert_drive(fast, 0, fast.expert_lookahead_frames)
+    assert weaving_heading > 0.1  # the held angle overshoots the near pursuit point, frame after frame
+    assert heading < 0.02 and max_offset < 0.5
+    # at 10 fps a frame's travel is under a metre: the expert pursues the recorded driver's look-ahead
+    smooth = dataclasses.replace(fast, fps=10.0)
+    state = (3.0, -1.6, 0.01)
+    assert frame_rate_command(episode_scene(smooth, 0).road, *state, 9.5, smooth) == pure_pursuit_command(
+        episode_scene(smooth, 0).road, *state, smooth)

@@ -36,7 +36,7 @@ import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -92,6 +92,10 @@ class WorldConfig:
     wheelbase_m: float = 2.7  # the bicycle model's axle distance
     max_steering_rad: float = 0.5  # the steering angle's bound (executed angles are clipped to it)
     lookahead_m: float = 4.0  # pure-pursuit target distance along the lane centre
+    # The expert of a car steered once per frame (the command `WorldEnv` reports: DAgger's labels, the
+    # noise-free expert's drives) pursues a point at least this many frame intervals of travel ahead
+    # (`frame_rate_command`); 0: `lookahead_m` alone, as the recorded driver, who steers continuously.
+    expert_lookahead_frames: float = 1.5
     steering_lag_s: tuple[float, float] = (0.1, 0.25)  # actuator time constant
     driver_noise_rad: float = 0.02  # stationary std of the OU noise added to the command
     driver_noise_tau_s: float = 5.0  # its correlation time
@@ -118,6 +122,9 @@ class WorldConfig:
 
     # Ground-truth extras: distances ahead (m, from the rear axle) of `curvature_ahead`.
     curvature_distances_m: tuple[float, ...] = (0.0, 4.0, 8.0, 12.0, 16.0, 24.0, 32.0)
+
+    # a stored config without the key (older ltfed): its frame-rate expert pursued `lookahead_m` alone
+    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"expert_lookahead_frames": 0.0}
 
     def __post_init__(self) -> None:
         # Normalise what a TOML/JSON config or numpy gives (lists, numpy scalars, ints for
@@ -156,7 +163,7 @@ def validate_config(config: WorldConfig) -> None:
         "horizontal_fov_deg", "max_range_m",
     ]
     non_negative = ["driver_noise_rad", "initial_offset_m", "camera_forward_m", "camera_jitter_deg",
-                    "sensor_noise_levels", "camera_pitch_deg", "mirrored_fraction"]
+                    "sensor_noise_levels", "camera_pitch_deg", "mirrored_fraction", "expert_lookahead_frames"]
     for name in positive + non_negative:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -268,13 +275,15 @@ class Drive:
     command: np.ndarray  # pure-pursuit command before noise and lag (rad)
 
 
-def pure_pursuit_command(road: Road, s: float, e: float, mu: float, config: WorldConfig) -> float:
+def pure_pursuit_command(road: Road, s: float, e: float, mu: float, config: WorldConfig,
+                         lookahead_m: float | None = None) -> float:
     """The driver's command (rad, before noise and lag) at the rear-axle state (s, e, mu): pure pursuit of
-    the right-hand lane centre `lookahead_m` ahead in arc length, seen from the car."""
+    the right-hand lane centre `lookahead_m` (default: the config's) ahead in arc length, seen from the car."""
     last = len(road.x) - 1
     lane = -0.5 * config.lane_width_m  # right-hand lane centre, relative to the road centreline
     i = min(int(s / ROAD_DS_M + 0.5), last)
-    j = min(int((s + config.lookahead_m) / ROAD_DS_M + 0.5), last)
+    ahead = config.lookahead_m if lookahead_m is None else lookahead_m
+    j = min(int((s + ahead) / ROAD_DS_M + 0.5), last)
     th = road.heading[i]
     nx, ny = -math.sin(th), math.cos(th)
     px, py = road.x[i] + e * nx, road.y[i] + e * ny
@@ -285,6 +294,18 @@ def pure_pursuit_command(road: Road, s: float, e: float, mu: float, config: Worl
     c, sn = math.cos(psi), math.sin(psi)
     fx, fy = c * tx + sn * ty, -sn * tx + c * ty
     return math.atan2(2.0 * config.wheelbase_m * fy, fx * fx + fy * fy)  # = atan(2 L sin(alpha) / ld)
+
+
+def frame_rate_command(road: Road, s: float, e: float, mu: float, speed_mps: float, config: WorldConfig) -> float:
+    """The expert's command for a car whose angle is held for one frame interval: pure pursuit of a point at
+    least `expert_lookahead_frames` frame intervals of travel ahead.
+
+    Why: a pursuit point nearer than the distance covered while the command is held is passed before the
+    next command, and the held angle overshoots. At 2 fps a car at 9 m/s covers 4.5 m per frame, beyond the
+    4 m look-ahead, and the frame-rate pure pursuit weaves (`benchmarks/expert_lookahead.py`); at 10 fps the
+    look-ahead is the recorded driver's."""
+    ahead = max(config.lookahead_m, config.expert_lookahead_frames * speed_mps / config.fps)
+    return pure_pursuit_command(road, s, e, mu, config, lookahead_m=ahead)
 
 
 def bicycle_step(road: Road, s: float, e: float, mu: float, delta: float, speed: float, dt: float,

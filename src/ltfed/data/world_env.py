@@ -5,8 +5,9 @@ rendered where the car actually is; the action is the front wheels' steering ang
 frame interval (`ltfed.deploy.drive` explains why the angle is applied directly and not through the
 actuator's lag). Every step's `info` carries what a lane-keeping study and DAgger need:
 
-* `expert_action_rad`: the noise-free pure-pursuit command at the state the observation was rendered at,
-  the world's expert (`ltfed.data.world.pure_pursuit_command`): what DAgger relabels a visited state with;
+* `expert_action_rad`: the noise-free pure-pursuit command at the state the observation was rendered at for a
+  car steered once per frame, the world's expert (`ltfed.data.world.frame_rate_command`: it looks at least
+  `expert_lookahead_frames` frame intervals of travel ahead): what DAgger relabels a visited state with;
 * `expert_actuator_rad`: what the recorded driver's wheels would show at this frame had its noise-free command
   driven them along this drive: the command at every integration step, through the episode's actuator lag,
   as `ltfed.data.world.simulate_drive` records the steering (0 at the episode's start, as there; the wheels
@@ -30,6 +31,7 @@ Any Gymnasium environment whose `info` reports `expert_action_rad` (and `interve
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -38,8 +40,8 @@ import numpy as np
 from gymnasium import spaces
 
 from ltfed.data.world import (
-    ROAD_DS_M, EpisodeScene, WorldConfig, bicycle_step, episode_scene, pure_pursuit_command, render_view,
-    simulate_drive, substeps_per_frame,
+    ROAD_DS_M, EpisodeScene, WorldConfig, bicycle_step, episode_scene, frame_rate_command, pure_pursuit_command,
+    render_view, simulate_drive, substeps_per_frame,
 )
 from ltfed.errors import ConfigError
 
@@ -54,7 +56,9 @@ class WorldEnv(gymnasium.Env):
     options name none (default: all of the world's).
     departure_offset_m: a departure is the rear axle this far from the lane centre (None: half a lane).
     max_frames: frames per episode (None: the world's `frames_per_episode`); the episode is truncated after
-    them, or earlier where the modelled road ends.
+    them (or earlier where the modelled road ends). More than the world's: the car starts where the recorded
+    driver did and goes on along the same road, generated longer (the first frames are those of a drive of the
+    recorded length).
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -73,6 +77,9 @@ class WorldEnv(gymnasium.Env):
         self.max_frames = world.frames_per_episode if max_frames is None else int(max_frames)
         if self.max_frames < 1:
             raise ConfigError(f"max_frames must be at least 1, got {max_frames!r}")
+        # the road is drawn as long as the drive needs; every other stream of the episode is length-independent
+        self._scene_world = (world if self.max_frames <= world.frames_per_episode
+                             else dataclasses.replace(world, frames_per_episode=self.max_frames))
         self.terminate_on_departure = terminate_on_departure
         if render_mode not in (None, "rgb_array"):
             raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -114,7 +121,7 @@ class WorldEnv(gymnasium.Env):
             episode = self.episodes[int(self.np_random.integers(len(self.episodes)))]
         # a fresh scene: every driver of an episode sees the same camera jitter and sensor noise streams
         offset, heading = self.recorded_start(episode)
-        self.scene = episode_scene(self.world, episode)
+        self.scene = episode_scene(self._scene_world, episode)
         self.episode = episode
         offset = float(options.get("offset_m", offset))
         heading = float(options.get("heading_rad", heading))
@@ -152,8 +159,8 @@ class WorldEnv(gymnasium.Env):
     def _observe(self, *, intervention: bool) -> tuple[np.ndarray, dict[str, Any]]:
         assert self.scene is not None
         self._frame = render_view(self.scene, self.s, self.e, self.mu, self.world)
-        info = {"expert_action_rad": self.sign * pure_pursuit_command(self.scene.road, self.s, self.e, self.mu,
-                                                                      self.world),
+        info = {"expert_action_rad": self.sign * frame_rate_command(self.scene.road, self.s, self.e, self.mu,
+                                                                    self.scene.speed_mps, self.world),
                 "expert_actuator_rad": self.sign * self.actuator,
                 "lateral_offset_m": self.e - self._lane, "heading_error_rad": self.mu, "distance_m": self.s,
                 "frame_index": self.frame_index, "episode": self.episode, "intervention": intervention,
