@@ -290,7 +290,8 @@ def test_drive(model: SteeringModel, run: RunConfig, splits: Splits) -> dict[str
     from ltfed.train.dagger import drive_alone
 
     episodes = splits.test.episode_ids()[:run.drive.test_episodes].tolist()
-    logs = drive_alone(model, run.data.world, episodes, departure_offset_m=run.drive.departure_offset_m).logs
+    logs = drive_alone(model, run.data.world, episodes, departure_offset_m=run.drive.departure_offset_m,
+                       max_frames=run.drive.frames_per_episode).logs
     return {**drive_summary(logs), "episodes": episodes,
             "spread": spread([log.summary() for log in logs])}
 

@@ -173,7 +173,8 @@ def test_the_driving_table_drives_each_model_after_behaviour_cloning_and_after_d
         run = resolve_cell(c, table="driving", budget="medium")
         assert run.data.world.fps == (10.0 if c.column == "10 fps" else 2.0)
         # at least 4 km of held-out test drives per seed in each regime
-        assert run.drive.test_episodes == (10 if c.column == "10 fps" else 3)
+        assert run.drive.test_episodes == (10 if c.column == "10 fps" else 4)
+        assert run.drive.frames_per_episode == (600 if c.column == "10 fps" else None)
         assert run.train.dagger.iterations == (2 if c.row.endswith("DAgger") else 0)
         # LTTD reads its history's provenance where DAgger's rollouts teach it what its own angles are
         assert run.model.fusion.history_provenance == (c.model == "lttd" and c.row.endswith("DAgger"))

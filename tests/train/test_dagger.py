@@ -313,3 +313,28 @@ def test_a_model_without_a_measured_readout_is_not_refitted():
     before = {k: v.clone() for k, v in model.state_dict().items()}
     assert not refit_measured_readout(model, [generate_world(WORLD, workers=1).select_episodes([0])])
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+def test_a_longer_test_drive_goes_on_along_the_same_held_out_road():
+    from types import SimpleNamespace
+
+    from ltfed import pipeline
+    from ltfed.config import from_dict
+    from ltfed.runs import RunConfig
+    from ltfed.train.dagger import drive_alone
+
+    world = {"seed": 2, "n_episodes": 4, "frames_per_episode": 30, "height": 16, "width": 32, "fps": 5.0}
+    splits = SimpleNamespace(test=SimpleNamespace(episode_ids=lambda: np.array([1, 3])))
+    model = tiny_model("single_frame")
+    drives = {}
+    for frames in (None, 75):
+        run = from_dict(RunConfig, {"data": {"world": world},
+                                    "drive": {"test_episodes": 2, "frames_per_episode": frames}})
+        drives[frames] = pipeline.test_drive(model, run, splits)
+    assert drives[None]["frames"] == 2 * 30 and drives[75]["frames"] == 2 * 75
+    assert drives[75]["km"] == pytest.approx(2.5 * drives[None]["km"], rel=0.02)
+    # the first 30 frames of the longer drive are the shorter drive, frame for frame
+    short = drive_alone(model, WorldConfig(**world), [1]).logs[0]
+    long = drive_alone(model, WorldConfig(**world), [1], max_frames=75).logs[0]
+    np.testing.assert_allclose(long.lateral_offset_m[:30], short.lateral_offset_m, atol=1e-9)
+    np.testing.assert_allclose(long.steering_rad[:30], short.steering_rad, atol=1e-6)

@@ -95,11 +95,17 @@ class DriveTestConfig:
     test_episodes: int = 3  # 0: no test drives
     # an intervention is the car this far from the lane centre (None: half a lane)
     departure_offset_m: float | None = None
+    # frames a test drive lasts (None: the world's frames_per_episode); a longer drive goes on along the same
+    # held-out road, generated longer (its first frames are the shorter drive's)
+    frames_per_episode: int | None = None
 
     # a stored run config without this section (older ltfed) drove no test episodes
-    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"test_episodes": 0, "departure_offset_m": None}
+    STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"test_episodes": 0, "departure_offset_m": None,
+                                                 "frames_per_episode": None}
 
     def __post_init__(self) -> None:
         check_at_least("drive.test_episodes", self.test_episodes, 0)
+        if self.frames_per_episode is not None:
+            check_at_least("drive.frames_per_episode", self.frames_per_episode, 2)
         if self.departure_offset_m is not None:
             check_positive("drive.departure_offset_m", self.departure_offset_m)

@@ -252,9 +252,11 @@ DRIVING_RECIPES = (("behaviour cloning", {}), ("DAgger", DAGGER_RECIPE))
 # recorded steering on a recorded one; the GRU and the single-frame CNN read no provenance
 DRIVING_MODELS = (("LTTD (ours)", "lttd", {"model.fusion.history_provenance": True}), ("GRU (temporal)", "gru", {}),
                   ("Single-frame CNN", "single_frame", {}))
-# 10 fps episodes cover a fifth of the road a 2 fps one does: drive more of them for the same distance
-DRIVING_REGIMES = (("2 fps", {"drive.test_episodes": 3}),
-                   ("10 fps", {"data.world.fps": 10.0, "drive.test_episodes": 10}))
+# at least 4 km of held-out test drives per seed in each regime: 4 episodes at 2 fps (about 1.3 km each at the
+# medium budget's 400 frames); a 10 fps episode covers a fifth of that road, so 10 of them, each driven on for
+# 600 frames along its road (about 450 m; the recorded 400 cover 300 m)
+DRIVING_REGIMES = (("2 fps", {"drive.test_episodes": 4}),
+                   ("10 fps", {"data.world.fps": 10.0, "drive.test_episodes": 10, "drive.frames_per_episode": 600}))
 
 
 def driving_cells(method: str, models=DRIVING_MODELS, recipes=DRIVING_RECIPES, base: dict | None = None,
@@ -278,7 +280,8 @@ DRIVING_TABLE = Table(
     cells=driving_cells("cll"),
     metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
     caption=("Closed-loop test drives in the embedded world: each model steers the car by itself through held-out "
-             "test episodes (3 at 2 fps, 10 at 10 fps, where an episode covers a fifth of the distance); an "
+             "test episodes (4 at 2 fps; 10 at 10 fps, where an episode covers a fifth of the distance, each "
+             "driven for 600 frames); an "
              "intervention is the car more than half a lane from the lane centre, then it is put back. Behaviour "
              "cloning trains on the recorded driver's frames only; DAgger (`train.dagger.*`) then rolls the model "
              "out in the training episodes, mixed with the world's expert, labels every visited state with the "

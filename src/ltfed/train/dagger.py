@@ -194,7 +194,7 @@ def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, b
              expert_noise_rad: float = 0.0, start_offset_m: float = 0.0, start_heading_rad: float = 0.0,
              rng: np.random.Generator | None = None, parallel: int = 16, keep: bool = True, keep_frames: int = 0,
              departure_offset_m: float | None = None, iteration: int = 0, label: str = "command",
-             name: str = "rollouts") -> Rollouts:
+             name: str = "rollouts", max_frames: int | None = None) -> Rollouts:
     """Drive `episodes` of `world` with the mixture of the expert (probability `beta` per step, its command plus
     N(0, expert_noise_rad²)) and `model`, `parallel` cars at once. keep: return the visited frames as a
     recording (module docstring: executed steering, `LABEL` (the expert's `label`), `OWN_STEERING`, one
@@ -207,7 +207,7 @@ def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, b
     logs: list[DriveLog] = []
     for first in range(0, len(episodes), parallel):
         group = [int(e) for e in episodes[first:first + parallel]]
-        envs = [WorldEnv(world, departure_offset_m=departure_offset_m) for _ in group]
+        envs = [WorldEnv(world, departure_offset_m=departure_offset_m, max_frames=max_frames) for _ in group]
         observations, infos = [], []
         for env, episode in zip(envs, group):
             options: dict[str, Any] = {"episode": episode}
@@ -262,11 +262,13 @@ def roll_out(model: SteeringModel, world: WorldConfig, episodes: list[int], *, b
 
 
 def drive_alone(model: SteeringModel, world: WorldConfig, episodes: list[int], *,
-                departure_offset_m: float | None = None, keep_frames: int = 0) -> Rollouts:
+                departure_offset_m: float | None = None, keep_frames: int = 0,
+                max_frames: int | None = None) -> Rollouts:
     """`model` driving `episodes` of `world` by itself from the recorded starts, every car at once, nothing
-    recorded (a run's test and validation drives, `ltfed drive`)."""
+    recorded (a run's test and validation drives, `ltfed drive`); max_frames: each drive's length (None: the
+    world's frames_per_episode; longer goes on along the same road, `WorldEnv`)."""
     return roll_out(model, world, episodes, keep=False, parallel=max(1, len(episodes)), keep_frames=keep_frames,
-                    departure_offset_m=departure_offset_m)
+                    departure_offset_m=departure_offset_m, max_frames=max_frames)
 
 
 def _drive_recording(drive: list[tuple], env: WorldEnv, iteration: int) -> DrivingRecording:
