@@ -211,10 +211,11 @@ def test_batched_engine_equals_the_loop_with_rollouts(highway, start):
         torch.testing.assert_close(finals["batched"][name], finals["loop"][name], rtol=1e-4, atol=1e-5, msg=name)
 
 
-@pytest.mark.parametrize("history_noise_rad", [0.0, 0.05])
-def test_batched_engine_equals_the_loop_with_per_frame_labels_provenance_and_weights(history_noise_rad):
+@pytest.mark.parametrize("history", [{}, {"history_noise_rad": 0.05}, {"history_dropout": 0.5}])
+def test_batched_engine_equals_the_loop_with_per_frame_labels_provenance_and_weights(history):
     """DAgger's aggregate (a label, a provenance bit and a loss weight per frame) trains under vmap as in the loop,
-    also where only some silos carry them, and with noise on the history (whose targets stay clean)."""
+    also where only some silos carry them, with noise on the history (whose targets stay clean) and with runs that
+    read no history (history dropout)."""
     from dataclasses import replace
 
     from ltfed.data.features import encode_recording
@@ -229,7 +230,7 @@ def test_batched_engine_equals_the_loop_with_per_frame_labels_provenance_and_wei
     torch.manual_seed(0)
     template = build(replace(FROZEN, fusion=replace(FROZEN.fusion, history_provenance=True)))
     features = [encode_recording(template, s) for s in silos]
-    train = replace(TRAIN, history_noise_rad=history_noise_rad)
+    train = replace(TRAIN, **history)
     finals = {}
     for engine in ("loop", "batched"):
         fed = FederationConfig(scenario="dfl", rounds=3, local_steps=2, engine=engine)

@@ -483,6 +483,47 @@ def test_history_noise_perturbs_what_a_model_reads_but_not_what_it_is_trained_to
         TrainConfig(history_noise_rad=-0.01)
 
 
+@pytest.mark.parametrize("name", ["lttd", "gru", "steering_ar"])
+def test_a_dropped_history_run_predicts_every_target_as_an_episodes_first_frame(model_factory, task, name):
+    from ltfed.data.windows import load_runs, tile_runs
+
+    model = model_factory(name).eval()
+    hist = model.history_len
+    runs = tile_runs(task.train, targets_per_run=8)
+    runs = runs[runs[:, 0] - runs[:, 1] >= hist][:3]  # runs with a whole recorded history before them
+    config = TrainConfig(runs_per_batch=3, targets_per_run=8, history_dropout=1.0, augment_flip=False,
+                         augment_shift_px=0)
+    batch = next(loop.sample_batches(task.train, runs, config, hist, np.random.default_rng(0), with_images=True))
+    assert batch.hidden.tolist() == [True] * 3
+    with torch.no_grad():
+        dropped = model.forward_batch(batch)
+        seen = model.forward_batch(load_runs(task.train, runs, history_len=hist, targets_per_run=8,
+                                             with_images=True))
+        for t in range(hist, batch.valid.shape[1]):  # each target alone, with its history slots masked
+            window = slice(t - hist, t + 1)
+            valid = batch.valid[:, window].clone()
+            valid[:, :hist] = False
+            alone = model.forward_runs(batch.images[:, window] if model.uses_images else None,
+                                       batch.steering_rad[:, window] * valid, valid)
+            torch.testing.assert_close(dropped[:, t - hist], alone[:, 0], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(dropped, seen)  # the history mattered: dropping it changed the predictions
+
+
+def test_history_dropout_hides_a_fraction_of_the_runs_and_draws_nothing_when_off(recording_factory):
+    from ltfed.data.windows import tile_runs
+
+    recording = recording_factory([24] * 50, seed=3)
+    runs = tile_runs(recording, targets_per_run=8)
+    half = TrainConfig(runs_per_batch=200, targets_per_run=8, history_dropout=0.5)
+    batch = next(loop.sample_batches(recording, runs, half, 3, np.random.default_rng(0), with_images=False))
+    assert batch.hidden.dtype == torch.bool and 0.4 < batch.hidden.float().mean() < 0.6
+    off = TrainConfig(runs_per_batch=200, targets_per_run=8)
+    assert next(loop.sample_batches(recording, runs, off, 3, np.random.default_rng(0), with_images=False)).hidden \
+        is None
+    with pytest.raises(ConfigError, match="train.history_dropout"):
+        TrainConfig(history_dropout=1.5)
+
+
 @pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
 def test_a_bad_rollout_fraction_is_refused_naming_the_field(value):
     from ltfed.errors import ConfigError

@@ -65,6 +65,9 @@ class RunBatch:
     own: Tensor | None = None
     # (runs, length) float: each position's weight as a target where the recording has one (`WEIGHT`), else None
     weights: Tensor | None = None
+    # (runs,) bool: these runs read no history at all, neither previous frames nor previous angles, at any target
+    # (as an episode's first frame: training's `history_dropout`)
+    hidden: Tensor | None = None
 
     def start_cold(self, runs: Tensor) -> None:
         """Mask the leading `history_len` positions of the selected runs (runs,) bool, frames and steering, so
@@ -88,7 +91,7 @@ class RunBatch:
             return self
         return dataclasses.replace(self, **{name: to_device(getattr(self, name), device) for name in
                                             ("images", "steering_rad", "valid", "tokens", "target_mask", "rollout",
-                                             "labels", "own", "weights")})
+                                             "labels", "own", "weights", "hidden")})
 
     @property
     def target_valid(self) -> Tensor:

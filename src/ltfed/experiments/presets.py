@@ -308,25 +308,30 @@ DRIVING_DFL_TABLE = Table(
 
 # recovery without an expert (recordings, where nobody can relabel a state): the levers on behaviour cloning.
 # Recovery views: half the runs turned by up to 4 pixels (about 0.06 rad) with the corrective label; history
-# noise: the recorded driver's own noise level (0.02 rad) on the angles a run reads
+# noise: the recorded driver's own noise level (0.02 rad) on the angles a run reads; history dropout: half the
+# runs read no history at all (ChauffeurNet's share)
 RECOVERY_LEVERS = (("behaviour cloning", {}),
                    ("+ recovery views", {"train.recovery.shift_px": 4}),
                    ("+ recovery views + history noise", {"train.recovery.shift_px": 4,
-                                                         "train.history_noise_rad": 0.02}))
+                                                         "train.history_noise_rad": 0.02}),
+                   ("+ recovery views + history dropout", {"train.recovery.shift_px": 4,
+                                                           "train.history_dropout": 0.5}))
+READS_NO_HISTORY = ("train.history_noise_rad", "train.history_dropout")  # levers a single-frame model ignores
 RECOVERY_TABLE = Table(
     name="recovery",
-    title="Recovery without an expert: synthetic turned views and history noise on behaviour cloning",
+    title="Recovery without an expert: synthetic turned views, history noise and history dropout on behaviour cloning",
     row_header="model, training", column_header="regime",
-    # behaviour cloning alone (no model's DAgger settings); the single-frame CNN reads no history: no noise cell
+    # behaviour cloning alone (no model's DAgger settings); the single-frame CNN reads no history: no history lever
     cells=driving_cells("cll", models=tuple((label, model, {}) for label, model, _ in DRIVING_MODELS if model != "gru"),
                         recipes=RECOVERY_LEVERS,
-                        skip=lambda model, sets: model == "single_frame" and "train.history_noise_rad" in sets),
+                        skip=lambda model, sets: model == "single_frame" and any(k in sets for k in READS_NO_HISTORY)),
     metrics=("drive_ipk", "autonomy", "drive_offset", "rmse_gt", "rmse_cl", "train_seconds"),
     caption=("Closed-loop test drives as in the `driving` table, every model trained by behaviour cloning on the "
              "recorded frames alone (CLL), with the levers that need no expert: recovery views "
              "(`train.recovery.shift_px = 4`: half the training runs shown turned by 1-4 pixels, about 0.015-0.06 "
-             "rad, labelled with the corrective steering -0.021 rad per pixel) and noise on the steering history "
-             "(`train.history_noise_rad = 0.02`, the recorded driver's noise level)."),
+             "rad, labelled with the corrective steering -0.021 rad per pixel), noise on the steering history "
+             "(`train.history_noise_rad = 0.02`, the recorded driver's noise level) and history dropout "
+             "(`train.history_dropout = 0.5`: half the runs read no history at all)."),
 )
 
 TABLES: dict[str, Table] = {t.name: t for t in (TABLE1, TABLE2, TABLE3, REGIME_TABLE, DRIVING_TABLE,

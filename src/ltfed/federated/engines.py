@@ -118,8 +118,8 @@ class LoopEngine:
 
 
 class _LossOnTokens(nn.Module):
-    """forward(tokens, steering, valid, target_mask, rollout, labels, own, weights) -> the model's masked MSE:
-    what vmap differentiates per silo. The last four are None where no silo's batch has them."""
+    """forward(tokens, steering, valid, target_mask, rollout, labels, own, weights, hidden) -> the model's masked
+    MSE: what vmap differentiates per silo. The last five are None where no silo's batch has them."""
 
     def __init__(self, model: SteeringModel) -> None:
         super().__init__()
@@ -127,14 +127,14 @@ class _LossOnTokens(nn.Module):
 
     def forward(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor, target_mask: Tensor,
                 rollout: Tensor | None, labels: Tensor | None = None, own: Tensor | None = None,
-                weights: Tensor | None = None) -> Tensor:
+                weights: Tensor | None = None, hidden: Tensor | None = None) -> Tensor:
         return masked_mse(self.model, RunBatch(None, steering_rad, valid, self.model.history_len, tokens, target_mask,
-                                               rollout, labels=labels, own=own, weights=weights))
+                                               rollout, labels=labels, own=own, weights=weights, hidden=hidden))
 
 
 # the per-frame extras a silo's batch may carry (`RunBatch`), and what a batch without one stands for: its label is
-# its recorded steering, none of its history is the model's own, every target weighs 1
-BATCH_EXTRAS = ("labels", "own", "weights")
+# its recorded steering, none of its history is the model's own, every target weighs 1, it reads its history
+BATCH_EXTRAS = ("labels", "own", "weights", "hidden")
 
 
 def _extra_or_default(batch: RunBatch, name: str) -> Tensor:
@@ -145,6 +145,8 @@ def _extra_or_default(batch: RunBatch, name: str) -> Tensor:
         return batch.steering_rad
     if name == "own":
         return torch.zeros_like(batch.valid)
+    if name == "hidden":
+        return torch.zeros(batch.valid.shape[0], dtype=torch.bool)
     return torch.ones_like(batch.steering_rad)
 
 
@@ -215,10 +217,10 @@ class BatchedEngine:
             return grads[0], losses[0]
         return {k: torch.cat([g[k] for g in grads]) for k in grads[0]}, torch.cat(losses)
 
-    def _loss(self, params, shared, tokens, steering, valid, targets, rollout, labels, own, weights):
+    def _loss(self, params, shared, tokens, steering, valid, targets, rollout, labels, own, weights, hidden):
         with autocast(self.precision, self.device):  # bf16: the matrix products of each silo's forward pass
             return functional_call(self.module, {**params, **shared},
-                                   (tokens, steering, valid, targets, rollout, labels, own, weights))
+                                   (tokens, steering, valid, targets, rollout, labels, own, weights, hidden))
 
     def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
         """`steps` steps of every (active) silo in one vmap pass each. An inactive silo's slot is

@@ -206,16 +206,32 @@ class Topology:
         return adj
 
     def degrees(self) -> np.ndarray:
-        """(n,) int: links per node."""
-        return self.adjacency().sum(axis=1)
+        """(n,) int: links per node (parallel links count once), without the (n, n) adjacency."""
+        if not self.links:
+            return np.zeros(self.n_nodes, dtype=np.int64)
+        ends = np.array([(link.u, link.v) for link in self.links], dtype=np.int64)
+        pairs = np.unique(np.sort(ends, axis=1), axis=0)
+        return np.bincount(pairs.ravel(), minlength=self.n_nodes)
+
+    @cached_property
+    def _neighbours(self) -> list[list[tuple[int, float, float]]]:
+        """Per node, (neighbour, length, capacity) of its links, in the order of `links`."""
+        neighbours: list[list[tuple[int, float, float]]] = [[] for _ in range(self.n_nodes)]
+        for link in self.links:
+            neighbours[link.u].append((link.v, link.distance_km, link.capacity_bps))
+            neighbours[link.v].append((link.u, link.distance_km, link.capacity_bps))
+        return neighbours
+
+    @cached_property
+    def uniform_capacity_bps(self) -> float | None:
+        """The capacity every link has (then every path's bottleneck), or None when they differ."""
+        capacities = {link.capacity_bps for link in self.links}
+        return capacities.pop() if len(capacities) == 1 else None
 
     @cached_property
     def _paths(self) -> ShortestPaths:
         n = self.n_nodes
-        neighbours: list[list[tuple[int, float, float]]] = [[] for _ in range(n)]
-        for link in self.links:
-            neighbours[link.u].append((link.v, link.distance_km, link.capacity_bps))
-            neighbours[link.v].append((link.u, link.distance_km, link.capacity_bps))
+        neighbours = self._neighbours
         dist = np.full((n, n), np.inf)
         hops = np.zeros((n, n), dtype=np.int64)
         bottleneck = np.full((n, n), np.inf)
@@ -247,7 +263,8 @@ class Topology:
         return ShortestPaths(distance_km=dist, hops=hops, bottleneck_bps=bottleneck)
 
     def shortest_paths(self) -> ShortestPaths:
-        """All-pairs shortest paths by distance (computed once, then cached)."""
+        """All-pairs shortest paths by distance (computed once, then cached): n Dijkstras and three
+        (n, n) matrices, so for a few thousand nodes at most; `paths_between` answers for given pairs."""
         return self._paths
 
     def distances_km(self) -> np.ndarray:
@@ -257,6 +274,84 @@ class Topology:
     def hop_counts(self) -> np.ndarray:
         """(n, n) int: links on each shortest path (0 on the diagonal)."""
         return self._paths.hops
+
+    def search(self, source: int, targets: object = None, *, settle: int = 0,
+               until: Callable[[int], bool] | None = None) -> dict[int, tuple[float, int, float]]:
+        """Dijkstra from `source` on (distance, hops), the same search as `shortest_paths()`'s row
+        `source`, stopped once every node of `targets` (a collection of indices; None: no targets) is
+        settled and at least `settle` nodes are, or as soon as `until(node)` is true of a settled node.
+        With neither targets, settle nor until it settles every node.
+
+        Returns {node: (distance_km, hops, capacity_bps)} for each settled node in settling order
+        (nearest first; the source at (0, 0, inf)); capacity is the smallest link capacity along the
+        path from `source` (`shortest_paths()` symmetrises it over the two directions).
+        """
+        neighbours, pop, push = self._neighbours, heapq.heappop, heapq.heappush
+        wanted = set() if targets is None else set(targets)
+        remaining = len(wanted)
+        enough = self.n_nodes if targets is None and settle == 0 else settle
+        best: dict[int, tuple[float, int]] = {source: (0.0, 0)}
+        capacity: dict[int, float] = {source: math.inf}
+        done: dict[int, tuple[float, int, float]] = {}
+        heap = [(0.0, 0, source)]
+        while heap:
+            d, h, u = pop(heap)
+            if u in done:
+                continue
+            cu = capacity[u]
+            done[u] = (d, h, cu)
+            if u in wanted:
+                remaining -= 1
+            if (remaining == 0 and len(done) >= enough) or (until is not None and until(u)):
+                break
+            for v, length, cap in neighbours[u]:
+                if v in done:
+                    continue
+                nd, nh = d + length, h + 1
+                old = best.get(v)
+                if old is None or nd < old[0] or (nd == old[0] and nh < old[1]):
+                    best[v] = (nd, nh)
+                    capacity[v] = cu if cu < cap else cap
+                    push(heap, (nd, nh, v))
+        return done
+
+    def paths_between(self, src: np.ndarray, dst: np.ndarray) -> ShortestPaths:
+        """Shortest paths of the pairs (src[k], dst[k]) only: distance_km, hops and bottleneck_bps, (m,)
+        each, equal to `shortest_paths()`'s entries [src[k], dst[k]] (read from it once it is computed).
+
+        One Dijkstra per distinct source, stopped once its targets are settled; when link capacities
+        differ, the bottleneck also needs the searches from the targets (the matrix is symmetrised).
+        """
+        src = np.asarray(src, dtype=np.int64).ravel()
+        dst = np.asarray(dst, dtype=np.int64).ravel()
+        if src.shape != dst.shape:
+            raise ValueError(f"paths_between: {src.shape[0]} sources for {dst.shape[0]} targets")
+        if "_paths" in self.__dict__:
+            paths = self._paths
+            return ShortestPaths(paths.distance_km[src, dst], paths.hops[src, dst], paths.bottleneck_bps[src, dst])
+        dist, hops, capacity = self._searched(src, dst)
+        uniform = self.uniform_capacity_bps
+        if uniform is not None:
+            bottleneck = np.where(src == dst, np.inf, uniform)
+        else:
+            bottleneck = np.minimum(capacity, self._searched(dst, src)[2])
+        return ShortestPaths(distance_km=dist, hops=hops, bottleneck_bps=bottleneck)
+
+    def _searched(self, src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(distance, hops, path capacity from the source), (m,) each, by one stopped search per source."""
+        dist = np.empty(len(src))
+        hops = np.empty(len(src), dtype=np.int64)
+        capacity = np.empty(len(src))
+        order = np.argsort(src, kind="stable")
+        bounds = np.flatnonzero(np.diff(src[order])) + 1
+        for group in np.split(order, bounds):
+            if len(group) == 0:
+                continue
+            targets = dst[group].tolist()
+            found = self.search(int(src[group[0]]), targets)
+            for k, target in zip(group.tolist(), targets):
+                dist[k], hops[k], capacity[k] = found[target]
+        return dist, hops, capacity
 
 
 # --- builders -------------------------------------------------------------------------------
@@ -280,12 +375,101 @@ def nws() -> Topology:
     return full_mesh("nws", NWS_SITES)
 
 
+def _great_circle_km(phi_a: np.ndarray, lam_a: np.ndarray, phi_b: np.ndarray, lam_b: np.ndarray) -> np.ndarray:
+    """Haversine distances (km) between points a and b (radians; equal shapes, element by element)."""
+    h = np.sin((phi_a - phi_b) / 2) ** 2 + np.cos(phi_a) * np.cos(phi_b) * np.sin((lam_a - lam_b) / 2) ** 2
+    return 2 * EARTH_RADIUS_KM * np.arcsin(np.sqrt(np.clip(h, 0, 1)))
+
+
+def _pairs_within(points: np.ndarray, cutoff: float) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) with i < j, (m,) each: a superset of the pairs of points (n, 3) at most `cutoff` apart.
+
+    The points are binned into cubes of side `cutoff`; only pairs in the same or adjacent cubes are
+    returned, so the cost is linear in n for points spread over a surface.
+    """
+    n = points.shape[0]
+    if n < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    cell = np.floor(points / cutoff).astype(np.int64)
+    cell -= cell.min(axis=0) - 1  # indices from 1, so that a neighbour's offset -1 stays >= 0
+    dims = cell.max(axis=0) + 2
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    cells, starts, counts = np.unique(key[order], return_index=True, return_counts=True)
+    found_i, found_j = [], []
+    # each unordered pair of adjacent cubes once: the zero offset and the 13 offsets whose first non-zero
+    # component is positive
+    offsets = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) >= (0, 0, 0)]
+    for dx, dy, dz in offsets:
+        target = cells + (dx * dims[1] + dy) * dims[2] + dz
+        at = np.minimum(np.searchsorted(cells, target), len(cells) - 1)
+        hit = np.nonzero(cells[at] == target)[0]
+        a, b = hit, at[hit]  # cube a and its neighbour b, as indices into `cells`
+        # every point of cube a (one row each) ...
+        rows = np.repeat(np.arange(len(a)), counts[a])
+        p = starts[a][rows] + np.arange(len(rows)) - np.repeat(np.cumsum(counts[a]) - counts[a], counts[a])
+        # ... with every point of cube b
+        width = counts[b][rows]
+        cols = np.repeat(np.arange(len(rows)), width)
+        q = starts[b][rows][cols] + np.arange(len(cols)) - np.repeat(np.cumsum(width) - width, width)
+        p = p[cols]
+        if (dx, dy, dz) == (0, 0, 0):
+            keep = p < q
+            p, q = p[keep], q[keep]
+        i, j = order[p], order[q]
+        found_i.append(np.minimum(i, j))
+        found_j.append(np.maximum(i, j))
+    return np.concatenate(found_i), np.concatenate(found_j)
+
+
+def _geometric_links(phi: np.ndarray, lam: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) with i < j: the pairs of sites within `radius` km (great circle), and the edges of the sites'
+    minimum spanning tree (over all pairs) that are longer, without forming the (n, n) distance matrix.
+
+    The tree's edges longer than `radius` are those of the minimum spanning tree of the radius graph's
+    components, each pair of components at its closest two sites; the shorter ones are radius pairs.
+    """
+    n = len(phi)
+    unit = np.stack([np.cos(phi) * np.cos(lam), np.cos(phi) * np.sin(lam), np.sin(phi)], axis=1)
+    chord = 2 * math.sin(min(radius / (2 * EARTH_RADIUS_KM), math.pi / 2))  # within radius <=> chord <= this
+    i, j = _pairs_within(unit, chord * (1 + 1e-6) + 1e-12)
+    close = _great_circle_km(phi[i], lam[i], phi[j], lam[j]) <= radius
+    i, j = i[close], j[close]
+    parts = _components(n, list(zip(i.tolist(), j.tolist())))
+    if len(parts) == 1:
+        return i, j
+    parts.sort(key=len, reverse=True)
+    label = np.empty(n, dtype=np.int64)
+    for c, members in enumerate(parts):
+        label[members] = c
+    # every site outside the largest component against every site: (s, n) distances
+    outside = np.sort(np.concatenate([np.asarray(m) for m in parts[1:]]))
+    dist = _great_circle_km(phi[outside, None], lam[outside, None], phi[None], lam[None])
+    k = len(parts)
+    between = np.full((k, k), np.inf)
+    closest: dict[tuple[int, int], tuple[int, int]] = {}
+    for c in range(k):
+        in_c = label == c
+        for row, site in enumerate(outside):
+            d = label[site]
+            if d == c:
+                continue
+            col = int(np.argmin(np.where(in_c, dist[row], np.inf)))
+            if dist[row, col] < between[d, c]:
+                between[d, c] = between[c, d] = dist[row, col]
+                closest[(min(c, d), max(c, d))] = (int(site), col)
+    extra = [closest[(min(a, b), max(a, b))] for a, b in prim_mst(between)]
+    ends = np.sort(np.asarray(extra, dtype=np.int64), axis=1)
+    return np.concatenate([i, ends[:, 0]]), np.concatenate([j, ends[:, 1]])
+
+
 def synthetic(n: int, seed: int = 0) -> Topology:
     """A connected random geometric graph of `n` sites in a continental-US-sized box.
 
     Sites are uniform in (lat, lon); two sites are linked when closer than a radius that gives
     about 1.5 ln(n) neighbours on average, and the sites' minimum spanning tree is added so that
-    the graph is always connected. Links are great-circle distances at 1 Gbit/s.
+    the graph is always connected. Links are great-circle distances at 1 Gbit/s. The cost is
+    about linear in n (no (n, n) matrix; `benchmarks/topology_scale.py`).
     """
     if n < 1:
         raise ConfigError(f"synthetic topology needs n >= 1 nodes, got {n}")
@@ -294,15 +478,13 @@ def synthetic(n: int, seed: int = 0) -> Topology:
     lon = rng.uniform(*SYNTHETIC_LON, size=n)
     coords = tuple((float(a), float(b)) for a, b in zip(lat, lon))
     phi, lam = np.radians(lat), np.radians(lon)
-    h = (np.sin((phi[:, None] - phi[None]) / 2) ** 2
-         + np.cos(phi[:, None]) * np.cos(phi[None]) * np.sin((lam[:, None] - lam[None]) / 2) ** 2)
-    dist = 2 * EARTH_RADIUS_KM * np.arcsin(np.sqrt(np.clip(h, 0, 1)))
     area_km2 = ((SYNTHETIC_LAT[1] - SYNTHETIC_LAT[0]) * 111.2
                 * (SYNTHETIC_LON[1] - SYNTHETIC_LON[0]) * 111.2 * math.cos(math.radians(37.0)))
     radius = math.sqrt(area_km2 * 1.5 * math.log(max(n, 2)) / (math.pi * n))
-    pairs = {(i, j) for i, j in zip(*np.nonzero(np.triu(dist <= radius, k=1)))}
-    pairs.update(prim_mst(dist))  # the MST over all pairs guarantees connectivity whatever the radius
-    links = tuple(Link(int(i), int(j), float(dist[i, j])) for i, j in sorted(pairs))
+    i, j = _geometric_links(phi, lam, radius)
+    pairs = np.unique(np.stack([i, j], axis=1), axis=0)  # sorted (i, j), each pair once
+    lengths = _great_circle_km(phi[pairs[:, 0]], lam[pairs[:, 0]], phi[pairs[:, 1]], lam[pairs[:, 1]])
+    links = tuple(Link(int(a), int(b), float(d)) for (a, b), d in zip(pairs.tolist(), lengths.tolist()))
     return Topology(name=f"synthetic{n}", nodes=tuple(f"s{i}" for i in range(n)), links=links, coords=coords)
 
 

@@ -123,7 +123,8 @@ class SteeringModel(nn.Module):
             positions = torch.arange(batch.valid.shape[1], device=batch.valid.device)
             rolled = batch.rollout[:, None] & (positions >= self.history_len) & batch.valid
             own = rolled if own is None else own | rolled
-        return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=shift, own=own)
+        return self.forward_tokens(tokens, batch.steering_rad, batch.valid, history_shift=shift, own=own,
+                                   hidden=batch.hidden)
 
     @torch.no_grad()
     def rollout_history_shift(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor) -> Tensor:
@@ -168,24 +169,34 @@ class SteeringModel(nn.Module):
         return tokens.view(runs, length, *enc_tokens.shape[1:])
 
     def forward_tokens(self, tokens: Tensor | None, steering_rad: Tensor, valid: Tensor,
-                       history_shift: Tensor | None = None, own: Tensor | None = None) -> Tensor:
+                       history_shift: Tensor | None = None, own: Tensor | None = None,
+                       hidden: Tensor | None = None) -> Tensor:
         """`forward_runs` after the backbone: tokens (runs, length, n_tokens, d) (or None), steering_rad,
         valid (runs, length) -> (runs, length - history_len) radians. Trains a head on cached features.
         history_shift (runs, length): added to the standardised steering read as history (the rollouts);
-        own (runs, length) bool: the positions whose steering, read as history, is the model's own."""
+        own (runs, length) bool: the positions whose steering, read as history, is the model's own;
+        hidden (runs,) bool: runs that read no history at all (every slot masked, as at an episode's start)."""
         runs, length = valid.shape
         hist = self.history_len
         current = pooled = None
         if tokens is not None:
             current = tokens[:, hist:].flatten(0, 1)  # (runs * targets, n_tokens, d)
             if self.uses_history_frames:  # the global token is the pooled vector
-                pooled = self.history_frames(tokens[:, :, 0], valid)
+                frames, seen = tokens[:, :, 0], valid
+                if hidden is not None:  # a hidden run's frames read as padding, as before an episode's start
+                    seen = valid & ~hidden[:, None]
+                    frames = frames * seen[..., None].to(frames.dtype)
+                pooled = self.history_frames(frames, seen)
         mask = history_windows(valid, hist).flatten(0, 1)  # (runs * targets, H)
         steering = self.standardise(steering_rad)
         if history_shift is not None:
             steering = steering + history_shift
         steering_history = history_windows(steering * valid, hist).flatten(0, 1)
         own_mask = None if own is None else history_windows(own, hist).flatten(0, 1)
+        if hidden is not None:
+            seen = (~hidden)[:, None].expand(runs, length - hist).reshape(-1, 1)  # (runs * targets, 1)
+            mask, steering_history = mask & seen, steering_history * seen
+            own_mask = None if own_mask is None else own_mask & seen
         out = self.head(current, pooled, steering_history, mask, own_mask)
         return self.to_radians(out).view(runs, length - hist)
 

@@ -90,6 +90,11 @@ class TrainConfig:
     # look at the road (the copycat problem; ChauffeurNet perturbs and drops the past motion for the same
     # reason). 0: off
     history_noise_rad: float = 0.0
+    # History dropout: this fraction of the training runs reads no history at all, neither previous frames nor
+    # previous angles, at every target (as an episode's first frame), so the model learns to steer from the
+    # current frame alone and cannot lean on its history for every sample (ChauffeurNet drops the past motion
+    # for half its samples). 0: off
+    history_dropout: float = 0.0
     seed: int = 0  # fixes initialisation, batches, augmentation and DAgger's rollouts
     # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where every scenario trains,
     # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; docs/usage.md "train.device")
@@ -132,6 +137,7 @@ class TrainConfig:
         check_between("train.history_rollout_fraction", self.history_rollout_fraction, 0, 1, include_high=True)
         check_choice("train.history_rollout_start", self.history_rollout_start, ROLLOUT_STARTS)
         check_between("train.history_noise_rad", self.history_noise_rad, 0, math.inf)
+        check_between("train.history_dropout", self.history_dropout, 0, 1, include_high=True)
         check_device_name("train.device", self.device)
         check_choice("train.precision", self.precision, PRECISIONS)
         check_choice("train.cpu_heap", self.cpu_heap, CPU_HEAPS)
@@ -215,6 +221,8 @@ def sample_batches(recording: DrivingRecording, runs: np.ndarray, config: TrainC
             label_recovery_views(batch, shift[:, 1], turned, config.recovery)
         if augment and config.history_noise_rad > 0:
             batch.perturb_history(rng.standard_normal(tuple(batch.steering_rad.shape)) * config.history_noise_rad)
+        if augment and config.history_dropout > 0:
+            batch.hidden = torch.from_numpy(rng.random(len(chunk)) < config.history_dropout)
         if augment and config.history_rollout_fraction > 0:
             batch.rollout = torch.from_numpy(rng.random(len(chunk)) < config.history_rollout_fraction)
             if config.history_rollout_start == "cold":
