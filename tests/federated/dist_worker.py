@@ -2,7 +2,7 @@
 
 `python dist_worker.py OUT [--fail-rank R [--hang-seconds S]] [--other-data-rank R]
 [--state DIR [--resume]] [--kill-rank R --kill-after-round N] [--drop-silent] [--availability P | --trace CSV]
-[--linger S] [--again]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
+[--linger S] [--again] [--validate]` under torchrun (or with RANK, WORLD_SIZE, MASTER_ADDR,
 MASTER_PORT set): trains this rank's silo of `inputs(world)` and writes `OUT/rank<R>.safetensors`
 (its silo's final state), rank 0 also `OUT/global.safetensors` and `OUT/log.json`. The first thing
 it writes is `OUT/pid<R>`, so the test can kill every process it started, whatever happens.
@@ -46,6 +46,17 @@ def inputs(world: int, *, transport: str = "distributed", timeout_s: float = 30.
     return template, silos, fed, replace(TRAIN, grad_clip=0.5), A
 
 
+def validation_silo():
+    """Held-out episodes of the opposite task (steering negated), for the runs that select rounds by their
+    validation score: the better a round fits the silos, the worse it scores, so the best round is not the last."""
+    from dataclasses import replace
+
+    from test_simulator import brightness_world
+
+    held_out = brightness_world(1, seed=7)[0]
+    return replace(held_out, steering_rad=-held_out.steering_rad)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("out", type=Path)
@@ -64,6 +75,9 @@ def main() -> int:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--kill-rank", type=int, default=None, help="this rank SIGKILLs itself ...")
     parser.add_argument("--kill-after-round", type=int, default=None, help="... once it has logged this round")
+    parser.add_argument("--validate", action="store_true",
+                        help="rank 0 scores `validation_silo()` every round and returns the best round's model "
+                             "(OUT/selected.json: the round and its score)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
@@ -90,8 +104,15 @@ def main() -> int:
             os.kill(os.getpid(), signal.SIGKILL)
     mixing = Mixing(matrix=A) if args.fail_rank is None else Mixing(sampler=sampler)
     data_key = "other data" if rank == args.other_data_rank else "the data"
+    from ltfed.federated.rounds import BestRound
+
+    selection = BestRound()
+    validation = validation_silo() if args.validate and rank == 0 else None
     result = run_dfl_rank(template, silos[rank], None, fed, train, mixing=mixing, progress=False, log=record,
-                          data_key=data_key, state_dir=args.state, label="lttd", resume=args.resume)
+                          data_key=data_key, state_dir=args.state, label="lttd", resume=args.resume,
+                          validation=validation, selection=selection)
+    if validation is not None:
+        (args.out / "selected.json").write_text(json.dumps({"round": selection.round, "score": selection.val_rmse}))
     save_file({k: v.contiguous() for k, v in result.silo_state.items()}, str(args.out / f"rank{rank}.safetensors"))
     if rank == 0:
         save_file({k: v.contiguous() for k, v in result.global_model.state_dict().items()},

@@ -195,6 +195,29 @@ def _torchrun(out: Path, n: int, *worker_args: str) -> tuple[int, str]:
     return launcher.returncode, output
 
 
+def test_best_validation_selection_on_torch_distributed_keeps_the_simulators_round_and_model(tmp_path):
+    """3 ranks, 4 rounds, each evaluated: rank 0 scores the validation episodes as the simulator does, and both
+    return the global model of the same round, which is not the last."""
+    from dist_worker import validation_silo
+
+    from ltfed.federated.rounds import BestRound
+
+    code, output = _torchrun(tmp_path / "ranks", 3, "--rounds", "4", "--validate")
+    assert code == 0, output[-3000:]
+    template, silos, fed, train, A = inputs(3, transport="simulator", rounds=4)
+    selection = BestRound()
+    global_model = run_federation(template, silos, None, fed, train, mixing=Mixing(matrix=A), progress=False,
+                                  validation=validation_silo(), selection=selection)
+    selected = json.loads((tmp_path / "ranks" / "selected.json").read_text())
+    assert selected["round"] == selection.round < 4  # a round before the last: the selection chose
+    assert selected["score"] == pytest.approx(selection.val_rmse, rel=1e-5)
+    averaged = load_file(str(tmp_path / "ranks" / "global.safetensors"))
+    for name, value in global_model.state_dict().items():
+        torch.testing.assert_close(averaged[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    log = json.loads((tmp_path / "ranks" / "log.json").read_text())
+    assert all("val_score" in entry for entry in log)  # every round scored on rank 0
+
+
 @pytest.mark.slow
 def test_kill_9_of_a_rank_then_resume_ends_bit_identical_to_an_uninterrupted_run(tmp_path):
     """3 ranks, 4 rounds, states every 2: rank 1 SIGKILLs itself after logging round 3; the relaunch with

@@ -9,13 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import ltfed.federated.overlays as overlays_module
 from ltfed.errors import ConfigError
 from ltfed.federated.cycle_time import CycleTimeConfig, cycle_time_ms, pair_delays_ms
 from ltfed.federated.overlays import (
-    OVERLAYS, bottleneck_spanning_tree, build_overlay, greedy_matchings, laplacian, matcha_alpha,
-    matcha_mixing_rate, metropolis_hastings, prim_mst, ring_matrix, second_eigenvalue_modulus, short_tour,
+    COMPLETE_UP_TO, DENSE_UP_TO, OVERLAYS, bottleneck_spanning_tree, build_overlay, candidate_pairs, greedy_matchings,
+    laplacian, laplacian_extremes, matcha_alpha, matcha_mixing_rate, metropolis_hastings, overlay_cycle_time_ms,
+    prim_mst, ring_matrix, second_eigenvalue_modulus, short_tour, sparse_bounded_tree, sparse_second_eigenvalue_modulus,
+    sparse_tour,
 )
-from ltfed.federated.topology import Topology, from_gml, gaia, nws, synthetic
+from ltfed.federated.topology import Topology, UnionFind, from_gml, gaia, nws, synthetic
 
 EXODUS = Path(__file__).parents[3] / "shared" / "topologies" / "exodus.gml"  # test input only
 
@@ -294,3 +297,140 @@ def test_the_rings_mixing_re_forms_it_each_round_and_other_overlays_mask_theirs(
                        torch.from_numpy(ring_over_present(ring.info["tour"], present.numpy())))
     mst = Mixing.of(build_overlay("mst", topology))
     assert mst.tour is None and torch.equal(mst.over_present(mst.matrix, present), mask_consensus(mst.matrix, present))
+
+
+# --- at scale: sparse builders, lazy delays, no (n, n) delays ---------------------------------------
+MID = 150  # a graph small enough for the dense path, large enough that the sparse one has real work
+
+
+@lru_cache(maxsize=None)
+def scale_topology(n: int) -> Topology:
+    return synthetic(n, 7)
+
+
+def spans(n: int, edges) -> bool:
+    sets = UnionFind(n)
+    return len(edges) == n - 1 and all(sets.union(i, j) for i, j in edges)
+
+
+def test_candidate_delays_equal_the_dense_pair_delays_and_cover_every_link():
+    net, config = scale_topology(MID), CycleTimeConfig()
+    a, b, w = candidate_pairs(net, config)
+    assert (a < b).all() and len(set(zip(a.tolist(), b.tolist()))) == len(a)
+    np.testing.assert_allclose(w, pair_delays_ms(net, config)[a, b], rtol=1e-14)
+    assert {(l.u, l.v) for l in net.links} <= set(zip(a.tolist(), b.tolist()))
+
+
+@pytest.mark.parametrize("config", [CycleTimeConfig(), CycleTimeConfig(access_up_bps=1e9, access_down_bps=1e9)])
+def test_sparse_mst_star_and_trees_are_the_dense_ones_on_a_mid_size_graph(config):
+    net = scale_topology(MID)
+    weights = pair_delays_ms(net, config)
+    candidates = candidate_pairs(net, config)
+    assert overlays_module._sparse_prim(MID, *candidates) == prim_mst(weights)
+    dense_server = min(range(MID), key=lambda i: (weights[i].max(), weights[i].mean()))
+    assert overlays_module._star_server(net, config) == dense_server
+    for bound in (3, 4, MID):  # the greedy spans on the candidates alone here: the dense trees exactly
+        assert sorted(sparse_bounded_tree(net, config, candidates, bound)) == sorted(
+            bottleneck_spanning_tree(weights, bound))
+    path = sparse_bounded_tree(net, config, candidates, 2)  # joined fragments: a Hamiltonian path
+    assert spans(MID, path) and np.bincount(np.ravel(path)).max() <= 2
+
+
+def test_sparse_tour_is_a_tour_nearly_as_short_as_the_dense_one():
+    net, config = scale_topology(MID), CycleTimeConfig()
+    weights = pair_delays_ms(net, config)
+    length = lambda tour: sum(weights[tour[k - 1], tour[k]] for k in range(len(tour)))  # noqa: E731
+    tour = sparse_tour(net, config)
+    assert sorted(tour) == list(range(MID)) and tour[0] == 0
+    assert length(tour) <= 1.1 * length(short_tour(weights))
+
+
+@pytest.mark.parametrize("name", sorted(OVERLAYS))
+def test_sparse_cycle_times_and_spectral_gaps_equal_the_dense_ones(name, monkeypatch):
+    net, config = scale_topology(MID), CycleTimeConfig(access_up_bps=2e9, access_down_bps=2e9)
+    o = build_overlay(name, net, config)  # the dense builders; then the sparse evaluation of the same overlay
+    dense_time, dense_modulus = cycle_time_ms(net, o, config), second_eigenvalue_modulus(o.A)
+    monkeypatch.setattr(overlays_module, "DENSE_UP_TO", 0)
+
+    def dense(*args, **kwargs):
+        raise AssertionError("the sparse evaluation fell back to the dense one")
+
+    for fallback in ("cycle_time_ms", "static_cycle_time_ms", "second_eigenvalue_modulus"):
+        monkeypatch.setattr(overlays_module, fallback, dense)
+    assert overlay_cycle_time_ms(net, o, config) == pytest.approx(dense_time, rel=1e-9)
+    assert sparse_second_eigenvalue_modulus(o) == pytest.approx(dense_modulus, rel=1e-6, abs=1e-12)
+
+
+def test_laplacian_extremes_match_the_dense_eigenvalues_on_graphs_and_trees():
+    net = scale_topology(300)  # above DENSE_SPECTRUM_UP_TO: Lanczos
+    i, j = np.array([(l.u, l.v) for l in net.links]).T
+    lap = laplacian(300, list(zip(i, j)))
+    values = np.linalg.eigvalsh(lap)
+    np.testing.assert_allclose(laplacian_extremes(300, i, j, np.ones(len(i))), (values[1], values[-1]), rtol=1e-4)
+    tree = np.array(build_overlay("mst", net).edges)
+    A = metropolis_hastings(300, [tuple(e) for e in tree])
+    values = np.linalg.eigvalsh(np.eye(300) - A)  # a Metropolis-Hastings tree: mu_2 tiny, by exact solves
+    got = laplacian_extremes(300, tree[:, 0], tree[:, 1], A[tree[:, 0], tree[:, 1]])
+    np.testing.assert_allclose(got, (values[1], values[-1]), rtol=1e-6)
+
+
+def test_sparse_matcha_finds_the_golden_section_alpha_in_closed_form():
+    o = build_overlay("matcha", scale_topology(MID))
+    alpha, rho, expected = overlays_module._sparse_matcha(MID, list(o.edges), 0.5)
+    assert alpha == pytest.approx(o.alpha, abs=1e-4) and rho == pytest.approx(o.info["rho"], abs=1e-6)
+    np.testing.assert_allclose(expected, o.A, atol=1e-4)
+
+
+def test_metropolis_hastings_at_scale_equals_the_dense_construction(monkeypatch):
+    n = DENSE_UP_TO + 50
+    edges = list(build_overlay("mbst", scale_topology(n)).edges) + [(3, 4), (4, 3)]  # a repeat is one entry
+    fast = metropolis_hastings(n, edges)
+    monkeypatch.setattr(overlays_module, "DENSE_UP_TO", 10 ** 9)
+    np.testing.assert_allclose(fast, metropolis_hastings(n, edges), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("name", ["ring", "mst", "mbst"])
+def test_overlays_on_2000_silos_are_valid(name):
+    n, net = 2000, scale_topology(2000)
+    o = build_overlay(name, net)
+    degrees = o.degrees()
+    if name == "ring":
+        successor = dict(o.edges)
+        assert sorted(successor) == sorted(successor.values()) == list(range(n))
+        node, seen = 0, set()
+        while node not in seen:
+            seen.add(node)
+            node = successor[node]
+        assert len(seen) == n and (degrees == 2).all()
+        tour = np.asarray(o.info["tour"])
+        assert (o.A[tour, tour] == 0.5).all() and (o.A[tour, np.roll(tour, 1)] == 0.5).all()
+    else:
+        assert spans(n, o.edges) and degrees.min() >= 1
+        links = {(l.u, l.v) for l in net.links}
+        if name == "mst":  # the connectivity graph's MST uses underlay links only
+            assert set(o.edges) <= links
+        else:
+            assert degrees.max() <= o.info["max_degree"]
+        np.testing.assert_allclose(o.A.sum(axis=1), 1, atol=1e-12)
+    config = CycleTimeConfig()
+    assert config.local_ms < overlay_cycle_time_ms(net, o, config) < 100
+    assert 0 < o.spectral_gap() < 1e-3  # thousands of silos on a ring or a tree mix slowly
+
+
+def test_star_and_matcha_on_2000_silos():
+    net, config = scale_topology(2000), CycleTimeConfig()
+    star_overlay = build_overlay("star", net, config)
+    assert star_overlay.spectral_gap() == 1.0 and star_overlay.degrees()[star_overlay.server] == 1999
+    assert overlay_cycle_time_ms(net, star_overlay, config) > 1999 * config.model_bits / config.access_down_bps
+    m = build_overlay("matcha", net, config)
+    assert sorted(e for matching in m.matchings for e in matching) == sorted(m.edges)
+    assert 0 < m.alpha < 1 and 0 < m.info["rho"] < 1 and 0 < m.spectral_gap() < 1
+    assert config.local_ms < overlay_cycle_time_ms(net, m, config) < 200
+
+
+def test_complete_is_refused_above_its_limit_in_one_line():
+    net = synthetic(COMPLETE_UP_TO + 1)
+    for name, options in (("complete", {}), ("matcha", {"base": "complete"})):
+        with pytest.raises(ConfigError, match=f"built up to {COMPLETE_UP_TO} silos") as error:
+            build_overlay(name, net, **options)
+        assert "\n" not in str(error.value)

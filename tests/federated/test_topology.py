@@ -218,3 +218,90 @@ def test_topology_show_prints_text_and_plots_to_the_default_path(tmp_path, capsy
 def test_topology_show_reports_unknown_topologies_as_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown topology"):
         run_cli("topology", "show", "atlantis", "--plot", str(tmp_path / "x.png"))
+
+
+# --- at scale: the linear-time builder and lazy paths ---------------------------------------------
+
+def dense_synthetic_pairs(n: int, seed: int) -> list[tuple[int, int, float]]:
+    """`synthetic`'s links as the all-pairs construction draws them: the (n, n) great-circle distances,
+    the pairs within the radius and the minimum spanning tree over every pair."""
+    from ltfed.federated.topology import SYNTHETIC_LAT, SYNTHETIC_LON, prim_mst
+
+    rng = np.random.default_rng(seed)
+    lat, lon = rng.uniform(*SYNTHETIC_LAT, size=n), rng.uniform(*SYNTHETIC_LON, size=n)
+    phi, lam = np.radians(lat), np.radians(lon)
+    h = (np.sin((phi[:, None] - phi[None]) / 2) ** 2
+         + np.cos(phi[:, None]) * np.cos(phi[None]) * np.sin((lam[:, None] - lam[None]) / 2) ** 2)
+    dist = 2 * 6371.0 * np.arcsin(np.sqrt(np.clip(h, 0, 1)))
+    area = 24 * 111.2 * 57 * 111.2 * math.cos(math.radians(37.0))
+    radius = math.sqrt(area * 1.5 * math.log(max(n, 2)) / (math.pi * n))
+    pairs = {(int(i), int(j)) for i, j in zip(*np.nonzero(np.triu(dist <= radius, k=1)))} | set(prim_mst(dist))
+    return [(i, j, float(dist[i, j])) for i, j in sorted(pairs)]
+
+
+@pytest.mark.parametrize("n, seed", [(2, 0), (5, 1), (12, 2), (25, 0), (40, 3), (90, 1), (250, 4)])
+def test_synthetic_draws_the_same_links_as_the_all_pairs_construction(n, seed):
+    # small n often leaves the radius graph in several components, which the tree's long edges join
+    assert [(l.u, l.v, l.distance_km) for l in synthetic(n, seed).links] == dense_synthetic_pairs(n, seed)
+
+
+def grid_with_ties(side: int = 7, seed: int = 0) -> Topology:
+    """Integer lengths (many equal-length paths) and three capacities: the hard case for lazy paths."""
+    rng = np.random.default_rng(seed)
+    links = []
+    for r in range(side):
+        for c in range(side):
+            u = r * side + c
+            for v in ([u + 1] if c + 1 < side else []) + ([u + side] if r + 1 < side else []):
+                links.append(Link(u, v, float(rng.integers(1, 3)), float(rng.choice([5e8, 1e9, 2e9]))))
+    return Topology("grid", tuple(str(i) for i in range(side * side)), tuple(links))
+
+
+@pytest.mark.parametrize("make", [lambda: synthetic(120, 3), grid_with_ties])
+def test_paths_between_equals_the_all_pairs_result(make):
+    lazy, full = make(), make()  # two objects: `lazy` never computes the all-pairs matrices
+    n = lazy.n_nodes
+    src, dst = np.divmod(np.arange(n * n), n)
+    pairs = lazy.paths_between(src, dst)
+    assert "_paths" not in lazy.__dict__
+    for field in ("distance_km", "hops", "bottleneck_bps"):
+        np.testing.assert_array_equal(getattr(pairs, field).reshape(n, n), getattr(full.shortest_paths(), field))
+    some = full.paths_between([3, 0, 7], [5, 0, 1])  # once computed, read from the matrices
+    assert some.hops.tolist() == full.hop_counts()[[3, 0, 7], [5, 0, 1]].tolist()
+
+
+def test_search_stops_once_its_targets_or_enough_nodes_are_settled():
+    topology = synthetic(300, 1)
+    everything = topology.search(0)
+    assert len(everything) == 300 and next(iter(everything)) == 0 and everything[0] == (0.0, 0, math.inf)
+    distances = [d for d, _, _ in everything.values()]
+    assert distances == sorted(distances)  # nearest first
+    near = topology.search(0, [17], settle=5)
+    assert 17 in near and len(near) >= 5 and all(near[v] == everything[v] for v in near)
+    assert len(near) < 300 and list(near) == list(everything)[:len(near)]
+    assert len(topology.search(0, limit=9)) == 9
+    assert list(topology.search(0, until=lambda v: v == 42))[-1] == 42
+
+
+def test_degrees_count_each_neighbour_once():
+    topology = Topology("t", ("a", "b", "c"), (Link(0, 1, 1.0), Link(1, 0, 2.0), Link(1, 2, 1.0)))
+    assert topology.degrees().tolist() == topology.adjacency().sum(axis=1).tolist() == [1, 2, 1]
+
+
+def test_topology_show_at_scale_lists_a_summary(tmp_path, capsys):
+    assert run_cli("topology", "show", "synthetic:1500", "--plot", str(tmp_path / "ring.png")) == 0
+    out = capsys.readouterr().out
+    assert "topology synthetic1500: 1500 nodes" in out and "overlay ring: 1500 arcs" in out
+    assert "... and 1,490 more nodes (--json lists them all)" in out and "cycle time:" in out
+    assert len(out.splitlines()) < 60 and (tmp_path / "ring.png").is_file()
+
+
+def test_topology_show_refuses_the_complete_overlay_at_scale_in_one_line(tmp_path, capsys):
+    from ltfed.cli import main
+    from ltfed.federated.overlays import COMPLETE_UP_TO
+
+    code = main(["topology", "show", f"synthetic:{COMPLETE_UP_TO + 1}", "--overlay", "complete",
+                 "--plot", str(tmp_path / "x.png")])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and f"built up to {COMPLETE_UP_TO} silos" in err[0] and "star" in err[0]
+    assert not (tmp_path / "x.png").exists()

@@ -1,21 +1,24 @@
 """`ltfed topology show NAME|PATH.gml --overlay X`: nodes, links, overlay, spectral gap, cycle time.
 
 `register(subparsers)` adds the `topology` command to ltfed's parser; the handler raises
-`LtfedError`s, which the main CLI turns into one line on stderr.
+`LtfedError`s, which the main CLI turns into one line on stderr. It answers in seconds up to 10,000
+silos (`benchmarks/topology_scale.py`): nothing it computes needs every pair's path above
+`overlays.DENSE_UP_TO` silos, and the text lists at most `LIST_UP_TO` lines per section (--json has all).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from ltfed.errors import ConfigError
-from ltfed.federated.cycle_time import DEFAULT_COMPUTE_MS, DEFAULT_MODEL_BITS, CycleTimeConfig, cycle_time_ms
-from ltfed.federated.overlays import OVERLAYS, Overlay, build_overlay
+from ltfed.federated.cycle_time import DEFAULT_COMPUTE_MS, DEFAULT_MODEL_BITS, CycleTimeConfig
+from ltfed.federated.overlays import OVERLAYS, Overlay, build_overlay, overlay_cycle_time_ms
 from ltfed.federated.topology import TOPOLOGY_DIR_ENV, Topology, load_topology
 
 
@@ -84,21 +87,38 @@ def describe(topology: Topology, overlay: Overlay, config: CycleTimeConfig, cycl
     }
 
 
+LIST_UP_TO = 1000  # the text lists a section's nodes, links or overlay edges in full up to this many lines
+LIST_HEAD = 10  # ... and its first lines above
+
+
+def _listed(items: list[Any], line: Callable[[Any], str], what: str) -> list[str]:
+    """One line per item, or the first `LIST_HEAD` and a count of the rest when there are more than
+    `LIST_UP_TO` (a 10,000-silo report stays a screenful; --json lists them all)."""
+    if len(items) <= LIST_UP_TO:
+        return [line(item) for item in items]
+    return [line(item) for item in items[:LIST_HEAD]] + [f"  ... and {len(items) - LIST_HEAD:,} more {what} "
+                                                         "(--json lists them all)"]
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The human-readable form of `describe`'s dict."""
     names = [node["name"] for node in report["nodes"]]
     under, over = report["underlay"], report["overlay"]
     arrow = "->" if over["directed"] else "--"
     lines = [f"topology {report['topology']}: {report['n_nodes']} nodes, {under['n_edges']} underlay links", "nodes:"]
-    for node in report["nodes"]:
+
+    def node_line(node: dict[str, Any]) -> str:
         where = f"  ({node['lat']:.2f}, {node['lon']:.2f})" if "lat" in node else ""
-        lines.append(f"  {node['index']:>3}  {node['name']}{where}")
+        return f"  {node['index']:>3}  {node['name']}{where}"
+
+    lines += _listed(report["nodes"], node_line, "nodes")
     lines.append("underlay links (km, Gbit/s):")
-    lines += [f"  {names[e['u']]} -- {names[e['v']]}  {e['distance_km']:.1f} km  {e['capacity_bps'] / 1e9:g}"
-              for e in under["edges"]]
+    lines += _listed(under["edges"], lambda e: f"  {names[e['u']]} -- {names[e['v']]}  {e['distance_km']:.1f} km  "
+                                               f"{e['capacity_bps'] / 1e9:g}", "links")
     lines.append(f"overlay {over['name']}: {over['n_edges']} {'arcs' if over['directed'] else 'edges'}"
                  + (f", server {names[over['server']]}" if over["server"] is not None else ""))
-    lines += [f"  {names[i]} {arrow} {names[j]}" for i, j in over["edges"]]
+    lines += _listed(over["edges"], lambda e: f"  {names[e[0]]} {arrow} {names[e[1]]}",
+                     "arcs" if over["directed"] else "edges")
     for label, stats in (("underlay", under["degree"]), ("overlay", over["degree"])):
         lines.append(f"{label} degree: min {stats['min']}, mean {stats['mean']:.2f}, max {stats['max']}")
     lines.append(f"spectral gap of A: {over['spectral_gap']:.4f}"
@@ -124,9 +144,11 @@ def plot_overlay(topology: Topology, overlay: Overlay, path: str | Path, *, titl
     from matplotlib.collections import LineCollection
 
     fig, ax = subplots(figsize=(9, 6))
+    # above ARROWS_UP_TO nodes, thinner lines and smaller dots (thousands stay a map, not a blot); as before below
+    thin = min(1.0, math.sqrt(ARROWS_UP_TO / topology.n_nodes))
     # one collection per layer: one artist per link costs seconds at a few hundred nodes
     ax.add_collection(LineCollection([pos[[link.u, link.v]] for link in topology.links], colors="0.85",
-                                     linewidths=0.6, zorder=1))
+                                     linewidths=0.6 * max(thin, 0.3), zorder=1))
     arrows = overlay.directed and len(overlay.edges) <= ARROWS_UP_TO
     if arrows:
         for i, j in overlay.edges:
@@ -134,8 +156,9 @@ def plot_overlay(topology: Topology, overlay: Overlay, path: str | Path, *, titl
                         arrowprops={"arrowstyle": "-|>", "color": "tab:blue", "lw": 1.2, "shrinkA": 4, "shrinkB": 4})
     else:
         ax.add_collection(LineCollection([pos[[i, j]] for i, j in overlay.edges], colors="tab:blue",
-                                         linewidths=1.0, alpha=0.8, zorder=2))
-    ax.scatter(*pos.T, s=22, color="tab:red", zorder=3)
+                                         linewidths=1.0 * max(thin, 0.4), alpha=0.8, zorder=2))
+    dots: dict[str, Any] = {"s": 22} if thin == 1 else {"s": 22 * thin ** 2, "linewidths": 0}
+    ax.scatter(*pos.T, color="tab:red", zorder=3, **dots)
     if overlay.server is not None:
         ax.scatter(*pos[overlay.server], s=120, marker="*", color="gold", edgecolor="k", zorder=4)
     if topology.n_nodes <= 30:
@@ -162,7 +185,7 @@ def cmd_topology_show(args: argparse.Namespace) -> int:
     config = CycleTimeConfig(model_bits=args.model_bits, compute_ms=args.compute_ms, local_steps=args.local_steps)
     options = {"seed": args.seed} if args.overlay == "matcha" else {}
     overlay = build_overlay(args.overlay, topology, config, **options)
-    cycle_ms = cycle_time_ms(topology, overlay, config, rounds=args.rounds, seed=args.seed)
+    cycle_ms = overlay_cycle_time_ms(topology, overlay, config, rounds=args.rounds, seed=args.seed)
     report = describe(topology, overlay, config, cycle_ms)
     plot_path = Path(args.plot) if args.plot else Path(f"topology_{topology.name}_{overlay.name}.png")
     plot_overlay(topology, overlay, plot_path,

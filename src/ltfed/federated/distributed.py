@@ -14,8 +14,9 @@ moving tensors:
   bytes per round (one buffer per round on a ring);
 - the steering statistics are an all-reduce of each silo's (count, sum, sum of squares);
 - on evaluation rounds (`federation.monitor.eval_every`, and the last round) an all-reduce gives every
-  rank the silos' average (the global model, which rank 0 evaluates and returns) and the
-  consensus distance: monitoring traffic, not part of DPASGD, reported separately.
+  rank the silos' average (the global model, which rank 0 evaluates, selects by its validation score as the
+  simulator does, `ltfed.federated.rounds.RoundMonitor`, and returns) and the consensus distance: monitoring
+  traffic, not part of DPASGD, reported separately.
 
 Launch: `torchrun` (or anything that sets RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT), one
 process per silo: the number of processes must equal the topology's node count. Backend gloo
@@ -85,11 +86,10 @@ from ltfed.federated.algorithms import FlatSpec, flatten, mask_consensus, mix_on
 from ltfed.federated.config import FederationConfig, TransportConfig
 from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.engines import LoopEngine
-from ltfed.federated.rounds import Mixing, RoundPlan, RoundProtocol
+from ltfed.federated.rounds import BestRound, Mixing, RoundMonitor, RoundPlan, RoundProtocol
 from ltfed.federated.silo import silo_stream, statistics_from_moments, steering_moments
 from ltfed.federated.state import restore_federation_state, save_federation_state
 from ltfed.models.steering import SteeringModel
-from ltfed.train.evaluate import evaluate
 from ltfed.train.loop import TrainConfig, history_design_moments
 
 LAUNCH_ENV = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
@@ -455,7 +455,8 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
                  test_features: np.ndarray | None = None, progress: bool = True,
                  log: Callable[[dict], None] | None = None, data_key: str = "", state_dir: Path | None = None,
                  label: str = "model", resume: bool = False, on_start: Callable[[int], None] | None = None,
-                 stragglers: Stragglers | None = None) -> RankResult:
+                 stragglers: Stragglers | None = None, validation: DrivingRecording | None = None,
+                 validation_features: np.ndarray | None = None, selection: BestRound | None = None) -> RankResult:
     """This rank's silo of `run_federation`'s DFL, exchanging with the other ranks each round.
 
     silo: this rank's own recording (rank = silo index); test: where given (rank 0), the global
@@ -471,7 +472,10 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     on_start(round): called once every rank has joined and they agreed on the rounds already done (0 for a
     new run): rank 0 then drops its log lines after that round, the others write what they keep.
     stragglers: the silos' round times a deadline checks (`federation.availability.deadline_ms`), as in
-    `run_federation`. With `federation.transport.drop_silent` a rank not heard within `timeout_s` of rank 0
+    `run_federation`. validation (rank 0; with `validation_features` and `selection`, as in `run_federation`):
+    under `federation.monitor.model_selection = "best_val"` rank 0 returns the global model of the evaluated
+    round with the lowest validation score (`RoundMonitor`, as the simulator), and keeps the selection in its
+    state for a resume. With `federation.transport.drop_silent` a rank not heard within `timeout_s` of rank 0
     is dropped (module docstring); the log entries then count the silos `present`.
     The silo trains on `rank_device(train.device, LOCAL_RANK, LOCAL_WORLD_SIZE)`, and the returned models
     live there; the steering statistics and the least-squares fit are computed on the CPU first.
@@ -503,6 +507,8 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     engine = LoopEngine(template, streams, train)
     global_model = copy.deepcopy(template)
     result = RankResult(silo_state={}, global_model=global_model)
+    monitor = RoundMonitor(fed, train, validation=validation, validation_features=validation_features, test=test,
+                           test_features=test_features, selection=selection, log=log)
     start_round = 0
     if resume and state_dir is not None:
         start_round = agreed_round(peer, state_dir, label)
@@ -512,7 +518,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
                 kept = saved_rounds(state_dir, label, rank)
                 raise CheckpointError(f"rank {rank}: the ranks can resume {label} after round {start_round} only, "
                                       f"but this rank kept rounds {kept} in {state_dir}")
-            restore_federation_state(path, engine, protocol.rng, streams, fed, None)
+            restore_federation_state(path, engine, protocol.rng, streams, fed, monitor.best)
     if on_start:
         on_start(start_round)
     drop = fed.transport.drop_silent
@@ -548,18 +554,14 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
             average, metrics["consensus_distance"] = global_average(peer, engine.models[0].state_dict(),
                                                                     f"{what}: averaging")
             global_model.load_state_dict(average)
-            if test is not None:
-                evaluation = evaluate(global_model, test, features=test_features)
-                metrics.update(test_rmse=evaluation.rmse, test_mae=evaluation.mae)
         entry = protocol.entry(plan, losses, started, **metrics)
         result.round_seconds.append(entry["seconds"])
-        if log:
-            log(entry)
+        monitor.observe(plan, entry, global_model)
         if state_dir is not None and protocol.saves_state(plan.number):
             save_federation_state(rank_state_path(state_dir, label, rank, plan.number), completed_rounds=plan.number,
-                                  engine=engine, rng=protocol.rng, streams=streams, fed=fed)
+                                  engine=engine, rng=protocol.rng, streams=streams, fed=fed, best=monitor.best)
             for old_round in saved_rounds(state_dir, label, rank)[:-RANK_STATES_KEPT]:
                 rank_state_path(state_dir, label, rank, old_round).unlink(missing_ok=True)
     result.silo_state = {k: v.detach().clone() for k, v in engine.models[0].state_dict().items()}
-    global_model.eval()
+    monitor.finish(global_model)
     return result

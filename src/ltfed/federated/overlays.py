@@ -68,12 +68,23 @@ DENSE_UP_TO = 200
 COMPLETE_UP_TO = 500
 CANDIDATES_AT_LEAST = 8  # above DENSE_UP_TO, each silo's nearest silos considered besides its underlay links
 JOIN_CANDIDATES = 2  # joining fragments: how many nearest free silos of other fragments each free silo tries
+LOOKUP_SETTLES = 1000  # the ring's 2-opt looks a long arc's new partners up among its end's nearest silos
 
 
 # --- consensus matrices ---------------------------------------------------------------------
 
 def metropolis_hastings(n: int, edges: list[Edge]) -> np.ndarray:
-    """A (n, n): 1 / (1 + max(d_i, d_j)) on each undirected edge, the diagonal fills rows to 1."""
+    """A (n, n): 1 / (1 + max(d_i, d_j)) on each undirected edge, the diagonal fills rows to 1 (above
+    `DENSE_UP_TO` silos from the edges' weights rather than dense row sums: equal up to rounding)."""
+    if n > DENSE_UP_TO and edges:
+        ends = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        degree = np.bincount(ends.ravel(), minlength=n)
+        i, j = np.unique(np.sort(ends, axis=1), axis=0).T  # an edge listed twice is one entry, as below
+        weight = 1.0 / (1 + np.maximum(degree[i], degree[j]))
+        matrix = np.zeros((n, n))
+        matrix[i, j] = matrix[j, i] = weight
+        matrix[np.arange(n), np.arange(n)] = 1.0 - np.bincount(i, weight, n) - np.bincount(j, weight, n)
+        return matrix
     degree = np.zeros(n, dtype=np.int64)
     for i, j in edges:
         degree[i] += 1
@@ -422,9 +433,12 @@ def mbst(topology: Topology, config: CycleTimeConfig | None = None, *,
     if n > DENSE_UP_TO:
         if max_degree is not None and max_degree < 2:
             raise ConfigError(f"mbst: max_degree must be >= 2 to span {n} silos, got {max_degree}")
-        candidates = candidate_pairs(topology, config)
-        tree = lambda bound: sparse_bounded_tree(topology, config, candidates, bound)  # noqa: E731
-        cycle = lambda edges: _sparse_static_cycle_time_ms(topology, edges, config, directed=False)  # noqa: E731
+        a, b, paths = _candidate_paths(topology, config)
+        candidates, known = (a, b, pair_delays_of(paths, config)), {}
+        _remember(known, a, b, paths)
+        tree = lambda bound: sparse_bounded_tree(topology, config, candidates, bound, known)  # noqa: E731
+        cycle = lambda edges: _sparse_static_cycle_time_ms(topology, edges, config, directed=False,  # noqa: E731
+                                                           known=known)
     else:
         weights = pair_delays_ms(topology, config)
         tree = lambda bound: bottleneck_spanning_tree(weights, bound)  # noqa: E731
@@ -545,14 +559,32 @@ def _linked(topology: Topology) -> list[list[int]]:
     return linked
 
 
-def candidate_pairs(topology: Topology, config: CycleTimeConfig, *,
-                    at_least: int = CANDIDATES_AT_LEAST) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(a, b, delay), (m,) each with a < b, each pair once: the pairs joined by an underlay link and each
-    silo's `at_least` nearest silos (by path distance), with their exact `pair_delays_ms`.
+PairPaths = dict[Edge, tuple[float, int, float]]  # (i, j), i < j -> (distance_km, hops, bottleneck_bps)
 
-    One Dijkstra per silo, stopped once its link neighbours and `at_least` silos are settled (the pair's
-    delay comes from the search of its first silo that found it).
-    """
+
+def _remember(known: PairPaths | None, a: np.ndarray, b: np.ndarray, paths: ShortestPaths) -> None:
+    if known is not None:
+        known.update(zip(zip(a.tolist(), b.tolist()), zip(paths.distance_km.tolist(), paths.hops.tolist(),
+                                                          paths.bottleneck_bps.tolist())))
+
+
+def _paths_for(topology: Topology, src: np.ndarray, dst: np.ndarray, known: PairPaths | None) -> ShortestPaths:
+    """(m,) paths of the pairs (src, dst): from `known` (either direction) where it has them, else searched."""
+    if not known:
+        return topology.paths_between(src, dst)
+    rows = [known.get((i, j) if i < j else (j, i)) for i, j in zip(src.tolist(), dst.tolist())]
+    missing = [k for k, row in enumerate(rows) if row is None]
+    if missing:
+        found = topology.paths_between(src[missing], dst[missing])
+        for k, d, h, c in zip(missing, found.distance_km.tolist(), found.hops.tolist(), found.bottleneck_bps.tolist()):
+            rows[k] = (d, h, c)
+    values = np.array(rows, dtype=np.float64).reshape(-1, 3)
+    return ShortestPaths(values[:, 0], values[:, 1].astype(np.int64), values[:, 2])
+
+
+def _candidate_paths(topology: Topology, config: CycleTimeConfig,
+                     at_least: int = CANDIDATES_AT_LEAST) -> tuple[np.ndarray, np.ndarray, ShortestPaths]:
+    """`candidate_pairs`' pairs (a, b) and their paths (m,)."""
     linked = _linked(topology)
     src: list[int] = []
     dst: list[int] = []
@@ -568,8 +600,19 @@ def candidate_pairs(topology: Topology, config: CycleTimeConfig, *,
     a, b, paths = _found_paths(topology, config, src, dst, dist, hops)
     _, first = np.unique(a * topology.n_nodes + b, return_index=True)
     first.sort()
-    paths = ShortestPaths(paths.distance_km[first], paths.hops[first], paths.bottleneck_bps[first])
-    return a[first], b[first], pair_delays_of(paths, config)
+    return a[first], b[first], ShortestPaths(paths.distance_km[first], paths.hops[first], paths.bottleneck_bps[first])
+
+
+def candidate_pairs(topology: Topology, config: CycleTimeConfig, *,
+                    at_least: int = CANDIDATES_AT_LEAST) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(a, b, delay), (m,) each with a < b, each pair once: the pairs joined by an underlay link and each
+    silo's `at_least` nearest silos (by path distance), with their exact `pair_delays_ms`.
+
+    One Dijkstra per silo, stopped once its link neighbours and `at_least` silos are settled (the pair's
+    delay comes from the search of its first silo that found it).
+    """
+    a, b, paths = _candidate_paths(topology, config, at_least)
+    return a, b, pair_delays_of(paths, config)
 
 
 def _sparse_prim(n: int, a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> list[Edge]:
@@ -614,11 +657,12 @@ def _greedy_add(n: int, a: np.ndarray, b: np.ndarray, weight: np.ndarray, bound:
 
 
 def _join_fragments(topology: Topology, config: CycleTimeConfig, bound: int, sets: UnionFind,
-                    degree: list[int], edges: list[Edge]) -> dict[Edge, float]:
+                    degree: list[int], edges: list[Edge], known: PairPaths | None = None) -> dict[Edge, float]:
     """Join a degree-bounded forest into a spanning tree: in rounds, each silo with a free degree outside
     the largest tree searches for its `JOIN_CANDIDATES` nearest free silos of other trees, and those pairs
     are added in Kruskal's order. Each round adds at least its lightest pair; a tree always has a free
-    silo (a leaf, bound >= 2), so the rounds end with one tree. Returns the delays of the pairs tried."""
+    silo (a leaf, bound >= 2), so the rounds end with one tree. Returns the delays of the pairs tried
+    (and adds their paths to `known`)."""
     n = topology.n_nodes
     tried: dict[Edge, float] = {}
     while len(edges) < n - 1:
@@ -648,6 +692,7 @@ def _join_fragments(topology: Topology, config: CycleTimeConfig, bound: int, set
                 dist.append(found[v][0])
                 hops.append(found[v][1])
         a, b, paths = _found_paths(topology, config, src, dst, dist, hops)
+        _remember(known, a, b, paths)
         delays = pair_delays_of(paths, config)
         tried.update(zip(zip(a.tolist(), b.tolist()), delays.tolist()))
         _greedy_add(n, a, b, delays, bound, sets, degree, edges)
@@ -655,18 +700,20 @@ def _join_fragments(topology: Topology, config: CycleTimeConfig, bound: int, set
 
 
 def sparse_bounded_tree(topology: Topology, config: CycleTimeConfig,
-                        candidates: tuple[np.ndarray, np.ndarray, np.ndarray], bound: int) -> list[Edge]:
+                        candidates: tuple[np.ndarray, np.ndarray, np.ndarray], bound: int,
+                        known: PairPaths | None = None) -> list[Edge]:
     """`bottleneck_spanning_tree` above `DENSE_UP_TO` silos: Kruskal's order over the candidate pairs
-    (a, b, delay) with each silo's degree <= bound, then the fragments joined (`_join_fragments`)."""
-    return _bounded_tree(topology, config, candidates, bound)[0]
+    (a, b, delay) with each silo's degree <= bound, then the fragments joined (`_join_fragments`, which
+    adds the paths it searched to `known`)."""
+    return _bounded_tree(topology, config, candidates, bound, known)[0]
 
 
 def _bounded_tree(topology: Topology, config: CycleTimeConfig, candidates: tuple[np.ndarray, np.ndarray, np.ndarray],
-                  bound: int) -> tuple[list[Edge], dict[Edge, float]]:
+                  bound: int, known: PairPaths | None = None) -> tuple[list[Edge], dict[Edge, float]]:
     n = topology.n_nodes
     sets, degree, edges = UnionFind(n), [0] * n, []
     _greedy_add(n, *candidates, bound, sets, degree, edges)
-    return edges, _join_fragments(topology, config, bound, sets, degree, edges)
+    return edges, _join_fragments(topology, config, bound, sets, degree, edges, known)
 
 
 def sparse_tour(topology: Topology, config: CycleTimeConfig,
@@ -692,18 +739,32 @@ def sparse_tour(topology: Topology, config: CycleTimeConfig,
     known.update(zip(zip(a.tolist(), b.tolist()), w.tolist()))
     first, last = min(path[0], path[-1]), max(path[0], path[-1])
     known[(first, last)] = float(pair_delays_of(topology.paths_between([first], [last]), config)[0])
-    tour = _two_opt(path, known)
+
+    def delays_from(source: int, targets: list[int]) -> list[float | None]:
+        found = topology.search(source, targets, limit=LOOKUP_SETTLES)
+        reached = [t for t in targets if t in found]
+        _, _, paths = _found_paths(topology, config, [source] * len(reached), reached,
+                                   [found[t][0] for t in reached], [found[t][1] for t in reached])
+        delays = dict(zip(reached, pair_delays_of(paths, config).tolist()))
+        return [delays.get(t) for t in targets]
+
+    tour = _two_opt(path, known, set(known) - set(path_edges) - {(first, last)} | set(zip(a.tolist(), b.tolist())),
+                    delays_from)
     start = tour.index(0)
     return tour[start:] + tour[:start]
 
 
-def _two_opt(tour: list[int], known: dict[Edge, float]) -> list[int]:
-    """2-opt with neighbour lists over the pairs of `known` ((i, j) with i < j -> delay; it holds every arc
-    of `tour`): replace arcs (a, b), (c, d) by (a, c), (b, d) when all four delays are known and that
-    shortens the tour, each silo's candidates c nearest first, until no silo has an improving move."""
+def _two_opt(tour: list[int], known: dict[Edge, float], near: set[Edge],
+             delays_from: Callable[[int, list[int]], list[float | None]]) -> list[int]:
+    """2-opt with neighbour lists: replace arcs (a, b), (c, d) by (a, c), (b, d) when that shortens the
+    tour, c among a's `near` partners (pairs (i, j), i < j), nearest first, until no silo has an improving
+    move. `known` maps pairs (i < j) to delays and holds every arc of `tour`; a missing (b, d) is looked up
+    only when (a, b) is not a near pair (a join's long arc: one search from b, `delays_from(b, ds)`, None
+    for a pair it did not reach), so long arcs slide shorter while the rest stays on known pairs."""
     n = len(tour)
     partners: list[list[tuple[float, int]]] = [[] for _ in range(n)]
-    for (i, j), w in known.items():
+    for i, j in near:
+        w = known[(i, j)]
         partners[i].append((w, j))
         partners[j].append((w, i))
     for entries in partners:
@@ -725,6 +786,7 @@ def _two_opt(tour: list[int], known: dict[Edge, float]) -> list[int]:
         order[at] = order[at[::-1]]
         position[order[at]] = at
 
+    looked: set[Edge] = set()  # pairs looked up, found or not
     queue, queued = list(range(n - 1, -1, -1)), [True] * n
     while queue:
         a = queue.pop()
@@ -734,6 +796,18 @@ def _two_opt(tour: list[int], known: dict[Edge, float]) -> list[int]:
             b = int(order[(position[a] + step) % n])
             ab = delay(a, b)
             assert ab is not None
+            if (min(a, b), max(a, b)) not in near:
+                missing = []
+                for ac, c in partners[a]:
+                    if ac >= ab:
+                        break
+                    d = int(order[(position[c] + step) % n])
+                    if d != b and (min(b, d), max(b, d)) not in looked and delay(b, d) is None:
+                        missing.append(d)
+                for d, bd in zip(missing, delays_from(b, missing) if missing else []):
+                    looked.add((min(b, d), max(b, d)))
+                    if bd is not None:
+                        known[(min(b, d), max(b, d))] = bd
             move = None
             for ac, c in partners[a]:
                 if ac >= ab:
@@ -808,14 +882,16 @@ def _star_server(topology: Topology, config: CycleTimeConfig) -> int:
         # a row's delays come from the other end's search: allow for rounding in the bound
         if bounds[candidate] > best_max * (1 + 1e-9):
             break
-        visit(candidate)
+        farthest = int(np.argmax(visit(candidate)))
+        if farthest not in exact:  # where the candidate's max is, its neighbours' maxima likely are too
+            visit(farthest)
     return min(exact, key=lambda c: (exact[c][0], exact[c][1], c))
 
 
 # --- at scale: spectra ---------------------------------------------------------------------------
 
 LANCZOS_STEPS = 800  # at most this many Lanczos steps per extreme eigenvalue
-LANCZOS_RTOL = 1e-3  # stop when the extreme Ritz value moves less than this (relative) as the steps double
+LANCZOS_RTOL = 1e-4  # stop when the extreme Ritz value moves less than this (relative) as the steps double
 
 
 def _extreme_ritz(matvec: Callable[[np.ndarray], np.ndarray], n: int, *, largest: bool, project: bool = True,
@@ -844,14 +920,42 @@ def _extreme_ritz(matvec: Callable[[np.ndarray], np.ndarray], n: int, *, largest
         exhausted = beta <= 1e-12 * max(1.0, abs(alpha))  # an invariant subspace: the Ritz values are exact
         if k == min(check, steps) or exhausted:
             check *= 2
-            ritz = np.linalg.eigvalsh(np.diag(alphas) + np.diag(betas, 1) + np.diag(betas, -1))
-            value = float(ritz[-1] if largest else ritz[0])
+            value = _tridiagonal_extreme(alphas, betas, largest=largest)
             if exhausted or abs(value - last) <= LANCZOS_RTOL * abs(value):
                 return value
             last = value
         betas.append(beta)
         previous_q, q = q, v / beta
     return last
+
+
+def _tridiagonal_extreme(diagonal: list[float], off: list[float], *, largest: bool) -> float:
+    """The largest (or smallest) eigenvalue of the symmetric tridiagonal matrix with `diagonal` (k,) and
+    `off` (k - 1,), by bisection on Sturm counts inside the Gershgorin interval (O(k) per count)."""
+    k = len(diagonal)
+    radius = [(abs(off[r - 1]) if r > 0 else 0.0) + (abs(off[r]) if r < k - 1 else 0.0) for r in range(k)]
+    lo = min(d - r for d, r in zip(diagonal, radius))
+    hi = max(d + r for d, r in zip(diagonal, radius))
+    squares = [b * b for b in off]
+    scale = max(abs(lo), abs(hi), 1e-300)
+
+    def below(x: float) -> int:
+        """How many eigenvalues are below x: the negative pivots of T - x I."""
+        count, pivot = 0, 1.0
+        for r in range(k):
+            pivot = diagonal[r] - x - (squares[r - 1] / pivot if r > 0 else 0.0)
+            if pivot == 0.0:
+                pivot = 1e-300 * scale
+            count += pivot < 0
+        return count
+
+    while hi - lo > 1e-13 * scale:
+        middle = (lo + hi) / 2
+        if largest:  # all k eigenvalues below middle: it is above the largest
+            lo, hi = (lo, middle) if below(middle) == k else (middle, hi)
+        else:  # any eigenvalue below middle: it is above the smallest
+            lo, hi = (lo, middle) if below(middle) >= 1 else (middle, hi)
+    return (lo + hi) / 2
 
 
 def _tree_solver(n: int, i: np.ndarray, j: np.ndarray, weight: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
@@ -883,7 +987,7 @@ def _tree_solver(n: int, i: np.ndarray, j: np.ndarray, weight: np.ndarray) -> Ca
     return solve
 
 
-DENSE_SPECTRUM_UP_TO = 1000  # `laplacian_extremes` by dense eigenvalues up to this many nodes, by Lanczos above
+DENSE_SPECTRUM_UP_TO = 100  # `laplacian_extremes` by dense eigenvalues up to this many nodes, by Lanczos above
 
 
 def laplacian_extremes(n: int, i: np.ndarray, j: np.ndarray, weight: np.ndarray) -> tuple[float, float]:
@@ -962,16 +1066,17 @@ def sparse_second_eigenvalue_modulus(overlay: Overlay) -> float:
 # --- at scale: cycle times ----------------------------------------------------------------------
 
 def _sparse_static_cycle_time_ms(topology: Topology, edges: list[Edge], config: CycleTimeConfig, *,
-                                 directed: bool) -> float:
+                                 directed: bool, known: PairPaths | None = None) -> float:
     """`static_cycle_time_ms` of the overlay's edges (arcs when directed) without the (n, n) delays, where
     the cycles are known: a digraph whose silos have one out-arc each (a ring) has its own cycles, a
     bidirected graph with symmetric delays has its slowest arc as a two-cycle (no cycle's mean exceeds
-    its slowest arc), a bidirected tree only two-cycles. Other digraphs: Karp on the dense matrix."""
+    its slowest arc), a bidirected tree only two-cycles. Other digraphs: Karp on the dense matrix. Pairs
+    in `known` are not searched again."""
     n, local = topology.n_nodes, config.local_ms
     if not edges:
         return local
     src, dst = np.asarray(edges, dtype=np.int64).T
-    paths = topology.paths_between(src, dst)
+    paths = _paths_for(topology, src, dst, known)
     if directed:
         out_degree, in_degree = np.bincount(src, minlength=n), np.bincount(dst, minlength=n)
         if out_degree.max() <= 1:

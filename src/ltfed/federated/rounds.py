@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, DataError
 from ltfed.federated.algorithms import (StackedState, broadcast, draw_availability, draw_participation, fedavg_round,
                                         mask_consensus, mix, robust_average)
@@ -36,7 +37,8 @@ from ltfed.federated.config import FederationConfig
 from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.overlays import ring_over_present
 from ltfed.models import ModelConfig, SteeringModel, build
-from ltfed.train.loop import TrainConfig, check_finite_loss, learning_rate_factor
+from ltfed.train.evaluate import evaluate
+from ltfed.train.loop import TrainConfig, check_finite_loss, learning_rate_factor, validation_scores
 
 if TYPE_CHECKING:
     from ltfed.federated.overlays import Overlay
@@ -315,3 +317,49 @@ class BestRound:
         if (drive, val_score) < (self.drive, self.val_rmse):  # a NaN never wins
             self.round, self.val_rmse, self.drive = round_number, float(val_score), float(drive)
             self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+class RoundMonitor:
+    """What follows a round's training and combination, the same on every transport: on the rounds the plan
+    evaluates, the global model scored on the validation episodes (and, under `federation.monitor.model_selection
+    = "best_drive"`, by validation drives), offered to the selection (`BestRound`), and scored on the test
+    episodes; then the round's log line. `finish` gives back the selected round's model.
+
+    A transport where one process evaluates (torch.distributed's rank 0, Flower's server) gives the validation
+    and test episodes to that process's monitor only; the others log and select nothing."""
+
+    def __init__(self, fed: FederationConfig, train: TrainConfig, *, validation: DrivingRecording | None = None,
+                 validation_features: np.ndarray | None = None, test: DrivingRecording | None = None,
+                 test_features: np.ndarray | None = None, drive_score: Callable[[SteeringModel], float] | None = None,
+                 selection: BestRound | None = None, log: Callable[[dict], None] | None = None) -> None:
+        self.selecting = fed.monitor.model_selection
+        if self.selecting == "best_drive" and validation is not None and drive_score is None:
+            raise ConfigError("federation.monitor.model_selection = best_drive: this run has no world to drive the "
+                              "validation episodes in (the embedded world, split by whole episodes, has one)")
+        self.train, self.validation, self.validation_features = train, validation, validation_features
+        self.test, self.test_features, self.drive_score, self.log = test, test_features, drive_score, log
+        selects = validation is not None and self.selecting in ("best_val", "best_drive")
+        self.best = (selection if selection is not None else BestRound()) if selects else None
+
+    def observe(self, plan: RoundPlan, entry: dict[str, Any], global_model: SteeringModel) -> None:
+        """Score `global_model` (this round's) where `plan` evaluates, add the scores to `entry`, log it."""
+        if plan.evaluates:
+            if self.validation is not None:
+                entry.update(validation_scores(global_model, self.validation, self.train,
+                                               features=self.validation_features))
+                if self.selecting == "best_drive":
+                    entry["val_drive_interventions_per_km"] = float(self.drive_score(global_model))
+                if self.best is not None:
+                    self.best.offer(plan.number, entry["val_score"], global_model,
+                                    entry.get("val_drive_interventions_per_km", 0.0))
+            if self.test is not None:
+                result = evaluate(global_model, self.test, features=self.test_features)
+                entry.update(test_rmse=result.rmse, test_mae=result.mae)
+        if self.log:
+            self.log(entry)
+
+    def finish(self, global_model: SteeringModel) -> SteeringModel:
+        """`global_model` holding the selected round's weights (the last round's where nothing was selected)."""
+        if self.best is not None and self.best.state is not None:
+            global_model.load_state_dict(self.best.state)
+        return global_model.eval()

@@ -177,7 +177,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                     else None for i, silo in enumerate(silos)]
         if own == 0:
             test_features = load_or_encode(encoder, splits.test, cache_dir, progress=progress)
-            if validation is not None and peer is None:
+            if validation is not None:
                 val_features = load_or_encode(encoder, validation, cache_dir, progress=progress)
         del encoder
     model_bits = fed.cost.model_bits or 32 * sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -206,7 +206,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     mixing = Mixing.of(overlay) if fed.scenario == "dfl" else None  # MATCHA: A_t drawn every round
     started = time.perf_counter()
     transport: dict[str, Any] = {}
-    selection = BestRound()  # filled by the simulator under best_val; empty: the last round's model
+    selection = BestRound()  # filled under best_val (the simulator, torch.distributed's rank 0); else empty
     if peer is not None:
         lead = peer.rank == 0  # rank 0 evaluates and logs
         result = run_dfl_rank(model, silos[own], splits.test if lead else None, fed, train,
@@ -216,7 +216,9 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                               data_key=splits.train.content_key(),
                               state_dir=rank_states_dir(state_path) if state_path is not None else None,
                               label=state_path.name.removesuffix(STATE_SUFFIX) if state_path is not None else "model",
-                              resume=resume, on_start=joined, stragglers=stragglers)
+                              resume=resume, on_start=joined, stragglers=stragglers,
+                              validation=validation if lead else None, validation_features=val_features,
+                              selection=selection)
         global_model = result.global_model
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}

@@ -27,17 +27,16 @@ from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
 from ltfed.devices import configure_cpu_heap, resolve_device
-from ltfed.errors import CheckpointError, ConfigError
+from ltfed.errors import CheckpointError
 from ltfed.federated.algorithms import StackedState, consensus_distance, fedavg, unstack_state
 from ltfed.federated.config import FederationConfig
 from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.engines import ENGINES, resolve_engine
-from ltfed.federated.rounds import BestRound, Mixing, RoundProtocol
+from ltfed.federated.rounds import BestRound, Mixing, RoundMonitor, RoundProtocol
 from ltfed.federated.silo import federation_steering_statistics, silo_stream
 from ltfed.federated.state import restore_federation_state, save_federation_state
 from ltfed.models.steering import SteeringModel
-from ltfed.train.evaluate import evaluate
-from ltfed.train.loop import TrainConfig, fit_closed_form, validation_scores
+from ltfed.train.loop import TrainConfig, fit_closed_form
 
 
 @dataclass
@@ -103,13 +102,9 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
         engine.load_stacked({k: v.to(device) for k, v in silo_states.stacked.items()})
         template.load_state_dict(fedavg(engine.stacked_state()))
     global_model = copy.deepcopy(template)
-    selecting = fed.monitor.model_selection
-    if selecting == "best_drive" and drive_score is None:
-        raise ConfigError("federation.monitor.model_selection = best_drive: this run has no world to drive the "
-                          "validation episodes in (the embedded world, split by whole episodes, has one)")
-    best = None
-    if validation is not None and selecting in ("best_val", "best_drive"):
-        best = selection if selection is not None else BestRound()
+    monitor = RoundMonitor(fed, train, validation=validation, validation_features=validation_features, test=test,
+                           test_features=test_features, drive_score=drive_score, selection=selection, log=log)
+    best = monitor.best
     start_round = 0
     if resume:
         if state_path is None or not Path(state_path).is_file():
@@ -124,26 +119,11 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
         stacked = protocol.combine(engine.stacked_state(), plan, previous=global_model.state_dict())
         engine.load_stacked(stacked)
         global_model.load_state_dict(fedavg(stacked))
-        entry = protocol.entry(plan, losses, started, silo_train_loss=[float(v) for v in losses],
-                               consensus_distance=consensus_distance(stacked))
-        if plan.evaluates:
-            if validation is not None:
-                entry.update(validation_scores(global_model, validation, train, features=validation_features))
-                if selecting == "best_drive":
-                    entry["val_drive_interventions_per_km"] = float(drive_score(global_model))
-                if best is not None:
-                    best.offer(plan.number, entry["val_score"], global_model,
-                               entry.get("val_drive_interventions_per_km", 0.0))
-            if test is not None:
-                result = evaluate(global_model, test, features=test_features)
-                entry.update(test_rmse=result.rmse, test_mae=result.mae)
-        if log:
-            log(entry)
+        monitor.observe(plan, protocol.entry(plan, losses, started, silo_train_loss=[float(v) for v in losses],
+                                             consensus_distance=consensus_distance(stacked)), global_model)
         if state_path is not None and protocol.saves_state(plan.number):
             save_federation_state(Path(state_path), completed_rounds=plan.number, engine=engine, rng=protocol.rng,
                                   streams=streams, fed=fed, best=best)
     if silo_states is not None:
         silo_states.stacked = {k: v.detach().clone() for k, v in engine.stacked_state().items()}
-    if best is not None and best.state is not None:
-        global_model.load_state_dict(best.state)
-    return global_model.eval()
+    return monitor.finish(global_model)

@@ -276,11 +276,12 @@ class Topology:
         return self._paths.hops
 
     def search(self, source: int, targets: object = None, *, settle: int = 0,
-               until: Callable[[int], bool] | None = None) -> dict[int, tuple[float, int, float]]:
+               until: Callable[[int], bool] | None = None,
+               limit: int | None = None) -> dict[int, tuple[float, int, float]]:
         """Dijkstra from `source` on (distance, hops), the same search as `shortest_paths()`'s row
         `source`, stopped once every node of `targets` (a collection of indices; None: no targets) is
-        settled and at least `settle` nodes are, or as soon as `until(node)` is true of a settled node.
-        With neither targets, settle nor until it settles every node.
+        settled and at least `settle` nodes are, as soon as `until(node)` is true of a settled node, or
+        once `limit` nodes are settled. With neither targets, settle nor until it settles every node.
 
         Returns {node: (distance_km, hops, capacity_bps)} for each settled node in settling order
         (nearest first; the source at (0, 0, inf)); capacity is the smallest link capacity along the
@@ -290,6 +291,7 @@ class Topology:
         wanted = set() if targets is None else set(targets)
         remaining = len(wanted)
         enough = self.n_nodes if targets is None and settle == 0 else settle
+        limit = self.n_nodes if limit is None else limit
         best: dict[int, tuple[float, int]] = {source: (0.0, 0)}
         capacity: dict[int, float] = {source: math.inf}
         done: dict[int, tuple[float, int, float]] = {}
@@ -302,7 +304,7 @@ class Topology:
             done[u] = (d, h, cu)
             if u in wanted:
                 remaining -= 1
-            if (remaining == 0 and len(done) >= enough) or (until is not None and until(u)):
+            if (remaining == 0 and len(done) >= enough) or len(done) >= limit or (until is not None and until(u)):
                 break
             for v, length, cap in neighbours[u]:
                 if v in done:
