@@ -420,6 +420,35 @@ def test_the_apps_in_process_end_with_the_simulators_global_model(world, tmp_pat
     assert all(e["participants"] == 1 and e["silo_rmse"] > 0 and "test_rmse" in e for e in log)
 
 
+def test_the_server_selects_the_best_validation_round_as_the_simulator_does(world, tmp_path, task_identity):
+    """With `val-data` the server scores every round on its validation set and saves the best round's model: the
+    simulator's, given the same validation episodes (the opposite task, so the best round is not the last)."""
+    from ltfed.checkpoint import load_model
+    from ltfed.federated.flower.app import server_main
+    from ltfed.federated.rounds import BestRound
+
+    sources, cache = world
+    held_out = brightness_world(1, seed=7)[0]
+    val_source = write_folder(replace(held_out, steering_rad=-held_out.steering_rad), tmp_path / "val")
+    run = flower_run(cache, rounds=4)
+    grid, run_config = in_process_run(run, sources, tmp_path / "out", keys=vehicle_keys(SILOS),
+                                      overrides={"val-data": val_source})
+    server_main(grid, server_context(run_config))
+    model, _, extra = load_model(tmp_path / "out" / run.model.name)
+
+    silos = [read_source(s, run.data.reader, run.data.cache_dir)[0] for s in sources]
+    validation = read_source(val_source, run.data.reader, run.data.cache_dir)[0]
+    torch.manual_seed(run.train.seed)
+    selection = BestRound()
+    expected = run_federation(build(run.model), silos, None, run.federation,
+                              silo_train_config(run.train, run.federation, len(silos)), progress=False,
+                              validation=validation, selection=selection)
+    assert extra["flower"]["selected_round"] == selection.round < 4
+    assert_same_state(model.state_dict(), expected.state_dict(), rtol=1e-6, atol=1e-7)
+    log = [json.loads(line) for line in (tmp_path / "out" / "metrics.jsonl").read_text().splitlines()]
+    assert all("val_score" in e for e in log)
+
+
 def test_a_packed_model_is_one_array_per_dtype_and_unpacks_to_the_same_state(model_factory):
     from ltfed.federated.flower import pack_state, unpack_state
 

@@ -1,7 +1,7 @@
 """`ltfed flower ...`: the files a Flower deployment needs, written without the internet.
 
     ltfed flower app DIR --config run.json --silos N --results RESULTS --node-keys KEYS
-                     [--test-data KIND:PATH] [--set k=v]
+                     [--test-data KIND:PATH] [--val-data KIND:PATH] [--set k=v]
         the Flower app folder for `flwr run DIR <connection>`: pyproject.toml (run config baked in,
         with the fingerprints of KEYS/node<i>.pub: the server admits only those SuperNodes, each as
         silo i; `--insecure-no-node-auth` instead admits any SuperNode that reaches the SuperLink)
@@ -49,7 +49,8 @@ def cmd_flower(args) -> int:
                               "SuperNode that reaches the SuperLink join as a vehicle")
         keys = read_node_keys(Path(args.node_keys), args.silos) if args.node_keys else None
         path = write_app(Path(args.dir), to_dict(run), out=Path(args.results), silos=args.silos,
-                         test_data=args.test_data or "", wait_s=args.wait, poll_s=args.poll, node_keys=keys,
+                         test_data=args.test_data or "", val_data=args.val_data or "", wait_s=args.wait,
+                         poll_s=args.poll, node_keys=keys,
                          insecure_no_node_auth=args.insecure_no_node_auth, drop_silent=args.drop_silent)
         if keys is None:
             print("ltfed flower app: warning: --insecure-no-node-auth: any SuperNode that reaches the SuperLink "
@@ -84,6 +85,8 @@ def register(subparsers) -> None:
     app.add_argument("--silos", type=int, required=True, help="SuperNodes (vehicles) to wait for")
     app.add_argument("--results", required=True, help="the server's output folder (metrics, final checkpoint)")
     app.add_argument("--test-data", help="KIND:PATH of the server's held-out set")
+    app.add_argument("--val-data", help="KIND:PATH of the server's validation set: under "
+                                        "federation.monitor.model_selection = best_val the best round's model is kept")
     app.add_argument("--wait", type=float, default=300.0, help="seconds to wait for nodes and each round")
     app.add_argument("--poll", type=float, default=GRID_POLL_S,
                      help=f"seconds between the server's pulls of the replies (default {GRID_POLL_S}; "

@@ -12,7 +12,8 @@ protocol's (`ltfed.federated.rounds`), as in the simulator's SFL:
   steps; `RoundProtocol.combine` aggregates the replies (`fedavg_round`, optional data-size
   weights: `federation.weight_by_data`). Non-participating silos also train (their optimiser and
   batch stream advance), as in the simulator; they only have no influence on the aggregate. It
-  evaluates the global model on a held-out set it holds (`test-data` in the run config), writes
+  evaluates the global model on a held-out set it holds (`test-data` in the run config), selects the best
+  round by a validation set it holds (`val-data`, `federation.monitor.model_selection = best_val`), writes
   `metrics.jsonl`, and saves the final model as ltfed's checkpoint (`<out>/<model>.safetensors` +
   `.json`).
 - a client (`app.client_app`) trains silo `silo` (node config `data=KIND:PATH silo=ID`) with

@@ -7,6 +7,9 @@ config (`[tool.flwr.app.config]` of the app folder that `write_app` generates, o
     run        ltfed's RunConfig as JSON (model, train, federation, data.reader: the same on every node)
     out        the server's output folder (metrics.jsonl, the final checkpoint <model>.safetensors/.json)
     test-data  KIND:PATH of the server's held-out set ("" for none)
+    val-data   KIND:PATH of the server's validation set ("" for none): under
+               `federation.monitor.model_selection = best_val` the server keeps the global model of the
+               evaluated round with the lowest validation score (`RoundMonitor`, as the simulator) and saves it
     silos      how many SuperNodes to wait for before the first round
     wait-s     how long to wait for them, and for each round's replies (seconds)
     poll-s     the pause between the server's pulls of the replies (and of the connected nodes);
@@ -73,7 +76,7 @@ from ltfed.federated.flower import (GRID_POLL_S, changed_keys, check_packed, che
                                     stream_state_from_config, unpack_state)
 from ltfed.federated.config import FederationConfig
 from ltfed.federated.engines import LoopEngine
-from ltfed.federated.rounds import RoundProtocol, initial_model
+from ltfed.federated.rounds import BestRound, RoundMonitor, RoundProtocol, initial_model
 from ltfed.federated.silo import BatchStream, silo_stream, silo_train_config, statistics_from_moments, steering_moments
 from ltfed.federated.state import read_state_file, resumable_view
 from ltfed.io import append_jsonl, atomic_path, read_jsonl, write_json, write_text
@@ -483,21 +486,28 @@ def _silo_summary(records: list[dict]) -> list[dict]:
 
 
 def save_server_state(path: Path, *, completed_rounds: int, rounds: int, global_state: dict[str, torch.Tensor],
-                      rng: np.random.Generator, token: str, config: dict, silos: list[dict]) -> None:
+                      rng: np.random.Generator, token: str, config: dict, silos: list[dict],
+                      best: BestRound | None = None) -> None:
     """The server's resumable state in ONE safetensors file, atomically: the global model (`global/<name>`),
-    and as JSON metadata the rounds done (of `rounds`), the round protocol's rng state, the run's token
-    (the vehicles' state folder), the config (`_config_view`) and every silo's data summary."""
+    the selected round's (`best/<name>`, where one is selected), and as JSON metadata the rounds done (of
+    `rounds`), the round protocol's rng state, the run's token (the vehicles' state folder), the config
+    (`_config_view`), every silo's data summary and the selected round."""
     tensors = {f"global/{k}": v.detach().contiguous() for k, v in global_state.items()}
+    selected = best is not None and best.state is not None
+    if selected:
+        tensors.update({f"best/{k}": v.detach().contiguous() for k, v in best.state.items()})
     meta = {"version": STATE_VERSION, "kind": "flower-server", "completed_rounds": completed_rounds,
-            "rounds": rounds, "rng": rng.bit_generator.state, "token": token, "config": config, "silos": silos}
+            "rounds": rounds, "rng": rng.bit_generator.state, "token": token, "config": config, "silos": silos,
+            "best": {"round": best.round, "val_rmse": best.val_rmse} if selected else None}
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata={"ltfed": json.dumps(meta)})
 
 
 def read_server_state(path: Path) -> tuple[dict, dict[str, torch.Tensor]]:
-    """(metadata, global state) of a `save_server_state` file; CheckpointError naming it if unreadable."""
+    """(metadata, tensors: `global/<name>` and, where a round was selected, `best/<name>`) of a `save_server_state`
+    file; CheckpointError naming it if unreadable."""
     meta, saved = read_state_file(path, "server state")
-    tensors = {k.removeprefix("global/"): v for k, v in saved.items()}
+    tensors = {k: v for k, v in saved.items() if k.startswith(("global/", "best/"))}
     if meta.get("version") != STATE_VERSION or meta.get("kind") != "flower-server":
         raise CheckpointError(f"flower: {path}: not a Flower server state of version {STATE_VERSION}")
     return meta, tensors
@@ -538,10 +548,13 @@ def _fit_closed_form(grid: Grid, nodes: list[int], template: SteeringModel, mean
 
 
 def _resume(saved: tuple[dict, dict[str, torch.Tensor]], path: Path, config: dict, silos: list[dict],
-            protocol: RoundProtocol, like: dict[str, torch.Tensor]) -> tuple[int, str, dict[str, torch.Tensor]]:
+            protocol: RoundProtocol, like: dict[str, torch.Tensor],
+            best: BestRound | None) -> tuple[int, str, dict[str, torch.Tensor]]:
     """(rounds done, the run's token, the global model) of a saved server state, its rng loaded into
-    `protocol`; CheckpointError naming what changed (config keys, a silo's data, the model)."""
-    meta, tensors = saved
+    `protocol` and its selected round into `best`; CheckpointError naming what changed (config keys, a silo's
+    data, the model)."""
+    meta, stored = saved
+    tensors = {k.removeprefix("global/"): v for k, v in stored.items() if k.startswith("global/")}
     changed = changed_keys(meta["config"], config, _config_view(FlowerRun()))  # a key added since: its default
     if changed:
         raise CheckpointError(f"flower: {path}: saved with a different config (changed: {changed})")
@@ -552,6 +565,9 @@ def _resume(saved: tuple[dict, dict[str, torch.Tensor]], path: Path, config: dic
             raise CheckpointError(f"flower: {path}: silo {i}'s data differ from the saved run's ({was} -> {now}): "
                                   "the vehicles must hold the data they trained on")
     protocol.rng.bit_generator.state = meta["rng"]
+    if best is not None and meta.get("best"):
+        best.round, best.val_rmse = int(meta["best"]["round"]), float(meta["best"]["val_rmse"])
+        best.state = {k.removeprefix("best/"): v.clone() for k, v in stored.items() if k.startswith("best/")}
     return int(meta["completed_rounds"]), str(meta["token"]), {k: tensors[k].clone() for k in like}
 
 
@@ -587,6 +603,13 @@ def server_main(grid: Grid, context: Context) -> None:
     if test_source:
         test, _ = read_source(test_source, run.data.reader, run.data.cache_dir)
     test_features = _features(template, test, run.data.cache_dir) if test is not None else None
+    validation = None
+    val_source = str(context.run_config.get("val-data") or "")
+    if val_source:
+        validation, _ = read_source(val_source, run.data.reader, run.data.cache_dir)
+    val_features = _features(template, validation, run.data.cache_dir) if validation is not None else None
+    monitor = RoundMonitor(fed, train, validation=validation, validation_features=val_features, test=test,
+                           test_features=test_features)
     protocol = RoundProtocol(fed, train, n, weights=weights)
     global_state = {k: v.detach().clone() for k, v in template.state_dict().items()}
     config_view, silos = _config_view(run), _silo_summary(records)
@@ -595,7 +618,8 @@ def server_main(grid: Grid, context: Context) -> None:
     if saved is None:
         metrics_path.unlink(missing_ok=True)
     else:
-        start, token, global_state = _resume(saved, state_path, config_view, silos, protocol, global_state)
+        start, token, global_state = _resume(saved, state_path, config_view, silos, protocol, global_state,
+                                             monitor.best)
         kept = [e for e in read_jsonl(metrics_path) if e.get("round", 0) <= start] if metrics_path.is_file() else []
         write_text(metrics_path, "".join(json.dumps(e) + "\n" for e in kept))  # a line past the state goes
         print(f"ltfed flower: resuming after round {start} of {fed.rounds} from {state_path}", flush=True)
@@ -631,20 +655,21 @@ def server_main(grid: Grid, context: Context) -> None:
         if plan.evaluates:
             if metrics:
                 entry["silo_rmse"] = pooled_rmse([m["sse"] for m in metrics], [m["count"] for m in metrics])
-            if test is not None:
-                template.load_state_dict(global_state)
-                result = evaluate(template, test, features=test_features)
-                entry.update(test_rmse=result.rmse, test_mae=result.mae)
+            template.load_state_dict(global_state)
+        monitor.observe(plan, entry, template)  # validation and test scores, the selection
         entry["seconds"] = time.perf_counter() - started
         append_jsonl(metrics_path, entry)
         if checkpoint:
             save_server_state(state_path, completed_rounds=plan.number, rounds=fed.rounds, global_state=global_state,
-                              rng=protocol.rng, token=token, config=config_view, silos=silos)
+                              rng=protocol.rng, token=token, config=config_view, silos=silos, best=monitor.best)
         print(f"ltfed flower round {round_index + 1}/{fed.rounds}: " + json.dumps(entry), flush=True)
     template.load_state_dict(global_state)
-    extra = {"flower": {"rounds": fed.rounds, "silos": n, "model_bytes": model_bytes, "resumed_after": start},
+    monitor.finish(template)
+    selected = monitor.best.round if monitor.best is not None and monitor.best.state is not None else fed.rounds
+    extra = {"flower": {"rounds": fed.rounds, "silos": n, "model_bytes": model_bytes, "resumed_after": start,
+                        "selected_round": selected},
              "federation": to_dict(fed), "train": to_dict(train)}
     save_model(template.eval(), run.model, out / run.model.name, extra=extra)
     write_json(out / "flower_result.json", {"status": "completed", "rounds": fed.rounds, "silos": n,
-                                            "resumed_after": start,
+                                            "resumed_after": start, "selected_round": selected,
                                             "bytes_per_client_per_round": 2 * model_bytes})

@@ -56,7 +56,7 @@ def read_node_keys(folder: Path, silos: int) -> list[str]:
     return keys
 
 
-def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data: str = "",
+def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data: str = "", val_data: str = "",
               wait_s: float = 300.0, poll_s: float = GRID_POLL_S, pack: bool = True,
               node_keys: list[str] | None = None, insecure_no_node_auth: bool = False,
               drop_silent: bool = False) -> Path:
@@ -84,7 +84,8 @@ def write_app(folder: Path, run_json: dict, *, out: Path, silos: int, test_data:
         "server_app = _app.server_app  # plain assignments: `flwr run` finds them by reading this file\n"
         "client_app = _app.client_app\n")
     config = {"run": json.dumps(run_json, sort_keys=True), "out": str(Path(out).resolve()),
-              "test-data": test_data, "silos": int(silos), "wait-s": float(wait_s), "poll-s": float(poll_s),
+              "test-data": test_data, "val-data": val_data, "silos": int(silos), "wait-s": float(wait_s),
+              "poll-s": float(poll_s),
               "pack": bool(pack), "node-keys": ",".join(node_keys or []),
               "insecure-no-node-auth": bool(insecure_no_node_auth), "resume": False,
               "drop-silent": bool(drop_silent)}
