@@ -44,6 +44,7 @@ from __future__ import annotations
 import heapq
 import inspect
 import math
+import mmap
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -73,6 +74,15 @@ LOOKUP_SETTLES = 1000  # the ring's 2-opt looks a long arc's new partners up amo
 
 # --- consensus matrices ---------------------------------------------------------------------
 
+def _sparse_zeros(n: int) -> np.ndarray:
+    """(n, n) float zeros in anonymous memory the kernel hands out page by page on first write (numpy's
+    own buffers of this size ask for huge pages, so writing one entry per row zeroes the whole matrix):
+    a consensus matrix with a few entries per row at 10,000 silos touches megabytes, not 800 MB."""
+    if n <= DENSE_UP_TO:
+        return np.zeros((n, n))
+    return np.frombuffer(mmap.mmap(-1, n * n * 8), dtype=np.float64).reshape(n, n)
+
+
 def metropolis_hastings(n: int, edges: list[Edge]) -> np.ndarray:
     """A (n, n): 1 / (1 + max(d_i, d_j)) on each undirected edge, the diagonal fills rows to 1 (above
     `DENSE_UP_TO` silos from the edges' weights rather than dense row sums: equal up to rounding)."""
@@ -81,7 +91,7 @@ def metropolis_hastings(n: int, edges: list[Edge]) -> np.ndarray:
         degree = np.bincount(ends.ravel(), minlength=n)
         i, j = np.unique(np.sort(ends, axis=1), axis=0).T  # an edge listed twice is one entry, as below
         weight = 1.0 / (1 + np.maximum(degree[i], degree[j]))
-        matrix = np.zeros((n, n))
+        matrix = _sparse_zeros(n)
         matrix[i, j] = matrix[j, i] = weight
         matrix[np.arange(n), np.arange(n)] = 1.0 - np.bincount(i, weight, n) - np.bincount(j, weight, n)
         return matrix
@@ -100,7 +110,9 @@ def ring_matrix(tour: list[int]) -> np.ndarray:
     """A (n, n) for the directed ring tour[0] -> tour[1] -> ... -> tour[0]: each silo averages its
     own model and its predecessor's, A = (Adj + I) / 2 (doubly stochastic: one in-arc, one out-arc)."""
     n = len(tour)
-    matrix = np.eye(n)
+    matrix = np.eye(n) if n <= DENSE_UP_TO else _sparse_zeros(n)
+    if n > DENSE_UP_TO:
+        matrix[np.arange(n), np.arange(n)] = 1.0
     if n > 1:
         for k, node in enumerate(tour):
             predecessor = tour[k - 1]
@@ -345,8 +357,8 @@ class Overlay:
 
     def spectral_gap(self) -> float:
         """1 - |second eigenvalue| of A (of E[A_t] for MATCHA; see info['rho'] for its mean-square
-        per-round rate). Above `DENSE_UP_TO` silos without the dense eigenvalues (`sparse_second_
-        eigenvalue_modulus`)."""
+        per-round rate). Above `DENSE_UP_TO` silos without the dense eigenvalues
+        (`sparse_second_eigenvalue_modulus`)."""
         if self.n_nodes <= DENSE_UP_TO:
             return 1.0 - second_eigenvalue_modulus(self.A)
         return 1.0 - sparse_second_eigenvalue_modulus(self)
@@ -424,7 +436,9 @@ def mbst(topology: Topology, config: CycleTimeConfig | None = None, *,
          max_degree: int | None = None) -> Overlay:
     """Marfoq's delta-MBST: for each degree bound delta = 2..n-1, a bottleneck spanning tree of
     the pair delays with degrees <= delta; keep the tree of least cycle time (by Karp, with the
-    access-link sharing that high degrees cost). `max_degree` fixes delta instead."""
+    access-link sharing that high degrees cost). `max_degree` fixes delta instead. Above `DENSE_UP_TO`
+    silos the trees come from the candidate pairs (`sparse_bounded_tree`) and a tree's cycle time is its
+    slowest two-cycle (a bidirected tree has no other cycles)."""
     config = _config(config)
     n = topology.n_nodes
     if n <= 2:
@@ -467,7 +481,8 @@ def matcha(topology: Topology, config: CycleTimeConfig | None = None, *, budget:
     p_k = C_b (Wang et al. optimise p_k for algebraic connectivity; uniform meets the same budget).
     alpha minimises rho = ||E[W^T W] - J||_2 (`matcha_alpha`). base: "underlay" (the topology's
     links) or "complete" (the connectivity graph). A_t may have negative diagonal entries; it is
-    symmetric with rows summing to 1, which is what consensus needs.
+    symmetric with rows summing to 1, which is what consensus needs. Above `DENSE_UP_TO` silos alpha and
+    rho come in closed form from the base Laplacian's extreme eigenvalues (`_sparse_matcha`).
     """
     del config  # MATCHA's design does not depend on delays
     if not 0 < budget <= 1:
@@ -476,7 +491,7 @@ def matcha(topology: Topology, config: CycleTimeConfig | None = None, *, budget:
     if base == "underlay":
         edges = sorted({(min(l.u, l.v), max(l.u, l.v)) for l in topology.links})
     elif base == "complete":
-        _refuse_complete("matcha over the complete base", n)
+        _refuse_complete("matcha over the complete base", n, "use base='underlay' (the topology's links)")
         edges = [(i, j) for i in range(n) for j in range(i + 1, n)]
     else:
         raise ConfigError(f"matcha: base must be 'underlay' or 'complete', got {base!r}")
@@ -495,18 +510,18 @@ def matcha(topology: Topology, config: CycleTimeConfig | None = None, *, budget:
 def complete(topology: Topology, config: CycleTimeConfig | None = None) -> Overlay:
     """Every silo talks to every other; A = J (exact averaging each round). Up to `COMPLETE_UP_TO` silos."""
     n = topology.n_nodes
-    _refuse_complete("complete", n)
+    _refuse_complete("complete", n, f"use the star for exact averaging (the same A = J over {n - 1} links)")
     edges = tuple((i, j) for i in range(n) for j in range(i + 1, n))
     return Overlay("complete", n, edges, np.full((n, n), 1.0 / n))
 
 
 # --- at scale: candidate pairs and lazy delays ------------------------------------------------
 
-def _refuse_complete(what: str, n: int) -> None:
+def _refuse_complete(what: str, n: int, instead: str) -> None:
+    """One line naming the limit (see `COMPLETE_UP_TO`) and what to use instead."""
     if n > COMPLETE_UP_TO:
-        raise ConfigError(f"{what}: {n} silos would need {n * (n - 1) // 2:,} links, every pair's shortest path "
-                          f"and a dense {n}x{n} A; it is built up to {COMPLETE_UP_TO} silos (COMPLETE_UP_TO): "
-                          f"use the star for exact averaging (the same A = J over {n - 1} links)")
+        raise ConfigError(f"{what}: {n} silos would need {n * (n - 1) // 2:,} links and every pair's shortest "
+                          f"path; it is built up to {COMPLETE_UP_TO} silos (COMPLETE_UP_TO): {instead}")
 
 
 def _bandwidth_bps(paths: ShortestPaths, config: CycleTimeConfig) -> np.ndarray:
@@ -540,8 +555,9 @@ def _arc_delays_of(paths: ShortestPaths, config: CycleTimeConfig, out_degree: np
 
 def _found_paths(topology: Topology, config: CycleTimeConfig, src: list[int], dst: list[int],
                  dist: list[float], hops: list[int]) -> tuple[np.ndarray, np.ndarray, ShortestPaths]:
-    """Searched pairs as (a, b, paths) with a < b; the bottleneck is searched again only where the
-    delays need it (core_capacity_bps None) and link capacities differ."""
+    """Searched pairs as (a, b, paths) with a < b. The bottleneck is the links' one capacity when they
+    share it, searched again (both directions) where the delays need it (core_capacity_bps None) and the
+    capacities differ, and left at inf where the delays do not use it."""
     s, t = np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64)
     a, b = np.minimum(s, t), np.maximum(s, t)
     uniform = topology.uniform_capacity_bps
@@ -748,8 +764,7 @@ def sparse_tour(topology: Topology, config: CycleTimeConfig,
         delays = dict(zip(reached, pair_delays_of(paths, config).tolist()))
         return [delays.get(t) for t in targets]
 
-    tour = _two_opt(path, known, set(known) - set(path_edges) - {(first, last)} | set(zip(a.tolist(), b.tolist())),
-                    delays_from)
+    tour = _two_opt(path, known, set(zip(a.tolist(), b.tolist())), delays_from)
     start = tour.index(0)
     return tour[start:] + tour[:start]
 
@@ -1031,7 +1046,7 @@ def _sparse_matcha(n: int, edges: list[Edge], budget: float) -> tuple[float, flo
     # f(mu_2) falls until 1 / (p mu_2 + 2 (1 - p)); f(mu_max) exceeds it beyond the two curves' crossing
     alpha = min(1.0, 1 / (p * mu2 + 2 * (1 - p)), 2 / (p * (mu2 + top) + 2 * (1 - p)))
     rho = max(0.0, f(alpha, mu2), f(alpha, top))
-    expected = np.zeros((n, n))
+    expected = _sparse_zeros(n)
     expected[i, j] = expected[j, i] = alpha * p
     degree = np.bincount(np.concatenate([i, j]), minlength=n)
     expected[np.arange(n), np.arange(n)] = 1 - alpha * p * degree

@@ -3,7 +3,9 @@
 A `Topology` is an undirected graph of named nodes (optionally at (lat, lon)), each link with a
 length `distance_km` and a capacity `capacity_bps`. Silos reach each other along shortest paths
 by distance; `shortest_paths()` gives those distances and the hop counts of the paths, which the
-cycle-time model (`cycle_time.py`) turns into latency and bandwidth.
+cycle-time model (`cycle_time.py`) turns into latency and bandwidth. It computes every pair (n
+Dijkstras, three (n, n) matrices); at internet scale `paths_between(src, dst)` gives the same
+numbers for the pairs asked only, and `search` one Dijkstra stopped early (`benchmarks/topology_scale.py`).
 
 Builders: `gaia()` (11 AWS regions), `nws()` (22 AWS North America sites) — full meshes over
 great-circle distances with 1 Gbit/s links —, `from_gml(path)` (Topology Zoo / Rocketfuel GML
