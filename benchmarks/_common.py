@@ -69,7 +69,7 @@ def parser(description: str) -> argparse.ArgumentParser:
                    help=f"model.fusion.lag_embedding (default: the library's, {LTTDConfig().lag_embedding}: each "
                         "history frame projected once per run; before_activation: in every slot)")
     p.add_argument("--cpu-heap", choices=CPU_HEAPS, default="retain",
-                   help="train.cpu_heap for this process (default retain, as `ltfed train` runs; system: glibc's "
+                   help="runtime.cpu_heap for this process (default retain, as `ltfed train` runs; system: glibc's "
                         "defaults, the path before)")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     return p

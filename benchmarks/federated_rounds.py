@@ -17,7 +17,7 @@ oversubscribed.
 
 `--compare-before` also times both engines on the code path before this project's round speed-ups, kept as
 flags, in a child process (the heap setting is process-wide): glibc's default heap (`--cpu-heap system`, not
-`train.cpu_heap = retain`), the stacked optimisers updating each whole tensor at once (`--optimizer-blocks
+`runtime.cpu_heap = retain`), the stacked optimisers updating each whole tensor at once (`--optimizer-blocks
 none`, not cache-sized blocks of silos), each history frame projected in every slot (`--lag-embedding
 before_activation`, where the default is after_activation) and the gossip as one matmul per entry (`--mix
 matmul`, where a run sums a sparse A neighbour by neighbour), and prints how much faster each engine's round is
@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (count_flops, fraction_text, machine_load, measure_peaks, peak_fraction, print_load,  # noqa: E402
                      print_peaks, print_table, random_feature_silos, run_child, write_json)
 
-from ltfed.devices import COMPILE_MODES, CPU_HEAPS, configure_cpu_heap  # noqa: E402
+from ltfed.devices import COMPILE_MODES, CPU_HEAPS, RuntimeConfig, configure_cpu_heap  # noqa: E402
 from ltfed.federated.algorithms import MIX_METHODS, mix, mix_method  # noqa: E402
 from ltfed.federated.engines import ENGINES  # noqa: E402
 from ltfed.federated.silo import BatchStream, federation_steering_statistics  # noqa: E402
@@ -63,7 +63,7 @@ def ring_matrix(n: int) -> torch.Tensor:
 
 def make_engine(name: str, n: int, args: argparse.Namespace):
     """Engine `name` on `n` silos of random cached features, on `args.device` (the template moved there: the
-    engines train where it lives, `train.device`)."""
+    engines train where it lives, `runtime.device`)."""
     torch.manual_seed(0)
     config = ModelConfig(name="lttd", history_len=HISTORY,
                          backbone=BackboneConfig(image_height=16, image_width=32, embed_dim=DIM, frozen=True),
@@ -71,12 +71,13 @@ def make_engine(name: str, n: int, args: argparse.Namespace):
                                            lag_embedding=getattr(args, "lag_embedding", LTTDConfig().lag_embedding)))
     template = build(config)
     train = TrainConfig(runs_per_batch=args.runs_per_batch, targets_per_run=8, augment_flip=False,
-                        augment_shift_px=0, compile=getattr(args, "compile", "off"))
+                        augment_shift_px=0)
+    runtime = RuntimeConfig(compile=getattr(args, "compile", "off"))
     recordings, features = random_feature_silos(n, 2 * 40, seed=n, n_tokens=N_TOKENS, dim=DIM)
     template.set_steering_statistics(*federation_steering_statistics(recordings))
     streams = [BatchStream(r, train, HISTORY, np.random.default_rng([0, i]), True, f)
                for i, (r, f) in enumerate(zip(recordings, features))]
-    engine = ENGINES[name](template.to(getattr(args, "device", "cpu")), streams, train)
+    engine = ENGINES[name](template.to(getattr(args, "device", "cpu")), streams, train, runtime)
     if name == "batched" and getattr(args, "optimizer_blocks", "cpu") == "none":  # the path before: whole tensors
         engine.optimizer.block_elements = None
     return engine
@@ -177,7 +178,7 @@ def main() -> None:
     p.add_argument("--no-small-head", dest="small_head", action="store_false",
                    help="skip the small-head rows (h=32, d_z=64)")
     p.add_argument("--cpu-heap", choices=CPU_HEAPS, default="retain",
-                   help="train.cpu_heap for this process (default retain, as a run)")
+                   help="runtime.cpu_heap for this process (default retain, as a run)")
     p.add_argument("--optimizer-blocks", choices=("cpu", "none"), default="cpu",
                    help="the batched engine's optimiser: cache-sized blocks of silos on the CPU (default, as a run) "
                         "or each whole stacked tensor at once (the path before)")
@@ -188,7 +189,7 @@ def main() -> None:
                    help="the gossip's `mix` method (default auto, as a run: neighbour by neighbour for the ring; "
                         "matmul: one A @ θ per entry, the path before)")
     p.add_argument("--compile", choices=COMPILE_MODES, default="off",
-                   help="train.compile for both engines (on: each engine's first round compiles, untimed)")
+                   help="runtime.compile for both engines (on: each engine's first round compiles, untimed)")
     p.add_argument("--compare-before", action="store_true",
                    help="also time both engines on the path before: --cpu-heap system --optimizer-blocks none "
                         "--lag-embedding before_activation --mix matmul (child process)")

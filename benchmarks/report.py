@@ -112,7 +112,7 @@ def federated_rows(name: str, result: dict) -> list[Row]:
     config = result["config"]
     head = f"LTTD head h = {config['hidden_dim']}, d_z = {config['joint_dim']}"
     if config.get("compile") == "on":  # older results have no such key: eager
-        head += ", both engines compiled (train.compile = on)"
+        head += ", both engines compiled (runtime.compile = on)"
     rows = [(name, f"ms per round, {e['silos']} silos, {head}", f"loop engine: {number(e['loop_s'] * 1e3)}",
              f"batched (vmap) engine: {number(e['batched_s'] * 1e3)}", ratio(e["loop_s"] / e["batched_s"]),
              peak(e.get("loop_at_peak"), e.get("batched_at_peak"))) for e in result["engines"]]

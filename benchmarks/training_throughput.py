@@ -16,7 +16,7 @@ representation over every token axis), each history frame projected in every slo
 (`model.fusion.lag_embedding = before_activation`; the default is after_activation) and every batch of frames
 through the backbone at once (`Backbone.chunk_frames` unbounded; in eval mode, e.g. a frozen backbone, it now runs in
 chunks that fit the caches), with glibc's default heap (`--cpu-heap system`; a run, and this script by default,
-retains the heap: `train.cpu_heap = retain`, which spares (b) tens of thousands of page faults a step), and
+retains the heap: `runtime.cpu_heap = retain`, which spares (b) tens of thousands of page faults a step), and
 prints how much faster the defaults are, measured in the same run. The path before runs in a child process
 (the heap setting is process-wide) right after this one's set-ups.
 `--history-len 2,10` measures one model per length;

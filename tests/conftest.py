@@ -113,7 +113,7 @@ def model_factory(tiny_model_config) -> Callable[..., SteeringModel]:
 @pytest.fixture
 def compile_without_codegen(monkeypatch):
     """torch.compile with the "aot_eager" backend for the test: dynamo's capture and AOT autograd's joint graph,
-    what inductor is handed, run by torch's own kernels. What the train.compile tests check is how compiling
+    what inductor is handed, run by torch's own kernels. What the runtime.compile tests check is how compiling
     composes with vmap, autograd and the steps; inductor's C++ code generation costs about a minute per model on
     a fresh machine and is exercised by tests/test_devices.py on a small function."""
     import functools

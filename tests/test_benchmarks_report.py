@@ -77,10 +77,10 @@ def test_every_benchmark_gives_rows_whose_ratio_is_the_baseline_over_ltfed():
     assert federated[3][4] == "4.00×" and federated[3][5] == report.NOT_FLOP_BOUND
     # now: `mix` against the matmul (the path before), and against the loop
     assert federated[4][4] == "4.00× (loop / mix 16.00×)" and "`mix` (neighbours): 12.5" in federated[4][3]
-    assert "compiled" not in federated[0][1]  # a result without train.compile ran eagerly
+    assert "compiled" not in federated[0][1]  # a result without runtime.compile ran eagerly
     compiled = report.rows_of(suite(c=ok("federated_rounds.py", {**FEDERATED, "config": {
         **FEDERATED["config"], "compile": "on"}})))
-    assert all("both engines compiled (train.compile = on)" in row[1] for row in compiled[:4])
+    assert all("both engines compiled (runtime.compile = on)" in row[1] for row in compiled[:4])
     # deploy: the fastest runtime other than eager sets the ratio; a bf16 fraction says so; eager (again) is
     # the machine's drift, not a runtime
     (deploy,) = by_name["d"]

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from ltfed.config import apply_overrides, differences, from_dict, load_config, to_dict
+from ltfed.devices import RuntimeConfig
 from ltfed.errors import ConfigError
 from ltfed.runs import RunConfig
 from ltfed.train.loop import TrainConfig
@@ -210,6 +211,39 @@ def test_a_key_moved_into_a_section_is_refused_with_its_new_place():
         load_config(RunConfig, overrides=["federation.timeout_s=5"])
     with pytest.raises(ConfigError, match=r"federation.transport is now federation.transport.kind"):
         load_config(RunConfig, overrides=["federation.transport=distributed"])
+
+
+def test_the_runtime_keys_left_the_train_section_and_name_their_new_place():
+    with pytest.raises(ConfigError, match=r"^train.device is now runtime.device$"):
+        load_config(RunConfig, overrides=["train.device=cpu"])
+    with pytest.raises(ConfigError, match=r"^train.cpu_heap is now runtime.cpu_heap$"):
+        load_config(RunConfig, overrides=["train.cpu_heap=system", "train.lr=0.01"])
+    run = load_config(RunConfig, overrides=["runtime.device=cpu", "runtime.precision=bf16", "runtime.compile=on"])
+    assert (run.runtime.device, run.runtime.precision, run.runtime.compile) == ("cpu", "bf16", "on")
+
+
+def test_a_run_directory_written_with_the_runtime_in_train_is_read_with_it_in_runtime(tmp_path):
+    from ltfed.runs import read_run_config
+
+    old = to_dict(RunConfig())
+    del old["runtime"]
+    old["train"].update(device="cpu", precision="bf16", compile="on", cpu_heap="system")
+    (tmp_path / "config.json").write_text(json.dumps(old))
+
+    run = read_run_config(tmp_path)
+
+    assert run.runtime == RuntimeConfig(device="cpu", precision="bf16", compile="on", cpu_heap="system")
+    assert run.train == RunConfig().train
+
+
+def test_a_resume_may_change_the_whole_runtime_and_nothing_of_the_recipe():
+    from ltfed.runs import resume_changes
+
+    stored = RunConfig()
+    moved = load_config(RunConfig, overrides=["runtime.device=cpu", "runtime.precision=bf16", "runtime.compile=on",
+                                              "runtime.cpu_heap=system", "federation.rounds=9"])
+    assert resume_changes(stored, moved) == []
+    assert resume_changes(stored, load_config(RunConfig, overrides=["train.lr=0.01"])) == ["train.lr: 0.001 -> 0.01"]
 
 
 def test_a_run_directory_written_before_the_sections_is_read_with_its_keys_moved(tmp_path):

@@ -1,4 +1,4 @@
-"""`train.device`: auto, cpu, cuda, cuda:N; CUDA where there is none is one line, before anything is written."""
+"""`runtime.device`: auto, cpu, cuda, cuda:N; CUDA where there is none is one line, before anything is written."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import torch
 from tiny import TINY_MODEL, TINY_WORLD, run_cli
 
 from ltfed.data.windows import RunBatch
-from ltfed.devices import check_device_name, model_device, resolve_device, to_device
+from ltfed.devices import RuntimeConfig, check_device_name, model_device, resolve_device, to_device
 from ltfed.errors import ConfigError
 from ltfed.federated.config import FederationConfig
 from ltfed.runs import RunConfig
@@ -25,14 +25,14 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA de
 
 @pytest.mark.parametrize("name", ["auto", "cpu", "cuda", "cuda:0", "cuda:3"])
 def test_device_names_are_auto_cpu_cuda_and_cuda_n(name):
-    check_device_name("train.device", name)
-    assert TrainConfig(device=name).device == name
+    check_device_name("runtime.device", name)
+    assert RuntimeConfig(device=name).device == name
 
 
 @pytest.mark.parametrize("name", ["gpu", "cuda:", "cuda:x", "CPU", "", "mps"])
 def test_other_names_are_refused_naming_the_field(name):
-    with pytest.raises(ConfigError, match="train.device: .* is not a device; use auto, cpu, cuda or cuda:N"):
-        TrainConfig(device=name)
+    with pytest.raises(ConfigError, match="runtime.device: .* is not a device; use auto, cpu, cuda or cuda:N"):
+        RuntimeConfig(device=name)
 
 
 def test_auto_and_cpu_resolve_to_a_device_torch_has():
@@ -42,24 +42,24 @@ def test_auto_and_cpu_resolve_to_a_device_torch_has():
 
 @NO_CUDA
 def test_cuda_without_a_gpu_is_one_clear_error():
-    with pytest.raises(ConfigError, match="train.device = cuda: torch .* sees no CUDA device here"):
+    with pytest.raises(ConfigError, match="runtime.device = cuda: torch .* sees no CUDA device here"):
         resolve_device("cuda")
 
 
 @NO_CUDA
 def test_ltfed_train_on_cuda_without_a_gpu_exits_2_in_one_line_and_writes_nothing(tmp_path, capsys):
-    code, _ = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "train.device=cuda", "--out", str(tmp_path),
+    code, _ = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "runtime.device=cuda", "--out", str(tmp_path),
                       "--name", "gpu", "--models", "lttd", "--no-progress")
     err = capsys.readouterr().err.strip()
-    assert code == 2 and len(err.splitlines()) == 1 and "train.device = cuda" in err
+    assert code == 2 and len(err.splitlines()) == 1 and "runtime.device = cuda" in err
     assert not (tmp_path / "gpu").exists()
 
 
 def test_federated_scenarios_take_a_cuda_device_like_centralised_runs():
-    """The federated engines and transports honour train.device (tests/federated/test_federated_devices.py);
+    """The federated engines and transports honour runtime.device (tests/federated/test_federated_devices.py);
     whether the device exists is checked where it is used, before any work."""
     for scenario in ("cll", "sfl", "dfl"):
-        assert RunConfig(train=TrainConfig(device="cuda"), federation=FederationConfig(scenario=scenario))
+        assert RunConfig(runtime=RuntimeConfig(device="cuda"), federation=FederationConfig(scenario=scenario))
 
 
 def test_on_the_cpu_a_batch_and_a_tensor_stay_where_they_are():
@@ -76,7 +76,7 @@ def test_on_the_cpu_a_batch_and_a_tensor_stay_where_they_are():
 def test_a_tiny_run_trains_and_evaluates_on_cuda_and_its_checkpoint_loads_on_the_cpu(tmp_path):
     from ltfed.checkpoint import load_model
 
-    code, out = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "train.device=cuda", "--set", "train.epochs=1",
+    code, out = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "runtime.device=cuda", "--set", "train.epochs=1",
                         "--set", f"data.cache_dir={tmp_path}/cache", "--out", str(tmp_path), "--name", "gpu",
                         "--models", "lttd", "--no-progress")
     assert code == 0, out
@@ -90,8 +90,8 @@ def test_precisions_are_fp32_bf16_and_auto_and_auto_picks_bf16_only_where_it_is_
     cpu = torch.device("cpu")
     assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
     assert resolve_precision("auto", cpu) == ("bf16" if has_fast_bf16(cpu) else "fp32")
-    with pytest.raises(ConfigError, match="train.precision"):
-        TrainConfig(precision="fp16")
+    with pytest.raises(ConfigError, match="runtime.precision"):
+        RuntimeConfig(precision="fp16")
 
 
 def test_bf16_training_runs_its_products_in_bfloat16_and_keeps_an_fp32_loss_and_fp32_weights(tmp_path):
@@ -107,7 +107,7 @@ def test_bf16_training_runs_its_products_in_bfloat16_and_keeps_an_fp32_loss_and_
     torch.manual_seed(0)
     model = build(config)
     model.set_steering_statistics(0.0, 0.1)
-    train = TrainConfig(epochs=1, runs_per_batch=4, targets_per_run=8, precision="bf16", device="cpu")
+    train = TrainConfig(epochs=1, runs_per_batch=4, targets_per_run=8)
     batch = next(iter(sample_batches(world, tile_runs(world, targets_per_run=8), train, 3,
                                      np.random.default_rng(0), with_images=True)))
     frames = batch.images[:, 0]
@@ -116,7 +116,8 @@ def test_bf16_training_runs_its_products_in_bfloat16_and_keeps_an_fp32_loss_and_
         reduced = model.encode(frames)[0].float()
         assert masked_mse(model, batch).dtype == torch.float32
     assert not torch.equal(full, reduced) and torch.allclose(full, reduced, atol=0.05)  # products in bfloat16
-    result = train_model(model, world, None, train, progress=False)
+    result = train_model(model, world, None, train, progress=False,
+                         runtime=RuntimeConfig(precision="bf16", device="cpu"))
     assert all(p.dtype == torch.float32 for p in model.parameters())
     assert torch.isfinite(torch.tensor(result.history[-1]["train_loss"]))
 
@@ -137,10 +138,10 @@ print(retained, sum(faults[1:]))
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
-                    reason="train.cpu_heap acts on glibc's malloc only")
+                    reason="runtime.cpu_heap acts on glibc's malloc only")
 def test_a_retained_cpu_heap_reuses_freed_large_blocks_instead_of_faulting_in_fresh_pages():
     """glibc unmaps each freed block above 32 MiB and maps fresh zero pages for the next (a page fault per 4
-    KiB, every step); with train.cpu_heap = retain later steps reuse the freed memory (not all of it: an
+    KiB, every step); with runtime.cpu_heap = retain later steps reuse the freed memory (not all of it: an
     aligned block does not always fit the hole a freed one left)."""
     counts = {}
     for mode in ("system", "retain"):
@@ -156,23 +157,23 @@ def test_a_retained_cpu_heap_reuses_freed_large_blocks_instead_of_faulting_in_fr
 def test_cpu_heap_is_retain_or_system():
     from ltfed.devices import configure_cpu_heap
 
-    assert TrainConfig().cpu_heap == "retain"
-    with pytest.raises(ConfigError, match="train.cpu_heap"):
-        TrainConfig(cpu_heap="jemalloc")
-    with pytest.raises(ConfigError, match="train.cpu_heap"):
+    assert RuntimeConfig().cpu_heap == "retain"
+    with pytest.raises(ConfigError, match="runtime.cpu_heap"):
+        RuntimeConfig(cpu_heap="jemalloc")
+    with pytest.raises(ConfigError, match="runtime.cpu_heap"):
         configure_cpu_heap("never")
     assert configure_cpu_heap("system") in (False, True)  # "system" changes nothing: the earlier state stays
 
 
-# ----------------------------------------------------------------------------- train.compile
+# ----------------------------------------------------------------------------- runtime.compile
 
 
 def test_compile_is_off_or_on_and_off_leaves_the_step_as_it_is():
     from ltfed.devices import compiled
 
-    assert TrainConfig().compile == "off"
-    with pytest.raises(ConfigError, match="train.compile"):
-        TrainConfig(compile="yes")
+    assert RuntimeConfig().compile == "off"
+    with pytest.raises(ConfigError, match="runtime.compile"):
+        RuntimeConfig(compile="yes")
     step = lambda x: x + 1  # noqa: E731
     assert compiled(step, "off", "cpu", "the step") is step
 
@@ -196,7 +197,7 @@ with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     assert compiled(step, "on", "cpu", "the step") is step
     assert compiled(step, "on", "cpu", "the other step") is step  # probed once: the same answer
-print("|".join(str(w.message) for w in caught if str(w.message).startswith("train.compile")))
+print("|".join(str(w.message) for w in caught if str(w.message).startswith("runtime.compile")))
 """
 
 
@@ -205,6 +206,6 @@ def test_without_a_working_compiler_compile_on_warns_and_runs_the_step_eagerly()
     out = subprocess.run([sys.executable, "-c", NO_COMPILER], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     first, second = out.stdout.strip().split("|")
-    assert first.startswith("train.compile: torch.compile does not work here (InvalidCxxCompiler: No working "
+    assert first.startswith("runtime.compile: torch.compile does not work here (InvalidCxxCompiler: No working "
                             "C++ compiler found") and first.endswith("the step runs eagerly")
     assert second.endswith("the other step runs eagerly")

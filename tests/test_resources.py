@@ -75,7 +75,7 @@ def test_a_machine_with_fewer_gpus_than_its_ranks_is_refused_before_anything_is_
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
     for key, value in {"RANK": "0", "WORLD_SIZE": "11", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29500"}.items():
         monkeypatch.setenv(key, value)  # a torchrun rank of Gaia's 11
-    distributed = ("federation.scenario=dfl", "federation.transport.kind=distributed", "train.device=cuda")
-    with pytest.raises(ConfigError, match="train.device"):
+    distributed = ("federation.scenario=dfl", "federation.transport.kind=distributed", "runtime.device=cuda")
+    with pytest.raises(ConfigError, match="runtime.device"):
         check_fits(run_config(*distributed))  # rank 0 has its GPU; its sibling has none: both stop here
-    check_fits(run_config(*distributed[:2], "train.device=auto"))  # auto: every rank of the machine on the CPU
+    check_fits(run_config(*distributed[:2], "runtime.device=auto"))  # auto: every rank of the machine on the CPU

@@ -106,7 +106,7 @@ def test_a_resume_that_changes_the_training_is_refused_naming_the_key_and_writes
 
 
 def test_a_resume_may_change_how_the_process_allocates_memory(run_dir):
-    assert run_cli("train", "--resume", str(run_dir), "--no-progress", "--set", "train.cpu_heap=system")[0] == 0
+    assert run_cli("train", "--resume", str(run_dir), "--no-progress", "--set", "runtime.cpu_heap=system")[0] == 0
 
 
 def test_resume_continues_the_folder_it_is_given_wherever_it_is_called_from(run_dir, tmp_path, monkeypatch):

@@ -75,8 +75,8 @@ def from_dict(cls: type[C], values: dict[str, Any], prefix: str = "") -> C:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(values) - set(fields))
-    moved = [k for k in sorted(getattr(cls, "MOVED_KEYS", {})) if k in values and not isinstance(values[k], dict)]
-    if moved:  # a key a class renamed (old name -> "section.key"; the old name may now be a section)
+    moved = [k for k in sorted(getattr(cls, "MOVED_KEYS", {})) if _holds_leaf(values, k)]
+    if moved:  # a key a class renamed (old dotted name -> new dotted name; the old name may now be a section)
         where = f"{prefix}." if prefix else ""
         raise ConfigError(f"{where}{moved[0]} is now {where}{cls.MOVED_KEYS[moved[0]]}")
     if unknown:
@@ -97,20 +97,23 @@ def upgrade_stored(cls: type, values: dict[str, Any]) -> dict[str, Any]:
     """`values` of a config an earlier ltfed wrote (a run's config.json, a checkpoint's model table; a dict
     for dataclass `cls`, nested) in today's terms, so that it still loads and still means what it meant:
 
-    - every key a class lists in `MOVED_KEYS` (old name -> "section.key") moved to its new place;
+    - every key a class lists in `MOVED_KEYS` (old dotted name -> new dotted name, both from that class down:
+      `{"runtime.device": "runtime.device"}`) moved to its new place;
     - every key a class lists in `STORED_DEFAULTS` (name -> value) that is missing given that value: the
       default it had when the config was written, where today's default differs. ltfed writes every key of
       every section, so a stored config lacks a key only if it predates the key.
 
     User configs (TOML, --set) do not go through this: a new config takes today's defaults."""
-    out = dict(values)
+    out = json.loads(json.dumps(values))  # a deep copy: moves edit nested sections
     hints = typing.get_type_hints(cls)
     moves = getattr(cls, "MOVED_KEYS", {})
     # an old key that became its own section's name first, so its value is moved before the section fills
     for old, new in sorted(moves.items(), key=lambda item: item[0] != item[1].split(".", 1)[0]):
-        if old in out and not isinstance(out[old], dict):
-            value, (section, key) = out.pop(old), new.split(".", 1)
-            out[section] = {**(out[section] if isinstance(out.get(section), dict) else {}), key: value}
+        if _holds_leaf(out, old):
+            *old_path, old_key = old.split(".")
+            value = _section(out, old_path).pop(old_key)
+            *new_path, new_key = new.split(".")
+            _section(out, new_path, create=True)[new_key] = value
     for key, value in getattr(cls, "STORED_DEFAULTS", {}).items():
         out.setdefault(key, value)
     fields = {f.name for f in dataclasses.fields(cls)}
@@ -122,6 +125,26 @@ def upgrade_stored(cls: type, values: dict[str, Any]) -> dict[str, Any]:
         elif name not in out and _has_stored_defaults(hint):
             out[name] = upgrade_stored(hint, {})  # a whole section missing: it too predates today's defaults
     return out
+
+
+def _section(values: dict[str, Any], path: list[str], create: bool = False) -> dict[str, Any]:
+    """The nested dict at `path` of `values` (created on the way where `create`; a non-dict on it is replaced)."""
+    node = values
+    for part in path:
+        if create and not isinstance(node.get(part), dict):
+            node[part] = {}
+        node = node[part]
+    return node
+
+
+def _holds_leaf(values: dict[str, Any], dotted: str) -> bool:
+    """Whether `values` has a non-section value at the dotted key."""
+    node: Any = values
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return not isinstance(node, dict)
 
 
 def _has_stored_defaults(cls: type) -> bool:

@@ -1,18 +1,20 @@
-"""Where tensors run, and in which precision: `train.device = "auto" | "cpu" | "cuda" | "cuda:N"`,
-`train.precision = "fp32" | "bf16" | "auto"`, and whether the training step is compiled: `train.compile`.
+"""Where tensors run, and in which precision: the `runtime` section of a run (`RuntimeConfig`):
+`runtime.device = "auto" | "cpu" | "cuda" | "cuda:N"`, `runtime.precision = "fp32" | "bf16" | "auto"`, whether
+the training step is compiled (`runtime.compile`) and how the process keeps its heap (`runtime.cpu_heap`). None
+of them changes what is learned beyond rounding, so a resumed run may change any of them.
 
 `auto` is the first CUDA device when torch sees one, else the CPU. Asking for CUDA where there is none
 is one clear error. Frames and labels are built on the CPU and copied to the device from pinned memory
 with non-blocking copies (`to_device`); results come back to the CPU for numpy.
 
 Where each path runs: centralised training (CLL), evaluation and the frozen backbone's feature encoding
-on `resolve_device(train.device)`; so do the simulator's engines (the silos' stacked parameters, their
+on `resolve_device(runtime.device)`; so do the simulator's engines (the silos' stacked parameters, their
 optimiser state, the mixing and aggregation, the global model), and a Flower vehicle's local steps. A
 torch.distributed rank trains on `rank_device`: cuda:LOCAL_RANK, one GPU per local rank. What is shared
 or saved (checkpoints, federation and vehicle states, Flower messages) is copied to the CPU first, so
 it loads anywhere; the consensus matrices stay float64 on the CPU and are cast where they are applied.
 
-The CPU heap (`train.cpu_heap = "retain" | "system"`, `configure_cpu_heap`): glibc's malloc hands every block
+The CPU heap (`runtime.cpu_heap = "retain" | "system"`, `configure_cpu_heap`): glibc's malloc hands every block
 above its mmap threshold (at most 32 MiB) back to the OS when it is freed and maps fresh, zero-filled pages for
 the next. Training allocates and frees such blocks every step (the batched engine's stacked gradients and
 activations: about 1 GB a step over 79 silos), and the page faults cost 45 % of a round there (docs/benchmarks.md
@@ -22,7 +24,7 @@ instead of shrinking between steps. It is set once per process, on Linux with gl
 another allocator such as a preloaded jemalloc, it changes nothing), and "system" leaves glibc's defaults (it
 does not undo an earlier "retain" in the same process).
 
-Compiled training steps (`train.compile = "off" | "on"`, `compiled`): "on" runs the step's forward pass and loss
+Compiled training steps (`runtime.compile = "off" | "on"`, `compiled`): "on" runs the step's forward pass and loss
 through `torch.compile` (inductor: generated C++ on the CPU, Triton on CUDA), so its element-wise work (masks,
 softmax, activations, normalisation) is fused into few kernels. It compiles at the first step (30-100 s on
 2 CPU cores) and again where shapes change. Whether a compiler works is probed once per process and device type
@@ -30,7 +32,7 @@ with a one-line function: where it does not (no C++ compiler on the CPU), one wa
 eagerly. Compiled sums are ordered differently: a compiled run agrees with an eager one closely, not bit for bit.
 
 Determinism: on the CPU a seed gives bit-identical runs on every path (the tests rely on it: the same
-parameters whether `train.device` is cpu or auto on a machine without a GPU, and after a kill and
+parameters whether `runtime.device` is cpu or auto on a machine without a GPU, and after a kill and
 resume). On CUDA the same seed gives the same data, split, initialisation, batches, silo draws and
 availability (all from numpy and CPU generators), but dropout draws from the CUDA generator (so a CUDA
 run's dropout masks are not the CPU run's), and some kernels (cuDNN convolutions, atomic adds, vmap's
@@ -49,6 +51,7 @@ import os
 import platform
 import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, TypeVar
 
@@ -65,6 +68,38 @@ PRECISIONS = (*TORCH_PRECISIONS, "auto")
 COMPILE_MODES = ("off", "on")
 
 
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Where and how a run computes, never what it learns (the recipe is `train`): every scenario trains,
+    evaluates and encodes features by it. A resumed run may change any key: numbers agree to rounding."""
+
+    # auto (CUDA when torch sees one) | cpu | cuda | cuda:N: where every scenario trains, evaluates and encodes
+    # features (a torchrun rank: cuda:LOCAL_RANK, `rank_device`); flip it to train on a GPU, or to keep a GPU free
+    device: str = "auto"
+    # fp32 | bf16 (torch.autocast: matrix products and convolutions in bfloat16, optimiser state and loss in fp32)
+    # | auto (bf16 where the device has fast bf16: `has_fast_bf16`): flip it for speed on a GPU or an AMX CPU
+    precision: str = "fp32"
+    # off | on (`compiled`): each training step's forward pass and loss through torch.compile, in every scenario
+    # (CLL's step, the loop engine's, the batched engine's vmapped per-silo gradients); compiling takes tens of
+    # seconds on a CPU for a modest gain per step, so it pays off only for long runs; where no compiler works,
+    # one warning and eager steps
+    compile: str = "off"
+    # retain | system (`configure_cpu_heap`): "retain" keeps the large blocks training frees every step in the
+    # process heap for reuse instead of glibc unmapping them and faulting fresh pages in; "system" (glibc's
+    # defaults) gives the memory back between steps, for a machine shared with other jobs. Linux/glibc only
+    cpu_heap: str = "retain"
+
+    def __post_init__(self) -> None:
+        check_device_name("runtime.device", self.device)
+        check_choice("runtime.precision", self.precision, PRECISIONS)
+        check_choice("runtime.cpu_heap", self.cpu_heap, CPU_HEAPS)
+        check_choice("runtime.compile", self.compile, COMPILE_MODES)
+
+
+# the runtime's keys were the train section's: a run config's MOVED_KEYS (`ltfed.config.upgrade_stored`)
+MOVED_FROM_TRAIN = {f"train.{key}": f"runtime.{key}" for key in ("device", "precision", "compile", "cpu_heap")}
+
+
 def check_device_name(field: str, value: str) -> None:
     """ConfigError unless `value` is auto, cpu, cuda or cuda:N (whether that device exists is checked
     when it is used: `resolve_device`)."""
@@ -72,7 +107,7 @@ def check_device_name(field: str, value: str) -> None:
         raise ConfigError(f"{field}: {value!r} is not a device; use auto, cpu, cuda or cuda:N")
 
 
-def resolve_device(value: str, field: str = "train.device") -> torch.device:
+def resolve_device(value: str, field: str = "runtime.device") -> torch.device:
     """The torch device `value` names; ConfigError (one line) for CUDA on a machine without it."""
     check_device_name(field, value)
     if value == "auto":
@@ -90,7 +125,7 @@ def resolve_device(value: str, field: str = "train.device") -> torch.device:
     return device
 
 
-def rank_device(value: str, local_rank: int, local_world_size: int, field: str = "train.device") -> torch.device:
+def rank_device(value: str, local_rank: int, local_world_size: int, field: str = "runtime.device") -> torch.device:
     """The device a torch.distributed rank trains on: one GPU per local rank, cuda:LOCAL_RANK.
 
     cpu: the CPU; auto: cuda:LOCAL_RANK when this machine has a GPU for every one of its
@@ -122,7 +157,7 @@ def local_ranks() -> tuple[int, int]:
     return local_rank, int(os.environ.get("LOCAL_WORLD_SIZE", str(local_rank + 1)))
 
 
-def training_device(value: str, distributed: bool, field: str = "train.device") -> torch.device:
+def training_device(value: str, distributed: bool, field: str = "runtime.device") -> torch.device:
     """Where this process trains: `resolve_device(value)`, or as a torch.distributed rank `rank_device` at
     this process's LOCAL_RANK and LOCAL_WORLD_SIZE. ConfigError (one line) for a GPU this machine lacks."""
     return rank_device(value, *local_ranks(), field) if distributed else resolve_device(value, field)
@@ -156,7 +191,7 @@ def has_fast_bf16(device: torch.device) -> bool:
     return "amx_bf16" in flags.split()
 
 
-def resolve_precision(value: str, device: torch.device, field: str = "train.precision") -> str:
+def resolve_precision(value: str, device: torch.device, field: str = "runtime.precision") -> str:
     """fp32 or bf16: `value`, with auto picking bf16 where the device has fast bf16 (`has_fast_bf16`)."""
     if value not in PRECISIONS:
         raise ConfigError(f"{field}: {value!r} is not a precision; use one of {list(PRECISIONS)}")
@@ -180,8 +215,8 @@ RETAINED_BLOCK_BYTES = 1 << 30
 _heap_retained = False
 
 
-def configure_cpu_heap(mode: str, field: str = "train.cpu_heap") -> bool:
-    """Apply `train.cpu_heap` to this process (module docstring): "retain" raises glibc's mmap and trim
+def configure_cpu_heap(mode: str, field: str = "runtime.cpu_heap") -> bool:
+    """Apply `runtime.cpu_heap` to this process (module docstring): "retain" raises glibc's mmap and trim
     thresholds to `RETAINED_BLOCK_BYTES`, so the large blocks training frees every step are reused rather than
     unmapped and faulted in again; "system" changes nothing. True when this call (or an earlier one) retained
     the heap; False for "system" and where glibc's mallopt is not there (not Linux/glibc)."""
@@ -207,7 +242,7 @@ def configure_cpu_heap(mode: str, field: str = "train.cpu_heap") -> bool:
 StepFn = TypeVar("StepFn", bound=Callable)
 
 
-def compiled(fn: StepFn, mode: str, device: torch.device | str, what: str, field: str = "train.compile") -> StepFn:
+def compiled(fn: StepFn, mode: str, device: torch.device | str, what: str, field: str = "runtime.compile") -> StepFn:
     """`fn` through `torch.compile` when `mode` is "on" and a compiler works on `device` (`compiler_works`), else
     `fn` itself (module docstring); `what` names the step in the warning when the compiler does not work."""
     check_choice(field, mode, COMPILE_MODES)

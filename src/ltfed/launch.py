@@ -59,7 +59,7 @@ def run_worker(run: RunConfig, *, resume: bool = False) -> None:
             continue
         train_federated(model, model_run.federation, model_run.train, splits, cache_dir=model_run.data.cache_dir,
                         progress=False, state_path=federation_state_path(run_dir, name), resume=resume,
-                        on_start=keep_config)
+                        on_start=keep_config, runtime=model_run.runtime)
 
 
 def rank_config_path(run_dir: Path) -> Path:

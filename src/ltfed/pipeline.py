@@ -161,7 +161,7 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
         drive_score = validation_drive_score(run, splits)
         try:  # behaviour cloning and DAgger's retrainings alike: a divergence keeps its last finite epoch
             result = train_model(model, splits.train, splits.val, run.train, progress=progress, log=log, label=label,
-                                 drive_score=drive_score)
+                                 drive_score=drive_score, runtime=run.runtime)
             extra.update(best_epoch=result.best_epoch, epochs_run=len(result.history))
             if model.fitted_in_closed_form:
                 # least squares needs only the silos' summed X^T X and X^T y: the same fit in every scenario
@@ -171,7 +171,7 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
 
                 def retrain(m, recording, validation, config):
                     train_model(m, recording, validation, config, progress=progress, log=log, label=f"{label} DAgger",
-                                warm=True, drive_score=drive_score)
+                                warm=True, drive_score=drive_score, runtime=run.runtime)
 
                 behaviour_cloned(model)
                 extra.update(dagger(model, splits.train, splits.val, run.data.world, run.train, retrain=retrain,
@@ -203,7 +203,7 @@ def train_and_evaluate(run: RunConfig, splits: Splits, run_dir: Path, *, label: 
                                                on_start=keep_rounds_until,
                                                world=run.data.world if run.train.dagger.iterations > 0 else None,
                                                drive_score=validation_drive_score(run, splits),
-                                               before_dagger=behaviour_cloned)
+                                               before_dagger=behaviour_cloned, runtime=run.runtime)
         except TrainingDiverged as error:  # the federation's last saved state is its last finite checkpoint
             raise TrainingDiverged(f"{error}; {saved_federation_state(state_path, label, distributed)}") from None
         extra.update(federated)

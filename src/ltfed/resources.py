@@ -2,7 +2,7 @@
 
 `check_fits(run)` (from the config alone) and `check_fits(run, splits)` (once the data is read)
 refuse a run that cannot work, with one line naming the config values behind it:
-- a `train.device` this machine does not have (CUDA without a GPU);
+- a `runtime.device` this machine does not have (CUDA without a GPU);
 - more silos than training episodes (every silo needs one whole episode);
 - more memory than the machine has, summing what is certain to be held at once: the embedded
   world's frames (uint8), the model (fp32 weights; trained ones also hold a gradient and Adam's two
@@ -90,7 +90,7 @@ def check_fits(run: RunConfig, splits: Splits | None = None, *, memory_bytes: in
     from ltfed.models import MODELS
 
     # a CUDA device this machine lacks (on torch.distributed: a GPU per local rank): refused before anything else
-    training_device(run.train.device, run.federation.transport.kind == "distributed")
+    training_device(run.runtime.device, run.federation.transport.kind == "distributed")
     memory = physical_memory_bytes() if memory_bytes is None else memory_bytes
     cache = Path(run.data.cache_dir)
     if cache.exists() and not cache.is_dir():

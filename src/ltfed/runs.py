@@ -1,4 +1,4 @@
-"""A run's configuration (`RunConfig`: data, model, train, federation), read back from its folder
+"""A run's configuration (`RunConfig`: data, model, train, federation, drive, runtime), read back from its folder
 (`read_run_config`), what a resume may change of it (`resume_changes`), and the data it trains on
 (`load_splits`, `run_splits`)."""
 
@@ -7,12 +7,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import ClassVar
 
 from ltfed.checks import check_choice
 from ltfed.config import differences, from_dict, to_dict, upgrade_stored
 from ltfed.data.drives import DriveTestConfig
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig, Splits, load_recording, split_episodes, windowed_splits
+from ltfed.devices import MOVED_FROM_TRAIN, RuntimeConfig
 from ltfed.errors import CheckpointError, ConfigError
 from ltfed.federated.config import FederationConfig
 from ltfed.models import MODELS, ModelConfig
@@ -29,15 +31,20 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     federation: FederationConfig = field(default_factory=FederationConfig)
     drive: DriveTestConfig = field(default_factory=DriveTestConfig)
+    # where and how it computes (device, precision, compile, CPU heap), never what it learns
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    # keys that moved: a stored config is read in today's terms (`upgrade_stored`), a user's is told the new name
+    MOVED_KEYS: ClassVar[dict[str, str]] = MOVED_FROM_TRAIN
 
     def __post_init__(self) -> None:
         check_run_name(self.name)
         for name in self.models:  # every name before anything is trained or written
             check_choice("models", name, sorted(MODELS))
         distributed = self.federation.scenario != "cll" and self.federation.transport.kind == "distributed"
-        if distributed and self.train.device.startswith("cuda:"):  # one config for all ranks: no fixed GPU
-            raise ConfigError(f"train.device = {self.train.device}: on torch.distributed each rank trains on its own "
-                              f"GPU, cuda:LOCAL_RANK; set train.device = cuda (or auto)")
+        if distributed and self.runtime.device.startswith("cuda:"):  # one config for all ranks: no fixed GPU
+            raise ConfigError(f"runtime.device = {self.runtime.device}: on torch.distributed each rank trains on its "
+                              f"own GPU, cuda:LOCAL_RANK; set runtime.device = cuda (or auto)")
         if self.train.recovery.shift_px > 0 and self.model.backbone.frozen:
             raise ConfigError("train.recovery.shift_px needs the frames at training time: a frozen backbone "
                               "(model.backbone.frozen = true) trains on cached features, which cannot be shifted")
@@ -86,13 +93,13 @@ def read_run_config(run_dir: str | Path, file_name: str = "config.json") -> RunC
         raise CheckpointError(f"{path}: {error}") from None
 
 
-# What a resumed run may change: where it is written, which models it trains, on which device (and with which
-# CPU heap: it changes no number; compiled or not: numbers agree to rounding, as across devices), how long
-# and how it federates (rounds, transport), how often it saves, where its cache lives. Everything else would
-# change the training half-way through. The backbone's frame size is derived from the data.
-RESUMABLE_KEYS = ("name", "out_dir", "models", "train.device", "train.cpu_heap", "train.compile", "federation.rounds",
-                  "federation.transport", "federation.monitor.checkpoint_every", "data.cache_dir",
-                  "model.backbone.image_height", "model.backbone.image_width")
+# What a resumed run may change: the whole `runtime` section (where and how it computes: numbers agree to
+# rounding), where it is written, which models it trains, how long and how it federates (rounds, transport),
+# how often it saves, where its cache lives. Everything else would change the training half-way through. The
+# backbone's frame size is derived from the data.
+RESUMABLE_KEYS = ("runtime", "name", "out_dir", "models", "federation.rounds", "federation.transport",
+                  "federation.monitor.checkpoint_every", "data.cache_dir", "model.backbone.image_height",
+                  "model.backbone.image_width")
 
 
 def resume_changes(stored: RunConfig | dict, new: RunConfig) -> list[str]:

@@ -78,7 +78,7 @@ def test_a_run_directory_of_another_config_is_refused_naming_the_field(tmp_path)
 def test_a_finished_cell_is_matched_whatever_device_and_cpu_heap_it_ran_with(tmp_path):
     run = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path)[0]
     elsewhere = plan(TABLE2, budget="tiny", seeds=1, out=tmp_path,
-                     overrides=["train.device=cpu", "train.cpu_heap=system"])[0]
+                     overrides=["runtime.device=cpu", "runtime.cpu_heap=system"])[0]
     run.run_dir.mkdir(parents=True)
     record_cell(run, "table2")
     assert finished_summary(CellRun(elsewhere.cell, elsewhere.seed, elsewhere.run)) is None  # matched, unfinished

@@ -414,7 +414,7 @@ def test_an_update_in_blocks_of_silos_equals_one_over_all_silos(stacked_cls, tor
 
 @pytest.mark.parametrize("momentum", [0.0, 0.5])
 def test_rmsprops_whole_tensor_kernel_steps_as_its_blocked_update(momentum, compile_without_codegen):
-    """train.compile's fused update (`use_kernel`: `rmsprop_update` over whole tensors, here compiled with torch's
+    """runtime.compile's fused update (`use_kernel`: `rmsprop_update` over whole tensors, here compiled with torch's
     own kernels) gives the blocked eager update's parameters and state, with per-silo learning rates and idle
     silos, to rounding (lr * (g / avg) where the eager update divides in addcdiv_)."""
     start = {k: v.float() for k, v in random_stacked(n_silos=5).items()}

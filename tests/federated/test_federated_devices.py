@@ -1,4 +1,4 @@
-"""`train.device` on every federated path: the simulator's two engines, the algorithms, the resumable
+"""`runtime.device` on every federated path: the simulator's two engines, the algorithms, the resumable
 state, torch.distributed's per-rank device and Flower's vehicles. On the CPU: explicit cpu is bit for bit
 the default, CUDA where there is none is one line before any work, and every tensor stays on the model's
 device (the algorithms are checked on the `meta` device, which no CPU default can hide). With a GPU: a
@@ -19,7 +19,7 @@ from tiny import TINY_MODEL, TINY_WORLD, run_cli
 
 from ltfed.data.features import encode_recording
 from ltfed.data.windows import RunBatch
-from ltfed.devices import rank_device
+from ltfed.devices import RuntimeConfig, rank_device
 from ltfed.errors import ConfigError
 from ltfed.federated import algorithms as alg
 from ltfed.federated.config import FederationConfig, MonitorConfig, TransportConfig
@@ -65,7 +65,7 @@ def test_train_device_cpu_gives_bit_identical_results_to_the_default(engine, sce
                            monitor=MonitorConfig(eval_every=1))
     train = dataclasses.replace(TRAIN, optimizer=optimizer)
     default_model, default_log = federate(template, silos, features, fed, train)
-    cpu_model, cpu_log = federate(template, silos, features, fed, dataclasses.replace(train, device="cpu"))
+    cpu_model, cpu_log = federate(template, silos, features, fed, train, runtime=RuntimeConfig(device="cpu"))
     for name, value in final_parameters(default_model).items():
         assert torch.equal(final_parameters(cpu_model)[name], value), name
     def lines(log: list[dict]) -> list[str]:  # as metrics.jsonl holds them (NaN for a silo that did not train)
@@ -82,7 +82,7 @@ def test_train_precision_bf16_runs_the_silos_forward_passes_in_bfloat16_close_to
     template, silos, features = engine_inputs(engine)
     fed = FederationConfig(scenario="dfl", rounds=2, local_steps=2, engine=engine, monitor=MonitorConfig(eval_every=1))
     fp32_model, fp32_log = federate(template, silos, features, fed, TRAIN)
-    bf16_model, bf16_log = federate(template, silos, features, fed, dataclasses.replace(TRAIN, precision="bf16"))
+    bf16_model, bf16_log = federate(template, silos, features, fed, TRAIN, runtime=RuntimeConfig(precision="bf16"))
     fp32, bf16 = final_parameters(fp32_model), final_parameters(bf16_model)
     assert any(not torch.equal(bf16[k], v) for k, v in fp32.items())  # autocast took effect (also under vmap)
     start = final_parameters(template)
@@ -100,12 +100,12 @@ def test_train_precision_bf16_runs_the_silos_forward_passes_in_bfloat16_close_to
 @pytest.mark.parametrize("scenario", ["sfl", "dfl"])
 def test_ltfed_train_federated_on_cuda_without_a_gpu_exits_2_in_one_line_and_writes_nothing(tmp_path, capsys,
                                                                                            scenario):
-    code, _ = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "train.device=cuda", "--set",
+    code, _ = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "runtime.device=cuda", "--set",
                       f"federation.scenario={scenario}", "--set", "federation.topology=synthetic:3",
                       "--out", str(tmp_path), "--name", "gpu", "--models", "lttd", "--no-progress")
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1, err
-    assert "train.device = cuda" in err and "sees no CUDA device" in err and "Traceback" not in err
+    assert "runtime.device = cuda" in err and "sees no CUDA device" in err and "Traceback" not in err
     assert not (tmp_path / "gpu").exists()
 
 
@@ -114,8 +114,8 @@ def test_the_simulator_refuses_cuda_without_a_gpu_before_any_work(tmp_path):
     template, silos, _ = engine_inputs("loop")
     before = final_parameters(template)
     fed = FederationConfig(scenario="dfl", rounds=2, monitor=MonitorConfig(checkpoint_every=1))
-    with pytest.raises(ConfigError, match="train.device = cuda:1: torch .* sees no CUDA device here"):
-        run_federation(template, silos, None, fed, dataclasses.replace(TRAIN, device="cuda:1"),
+    with pytest.raises(ConfigError, match="runtime.device = cuda:1: torch .* sees no CUDA device here"):
+        run_federation(template, silos, None, fed, TRAIN, runtime=RuntimeConfig(device="cuda:1"),
                        mixing=Mixing(matrix=RING), progress=False, state_path=tmp_path / "state.safetensors")
     assert not (tmp_path / "state.safetensors").exists()
     assert all(torch.equal(v, before[k]) for k, v in template.state_dict().items())  # not even the statistics
@@ -123,12 +123,12 @@ def test_the_simulator_refuses_cuda_without_a_gpu_before_any_work(tmp_path):
 
 def test_federated_runs_accept_cuda_and_distributed_runs_refuse_a_fixed_gpu():
     for scenario in ("sfl", "dfl"):  # the device is checked where it is used (`resolve_device`)
-        RunConfig(train=TrainConfig(device="cuda"), federation=FederationConfig(scenario=scenario))
+        RunConfig(runtime=RuntimeConfig(device="cuda"), federation=FederationConfig(scenario=scenario))
     distributed = FederationConfig(scenario="dfl", transport=TransportConfig(kind="distributed"))
-    RunConfig(train=TrainConfig(device="cuda"), federation=distributed)
-    with pytest.raises(ConfigError, match="train.device = cuda:1: on torch.distributed each rank trains on its own "
+    RunConfig(runtime=RuntimeConfig(device="cuda"), federation=distributed)
+    with pytest.raises(ConfigError, match="runtime.device = cuda:1: on torch.distributed each rank trains on its own "
                                           "GPU, cuda:LOCAL_RANK"):
-        RunConfig(train=TrainConfig(device="cuda:1"), federation=distributed)
+        RunConfig(runtime=RuntimeConfig(device="cuda:1"), federation=distributed)
 
 
 # --------------------------------------------------------------------------- torch.distributed: a GPU per local rank
@@ -139,7 +139,7 @@ def test_a_rank_trains_on_the_gpu_of_its_local_rank(monkeypatch):
     assert rank_device("cpu", 0, 2) == cpu
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert rank_device("auto", 1, 2) == cpu
-    with pytest.raises(ConfigError, match="train.device = cuda: torch .* sees no CUDA device here"):
+    with pytest.raises(ConfigError, match="runtime.device = cuda: torch .* sees no CUDA device here"):
         rank_device("cuda", 0, 1)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
@@ -152,7 +152,7 @@ def test_a_rank_trains_on_the_gpu_of_its_local_rank(monkeypatch):
         rank_device("cuda", 0, 4)  # a rank with a GPU stops with its siblings, not after a timeout
     with pytest.raises(ConfigError, match=r"LOCAL_RANK 2 of this machine's 3 ranks have no GPU"):
         rank_device("cuda", 1, 3)
-    with pytest.raises(ConfigError, match="cuda:LOCAL_RANK; set train.device = cuda"):
+    with pytest.raises(ConfigError, match="cuda:LOCAL_RANK; set runtime.device = cuda"):
         rank_device("cuda:0", 0, 1)
 
 
@@ -168,7 +168,7 @@ def test_a_rank_whose_local_rank_has_no_gpu_is_refused_before_it_joins(monkeypat
     template, silos, _ = engine_inputs("loop")
     fed = FederationConfig(scenario="dfl", rounds=1, transport=TransportConfig(kind="distributed"))
     with pytest.raises(ConfigError, match="LOCAL_RANK = 1 has no GPU of its own"):
-        run_dfl_rank(template, silos[0], None, fed, dataclasses.replace(TRAIN, device="cuda"),
+        run_dfl_rank(template, silos[0], None, fed, TRAIN, runtime=RuntimeConfig(device="cuda"),
                      mixing=Mixing(matrix=RING), progress=False)
 
 
@@ -195,7 +195,7 @@ def test_every_batch_is_sent_to_the_models_device_by_both_engines(monkeypatch):
         template, silos, features = engine_inputs(engine)
         sent.clear()
         fed = FederationConfig(scenario="dfl", rounds=2, local_steps=2, engine=engine)
-        model = run_federation(copy.deepcopy(template), silos, None, fed, dataclasses.replace(TRAIN, device="cpu"),
+        model = run_federation(copy.deepcopy(template), silos, None, fed, TRAIN, runtime=RuntimeConfig(device="cpu"),
                                mixing=Mixing(matrix=RING), features=features, progress=False)  # no evaluation
         # rounds x local steps x (loop: one batch per silo; batched: tokens, steering, valid and targets stacked)
         assert sent == [torch.device("cpu")] * (2 * 2 * (3 if engine == "loop" else 4)), engine
@@ -288,7 +288,7 @@ def test_the_stacked_optimisers_keep_their_buffers_on_the_parameters_device(opti
 def test_a_federation_state_is_saved_from_cpu_tensors_without_a_cuda_generator(tmp_path):
     template, silos, features = engine_inputs("batched")
     fed = FederationConfig(scenario="dfl", rounds=2, engine="batched", monitor=MonitorConfig(checkpoint_every=1))
-    federate(template, silos, features, fed, dataclasses.replace(TRAIN, device="cpu"),
+    federate(template, silos, features, fed, TRAIN, runtime=RuntimeConfig(device="cpu"),
              state_path=tmp_path / "state.safetensors")
     _, tensors = read_federation_state(tmp_path / "state.safetensors")
     assert "rng/cuda" not in tensors and {v.device.type for v in tensors.values()} == {"cpu"}
@@ -306,11 +306,11 @@ def test_a_vehicle_asked_for_cuda_without_a_gpu_refuses_before_it_reads_its_data
     from ltfed.federated.flower.app import client_train
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    run = RunConfig(model=NO_DROPOUT, train=dataclasses.replace(TRAIN, device="cuda"),
+    run = RunConfig(model=NO_DROPOUT, train=TRAIN, runtime=RuntimeConfig(device="cuda"),
                     federation=FederationConfig(scenario="sfl", rounds=1))
     context = Context(run_id=1, node_id=7, state=RecordDict(), run_config={"run": json.dumps(to_dict(run))},
                       node_config={"data": f"folder:{tmp_path}/missing", "silo": 0})
-    with pytest.raises(ConfigError, match="train.device = cuda: torch .* sees no CUDA device here"):
+    with pytest.raises(ConfigError, match="runtime.device = cuda: torch .* sees no CUDA device here"):
         client_train(None, context)  # the message is not even read: the device comes first
 
 
@@ -326,7 +326,7 @@ def test_flower_vehicles_on_an_explicit_cpu_end_with_the_defaults_model_bit_for_
     states = []
     for device in ("auto", "cpu"):
         run = flower_run(cache)
-        run = dataclasses.replace(run, train=dataclasses.replace(run.train, device=device))
+        run = dataclasses.replace(run, runtime=RuntimeConfig(device=device))
         grid, run_config = in_process_run(run, sources, tmp_path / device)
         server_main(grid, server_context(run_config))
         states.append(load_model(tmp_path / device / run.model.name)[0].state_dict())
@@ -345,9 +345,9 @@ def test_a_two_round_federation_runs_on_cuda_close_to_the_cpu_and_its_state_resu
     template, silos, features = engine_inputs(engine)
     fed = FederationConfig(scenario=scenario, rounds=2, local_steps=2, engine=engine, participation=0.67,
                            monitor=MonitorConfig(checkpoint_every=1, eval_every=1))
-    cuda_model, cuda_log = federate(template, silos, features, fed, dataclasses.replace(TRAIN, device="cuda"),
+    cuda_model, cuda_log = federate(template, silos, features, fed, TRAIN, runtime=RuntimeConfig(device="cuda"),
                                     state_path=tmp_path / "cuda.safetensors")
-    cpu_model, cpu_log = federate(template, silos, features, fed, dataclasses.replace(TRAIN, device="cpu"))
+    cpu_model, cpu_log = federate(template, silos, features, fed, TRAIN, runtime=RuntimeConfig(device="cpu"))
     assert all(p.device.type == "cuda" for p in cuda_model.parameters())
     for name, value in final_parameters(cpu_model).items():  # cuDNN/TF32 reorder sums: close, not bit for bit
         torch.testing.assert_close(final_parameters(cuda_model)[name].cpu(), value, rtol=1e-2, atol=1e-3, msg=name)
@@ -355,7 +355,7 @@ def test_a_two_round_federation_runs_on_cuda_close_to_the_cpu_and_its_state_resu
     _, tensors = read_federation_state(tmp_path / "cuda.safetensors")
     assert "rng/cuda" in tensors and {v.device.type for v in tensors.values()} == {"cpu"}
     resumed_fed = dataclasses.replace(fed, rounds=3)  # the GPU's state goes on on the CPU
-    resumed, _ = federate(template, silos, features, resumed_fed, dataclasses.replace(TRAIN, device="cpu"),
+    resumed, _ = federate(template, silos, features, resumed_fed, TRAIN, runtime=RuntimeConfig(device="cpu"),
                           state_path=tmp_path / "cuda.safetensors", resume=True)
     assert all(p.device.type == "cpu" for p in resumed.parameters())
 
@@ -365,7 +365,7 @@ def test_ltfed_train_dfl_on_cuda_trains_and_its_checkpoint_loads_on_the_cpu(tmp_
     from ltfed.checkpoint import load_model
     from ltfed.devices import model_device
 
-    code, out = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "train.device=cuda", "--set",
+    code, out = run_cli("train", *TINY_WORLD, *TINY_MODEL, "--set", "runtime.device=cuda", "--set",
                         "federation.scenario=dfl", "--set", "federation.topology=synthetic:3", "--set",
                         "federation.rounds=2", "--set", "model.backbone.frozen=true", "--set",
                         f"data.cache_dir={tmp_path}/cache", "--out", str(tmp_path), "--name", "gpu", "--models",

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from ltfed.data.recording import DrivingRecording
+from ltfed.devices import RuntimeConfig
 from ltfed.errors import ConfigError
 from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, MonitorConfig
 from ltfed.federated.cycle_time import Stragglers
@@ -627,7 +628,7 @@ def test_a_state_saved_before_availability_existed_resumes_and_a_changed_availab
 
 
 def test_a_compiled_step_federates_as_the_eager_one(compile_without_codegen):
-    """train.compile = on: the batched engine's vmapped gradients, compiled, give the eager run's parameters, to
+    """runtime.compile = on: the batched engine's vmapped gradients, compiled, give the eager run's parameters, to
     rounding (SGD: no normalisation to amplify it). Captured and differentiated as for inductor, run by torch's
     kernels (`compile_without_codegen`): inductor itself took 45 s here on a fresh machine."""
     from dataclasses import replace
@@ -647,8 +648,8 @@ def test_a_compiled_step_federates_as_the_eager_one(compile_without_codegen):
         counters.clear()
         ring = torch.tensor([[0.5, 0, 0, 0.5], [0.5, 0.5, 0, 0], [0, 0.5, 0.5, 0], [0, 0, 0.5, 0.5]])
         finals[mode] = final_parameters(run_federation(build_copy(template), silos, None, fed,
-                                                       replace(train, compile=mode), mixing=Mixing(matrix=ring),
-                                                       features=features, progress=False))
+                                                       train, mixing=Mixing(matrix=ring), features=features,
+                                                       progress=False, runtime=RuntimeConfig(compile=mode)))
         graphs = counters["stats"]["unique_graphs"]
         assert graphs == 0 if mode == "off" else graphs > 0
     initial = final_parameters(template)
@@ -660,7 +661,6 @@ def test_a_compiled_step_federates_as_the_eager_one(compile_without_codegen):
 def test_the_loop_engine_computes_every_silos_loss_through_one_compiled_step(monkeypatch):
     """One `compiled(masked_mse)` for all silos: torch.compile takes a module's parameters as inputs, so the silos'
     modules share its graphs (checked by hand: 79 silos, one graph) instead of compiling once per silo."""
-    from dataclasses import replace
 
     import ltfed.federated.engines as engines
 
@@ -669,5 +669,5 @@ def test_the_loop_engine_computes_every_silos_loss_through_one_compiled_step(mon
     silos = brightness_world(3)
     run_federation(build(TINY), silos, None, FederationConfig(scenario="sfl", rounds=1, local_steps=1,
                                                                     engine="loop"),
-                   replace(TRAIN, compile="on"), progress=False)
+                   TRAIN, progress=False, runtime=RuntimeConfig(compile="on"))
     assert calls == [(engines.masked_mse, "on")]

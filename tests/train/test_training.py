@@ -14,6 +14,7 @@ from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError
 from ltfed.models.baselines import SteeringAutoregression
 from ltfed.train.evaluate import evaluate, pooled_errors, predict
+from ltfed.devices import RuntimeConfig
 from ltfed.train.loop import OPTIMIZERS, SCHEDULES, TrainConfig, learning_rate_factor, train_model
 
 FAST = dict(runs_per_batch=4, targets_per_run=8, warmup_steps=3)
@@ -568,7 +569,7 @@ def test_rolled_out_runs_train_on_their_own_histories_the_others_on_the_recorded
 
 
 def test_train_compile_sends_the_training_step_through_torch_compile(model_factory, task, monkeypatch):
-    """train.compile reaches the step: the loss every step computes is `ltfed.devices.compiled(masked_mse, ...)`'s
+    """runtime.compile reaches the step: the loss every step computes is `ltfed.devices.compiled(masked_mse, ...)`'s
     (compiling itself is tested on the batched engine, tests/federated/test_simulator.py: it takes a minute)."""
     asked, steps = [], []
 
@@ -577,7 +578,8 @@ def test_train_compile_sends_the_training_step_through_torch_compile(model_facto
         return lambda *args: (steps.append(1), fn(*args))[1]
 
     monkeypatch.setattr(loop, "compiled", fake_compiled)
-    train_model(model_factory("lttd"), task.train, None, TrainConfig(epochs=1, compile="on", **FAST), progress=False)
+    train_model(model_factory("lttd"), task.train, None, TrainConfig(epochs=1, **FAST), progress=False,
+                runtime=RuntimeConfig(compile="on"))
 
     assert asked == [(loop.masked_mse, "on", "the training step")] and len(steps) > 1
 

@@ -130,13 +130,11 @@ def check_feasible(run: RunConfig, cell: Cell) -> None:
 
 
 def _comparable(run: RunConfig) -> dict[str, Any]:
-    """The config a finished run is matched on: everything but where it is written and on which device."""
+    """The config a finished run is matched on: everything but where it is written and where and how it
+    computed (its `runtime`: numbers agree to rounding)."""
     values = to_dict(run)
-    values.pop("name")
-    values.pop("out_dir")
-    values["train"].pop("device")  # where it ran, not what it is (cells written before the key match too)
-    values["train"].pop("cpu_heap")  # how the process allocated memory: no number depends on it
-    values["train"].pop("compile")  # how the step ran (numbers agree to rounding), as the device
+    for key in ("name", "out_dir", "runtime"):
+        values.pop(key)
     return values
 
 

@@ -21,7 +21,7 @@ moving tensors:
 Launch: `torchrun` (or anything that sets RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT), one
 process per silo: the number of processes must equal the topology's node count. Backend gloo
 (CPU); `nccl` when asked for, or with `backend = auto` when this local rank has its own GPU (the
-buffers then travel on that GPU). Training runs where `train.device` says (`ltfed.devices.rank_device`):
+buffers then travel on that GPU). Training runs where `runtime.device` says (`ltfed.devices.rank_device`):
 the CPU, or with cuda (or auto on a machine with a GPU per local rank) this rank's GPU cuda:LOCAL_RANK,
 one GPU per local rank (a LOCAL_RANK without its own GPU is one ConfigError); the buffers exchanged and
 reduced come back to the training device. Every blocking operation is bounded
@@ -80,7 +80,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.devices import configure_cpu_heap, local_ranks, training_device
+from ltfed.devices import RuntimeConfig, configure_cpu_heap, local_ranks, training_device
 from ltfed.errors import CheckpointError, ConfigError, TransportError
 from ltfed.federated.algorithms import FlatSpec, flatten, mask_consensus, mix_one, unflatten
 from ltfed.federated.config import FederationConfig, TransportConfig
@@ -125,7 +125,7 @@ def launched_rank() -> int | None:
 
 def resolve_backend(backend: str, local_rank: int, local_world_size: int = 1) -> str:
     """`auto`: nccl when every rank of this machine has its own GPU (LOCAL_WORLD_SIZE <= the GPU count, as
-    `devices.rank_device` decides for train.device = auto), else gloo: all ranks of a machine alike, never a
+    `devices.rank_device` decides for runtime.device = auto), else gloo: all ranks of a machine alike, never a
     mix of backends in one process group."""
     if backend != "auto":
         return backend
@@ -456,7 +456,8 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
                  log: Callable[[dict], None] | None = None, data_key: str = "", state_dir: Path | None = None,
                  label: str = "model", resume: bool = False, on_start: Callable[[int], None] | None = None,
                  stragglers: Stragglers | None = None, validation: DrivingRecording | None = None,
-                 validation_features: np.ndarray | None = None, selection: BestRound | None = None) -> RankResult:
+                 validation_features: np.ndarray | None = None, selection: BestRound | None = None,
+                 runtime: RuntimeConfig | None = None) -> RankResult:
     """This rank's silo of `run_federation`'s DFL, exchanging with the other ranks each round.
 
     silo: this rank's own recording (rank = silo index); test: where given (rank 0), the global
@@ -477,11 +478,13 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
     round with the lowest validation score (`RoundMonitor`, as the simulator), and keeps the selection in its
     state for a resume. With `federation.transport.drop_silent` a rank not heard within `timeout_s` of rank 0
     is dropped (module docstring); the log entries then count the silos `present`.
-    The silo trains on `rank_device(train.device, LOCAL_RANK, LOCAL_WORLD_SIZE)`, and the returned models
-    live there; the steering statistics and the least-squares fit are computed on the CPU first.
+    The silo trains on `rank_device(runtime.device, LOCAL_RANK, LOCAL_WORLD_SIZE)` (`ltfed.devices.RuntimeConfig`;
+    default: its defaults), and the returned models live there; the steering statistics and the least-squares
+    fit are computed on the CPU first.
     """
-    device = training_device(train.device, distributed=True)
-    configure_cpu_heap(train.cpu_heap)
+    runtime = runtime or RuntimeConfig()
+    device = training_device(runtime.device, distributed=True)
+    configure_cpu_heap(runtime.cpu_heap)
     n = mixing.matrix.shape[0] if mixing.matrix is not None else (
         dist.get_world_size() if dist.is_initialized() else int(os.environ.get("WORLD_SIZE", "0")))
     # checks A's shape; its rng: the same on every rank
@@ -504,7 +507,7 @@ def run_dfl_rank(template: SteeringModel, silo: DrivingRecording, test: DrivingR
         protocol.mixing.matrix.copy_(matrix)
     template.to(device)  # after the statistics and the fit, which ran on the CPU
     streams = [silo_stream(silo, train, template, fed.seed, rank, features)]
-    engine = LoopEngine(template, streams, train)
+    engine = LoopEngine(template, streams, train, runtime)
     global_model = copy.deepcopy(template)
     result = RankResult(silo_state={}, global_model=global_model)
     monitor = RoundMonitor(fed, train, validation=validation, validation_features=validation_features, test=test,

@@ -7,7 +7,7 @@ and element-wise optimisers over the stacked tensors; a test shows both end with
 parameters. Both satisfy `Engine`.
 
 Both run on the device of the template's parameters (`ltfed.devices.model_device`: the caller moves the
-template to `train.device`): the silos' modules or stacked parameters and their optimiser state live
+template to `runtime.device`): the silos' modules or stacked parameters and their optimiser state live
 there, and each step's batches (built on the CPU by the silos' `BatchStream`s) are copied there from
 pinned memory without blocking (`ltfed.devices.to_device`). Losses come back to the CPU once per call.
 """
@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad_and_value, vmap
 
 from ltfed.data.windows import RunBatch
-from ltfed.devices import autocast, compiled, model_device, resolve_precision, to_device
+from ltfed.devices import RuntimeConfig, autocast, compiled, model_device, resolve_precision, to_device
 from ltfed.errors import ConfigError
 from ltfed.federated.algorithms import (StackedAdam, StackedRMSprop, StackedSGD, StackedState, fedprox_penalty,
                                         stack_states, unstack_state)
@@ -58,15 +58,17 @@ class Engine(Protocol):
 class LoopEngine:
     """Reference engine: one module and one torch.optim optimiser per silo, stepped in a Python loop."""
 
-    def __init__(self, template: SteeringModel, streams: list[BatchStream], train: TrainConfig) -> None:
+    def __init__(self, template: SteeringModel, streams: list[BatchStream], train: TrainConfig,
+                 runtime: RuntimeConfig | None = None) -> None:
+        runtime = runtime or RuntimeConfig()
         self.models = [copy.deepcopy(template) for _ in streams]
         self.optimizers = [make_optimizer(train, [p for p in m.parameters() if p.requires_grad]) for m in self.models]
         self.streams = streams
         self.grad_clip = train.grad_clip
         self.device = model_device(template)
-        self.precision = resolve_precision(train.precision, self.device)  # bf16: autocast on the forward pass
-        # train.compile: one compiled graph serves every silo (torch.compile takes a module's parameters as inputs)
-        self.loss = compiled(masked_mse, train.compile, self.device, "the loop engine's step")
+        self.precision = resolve_precision(runtime.precision, self.device)  # bf16: autocast on the forward pass
+        # runtime.compile: one compiled graph serves every silo (torch.compile takes a module's parameters as inputs)
+        self.loss = compiled(masked_mse, runtime.compile, self.device, "the loop engine's step")
 
     def local_steps(self, steps: int, lr: float, prox: Proximal | None, active: Tensor | None = None) -> list[float]:
         """`steps` optimiser steps on every (active) silo; each silo's mean loss (NaN: did not train)."""
@@ -163,7 +165,9 @@ class BatchedEngine:
     once, shared by all silos (`vmap` in_dims None), not copied S times.
     """
 
-    def __init__(self, template: SteeringModel, streams: list[BatchStream], train: TrainConfig) -> None:
+    def __init__(self, template: SteeringModel, streams: list[BatchStream], train: TrainConfig,
+                 runtime: RuntimeConfig | None = None) -> None:
+        runtime = runtime or RuntimeConfig()
         if template.encodes_while_training:
             raise ConfigError("federation.engine = batched trains on cached features: set model.backbone.frozen = "
                               "true, or use federation.engine = loop")
@@ -178,15 +182,15 @@ class BatchedEngine:
         self.streams = streams
         self.grad_clip = train.grad_clip
         self.device = model_device(template)
-        self.precision = resolve_precision(train.precision, self.device)  # bf16: autocast on the forward pass
+        self.precision = resolve_precision(runtime.precision, self.device)  # bf16: autocast on the forward pass
         self.optimizer = _stacked_optimizer(train)
-        if self.optimizer.kernel_fn is not None:  # train.compile: RMSprop's element-wise passes fused, one per tensor
-            kernel = compiled(self.optimizer.kernel_fn, train.compile, self.device, "the batched engine's optimiser")
+        if self.optimizer.kernel_fn is not None:  # runtime.compile: RMSprop's element-wise passes fused, one per tensor
+            kernel = compiled(self.optimizer.kernel_fn, runtime.compile, self.device, "the batched engine's optimiser")
             if kernel is not self.optimizer.kernel_fn:
                 self.optimizer.use_kernel(kernel)
         self.rollout = train.history_rollout_fraction > 0  # else no rollout tensor: nothing to vmap over
-        # train.compile: the vmapped forward and backward of every silo compiled as one
-        self._compile = train.compile
+        # runtime.compile: the vmapped forward and backward of every silo compiled as one
+        self._compile = runtime.compile
         self._grads: dict[tuple[bool, ...], object] = {}  # per set of extras the batches carry: its vmapped step
 
     def _grad(self, *args: Tensor | dict | None):

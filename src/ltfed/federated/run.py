@@ -5,7 +5,7 @@ consensus distance and the simulated wall-clock (cycle time × rounds, Marfoq et
 with the model's real size and a measured local step time; under `federation.availability.deadline_ms`
 the sum of the rounds' own lengths, `round_ms`, since the run (re)started).
 
-`train.device` decides where the silos train (`devices.training_device`: the simulator's device, or on
+`runtime.device` decides where the silos train (`devices.training_device`: the simulator's device, or on
 torch.distributed this rank's GPU), where the frozen backbone's features are encoded and where the local
 step is timed; it is resolved before any data work, so a missing GPU is one line.
 """
@@ -25,7 +25,7 @@ import torch
 from ltfed.data.features import encode_frames, load_or_encode
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.world import WorldConfig
-from ltfed.devices import model_device, training_device
+from ltfed.devices import RuntimeConfig, model_device, training_device
 from ltfed.errors import ConfigError
 from ltfed.data.splits import Splits
 from ltfed.federated.algorithms import broadcast
@@ -129,8 +129,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                     state_path: Path | None = None, resume: bool = False, simulated_ms: float = 0.0,
                     on_start: Callable[[int], float | None] | None = None, world: WorldConfig | None = None,
                     drive_score: Callable[[SteeringModel], float] | None = None,
-                    before_dagger: Callable[[SteeringModel], None] | None = None
-                    ) -> tuple[SteeringModel, dict[str, Any]]:
+                    before_dagger: Callable[[SteeringModel], None] | None = None,
+                    runtime: RuntimeConfig | None = None) -> tuple[SteeringModel, dict[str, Any]]:
     """Train `model` federated per `fed` on `splits.train` (`train`: the centralised recipe, which
     `silo_train_config` shares out); test on `splits.test`, select on `splits.val`.
 
@@ -143,9 +143,11 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     world: the world `splits` were rendered from, where `train.dagger.iterations` > 0 asks for DAgger after the
     rounds (`federated_dagger`; the in-process simulator); drive_score: the validation drives that
     `fed.monitor.model_selection = "best_drive"` selects rounds by; before_dagger: called with the behaviour-cloned
-    global model before DAgger trains on from it."""
+    global model before DAgger trains on from it. runtime: where and how the silos compute
+    (`ltfed.devices.RuntimeConfig`; default: its defaults)."""
+    runtime = runtime or RuntimeConfig()
     # a GPU this machine lacks: one line, before anything else
-    device = training_device(train.device, fed.transport.kind == "distributed")
+    device = training_device(runtime.device, fed.transport.kind == "distributed")
     topology = load_topology(fed.topology)
     if fed.availability.trace:  # a bad trace fails before any data work
         read_availability_trace(fed.availability.trace, topology.n_nodes)
@@ -218,7 +220,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                               label=state_path.name.removesuffix(STATE_SUFFIX) if state_path is not None else "model",
                               resume=resume, on_start=joined, stragglers=stragglers,
                               validation=validation if lead else None, validation_features=val_features,
-                              selection=selection)
+                              selection=selection, runtime=runtime)
         global_model = result.global_model
         transport = {"transport": "distributed", "engine": "loop", "processes": peer.world_size,
                      "backend": peer.backend, "bytes_sent_per_round": float(np.mean(result.bytes_sent))}
@@ -230,7 +232,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                                       features=features, test_features=test_features, progress=progress,
                                       log=log_round, state_path=state_path, resume=resume, validation=validation,
                                       validation_features=val_features, selection=selection, stragglers=stragglers,
-                                      silo_states=states, drive_score=drive_score)
+                                      silo_states=states, drive_score=drive_score, runtime=runtime)
         if dagger_after:
             # DAgger starts from the behaviour-cloned global model (the selected round's) in every silo
             states.stacked = broadcast(global_model.state_dict(), topology.n_nodes)
@@ -241,7 +243,8 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
                 run_phase=lambda data, phase_fed, phase_train, phase_features, phase_log: run_federation(
                     global_model, data, splits.test, phase_fed, phase_train, mixing=mixing, features=phase_features,
                     test_features=test_features, progress=progress, log=phase_log, validation=validation,
-                    validation_features=val_features, stragglers=stragglers, silo_states=states),
+                    validation_features=val_features, stragglers=stragglers, silo_states=states,
+                    runtime=runtime),
                 log_round=log_round, log=log))
     chosen = selection.state is not None
     selected = {"model_selection": fed.monitor.model_selection if chosen else "last",

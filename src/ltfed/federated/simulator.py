@@ -8,7 +8,7 @@ present overlay neighbours (DPASGD `eq:skipbatch_DFL`; an absent silo neither tr
 The evaluated global model is the silos' average (`eq:aggr_model`). This module only moves state
 between the engine and the protocol, and saves the resumable state (`ltfed.federated.state`).
 
-Everything of the rounds runs on `train.device` (`ltfed.devices.resolve_device`; a CUDA device this
+Everything of the rounds runs on `runtime.device` (`ltfed.devices.resolve_device`; a CUDA device this
 machine lacks is refused before any work): the engine's silos, the aggregation or mixing, the global
 model and its evaluation. The steering statistics and the closed-form fit are computed on the CPU first.
 """
@@ -26,7 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ltfed.data.recording import DrivingRecording
-from ltfed.devices import configure_cpu_heap, resolve_device
+from ltfed.devices import RuntimeConfig, configure_cpu_heap, resolve_device
 from ltfed.errors import CheckpointError
 from ltfed.federated.algorithms import StackedState, consensus_distance, fedavg, unstack_state
 from ltfed.federated.config import FederationConfig
@@ -63,7 +63,8 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
                    resume: bool = False, validation: DrivingRecording | None = None,
                    validation_features: np.ndarray | None = None, selection: BestRound | None = None,
                    stragglers: Stragglers | None = None, silo_states: SiloStates | None = None,
-                   drive_score: Callable[[SteeringModel], float] | None = None) -> SteeringModel:
+                   drive_score: Callable[[SteeringModel], float] | None = None,
+                   runtime: RuntimeConfig | None = None) -> SteeringModel:
     """Train `template`'s architecture across `silo_data`; returns the global model (the silos' average):
     with `validation` and `fed.monitor.model_selection = "best_val"`, that of the evaluated round (every
     `fed.monitor.eval_every` rounds and the last) with the lowest validation RMSE, else the last round's.
@@ -81,11 +82,12 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     drive_score: the global model's interventions per km driving the validation episodes, which
     `fed.monitor.model_selection = "best_drive"` selects rounds by (required then).
     Silos absent from a round (`RoundPlan.present`) do not train in DFL and are not averaged in SFL.
-    The rounds run on `train.device`, and so do `template` and the returned model; the features stay on
-    the CPU (numpy), each batch copied to the device.
+    The rounds run on `runtime.device` (`ltfed.devices.RuntimeConfig`; default: its defaults), and so do
+    `template` and the returned model; the features stay on the CPU (numpy), each batch copied to the device.
     """
-    device = resolve_device(train.device)  # a missing CUDA device: one line, before any work
-    configure_cpu_heap(train.cpu_heap)
+    runtime = runtime or RuntimeConfig()
+    device = resolve_device(runtime.device)  # a missing CUDA device: one line, before any work
+    configure_cpu_heap(runtime.cpu_heap)
     weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
     protocol = RoundProtocol(fed, train, len(silo_data), mixing=mixing, weights=weights, stragglers=stragglers)
     torch.manual_seed(fed.seed)
@@ -97,7 +99,7 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     template.to(device)
     streams = [silo_stream(data, train, template, fed.seed, i, features[i] if features is not None else None)
                for i, data in enumerate(silo_data)]
-    engine = ENGINES[resolve_engine(fed, template)](template, streams, train)
+    engine = ENGINES[resolve_engine(fed, template)](template, streams, train, runtime)
     if warm:
         engine.load_stacked({k: v.to(device) for k, v in silo_states.stacked.items()})
         template.load_state_dict(fedavg(engine.stacked_state()))

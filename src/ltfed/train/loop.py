@@ -20,8 +20,7 @@ from ltfed.contract import history_windows
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, tile_runs, training_targets
 from ltfed.checks import check_at_least, check_between, check_choice, check_positive
-from ltfed.devices import (COMPILE_MODES, CPU_HEAPS, PRECISIONS, autocast, check_device_name, compiled,
-                           configure_cpu_heap, resolve_device, resolve_precision)
+from ltfed.devices import RuntimeConfig, autocast, compiled, configure_cpu_heap, resolve_device, resolve_precision
 from ltfed.errors import ConfigError, DataError, TrainingDiverged
 from ltfed.models.steering import SteeringModel
 from ltfed.train.dagger import DaggerConfig
@@ -96,22 +95,6 @@ class TrainConfig:
     # for half its samples). 0: off
     history_dropout: float = 0.0
     seed: int = 0  # fixes initialisation, batches, augmentation and DAgger's rollouts
-    # auto (CUDA when torch sees one) | cpu | cuda | cuda:N (`ltfed.devices`): where every scenario trains,
-    # evaluates and encodes features (a torchrun rank: cuda:LOCAL_RANK; docs/usage.md "train.device")
-    device: str = "auto"
-    # fp32 | bf16 (torch.autocast: matrix products and convolutions in bfloat16, optimiser state and loss in
-    # fp32) | auto (bf16 where the device has fast bf16: `ltfed.devices.has_fast_bf16`): every scenario
-    precision: str = "fp32"
-    # retain | system (`ltfed.devices.configure_cpu_heap`): "retain" keeps the large blocks training frees every
-    # step in the process heap for reuse, instead of glibc unmapping them and faulting fresh pages in (what that
-    # saves: `benchmarks/federated_rounds.py --compare-before`); "system": glibc's defaults. Process-wide,
-    # Linux/glibc only
-    cpu_heap: str = "retain"
-    # off | on (`ltfed.devices.compiled`): each training step's forward pass and loss through torch.compile, in
-    # every scenario (CLL's step, the loop engine's, the batched engine's vmapped per-silo gradients). Off by
-    # default: compiling takes tens of seconds on a CPU for a modest gain per step (`benchmarks/federated_rounds.py
-    # --compile on`), which pays off only for long runs; where no compiler works, one warning and eager steps
-    compile: str = "off"
     # which epoch's weights training keeps: "val_score" (the lowest validation score: `validation_scores`) or
     # "best_drive" (the fewest interventions per km driving the validation episodes in closed loop, ties broken
     # by the validation score; needs a world to drive in: the embedded world, `ltfed.pipeline`). Early stopping
@@ -138,10 +121,6 @@ class TrainConfig:
         check_choice("train.history_rollout_start", self.history_rollout_start, ROLLOUT_STARTS)
         check_between("train.history_noise_rad", self.history_noise_rad, 0, math.inf)
         check_between("train.history_dropout", self.history_dropout, 0, 1, include_high=True)
-        check_device_name("train.device", self.device)
-        check_choice("train.precision", self.precision, PRECISIONS)
-        check_choice("train.cpu_heap", self.cpu_heap, CPU_HEAPS)
-        check_choice("train.compile", self.compile, COMPILE_MODES)
         check_choice("train.model_selection", self.model_selection, MODEL_SELECTIONS)
 
 
@@ -320,22 +299,25 @@ def check_finite_loss(loss: float, where: str, lr: float) -> None:
 def train_model(model: SteeringModel, train: DrivingRecording, validation: DrivingRecording | None,
                 config: TrainConfig, *, progress: bool = True, log: Callable[[dict], None] | None = None,
                 label: str = "train", warm: bool = False,
-                drive_score: Callable[[SteeringModel], float] | None = None) -> TrainResult:
+                drive_score: Callable[[SteeringModel], float] | None = None,
+                runtime: RuntimeConfig | None = None) -> TrainResult:
     """Train `model` in place; on return it holds the weights of the best validation epoch.
 
     warm: go on from the model's weights, steering statistics and closed-form fit as they are (DAgger's
     retraining on a grown data set), instead of setting the statistics and the fit from `train` first.
     drive_score: the model's interventions per km driving the validation episodes (lower is better), which
-    `config.model_selection = "best_drive"` selects epochs by."""
+    `config.model_selection = "best_drive"` selects epochs by.
+    runtime: where and how it computes (`ltfed.devices.RuntimeConfig`; default: its defaults)."""
     if config.model_selection == "best_drive" and drive_score is None:
         raise ConfigError("train.model_selection = best_drive: this training has no world to drive the validation "
                           "episodes in (the embedded world, split by whole episodes, has one)")
     driving = config.model_selection == "best_drive" and validation is not None
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    device = resolve_device(config.device)  # refuses a missing CUDA device before any work
-    configure_cpu_heap(config.cpu_heap)
-    precision = resolve_precision(config.precision, device)
+    runtime = runtime or RuntimeConfig()
+    device = resolve_device(runtime.device)  # refuses a missing CUDA device before any work
+    configure_cpu_heap(runtime.cpu_heap)
+    precision = resolve_precision(runtime.precision, device)
     start_time = time.perf_counter()
     if not warm:
         model.set_steering_statistics(float(np.mean(train.steering_rad)), float(np.std(train.steering_rad)))
@@ -350,7 +332,7 @@ def train_model(model: SteeringModel, train: DrivingRecording, validation: Drivi
     model.to(device)  # after the closed-form fit, which runs on the CPU
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(config, parameters)
-    loss_of = compiled(masked_mse, config.compile, device, "the training step")
+    loss_of = compiled(masked_mse, runtime.compile, device, "the training step")
     # tile every epoch up front so the schedule knows the exact number of steps
     schedule_rng = np.random.default_rng(rng.integers(2**63))
     all_runs = [epoch_runs(train, config, schedule_rng) for _ in range(config.epochs)]

@@ -64,7 +64,7 @@ class StackedOptimizer:
         self.state: dict[str, dict[str, Tensor]] = {b: {} for b in self.buffers}
 
     def use_kernel(self, kernel) -> None:
-        """Update each parameter by `kernel`, this class's `kernel_fn` compiled (train.compile = on, the batched
+        """Update each parameter by `kernel`, this class's `kernel_fn` compiled (runtime.compile = on, the batched
         engine), over its whole stacked tensor: the compiled kernel makes one pass over memory where the eager
         update makes one per operation, so the cache-sized blocks go (block_elements None). The arithmetic is
         the eager update's up to the compiler's rounding."""
@@ -295,7 +295,7 @@ class StackedRMSprop(StackedOptimizer):
 
     def _update(self, name: str, param: Tensor, grad: Tensor, rows: slice) -> None:
         square_avg = self.state["square_avg"][name][rows]
-        if self._kernel is not None:  # train.compile: the fused whole-tensor update
+        if self._kernel is not None:  # runtime.compile: the fused whole-tensor update
             lr = self._lr_for(param, rows)
             lr = lr if isinstance(lr, Tensor) else torch.tensor(lr, dtype=param.dtype, device=param.device)
             buffer = self.state["momentum_buffer"][name][rows] if self.momentum else None

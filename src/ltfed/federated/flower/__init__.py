@@ -20,7 +20,7 @@ protocol's (`ltfed.federated.rounds`), as in the simulator's SFL:
   the simulator's `silo_stream`, `silo_train_config` and optimiser (`LoopEngine` with one silo),
   FedProx's anchor from `RoundProtocol.proximal`. A ClientApp is a fresh process per message, so
   the optimiser state and the batch stream's state travel in the node's `context.state` (kept by
-  the SuperNode across rounds). A vehicle trains on its `train.device` (a GPU it lacks is one
+  the SuperNode across rounds). A vehicle trains on its `runtime.device` (a GPU it lacks is one
   line); what it sends and keeps is copied to the CPU. The server aggregates and evaluates on the CPU.
 
 What the server trusts (`app`): a vehicle is admitted only when its SuperNode's public key is one of

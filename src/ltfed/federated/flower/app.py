@@ -50,7 +50,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -61,12 +61,12 @@ from flwr.serverapp import Grid, ServerApp
 from safetensors.torch import save_file
 
 from ltfed.checkpoint import save_model
-from ltfed.config import from_dict, to_dict
+from ltfed.config import from_dict, to_dict, upgrade_stored
 from ltfed.data.features import load_or_encode
 from ltfed.data.readers import read_source
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.splits import DataConfig
-from ltfed.devices import configure_cpu_heap, resolve_device
+from ltfed.devices import MOVED_FROM_TRAIN, RuntimeConfig, configure_cpu_heap, resolve_device
 from ltfed.errors import CheckpointError, ConfigError, RunFolderError, TransportError
 from ltfed.federated.algorithms import consensus_distance, stack_states, unstack_state
 from ltfed.federated.flower import (GRID_POLL_S, changed_keys, check_packed, check_silo_record, check_state,
@@ -102,6 +102,9 @@ class FlowerRun:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     federation: FederationConfig = field(default_factory=FederationConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)  # each node's own device, precision, heap
+
+    MOVED_KEYS: ClassVar[dict[str, str]] = MOVED_FROM_TRAIN
 
 
 def run_config_of(context: Context) -> FlowerRun:
@@ -111,7 +114,8 @@ def run_config_of(context: Context) -> FlowerRun:
         raise ConfigError("flower: the run config has no 'run' (ltfed's run config as JSON): generate the app "
                           "folder with `ltfed flower app`")
     values = json.loads(str(text))
-    run = from_dict(FlowerRun, {k: v for k, v in values.items() if k in FlowerRun.__dataclass_fields__})
+    sections = {k: v for k, v in values.items() if k in FlowerRun.__dataclass_fields__}
+    run = from_dict(FlowerRun, upgrade_stored(FlowerRun, sections))  # an app written by an earlier ltfed too
     if run.federation.scenario != "sfl":
         raise ConfigError(f"flower runs SFL: federation.scenario is {run.federation.scenario!r}, set it to sfl")
     if run.federation.rounds < 1:
@@ -249,11 +253,11 @@ def client_query(msg: Message, context: Context) -> Message:
 @client_app.train()
 def client_train(msg: Message, context: Context) -> Message:
     """`local_steps` steps of the simulator's silo `silo` from the received global model, on the vehicle's
-    `train.device` (its features encoded and the received model evaluated there; the reply, the optimiser
+    `runtime.device` (its features encoded and the received model evaluated there; the reply, the optimiser
     state and the vehicle's state file are CPU copies)."""
     run = run_config_of(context)
-    device = resolve_device(run.train.device)  # a GPU this vehicle lacks: one line, before any work
-    configure_cpu_heap(run.train.cpu_heap)
+    device = resolve_device(run.runtime.device)  # a GPU this vehicle lacks: one line, before any work
+    configure_cpu_heap(run.runtime.cpu_heap)
     fed = run.federation
     recording, silo, cache = _local_silo(context, run)
     config = msg.content["config"]
@@ -270,7 +274,7 @@ def client_train(msg: Message, context: Context) -> Message:
         result = evaluate(copy.deepcopy(template), recording, features=features)
         metrics.update({"sse": result.rmse ** 2 * result.n_samples, "count": float(result.n_samples)})
     stream = silo_stream(recording, train, template, fed.seed, silo, features)
-    engine = LoopEngine(template, [stream], train)
+    engine = LoopEngine(template, [stream], train, run.runtime)
     round_number, token = int(config["round"]), str(config["token"])
     folder = _vehicle_state_folder(context, cache, token)
     _restore_vehicle(context, engine, stream, silo, round_number, token, folder)
