@@ -70,7 +70,7 @@ def parser(description: str) -> argparse.ArgumentParser:
                         "history frame projected once per run; before_activation: in every slot)")
     p.add_argument("--cpu-heap", choices=CPU_HEAPS, default="retain",
                    help="runtime.cpu_heap for this process (default retain, as `ltfed train` runs; system: glibc's "
-                        "defaults, the path before)")
+                        "defaults)")
     p.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
     return p
 
@@ -148,8 +148,6 @@ def build_lttd(args: argparse.Namespace, device: torch.device, *, frozen: bool =
     """The LTTD model of `model_config(args, history_len)` with the chosen backbone and image size, seeded."""
     torch.manual_seed(args.seed)
     model = build(model_config(args, history_len, frozen=frozen))
-    if getattr(args, "unchunked", False) and getattr(model, "backbone", None) is not None:
-        model.backbone.chunk_frames = 2**62  # the path before: every batch of frames through the network at once
     # non-trivial statistics so that standardisation is exercised (and must agree between code paths)
     model.set_steering_statistics(0.01, 0.1)
     return model.to(device)

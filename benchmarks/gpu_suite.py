@@ -67,8 +67,9 @@ def plan(device: str, quick: bool) -> list[Job]:
 
     device: "cuda" | "cpu"; quick: every script with --quick (and the torch.compile rows left out). On the CPU
     the reference configuration always runs --quick: its full runs take about 15 minutes per script on 2 cores.
-    The scripts that keep the code path before as flags run with --compare-before, so that every ratio against
-    it is measured in the suite's own run."""
+    federated_rounds.py runs with --compare-before (the engines on glibc's heap and optimisers over whole tensors,
+    real options of the library), so that every ratio against them is measured in the suite's own run; against an
+    earlier release, `benchmarks/compare.sh REV SCRIPT`."""
     q = ("--quick",) if quick else ()
     reference_q = ("--quick",) if quick or device == "cpu" else ()
     # (c) of the reference configuration encodes 256 x (history + 1) frames of 224x224 at once per step (2816
@@ -77,9 +78,9 @@ def plan(device: str, quick: bool) -> list[Job]:
     jobs = [
         Job("streaming_latency_reference", "streaming_latency.py", (*reference_q, "--reference-config"), 120),
         Job("training_throughput_reference", "training_throughput.py",
-            (*reference_q, "--reference-config", "--setups", reference_setups, "--compare-before"), 360),
+            (*reference_q, "--reference-config", "--setups", reference_setups), 360),
         Job("streaming_latency", "streaming_latency.py", q, 60),
-        Job("training_throughput", "training_throughput.py", (*q, "--compare-before"), 180),
+        Job("training_throughput", "training_throughput.py", q, 180),
         Job("deploy_latency", "deploy_latency.py", q if quick else ("--threads", "2", "--no-compile"), 150),
         Job("federated_rounds", "federated_rounds.py", ("--quick", "--compare-before"), 150),
         Job("federated_rounds_paper_head", "federated_rounds.py",

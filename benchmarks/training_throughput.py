@@ -9,16 +9,10 @@
 (c) naive end to end: runs with targets_per_run = 1, 256 of them per step, so every sample
     re-encodes its history_len + 1 frames (what the run layout saves).
 
-`--setups a,b` picks set-ups (default all three). `--compare-before` also runs (a) and (b) on the code path
-before this project's training speed-ups, kept as flags: the fusion contracted in modality order
-(`model.fusion.contraction = modality_order`: the attention logits not fewest tokens first, the joint
-representation over every token axis), each history frame projected in every slot that holds it
-(`model.fusion.lag_embedding = before_activation`; the default is after_activation) and every batch of frames
-through the backbone at once (`Backbone.chunk_frames` unbounded; in eval mode, e.g. a frozen backbone, it now runs in
-chunks that fit the caches), with glibc's default heap (`--cpu-heap system`; a run, and this script by default,
-retains the heap: `runtime.cpu_heap = retain`, which spares (b) tens of thousands of page faults a step), and
-prints how much faster the defaults are, measured in the same run. The path before runs in a child process
-(the heap setting is process-wide) right after this one's set-ups.
+`--setups a,b` picks set-ups (default all three). The process retains its heap as a run does
+(`runtime.cpu_heap = retain`, which spares (b) tens of thousands of page faults a step; `--cpu-heap system`
+measures glibc's default). To measure against an earlier release, run this script in that release's own
+environment beside this one: `benchmarks/compare.sh REV training_throughput.py ARGS`.
 `--history-len 2,10` measures one model per length;
 `--reference-config` measures the authors' released configuration (a frozen MobileNetV2 at 224x224, h 512,
 R 32, d_z 1024, 2 glimpses) at history 2 and 10, (a) and (b) by default: (c) then encodes 256 x
@@ -46,8 +40,6 @@ fraction of the fp32 matmul peak measured in this run at the same thread count.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from collections.abc import Callable
 
 import numpy as np
@@ -56,7 +48,7 @@ from torch import Tensor, nn
 
 from _common import (build_lttd, config_label, count_flops, fraction_text, machine_info, machine_load, measure_peaks,
                      parse_args, parser, peak_fraction, percentile_ms, print_header, print_load, print_peaks,
-                     print_table, random_frames, run_child, setup, time_steps, timed, write_json)
+                     print_table, random_frames, setup, time_steps, timed, write_json)
 from ltfed.contract import frames_to_tensor
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.windows import RunBatch, load_runs, run_indices, tile_runs
@@ -195,40 +187,6 @@ def end_to_end(args, recording, device, warmup, steps, targets_per_run: int, his
     return train_steps(model, batches, warmup=warmup, steps=steps, device=device)
 
 
-def the_path_before(args):
-    """A copy of the parsed arguments on the code path before the speed-ups: attention logits contracted in
-    modality order, each history frame projected in every slot, frames through the backbone in one batch (the
-    heap, process-wide, is the child process's: `path_before_in_child`)."""
-    import dataclasses
-
-    return argparse.Namespace(**{**vars(args), "unchunked": True,
-                                 "fusion": dataclasses.replace(args.fusion, contraction="modality_order",
-                                                               lag_embedding="before_activation")})
-
-
-COMPARED = ("a", "b")  # the set-ups --compare-before runs on the path before
-
-
-def child_argv(argv: list[str]) -> list[str]:
-    """The arguments of --compare-before's child: this run's `argv` without --json and --compare-before, then
-    `--cpu-heap system --before-only` (a later --cpu-heap overrides an earlier one; `run_child` adds --json)."""
-    kept, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg == "--json":
-            skip = True
-        elif not arg.startswith("--json=") and arg != "--compare-before":
-            kept.append(arg)
-    return [*kept, "--cpu-heap", "system", "--before-only"]
-
-
-def path_before_in_child(argv: list[str]) -> list[dict]:
-    """The path before's (a) and (b), per history length, measured by this script in a child process with
-    glibc's default heap (`child_argv`). Returns its results, one dict per history length."""
-    return [run["results"] for run in run_child(__file__, child_argv(argv))["runs"]]
-
-
 def parse_setups(text: str) -> list[str]:
     """"b,a" -> ["a", "b"] (keys of SETUPS, in SETUPS' order); SystemExit names an unknown one."""
     keys = {k.strip() for k in text.split(",") if k.strip()}
@@ -267,26 +225,14 @@ def report(results: dict, ratios: dict, skipped: dict[str, str]) -> None:
 
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--compare-before", action="store_true",
-                   help="also run (a) and (b) on the code path before (modality-order contraction, the lag embedding "
-                        "before the activation, unchunked frames, glibc's heap; in a child process)")
     p.add_argument("--setups", default=None,
                    help=f"comma-separated, of {list(SETUPS)} (default a,b,c; with --reference-config "
                         f"{REFERENCE_SETUPS})")
-    p.add_argument("--before-only", action="store_true", help=argparse.SUPPRESS)  # --compare-before's child
     args = parse_args(p)
     setups = parse_setups(args.setups or (REFERENCE_SETUPS if args.reference else ",".join(SETUPS)))
     device = setup(args)
     warmup, steps = (1, 3) if args.quick else (3, 20)
     recording = make_recording(args)
-    if args.before_only:  # --compare-before's child: the path before alone, no peaks, no tables
-        before = the_path_before(args)
-        measure = {"a": lambda h: head_on_cached_features(before, recording, device, warmup, 4 * steps, h),
-                   "b": lambda h: end_to_end(before, recording, device, warmup, steps, 16, h)}
-        write_json(args.json, {"runs": [{"history_len": h, "results": {
-            SETUPS[k] + " [the path before]": measure[k](h) for k in setups if k in COMPARED}}
-            for h in args.history_lens]})
-        return
     info = machine_info(args, device)
     info["setups"] = setups
     print_header("training throughput: LTTD model", info)
@@ -300,10 +246,6 @@ def main() -> None:
             "c": lambda: end_to_end(args, recording, device, warmup, steps, 1, history_len),
         }
         measured.append({SETUPS[k]: measure[k]() for k in setups})
-    if args.compare_before and any(k in COMPARED for k in setups):
-        print("(the path before: measuring in a child process with --cpu-heap system)")
-        for results, before in zip(measured, path_before_in_child(sys.argv[1:])):
-            results.update(before)
     runs = []
     for history_len, results in zip(args.history_lens, measured):
         label = config_label(args, history_len)
@@ -313,11 +255,6 @@ def main() -> None:
         for r in results.values():
             r["at_p50_step"] = peak_fraction(r["flops_per_step"], r["step_p50_ms"] / 1e3, peaks)
         ratios = ratios_of(results)
-        for k in setups:
-            if SETUPS[k] + " [the path before]" in results:
-                ratios[f"({k}) now / the path before, samples/s @p50 step"] = (
-                    results[SETUPS[k]]["samples_per_s_at_p50_step"]
-                    / results[SETUPS[k] + " [the path before]"]["samples_per_s_at_p50_step"])
         report(results, ratios, skipped)
         runs.append({"config": label, "history_len": history_len, "results": results, "ratios": ratios,
                      "skipped": skipped})

@@ -117,18 +117,16 @@ def test_training_set_ups_and_the_ratios_of_those_run():
     assert tt.ratios_of(results) == {"(a)/(b) samples/s": 4.0, "(a)/(b) samples/s @p50 step": 2.0}
 
 
-def test_the_path_before_differs_only_in_the_contraction_order_and_the_unchunked_frames():
-    import training_throughput as tt
+def test_compare_pairs_the_rates_and_durations_both_results_hold_and_says_faster_above_one():
+    import compare
 
-    args = _common.parse_args(_common.parser("t"), ["--height", "16", "--width", "32"])
-    before = tt.the_path_before(args)
-    assert before.fusion.contraction == "modality_order" and args.fusion.contraction == "fewest_tokens"
-    assert {**vars(before), "fusion": None, "unchunked": None} == {**vars(args), "fusion": None, "unchunked": None}
-    device = torch.device("cpu")
-    assert _common.build_lttd(before, device).backbone.chunk_frames > 10**12
-    assert _common.build_lttd(args, device).backbone.chunk_frames < 10**6
-    reference = tt.the_path_before(_common.parse_args(_common.parser("t"), ["--reference-config"]))
-    assert _common.model_config(reference).fusion.hidden_dim == 512  # the rest of the configuration is kept
+    before = {"runs": [{"samples_per_s": 100.0, "step_p50_ms": 20.0, "steps": 20, "config": "x"}],
+              "round_s": 2.0, "only_before_ms": 1.0, "flag": True}
+    now = {"runs": [{"samples_per_s": 150.0, "step_p50_ms": 10.0, "steps": 40, "config": "y"}],
+           "round_s": 4.0, "only_now_per_s": 3.0, "flag": False}
+    rows = {path: ratio for path, _, _, ratio in compare.speedups(before, now)}
+    # a rate: now / before; a duration: before / now; counts, labels, booleans and one-sided keys: not compared
+    assert rows == {"round_s": 0.5, "runs[0].samples_per_s": 1.5, "runs[0].step_p50_ms": 2.0}
 
 
 @pytest.mark.parametrize("lag_embedding", ["before_activation", "after_activation"])
@@ -165,13 +163,3 @@ def test_op_times_times_every_op_with_its_flops_and_bytes_and_views_move_nothing
     row = {"flops": 2e9, "bytes": 1e9}
     assert _common.op_roofline_seconds(row, peak_gflops=100.0, bandwidth_gbs=10.0) == pytest.approx(0.1)
     assert _common.op_roofline_seconds(row, peak_gflops=10.0, bandwidth_gbs=100.0) == pytest.approx(0.2)
-
-
-def test_the_path_before_runs_in_a_child_with_the_run_arguments_and_glibcs_heap(tmp_path):
-    import training_throughput
-
-    argv = ["--quick", "--json", "out.json", "--setups", "a,b", "--compare-before", "--cpu-heap", "retain"]
-    child = training_throughput.child_argv(argv)
-    assert child == ["--quick", "--setups", "a,b", "--cpu-heap", "retain", "--cpu-heap", "system", "--before-only"]
-    known, _ = _common.parser("training throughput").parse_known_args(child)
-    assert known.cpu_heap == "system"  # the later --cpu-heap wins

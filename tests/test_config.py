@@ -222,6 +222,18 @@ def test_the_runtime_keys_left_the_train_section_and_name_their_new_place():
     assert (run.runtime.device, run.runtime.precision, run.runtime.compile) == ("cpu", "bf16", "on")
 
 
+def test_a_retired_key_is_refused_saying_why_and_dropped_from_a_stored_config(tmp_path):
+    from ltfed.runs import read_run_config
+
+    with pytest.raises(ConfigError, match=r"^model.fusion.contraction is no longer a key: the fusion always "
+                                          r"contracts the modalities fewest tokens first"):
+        load_config(RunConfig, overrides=["model.fusion.contraction=modality_order"])
+    old = to_dict(RunConfig())
+    old["model"]["fusion"]["contraction"] = "modality_order"  # written when the key existed
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert read_run_config(tmp_path) == RunConfig()
+
+
 def test_a_run_directory_written_with_the_runtime_in_train_is_read_with_it_in_runtime(tmp_path):
     from ltfed.runs import read_run_config
 

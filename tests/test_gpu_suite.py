@@ -49,9 +49,10 @@ def test_the_plan_puts_every_device_benchmark_on_the_device_and_the_rest_on_the_
 def test_the_ratios_against_the_path_before_and_the_cpu_plan_of_the_reference_configuration():
     for device in ("cuda", "cpu"):
         jobs = {job.name: job for job in gpu_suite.plan(device, quick=False)}
-        # every script that keeps the code path before as a flag measures it in the suite's own run
+        # the round engines measure the library's other options (glibc's heap, whole-tensor optimisers) in the
+        # suite's own run; training throughput against an earlier release goes through benchmarks/compare.sh
         assert {n for n, j in jobs.items() if "--compare-before" in j.args} == {
-            "training_throughput", "training_throughput_reference", "federated_rounds", "federated_rounds_paper_head"}
+            "federated_rounds", "federated_rounds_paper_head"}
         assert "--joint-dim" in jobs["federated_rounds_paper_head"].args
         reference = [j for n, j in jobs.items() if n.endswith("_reference")]
         # on the CPU the reference configuration's full runs would take ~15 minutes each: --quick there only

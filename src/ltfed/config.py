@@ -75,6 +75,10 @@ def from_dict(cls: type[C], values: dict[str, Any], prefix: str = "") -> C:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(values) - set(fields))
+    retired = sorted(set(values) & set(getattr(cls, "RETIRED_KEYS", {})))
+    if retired:  # a key that left the config (a stored config drops it: `upgrade_stored`)
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(f"{where}{retired[0]} is no longer a key: {cls.RETIRED_KEYS[retired[0]]}")
     moved = [k for k in sorted(getattr(cls, "MOVED_KEYS", {})) if _holds_leaf(values, k)]
     if moved:  # a key a class renamed (old dotted name -> new dotted name; the old name may now be a section)
         where = f"{prefix}." if prefix else ""
@@ -114,6 +118,8 @@ def upgrade_stored(cls: type, values: dict[str, Any]) -> dict[str, Any]:
             value = _section(out, old_path).pop(old_key)
             *new_path, new_key = new.split(".")
             _section(out, new_path, create=True)[new_key] = value
+    for key in getattr(cls, "RETIRED_KEYS", {}):
+        out.pop(key, None)
     for key, value in getattr(cls, "STORED_DEFAULTS", {}).items():
         out.setdefault(key, value)
     fields = {f.name for f in dataclasses.fields(cls)}

@@ -46,8 +46,7 @@ def projection_factors(fusion, modality, glimpse):
     return weight.reshape(cfg.hidden_dim, cfg.glimpses, cfg.slices, -1)[:, glimpse]
 
 
-@pytest.mark.parametrize("order", ["fewest_tokens", "modality_order"])
-def test_decomposed_logits_equal_contraction_with_reconstructed_tensor(order):
+def test_decomposed_logits_equal_contraction_with_reconstructed_tensor():
     fusion = make_fusion()
     frames, steering, tokens, _ = make_inputs()
     embedded = fusion.embed_modalities(frames, steering, tokens)
@@ -56,7 +55,7 @@ def test_decomposed_logits_equal_contraction_with_reconstructed_tensor(order):
     W_all = [[projection_factors(fusion, m, glimpse) for m in ("frames", "steering", "image")] for glimpse in glimpses]
     factors = [torch.stack([torch.einsum("bnh,hrp->bnrp", E, W_all[glimpse][l]) for glimpse in glimpses], dim=1)
                for l, E in enumerate((E1, E2, E3))]  # (batch, glimpses, n_l, R, p)
-    all_glimpses = decomposed_logits(factors, fusion.cores, order)
+    all_glimpses = decomposed_logits(factors, fusion.cores)
     assert all_glimpses.shape == (2, fusion.config.glimpses, HISTORY, HISTORY, N_TOKENS)
     for glimpse in glimpses:
         W = W_all[glimpse]
@@ -69,17 +68,15 @@ def test_decomposed_logits_equal_contraction_with_reconstructed_tensor(order):
         torch.testing.assert_close(decomposed, explicit, rtol=1e-10, atol=1e-12)
 
 
-def test_the_modalities_are_contracted_fewest_tokens_first_and_every_order_gives_the_same_logits():
+def test_the_modalities_are_contracted_fewest_tokens_first_and_give_the_explicit_logits():
     assert contraction_order([5, 1, 1]) == [1, 2, 0]  # the default layouts: image and steering first
-    assert contraction_order([5, 1, 1], "modality_order") == [0, 1, 2]
-    assert contraction_order([3, 7]) == [0, 1]
+    assert contraction_order([3, 7]) == [0, 1] and contraction_order([4, 4, 2]) == [2, 0, 1]  # ties: in order
     generator = torch.Generator().manual_seed(0)
     counts, ranks = (5, 1, 3), (2, 3, 4)
     factors = [torch.randn(4, 2, n, 6, p, generator=generator, dtype=torch.float64) for n, p in zip(counts, ranks)]
     cores = torch.randn(2, 6, *ranks, generator=generator, dtype=torch.float64)
-    fast, before = decomposed_logits(factors, cores), decomposed_logits(factors, cores, "modality_order")
+    fast = decomposed_logits(factors, cores)
     assert fast.shape == (4, 2, *counts)
-    torch.testing.assert_close(fast, before, rtol=1e-12, atol=1e-12)
     explicit = torch.einsum("bgirx,bgjry,bgkrz,grxyz->bgijk", *factors, cores)
     torch.testing.assert_close(fast, explicit, rtol=1e-12, atol=1e-12)
 
@@ -220,14 +217,13 @@ def test_never_builds_the_full_triplet_tensor():
 
 @pytest.mark.parametrize("tokens", [(5, 1, 1), (1, 5, 1), (1, 1, 1), (5, 1, 4), (1, 3, 4), (5, 3, 4)])
 def test_single_token_modalities_factored_out_of_the_joint_representation_change_nothing(tokens):
-    """fewest_tokens multiplies a single-token modality's value into the result instead of summing over its
-    one index: the same z as contracting every axis (and as the explicit sum)."""
+    """A single-token modality's value multiplies the result instead of being summed over its one index: the
+    same z as the explicit sum."""
     g = torch.Generator().manual_seed(0)
     attention = torch.rand(3, *tokens, generator=g, dtype=torch.float64)
     values = [torch.randn(3, n, 6, generator=g, dtype=torch.float64) for n in tokens]
     explicit = torch.einsum("bijk,bid,bjd,bkd->bd", attention, *values)
-    for order in ("fewest_tokens", "modality_order"):
-        torch.testing.assert_close(joint_representation(attention, values, order), explicit)
+    torch.testing.assert_close(joint_representation(attention, values), explicit)
 
 
 def test_full_interaction_count_follows_eq_hypothesis():

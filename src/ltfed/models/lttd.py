@@ -47,14 +47,13 @@ INPUT_SETS = {
 HIGHWAYS = ("none", "ar", "ar_fixed")
 IMAGE_TOKENS = ("all", "global")
 HISTORY_TOKENS = ("per_step", "vector")
-CONTRACTIONS = ("fewest_tokens", "modality_order")
 LAG_EMBEDDINGS = ("before_activation", "after_activation")
 
 
 # --------------------------------------------------------------------------- tensor maths
 
 
-def decomposed_logits(factors: list[Tensor], cores: Tensor, order: str = "fewest_tokens") -> Tensor:
+def decomposed_logits(factors: list[Tensor], cores: Tensor) -> Tensor:
     """Attention logits of `eq:tri_attmap_decomp` for any number L of modalities, every glimpse at once.
 
     factors: L tensors (batch, glimpses, n_l, R, p_l) — the slices E_l W_lr of each modality.
@@ -64,25 +63,19 @@ def decomposed_logits(factors: list[Tensor], cores: Tensor, order: str = "fewest
     Contracts one modality at a time into the cores, the modality with the fewest tokens first (`contraction_order`),
     so the largest intermediate is (batch, glimpses, n_(1), ..., n_(L-1), R, p_(L)) over the L - 1 smallest n:
     never the (n_1 ... n_L, R, p_1 ... p_L) product. With the default layouts (one image token, the steering
-    history as one vector, 5 history frames) the frames come last; with the frames first each sample made a
-    5 x R x p^2 intermediate and thousands of rank-1 products (`benchmarks/training_throughput.py
-    --compare-before` measures the difference). The glimpses stay one tensor axis: slicing them apart makes every
-    backward pass allocate and fill a zero gradient of the whole factor per glimpse.
-    order: "fewest_tokens" | "modality_order" (M1 first: the frames-first reference order, kept for benchmarks
-    and equivalence checks).
+    history as one vector, 5 history frames) the frames come last; with the frames first each sample would make a
+    5 x R x p^2 intermediate and thousands of rank-1 products. The glimpses stay one tensor axis: slicing them
+    apart makes every backward pass allocate and fill a zero gradient of the whole factor per glimpse.
     """
-    sequence = contraction_order([f.shape[2] for f in factors], order)
+    sequence = contraction_order([f.shape[2] for f in factors])
     logits = _contract_in_order([factors[l] for l in sequence], cores.permute(0, 1, *[2 + l for l in sequence]))
     return logits.permute(0, 1, *[2 + sequence.index(l) for l in range(len(factors))])  # back to modality order
 
 
-def contraction_order(token_counts: list[int], order: str = "fewest_tokens") -> list[int]:
-    """The order `decomposed_logits` contracts the modalities in: "fewest_tokens" (n_l ascending, ties in
-    modality order) or "modality_order" (M1, M2, M3). Each step's intermediate holds the token axes
-    contracted so far times R p of the rest, so the large n are best left to the end, where they meet a
-    tensor that is already small."""
-    if order == "modality_order":
-        return list(range(len(token_counts)))
+def contraction_order(token_counts: list[int]) -> list[int]:
+    """The order `decomposed_logits` contracts the modalities in: fewest tokens first (n_l ascending, ties in
+    modality order). Each step's intermediate holds the token axes contracted so far times R p of the rest, so
+    the large n are best left to the end, where they meet a tensor that is already small."""
     return sorted(range(len(token_counts)), key=lambda l: token_counts[l])
 
 
@@ -140,17 +133,16 @@ def masked_triplet_softmax(logits: Tensor, masks: list[Tensor | None]) -> Tensor
     return weights * valid.to(logits.dtype) * any_valid.view(any_valid.shape + (1,) * n_axes)
 
 
-def joint_representation(attention: Tensor, values: list[Tensor], order: str = "fewest_tokens") -> Tensor:
+def joint_representation(attention: Tensor, values: list[Tensor]) -> Tensor:
     """z = Σ_{i..} M_{i..} (v1_i ⊙ v2_j ⊙ ...) (`eq:final_hypo`) without the full product tensor.
 
     attention: (batch, n_1, ..., n_L); values: L tensors (batch, n_l, d_z) -> (batch, d_z).
-    order "fewest_tokens": a modality with a single token (n_l = 1) leaves the sum, its value multiplying the
+    A modality with a single token (n_l = 1) leaves the sum, its value multiplying the
     result (z = (Σ M v_i ⊙ ...) ⊙ v_l); with the default layouts (one image token, the steering history as one
     vector) z = (Σ_i M_i v1_i) ⊙ v2 ⊙ v3, one (1 × n1) @ (n1 × d_z) product per sample instead of
     (batch, n1, n2, d_z) broadcast products.
-    "modality_order" (before, kept with `contraction`): every axis contracted, the last modality first.
     """
-    single = [l for l, v in enumerate(values) if v.shape[1] == 1] if order == "fewest_tokens" else []
+    single = [l for l, v in enumerate(values) if v.shape[1] == 1]
     if not single:
         return _contract_values(attention, values)
     kept = [l for l in range(len(values)) if l not in single]
@@ -246,11 +238,6 @@ class LTTDConfig:
     # (`StreamingPredictor.step`'s `previous_steering_rad`), but training on its own predictions
     # (`train.history_rollout_fraction` > 0; a run refuses it otherwise). False is the paper's layout.
     history_provenance: bool = False
-    # the order the fusion contracts the modalities in: "fewest_tokens" (the fastest: the attention logits'
-    # `decomposed_logits` fewest tokens first, and the joint representation with its single-token modalities
-    # factored out; `benchmarks/training_throughput.py --compare-before` measures both) | "modality_order"
-    # (frames first; the same maths up to float rounding, kept so that benchmarks can measure what the order saves)
-    contraction: str = "fewest_tokens"
     # where a history slot's learned lag embedding enters its element's embedding: "before_activation"
     # (E = ReLU(W m + b + lag)) | "after_activation" (E = ReLU(W m + b) + lag). After it, a frame's embedding
     # and its attention and joint projections are the same whichever slot holds it, so `LTTDModel` computes
@@ -264,6 +251,9 @@ class LTTDConfig:
     # what a stored config (a run's config.json, a checkpoint) that lacks a key was written with, where today's
     # default differs: `ltfed.config.upgrade_stored` fills them in, so an old checkpoint keeps its meaning
     STORED_DEFAULTS: ClassVar[dict[str, Any]] = {"lag_embedding": "before_activation"}
+    # keys that left the config, and why: a stored config drops them (`upgrade_stored`), a user's is told why
+    RETIRED_KEYS: ClassVar[dict[str, str]] = {
+        "contraction": "the fusion always contracts the modalities fewest tokens first (the same maths)"}
 
     def __post_init__(self) -> None:
         check_choice("model.fusion.inputs", self.inputs, sorted(INPUT_SETS))
@@ -278,7 +268,6 @@ class LTTDConfig:
             check_choice(f"model.fusion.{name}", getattr(self, name), HISTORY_TOKENS)
         check_choice("model.fusion.image_tokens", self.image_tokens, IMAGE_TOKENS)
         check_choice("model.fusion.highway", self.highway, HIGHWAYS)
-        check_choice("model.fusion.contraction", self.contraction, CONTRACTIONS)
         check_choice("model.fusion.lag_embedding", self.lag_embedding, LAG_EMBEDDINGS)
 
     @property
@@ -425,7 +414,7 @@ class LTTDFusion(nn.Module):
         factors = []  # per modality (batch, glimpses, n_l, R, p)
         for m in self.modalities:
             factors.append(projected[m].view(*projected[m].shape[:2], g, r, -1).transpose(1, 2))
-        logits = decomposed_logits(factors, self.cores, self.config.contraction)
+        logits = decomposed_logits(factors, self.cores)
         return masked_triplet_softmax(logits, masks)
 
     def forward(self, frames: Tensor | FrameProjections, steering: Tensor, tokens: Tensor,
@@ -449,7 +438,7 @@ class LTTDFusion(nn.Module):
             projected["frames"], values["frames"] = slots.factor, slots.value
         maps = self.attention_maps(projected, history_mask)
         # W_z is shared by the glimpses, so Σ_g z_g = z(Σ_g M_g): one contraction instead of one per glimpse
-        return joint_representation(maps.sum(dim=1), [values[m] for m in self.modalities], self.config.contraction)
+        return joint_representation(maps.sum(dim=1), [values[m] for m in self.modalities])
 
 
 def vectorised_sizes(*, frame_dim: int, token_dim: int, n_tokens: int, history_len: int) -> dict[str, int]:
