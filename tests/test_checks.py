@@ -46,7 +46,7 @@ def test_between_includes_or_excludes_each_end_as_asked():
     ("train.grad_clip=-1", "train.grad_clip"), ("train.warmup_steps=-1", "train.warmup_steps"),
     ("train.patience=-2", "train.patience"), ("train.augment_shift_px=-1", "train.augment_shift_px"),
     ("federation.monitor.checkpoint_every=-1", "federation.monitor.checkpoint_every"),
-    ("federation.fedprox_mu=-0.1", "federation.fedprox_mu"),
+    ("federation.sfl.fedprox_mu=-0.1", "federation.sfl.fedprox_mu"),
 ])
 def test_out_of_range_training_values_are_refused_naming_the_field(override, field):
     from ltfed.config import load_config

@@ -211,6 +211,10 @@ def test_a_key_moved_into_a_section_is_refused_with_its_new_place():
         load_config(RunConfig, overrides=["federation.timeout_s=5"])
     with pytest.raises(ConfigError, match=r"federation.transport is now federation.transport.kind"):
         load_config(RunConfig, overrides=["federation.transport=distributed"])
+    with pytest.raises(ConfigError, match=r"federation.overlay is now federation.dfl.overlay"):
+        load_config(RunConfig, overrides=["federation.overlay=mst"])
+    with pytest.raises(ConfigError, match=r"federation.algorithm is now federation.sfl.algorithm"):
+        load_config(RunConfig, overrides=["federation.algorithm=fedprox"])
 
 
 def test_the_runtime_keys_left_the_train_section_and_name_their_new_place():
@@ -265,8 +269,12 @@ def test_a_run_directory_written_before_the_sections_is_read_with_its_keys_moved
     federation = old["federation"]
     for section in ("monitor", "transport", "cost"):
         del federation[section]
+    for section in ("sfl", "dfl"):
+        del federation[section]
     federation.update(scenario="dfl", transport="distributed", timeout_s=7.0, backend="gloo", eval_every=3,
-                      model_selection="last", checkpoint_every=2, model_bits=64.0, compute_ms=None)
+                      model_selection="last", checkpoint_every=2, model_bits=64.0, compute_ms=None,
+                      overlay="mst", algorithm="fedavg", fedprox_mu=0.2, weight_by_data=True, aggregation="mean",
+                      trim_fraction=0.3)
     (tmp_path / "config.json").write_text(json.dumps(old))
 
     fed = read_run_config(tmp_path).federation
@@ -274,6 +282,8 @@ def test_a_run_directory_written_before_the_sections_is_read_with_its_keys_moved
     assert (fed.transport.kind, fed.transport.timeout_s, fed.transport.backend) == ("distributed", 7.0, "gloo")
     assert (fed.monitor.eval_every, fed.monitor.model_selection, fed.monitor.checkpoint_every) == (3, "last", 2)
     assert (fed.cost.model_bits, fed.cost.compute_ms) == (64.0, None)
+    assert fed.dfl.overlay == "mst" and (fed.sfl.fedprox_mu, fed.sfl.weight_by_data, fed.sfl.trim_fraction) == (
+        0.2, True, 0.3)
 
 
 def test_the_algorithm_keys_leave_out_what_never_changes_the_parameters():

@@ -26,12 +26,12 @@ def cells_by_label(table):
 
 def test_the_federated_methods_are_scenario_algorithm_overlay_combinations():
     expected = {
-        "fedavg": {"federation.scenario": "sfl", "federation.algorithm": "fedavg"},
-        "fedprox": {"federation.scenario": "sfl", "federation.algorithm": "fedprox"},
-        "star": {"federation.scenario": "dfl", "federation.overlay": "star"},
-        "matcha": {"federation.scenario": "dfl", "federation.overlay": "matcha"},
-        "mbst": {"federation.scenario": "dfl", "federation.overlay": "mbst"},
-        "ring_dpasgd": {"federation.scenario": "dfl", "federation.overlay": "ring"},
+        "fedavg": {"federation.scenario": "sfl", "federation.sfl.algorithm": "fedavg"},
+        "fedprox": {"federation.scenario": "sfl", "federation.sfl.algorithm": "fedprox"},
+        "star": {"federation.scenario": "dfl", "federation.dfl.overlay": "star"},
+        "matcha": {"federation.scenario": "dfl", "federation.dfl.overlay": "matcha"},
+        "mbst": {"federation.scenario": "dfl", "federation.dfl.overlay": "mbst"},
+        "ring_dpasgd": {"federation.scenario": "dfl", "federation.dfl.overlay": "ring"},
     }
     for name, overrides in expected.items():
         assert METHODS[name].overrides == overrides, name

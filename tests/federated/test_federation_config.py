@@ -6,7 +6,7 @@ import pytest
 
 from ltfed.config import from_dict, load_config, upgrade_stored
 from ltfed.errors import ConfigError
-from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, TransportConfig
+from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, SFLConfig, TransportConfig
 
 
 def test_the_availability_section_loads_from_overrides_and_is_part_of_the_algorithm():
@@ -38,7 +38,7 @@ def test_bad_availability_values_name_the_key(values, message):
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda: FederationConfig(scenario="dfl", algorithm="fedprox"), "fedprox is SFL's"),
+    (lambda: FederationConfig(scenario="dfl", sfl=SFLConfig(algorithm="fedprox")), "fedprox is SFL's"),
     (lambda: FederationConfig(scenario="sfl", availability=AvailabilityConfig(deadline_ms=100.0)),
      "set federation.cost.compute_ms or federation.availability.silo_compute_ms"),
 ])

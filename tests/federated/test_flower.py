@@ -29,7 +29,7 @@ from ltfed.federated.algorithms import draw_participation
 from ltfed.federated.flower import (optimizer_arrays, optimizer_from_arrays,
                                     parse_node_config, pooled_rmse, require_flwr, silo_order, stream_state_config,
                                     stream_state_from_config)
-from ltfed.federated.config import FederationConfig, MonitorConfig
+from ltfed.federated.config import FederationConfig, MonitorConfig, SFLConfig
 from ltfed.federated.silo import silo_train_config
 from ltfed.federated.simulator import run_federation
 from ltfed.models import build
@@ -405,7 +405,7 @@ def test_the_apps_in_process_end_with_the_simulators_global_model(world, tmp_pat
     from ltfed.federated.flower.app import server_main
 
     sources, cache = world
-    run = flower_run(cache, **federation)
+    run = flower_run(cache, sfl=SFLConfig(**federation))
     grid, run_config = in_process_run(run, sources, tmp_path / "out", keys=vehicle_keys(SILOS),
                                       overrides={"poll-s": poll_s, "pack": pack})
     server_main(grid, server_context(run_config))

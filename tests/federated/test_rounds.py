@@ -8,7 +8,7 @@ import torch
 
 from ltfed.errors import ConfigError, DataError
 from ltfed.federated.algorithms import draw_participation, fedavg, fedavg_round, mask_consensus, mix
-from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, MonitorConfig
+from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, MonitorConfig, SFLConfig
 from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.rounds import Mixing, RoundProtocol, initial_model, read_availability_trace, round_learning_rate
 from ltfed.models import ModelConfig
@@ -71,7 +71,8 @@ def test_combine_is_fedavg_for_sfl_and_mixing_for_dfl():
 
 def test_fedprox_anchors_a_copy_of_the_global_parameters_and_fedavg_and_dfl_have_no_proximal_term():
     model = torch.nn.Linear(2, 1)
-    prox = RoundProtocol(FederationConfig(scenario="sfl", algorithm="fedprox", fedprox_mu=0.1, rounds=1), TRAIN, 2)
+    fedprox = SFLConfig(algorithm="fedprox", fedprox_mu=0.1)
+    prox = RoundProtocol(FederationConfig(scenario="sfl", sfl=fedprox, rounds=1), TRAIN, 2)
     term = prox.proximal(model)
     with torch.no_grad():
         model.weight.add_(1.0)
@@ -303,7 +304,7 @@ def test_a_vehicle_sending_poisoned_parameters_moves_fedavg_but_not_a_robust_agg
     honest = torch.tensor([0, 1, 2, 4])
     mean = RoundProtocol(FederationConfig(scenario="sfl", rounds=1), TRAIN, 5)
     assert (mean.combine(state, mean.plan(0))["w"][0] > 1e5).all()  # one vehicle of five drags FedAvg to 2e5
-    fed = FederationConfig(scenario="sfl", rounds=1, aggregation=aggregation, trim_fraction=0.2)
+    fed = FederationConfig(scenario="sfl", rounds=1, sfl=SFLConfig(aggregation=aggregation, trim_fraction=0.2))
     protocol = RoundProtocol(fed, TRAIN, 5)
     combined = protocol.combine(state, protocol.plan(0))
     for name in ("w", "b"):
@@ -326,10 +327,10 @@ def test_robust_averages_by_hand():
 
 
 @pytest.mark.parametrize("make, message", [
-    (lambda: FederationConfig(scenario="dfl", aggregation="median"), "is how SFL's server combines"),
-    (lambda: FederationConfig(scenario="sfl", aggregation="median", weight_by_data=True), "weighs every silo alike"),
-    (lambda: FederationConfig(scenario="sfl", aggregation="mode"), "federation.aggregation"),
-    (lambda: FederationConfig(scenario="sfl", aggregation="trimmed_mean", trim_fraction=0.5), "trim_fraction"),
+    (lambda: FederationConfig(scenario="dfl", sfl=SFLConfig(aggregation="median")), "is how SFL's server combines"),
+    (lambda: SFLConfig(aggregation="median", weight_by_data=True), "weighs every silo alike"),
+    (lambda: SFLConfig(aggregation="mode"), "federation.sfl.aggregation"),
+    (lambda: SFLConfig(aggregation="trimmed_mean", trim_fraction=0.5), "trim_fraction"),
 ])
 def test_robust_aggregation_is_refused_where_it_means_nothing(make, message):
     with pytest.raises(ConfigError, match=message):

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from ltfed.config import load_config
 from ltfed.data.recording import DrivingRecording
 from ltfed.devices import RuntimeConfig
 from ltfed.errors import ConfigError
-from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, MonitorConfig
+from ltfed.federated.config import AvailabilityConfig, CostConfig, FederationConfig, MonitorConfig, SFLConfig
 from ltfed.federated.cycle_time import Stragglers
 from ltfed.federated.rounds import Mixing
 from ltfed.federated.silo import federation_steering_statistics
@@ -119,8 +120,9 @@ def test_fedprox_pulls_silos_towards_the_global_model():
     for mu in (0.0, 10.0):
         log = []
         torch.manual_seed(0)
-        run_federation(build(TINY), silos, None, FederationConfig(scenario="sfl", algorithm="fedprox", fedprox_mu=mu,
-                                                                  rounds=1, local_steps=4), TRAIN,
+        fedprox = SFLConfig(algorithm="fedprox", fedprox_mu=mu)
+        run_federation(build(TINY), silos, None, FederationConfig(scenario="sfl", sfl=fedprox, rounds=1, local_steps=4),
+                       TRAIN,
                        progress=False, log=log.append)
         distances[mu] = log[-1]["train_loss"]
     assert distances[0.0] != distances[10.0]
@@ -133,11 +135,11 @@ def test_shared_steering_statistics_are_those_of_the_union():
     assert mean == pytest.approx(union.mean()) and std == pytest.approx(union.std())
 
 
-@pytest.mark.parametrize("field, value", [("scenario", "gossip"), ("algorithm", "scaffold"), ("rounds", -1),
+@pytest.mark.parametrize("field, value", [("scenario", "gossip"), ("sfl.algorithm", "scaffold"), ("rounds", -1),
                                           ("participation", 0.0), ("partition", "random")])
 def test_bad_federation_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
-        FederationConfig(**{field: value})
+        load_config(FederationConfig, overrides=[f"{field}={value}"])
 
 
 # The paper's layout without the highway: the engine tests below compare 4 optimisers x 3 scenarios at tight
@@ -171,8 +173,8 @@ def test_batched_engine_equals_the_reference_loop(scenario, algorithm, optimizer
                     grad_clip=0.05)  # small: clipping is exercised
     finals = {}
     for engine in ("loop", "batched"):
-        fed = FederationConfig(scenario=scenario, algorithm=algorithm, fedprox_mu=0.5, rounds=3, local_steps=2,
-                               engine=engine, participation=0.75)
+        fed = FederationConfig(scenario=scenario, sfl=SFLConfig(algorithm=algorithm, fedprox_mu=0.5), rounds=3,
+                               local_steps=2, engine=engine, participation=0.75)
         finals[engine] = final_parameters(run_federation(build_copy(template), silos, None, fed, train,
                                                          mixing=Mixing(matrix=ring), features=features, progress=False))
     # atol: the engines sum in different orders, and RMSprop's normalisation amplifies that rounding: the largest

@@ -25,7 +25,7 @@ DEMO_CONFIG = {
     # decentralised: DPASGD over a ring of the 11 Gaia regions, 1 local step per round, as many
     # rounds as 4 epochs of data (each silo's batch and lr: ltfed.federated.silo.silo_train_config);
     # the global model is scored on the validation (selection) and test episodes every 30 of the 150 rounds
-    "federation": {"scenario": "dfl", "topology": "gaia", "overlay": "ring", "local_steps": 1,
+    "federation": {"scenario": "dfl", "topology": "gaia", "dfl": {"overlay": "ring"}, "local_steps": 1,
                    "monitor": {"eval_every": 30}},
 }
 # LTTD, the GRU (the simple temporal head), a single-frame CNN on the same backbone, and the trivial baselines

@@ -10,7 +10,7 @@ if TYPE_CHECKING:
     from ltfed.runs import RunConfig
 
 # `ltfed train --<flag>` is a shortcut for --set federation.<key>=...
-FEDERATION_FLAGS = {"scenario": "scenario", "topology": "topology", "overlay": "overlay", "rounds": "rounds",
+FEDERATION_FLAGS = {"scenario": "scenario", "topology": "topology", "overlay": "dfl.overlay", "rounds": "rounds",
                     "local_steps": "local_steps", "transport": "transport.kind"}
 
 

@@ -33,18 +33,18 @@ class Method:
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("cll", "centralised", {"federation.scenario": "cll"}),
-    Method("fedavg", "FedAvg", {"federation.scenario": "sfl", "federation.algorithm": "fedavg"}),
-    Method("fedprox", "FedProx", {"federation.scenario": "sfl", "federation.algorithm": "fedprox"}),
+    Method("fedavg", "FedAvg", {"federation.scenario": "sfl", "federation.sfl.algorithm": "fedavg"}),
+    Method("fedprox", "FedProx", {"federation.scenario": "sfl", "federation.sfl.algorithm": "fedprox"}),
     # A = 11^T/n on the star overlay: with full participation this is FedAvg's average; the paper's
     # STAR (Sattler et al.) also compresses the updates, which ltfed does not implement.
-    Method("star", "DPASGD, star overlay", {"federation.scenario": "dfl", "federation.overlay": "star"},
+    Method("star", "DPASGD, star overlay", {"federation.scenario": "dfl", "federation.dfl.overlay": "star"},
            note="STAR = DPASGD on the star overlay (A = 11ᵀ/n), i.e. FedAvg's average with full participation; "
                 "the update compression of Sattler et al. is not implemented"),
-    Method("matcha", "DPASGD, MATCHA", {"federation.scenario": "dfl", "federation.overlay": "matcha"}),
-    Method("mbst", "DPASGD, MBST overlay", {"federation.scenario": "dfl", "federation.overlay": "mbst"}),
-    Method("ring_dpasgd", "DPASGD, ring overlay", {"federation.scenario": "dfl", "federation.overlay": "ring"}),
+    Method("matcha", "DPASGD, MATCHA", {"federation.scenario": "dfl", "federation.dfl.overlay": "matcha"}),
+    Method("mbst", "DPASGD, MBST overlay", {"federation.scenario": "dfl", "federation.dfl.overlay": "mbst"}),
+    Method("ring_dpasgd", "DPASGD, ring overlay", {"federation.scenario": "dfl", "federation.dfl.overlay": "ring"}),
     Method("complete_dpasgd", "DPASGD, complete overlay",
-           {"federation.scenario": "dfl", "federation.overlay": "complete"}),
+           {"federation.scenario": "dfl", "federation.dfl.overlay": "complete"}),
 )}
 
 # ----------------------------------------------------------------------------- cells and tables

@@ -118,23 +118,54 @@ class AvailabilityConfig:
 
 
 @dataclass(frozen=True)
+class SFLConfig:
+    """Server-based FL's algorithm (`federation.scenario = sfl`): how the server anchors and combines the silos."""
+
+    algorithm: str = "fedavg"  # fedavg | fedprox (a proximal term towards the server's model)
+    fedprox_mu: float = 0.01  # algorithm = fedprox: the proximal term's weight
+    weight_by_data: bool = False  # weight silos by their number of frames (the paper: equal)
+    # how the server combines the silos: mean (FedAvg, the paper) | median | trimmed_mean (coordinate-wise,
+    # unweighted: robust to a few vehicles sending poisoned parameters; `algorithms.robust_average`)
+    aggregation: str = "mean"
+    trim_fraction: float = 0.1  # trimmed_mean: the fraction of silos dropped at each end, per coordinate
+
+    def __post_init__(self) -> None:
+        check_choice("federation.sfl.algorithm", self.algorithm, SFL_ALGORITHMS)
+        check_at_least("federation.sfl.fedprox_mu", self.fedprox_mu, 0)
+        check_choice("federation.sfl.aggregation", self.aggregation, AGGREGATIONS)
+        check_between("federation.sfl.trim_fraction", self.trim_fraction, 0, 0.5, include_low=True,
+                      include_high=False)
+        if self.aggregation != "mean" and self.weight_by_data:
+            raise ConfigError(f"federation.sfl.aggregation = {self.aggregation} weighs every silo alike: set "
+                              f"federation.sfl.weight_by_data = false, or federation.sfl.aggregation = mean")
+
+
+@dataclass(frozen=True)
+class DFLConfig:
+    """Decentralised FL's gossip (`federation.scenario = dfl`): which silos exchange with which."""
+
+    overlay: str = "ring"  # ring | mst | mbst | matcha | complete | star (`ltfed.federated.overlays`)
+
+
+@dataclass(frozen=True)
 class FederationConfig:
     """How silos train together. `train` (TrainConfig) still sets the optimiser, lr and batch shape.
 
-    The top-level keys are the algorithm: they decide the parameters a run ends with, as does who takes
-    part (`availability`). What does not (`monitor`, `transport`, `cost`) sits in its own section."""
+    The top-level keys are the algorithm: they decide the parameters a run ends with, as do the keys of one
+    scenario only (`sfl`: the server's algorithm, `dfl`: the gossip's overlay) and who takes part
+    (`availability`). What does not (`monitor`, `transport`, `cost`) sits in its own section."""
 
     # old flat keys -> their section (a run directory written before the sections is read as before)
     MOVED_KEYS: ClassVar[dict[str, str]] = {
         "eval_every": "monitor.eval_every", "model_selection": "monitor.model_selection",
         "checkpoint_every": "monitor.checkpoint_every", "timeout_s": "transport.timeout_s",
         "backend": "transport.backend", "model_bits": "cost.model_bits", "compute_ms": "cost.compute_ms",
-        "transport": "transport.kind", "availability": "availability.probability"}
+        "transport": "transport.kind", "availability": "availability.probability",
+        **{key: f"sfl.{key}" for key in ("algorithm", "fedprox_mu", "weight_by_data", "aggregation", "trim_fraction")},
+        "overlay": "dfl.overlay"}
 
     scenario: str = "cll"  # cll (centralised: ltfed.train.loop) | sfl (server) | dfl (decentralised gossip)
-    algorithm: str = "fedavg"  # sfl: fedavg | fedprox
     topology: str = "gaia"  # a name, a .gml path or synthetic:N (ltfed.federated.topology)
-    overlay: str = "ring"  # dfl: ring | mst | mbst | matcha | complete | star
     rounds: int = 0  # communication rounds (0: the data budget of train.epochs, see `rounds_for_epochs`)
     # u: optimiser steps per silo between aggregations. On the demo world fewer, staler mixes cost more
     # accuracy than the extra communication rounds cost time (docs/federated.md "Federated learning" measures u)
@@ -148,16 +179,12 @@ class FederationConfig:
     # fraction of silos with λ_i = 1 each round (at least one, drawn without replacement). sfl: the server
     # averages them; dfl: the others are absent that round, exactly as silos `availability` finds down
     participation: float = 1.0
-    fedprox_mu: float = 0.01  # sfl with algorithm = fedprox (DFL has no global model to anchor to: refused)
-    weight_by_data: bool = False  # sfl: weight silos by their number of frames (the paper: equal)
-    # sfl: how the server combines the silos: mean (FedAvg, the paper) | median | trimmed_mean (coordinate-wise,
-    # unweighted: robust to a few vehicles sending poisoned parameters; `algorithms.robust_average`)
-    aggregation: str = "mean"
-    trim_fraction: float = 0.1  # trimmed_mean: the fraction of silos dropped at each end, per coordinate
     # loop (the reference) | batched (vmap over silos; frozen backbone) | auto: the same parameters either
     # way (tested), but each keeps its own resumable optimiser state
     engine: str = "auto"
     seed: int = 0  # fixes the partition, the batches of every silo and the protocol's draws
+    sfl: SFLConfig = field(default_factory=SFLConfig)  # the server's algorithm (scenario = sfl)
+    dfl: DFLConfig = field(default_factory=DFLConfig)  # the gossip (scenario = dfl)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     transport: TransportConfig = field(default_factory=TransportConfig)
     cost: CostConfig = field(default_factory=CostConfig)
@@ -166,7 +193,6 @@ class FederationConfig:
     def __post_init__(self) -> None:
         check_at_least("federation.seed", self.seed, 0)
         check_choice("federation.scenario", self.scenario, SCENARIOS)
-        check_choice("federation.algorithm", self.algorithm, SFL_ALGORITHMS)
         check_choice("federation.partition", self.partition, PARTITION_SCHEMES + (GIVEN,))
         check_at_least("federation.rounds", self.rounds, 0, note="(0: from train.epochs)")
         check_at_least("federation.local_steps", self.local_steps, 1)
@@ -175,21 +201,15 @@ class FederationConfig:
         check_choice("federation.engine", self.engine, ENGINES)
         check_between("federation.participation", self.participation, 0, 1, include_low=False, include_high=True)
         check_positive("federation.dirichlet_alpha", self.dirichlet_alpha)
-        check_at_least("federation.fedprox_mu", self.fedprox_mu, 0)
-        check_choice("federation.aggregation", self.aggregation, AGGREGATIONS)
-        check_between("federation.trim_fraction", self.trim_fraction, 0, 0.5, include_low=True, include_high=False)
-        if self.aggregation != "mean" and self.scenario != "sfl":
-            raise ConfigError(f"federation.aggregation = {self.aggregation} is how SFL's server combines the silos; "
-                              f"DFL mixes with its overlay's weights: set federation.aggregation = mean")
-        if self.aggregation != "mean" and self.weight_by_data:
-            raise ConfigError(f"federation.aggregation = {self.aggregation} weighs every silo alike: set "
-                              f"federation.weight_by_data = false, or federation.aggregation = mean")
+        if self.sfl.aggregation != "mean" and self.scenario != "sfl":
+            raise ConfigError(f"federation.sfl.aggregation = {self.sfl.aggregation} is how SFL's server combines the "
+                              f"silos; DFL mixes with its overlay's weights: set federation.sfl.aggregation = mean")
         if self.transport.kind == "distributed" and self.scenario != "dfl":
             raise ConfigError(f"federation.transport.kind = distributed runs DFL only, not {self.scenario!r}: set "
                               "federation.scenario = dfl, or federation.transport.kind = simulator")
-        if self.scenario == "dfl" and self.algorithm == "fedprox":
-            raise ConfigError("federation.algorithm = fedprox is SFL's (a proximal term towards the server's model); "
-                              "DFL has no global model to anchor to: set federation.algorithm = fedavg, or "
+        if self.scenario == "dfl" and self.sfl.algorithm == "fedprox":
+            raise ConfigError("federation.sfl.algorithm = fedprox is SFL's (a proximal term towards the server's "
+                              "model); DFL has no global model to anchor to: set federation.sfl.algorithm = fedavg, or "
                               "federation.scenario = sfl")
         if self.availability.deadline_ms > 0 and self.cost.compute_ms is None and not self.availability.silo_compute_ms:
             raise ConfigError("federation.availability.deadline_ms drops silos by their compute time: set "

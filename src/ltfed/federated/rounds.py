@@ -253,14 +253,14 @@ class RoundProtocol:
 
     def proximal(self, global_model: nn.Module) -> Proximal | None:
         """FedProx's anchor for this round (a copy of the global parameters), or None (FedAvg, DFL)."""
-        if self.fed.scenario != "sfl" or self.fed.algorithm != "fedprox":
+        if self.fed.scenario != "sfl" or self.fed.sfl.algorithm != "fedprox":
             return None
-        return Proximal({k: v.detach().clone() for k, v in global_model.named_parameters()}, self.fed.fedprox_mu)
+        return Proximal({k: v.detach().clone() for k, v in global_model.named_parameters()}, self.fed.sfl.fedprox_mu)
 
     def combine(self, stacked: StackedState, plan: RoundPlan,
                 previous: dict[str, Tensor] | None = None) -> StackedState:
         """The aggregation of the silos' trained states `(S, ...)`: SFL's weighted average of the silos
-        that answered (or their coordinate-wise median / trimmed mean, `federation.aggregation`; every
+        that answered (or their coordinate-wise median / trimmed mean, `federation.sfl.aggregation`; every
         silo receives it), or DFL's mixing θ_i ← Σ_j A_ij θ_j with A over the present.
 
         previous: SFL's global model at the start of the round (name -> tensor): what every silo gets
@@ -271,9 +271,9 @@ class RoundProtocol:
                     raise ValueError(f"round {plan.number}: no silo answered, and combine was not given the global "
                                      "model the round started from (previous=)")
                 return broadcast(previous, len(plan.participation))
-            if self.fed.aggregation != "mean":
-                robust = robust_average(stacked, plan.participation, method=self.fed.aggregation,
-                                        trim_fraction=self.fed.trim_fraction)
+            if self.fed.sfl.aggregation != "mean":
+                robust = robust_average(stacked, plan.participation, method=self.fed.sfl.aggregation,
+                                        trim_fraction=self.fed.sfl.trim_fraction)
                 return broadcast(robust, len(plan.participation))
             return fedavg_round(stacked, self.weights, plan.participation)
         return mix(stacked, plan.matrix)

@@ -186,7 +186,7 @@ def train_federated(model: SteeringModel, fed: FederationConfig, train: TrainCon
     step_ms = fed.cost.compute_ms if fed.cost.compute_ms is not None else measure_step_ms(
         model, train, silos[own], features[own] if features else None, device=device)
     timing = CycleTimeConfig(model_bits=model_bits, compute_ms=step_ms, local_steps=fed.local_steps)
-    overlay = build_overlay("star" if fed.scenario == "sfl" else fed.overlay, topology, timing)
+    overlay = build_overlay("star" if fed.scenario == "sfl" else fed.dfl.overlay, topology, timing)
     cycle_ms = cycle_time_ms(topology, overlay, timing, seed=fed.seed)
     stragglers = silo_stragglers(fed, topology, overlay, timing)
     elapsed_ms = [simulated_ms]  # under a deadline: the rounds' own lengths, summed since the first round

@@ -88,7 +88,7 @@ def run_federation(template: SteeringModel, silo_data: list[DrivingRecording], t
     runtime = runtime or RuntimeConfig()
     device = resolve_device(runtime.device)  # a missing CUDA device: one line, before any work
     configure_cpu_heap(runtime.cpu_heap)
-    weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.weight_by_data else None
+    weights = torch.tensor([d.n_frames for d in silo_data], dtype=torch.float64) if fed.sfl.weight_by_data else None
     protocol = RoundProtocol(fed, train, len(silo_data), mixing=mixing, weights=weights, stragglers=stragglers)
     torch.manual_seed(fed.seed)
     warm = silo_states is not None and silo_states.stacked is not None

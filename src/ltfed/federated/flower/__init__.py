@@ -10,7 +10,7 @@ protocol's (`ltfed.federated.rounds`), as in the simulator's SFL:
   and participation λ (drawn exactly as the simulator draws it, from one
   `default_rng(federation.seed)`); every silo gets the global model and trains `local_steps`
   steps; `RoundProtocol.combine` aggregates the replies (`fedavg_round`, optional data-size
-  weights: `federation.weight_by_data`). Non-participating silos also train (their optimiser and
+  weights: `federation.sfl.weight_by_data`). Non-participating silos also train (their optimiser and
   batch stream advance), as in the simulator; they only have no influence on the aggregate. It
   evaluates the global model on a held-out set it holds (`test-data` in the run config), selects the best
   round by a validation set it holds (`val-data`, `federation.monitor.model_selection = best_val`), writes

@@ -601,7 +601,7 @@ def server_main(grid: Grid, context: Context) -> None:
     if template.has_closed_form_part and saved is None:  # resumed: the saved global model holds the fit
         _fit_closed_form(grid, nodes, template, mean, std, timeout, poll_s)
     train = silo_train_config(run.train, fed, n)
-    weights = torch.tensor([float(f) for f in frames], dtype=torch.float64) if fed.weight_by_data else None
+    weights = torch.tensor([float(f) for f in frames], dtype=torch.float64) if fed.sfl.weight_by_data else None
     test = None
     test_source = str(context.run_config.get("test-data") or "")
     if test_source:
