@@ -23,7 +23,7 @@ import numpy as np
 
 from ltfed.config import apply_overrides, from_dict
 from ltfed.data.groups import episode_groups, take_groups
-from ltfed.data.readers import READERS, ReaderConfig, list_source, read_source
+from ltfed.data.readers import KINDS, ReaderConfig, list_source, read_source
 from ltfed.data.readers.base import EpisodeSpec
 from ltfed.data.readers.lttd_split import SUFFIX
 from ltfed.data.recording import DrivingRecording
@@ -91,6 +91,8 @@ def inspect_report(recording: DrivingRecording, report) -> dict[str, Any]:
                      "converted": report.converted, "notes": report.notes},
         "decoded": report.decoded,
         "cache": report.cache,
+        **({"streams": report.streams, "sync": report.sync, "stream_lines": report.stream_lines}
+           if report.streams else {}),
     }
 
 
@@ -104,6 +106,9 @@ def format_inspect(info: dict[str, Any]) -> str:
     for name, g in info["groups"].items():
         lines.append(f"{name:>8}  {g['sequences']:>5}  {g['frames']:>7}  {g['mean']:>+8.4f}  {g['std']:>7.4f}  "
                      f"{g['min']:>+8.4f}  {g['max']:>+8.4f}  {g['lag1_autocorrelation']:>7.3f}")
+    if info.get("stream_lines"):
+        lines.append("streams:")
+        lines += [f"  {line}" for line in info["stream_lines"]]
     p = info["problems"]
     problems = []
     if p["skipped"]:
@@ -269,7 +274,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `data inspect` and `data split` to ltfed's subcommands."""
     parser = subparsers.add_parser("data", help="real driving data: inspect a source, or write it as an LTTD split")
     sub = parser.add_subparsers(dest="data_command", required=True)
-    kinds = ", ".join(sorted(READERS))
+    kinds = ", ".join(sorted(KINDS))
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("source", metavar="KIND:PATH", help=f"the data, KIND one of {kinds}")

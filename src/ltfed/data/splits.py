@@ -10,13 +10,13 @@ import numpy as np
 
 from ltfed.checks import check_at_least, check_choice
 from ltfed.data.groups import episode_groups, take_groups
-from ltfed.data.readers import READERS, ReaderConfig, parse_source, read_source
+from ltfed.data.readers import KINDS, ReaderConfig, parse_source, read_source
 from ltfed.data.recording import DrivingRecording
 from ltfed.data.reference import WINDOWINGS, ReferenceWindowing, apply_windowing
 from ltfed.data.world import WorldConfig, load_or_generate_world
 from ltfed.errors import ConfigError
 
-DATA_SOURCES = ("embedded", *(f"{kind}:PATH" for kind in READERS))
+DATA_SOURCES = ("embedded", *(f"{kind}:PATH" for kind in KINDS))
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class DataConfig:
     """Where frames come from and how episodes are split (whole episodes: no leakage between splits).
 
     source: "embedded" (the procedural world, `world`) or "KIND:PATH" read with `reader`
-    (`ltfed.data.readers`: ltfed-split, udacity, dronet, folder).
+    (`ltfed.data.readers`: ltfed-split, udacity, dronet, folder, rosbag, mcap).
     windowing: "sequence" (samples inside true sequences) or "reference" (the paper's reference
     implementation: each split's file lists cut into `reference_windowing.chunk_len`-frame chunks,
     training on every `train_stride`-th frame; `ltfed.data.reference`), to compare with its numbers.

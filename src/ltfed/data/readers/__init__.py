@@ -2,9 +2,13 @@
 
 Kinds (`READERS`): `ltfed-split` (the official LTTD layout), `udacity` (interpolated.csv or the
 simulator's driving_log.csv), `dronet` (experiment folders), `folder` (your own recordings);
-each module's docstring gives its exact layout. `read_source(source, config, cache_dir)` lists
-the frames, applies the bad-frame policy, decodes and resizes every image once into a
-memory-mapped cache (`decode.py`) and returns the `DrivingRecording` plus a `ReadReport`.
+each module's docstring gives its exact layout. Recordings whose frames live inside container files
+(`STREAM_KINDS`: `rosbag` for ROS 1 and ROS 2 bags, `mcap` for MCAP files; `rosbag.py`) are
+`KIND:PATH?camera=TOPIC&steering=TOPIC.FIELD`: every frame gets the steering at its time
+(`timesync.py`) and only the frames kept are decoded, streamed, into the cache (`streams.py`).
+`read_source(source, config, cache_dir)` lists the frames, applies the bad-frame policy, decodes and
+resizes every image once into a memory-mapped cache (`decode.py`) and returns the `DrivingRecording`
+plus a `ReadReport`.
 
 Bad input. Problems with a whole file or path always stop with one `DataError` naming it: a
 data path that is a file where a folder is expected (or a folder where a label file is), a
@@ -35,12 +39,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ltfed.data.readers import decode, dronet, folder, lttd_split, udacity
+from ltfed.data.readers import decode, dronet, folder, lttd_split, streams, udacity
 from ltfed.data.readers.base import EpisodeSpec, Listing, ReaderConfig, check_links, check_name, cut
 from ltfed.data.recording import DrivingRecording
 from ltfed.errors import ConfigError, DataError
 
-__all__ = ["READERS", "ReaderConfig", "ReadReport", "parse_source", "list_source", "read_source"]
+__all__ = ["KINDS", "READERS", "STREAM_KINDS", "ReaderConfig", "ReadReport", "parse_source", "list_source",
+           "read_source"]
 
 READERS: dict[str, Callable[[Path, ReaderConfig, str], Listing]] = {
     "ltfed-split": lttd_split.read,
@@ -48,16 +53,36 @@ READERS: dict[str, Callable[[Path, ReaderConfig, str], Listing]] = {
     "dronet": dronet.read,
     "folder": folder.read,
 }
+# readers of recordings whose frames live in container files (`streams.py`): KIND:PATH?key=value&...
+STREAM_KINDS = ("rosbag", "mcap")
+KINDS = (*READERS, *STREAM_KINDS)  # every KIND of a data source
 
 
 def parse_source(source: str) -> tuple[str, Path, str]:
-    """"KIND:PATH[#option]" -> (kind, path, option); ConfigError naming the valid kinds."""
+    """"KIND:PATH[#option]" (or, for a stream kind, "KIND:PATH[?query]") -> (kind, path, option or query);
+    ConfigError naming the valid kinds."""
     kind, sep, rest = str(source).partition(":")
-    if not sep or kind not in READERS or not rest:
+    if not sep or kind not in (*READERS, *STREAM_KINDS) or not rest:
         raise ConfigError(f"data.source: {source!r} is not 'embedded' or KIND:PATH with KIND one of "
-                          f"{sorted(READERS)} (e.g. folder:/data/my_drives)")
-    path, _, option = rest.partition("#")
+                          f"{sorted((*READERS, *STREAM_KINDS))} (e.g. folder:/data/my_drives)")
+    path, _, option = rest.partition("?" if kind in STREAM_KINDS else "#")
     return kind, Path(path).expanduser(), option
+
+
+def parse_query(query: str, source: str) -> dict[str, str]:
+    """"a=1&b=/x" -> {"a": "1", "b": "/x"}; ConfigError for a key given twice or without a value."""
+    from urllib.parse import parse_qsl
+
+    try:
+        pairs = parse_qsl(query, keep_blank_values=False, strict_parsing=bool(query))
+    except ValueError:
+        raise ConfigError(f"data.source: {source!r}: the query after '?' must be key=value pairs joined by '&'"
+                          ) from None
+    keys = [k for k, _ in pairs]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise ConfigError(f"data.source: {source!r}: query key(s) {twice} given twice")
+    return dict(pairs)
 
 
 @dataclass
@@ -78,6 +103,9 @@ class ReadReport:
     decoded: int = 0
     cache: str = ""
     notes: list[str] = field(default_factory=list)
+    streams: list[dict] = field(default_factory=list)  # a streamed recording's topics: rate, jitter, gaps
+    sync: list[dict] = field(default_factory=list)  # and how each recording's frames got their steering
+    stream_lines: list[str] = field(default_factory=list)  # both, as lines
 
     def lines(self) -> list[str]:
         """Human-readable lines: what was read, skipped, converted and noted."""
@@ -88,7 +116,7 @@ class ReadReport:
             out.append(f"skipped {self.skipped} bad frames ({reasons}); first: {self.examples[0]}")
         if self.converted:
             out.append("converted to RGB: " + ", ".join(f"{v} {k} frames" for k, v in sorted(self.converted.items())))
-        return out + self.notes
+        return out + self.stream_lines + self.notes
 
 
 class _Bad:
@@ -129,6 +157,9 @@ def list_source(source: str, config: ReaderConfig, *, bad: _Bad | None = None) -
     """The reader's listing with listing-level frame checks applied (steering finite, file present)
     under the policy; nothing is decoded."""
     kind, path, option = parse_source(source)
+    if kind in STREAM_KINDS:
+        raise ConfigError(f"{source}: a {kind}: recording holds no image files to list or copy (`ltfed data split` "
+                          f"copies files); train on it directly: --data {source}")
     listing = READERS[kind](path, config, option)
     for spec in listing.episodes:
         for name in spec.files:
@@ -179,6 +210,8 @@ def read_source(source: str, config: ReaderConfig | None = None, cache_dir: str 
     """The recording of `source` ("KIND:PATH[#option]") with frames (n, H, W, 3) uint8 at
     config.image_height x image_width, and the report of what was read, skipped and converted."""
     config = config or ReaderConfig()
+    if parse_source(source)[0] in STREAM_KINDS:
+        return _read_stream_source(source, config, cache_dir, progress=progress)
     bad = _Bad(config.on_bad_frame)
     listing = list_source(source, config, bad=bad)
     report = ReadReport(source=source, root=str(listing.root), notes=list(listing.notes))
@@ -251,6 +284,91 @@ def read_source(source: str, config: ReaderConfig | None = None, cache_dir: str 
     report.converted = {m: n for m, n in modes.items() if m != "RGB"}
     report.source_sizes = dict(sizes)
     return recording, report
+
+
+def _read_stream_source(source: str, config: ReaderConfig, cache_dir: str | Path, *,
+                        progress: bool) -> tuple[DrivingRecording, ReadReport]:
+    """`read_source` of a recording whose frames live in container files (`STREAM_KINDS`, `streams.py`)."""
+    from ltfed.data.readers import rosbag
+
+    kind, path, query = parse_source(source)
+    policy = _Bad(config.on_bad_frame)
+
+    def bad(where: str, reason: str, message: str) -> None:
+        text = f"{where}: {message}"
+        if policy.policy == "error":
+            raise DataError(f"{text}; fix the recording, or set data.reader.on_bad_frame=skip to drop bad frames")
+        policy.counts[reason] += 1
+        if len(policy.examples) < 5:
+            policy.examples.append(text)
+
+    listing = rosbag.read(path, config, parse_query(query, source), kind=kind, bad=bad)
+    if not listing.episodes:
+        raise DataError(f"{source}: no frame kept"
+                        + (f"; first problem: {policy.examples[0]}" if policy.examples else
+                           f" ({'; '.join(r.line() for r in listing.sync)})"))
+    bar = _progress(sum(len(e.frames) for e in listing.episodes), progress)
+    frames, info = streams.decode_stream_cached(listing, config.image_height, config.image_width, config.crop,
+                                                cache_dir, workers=config.decode_workers,
+                                                stop_at_error=config.on_bad_frame == "error",
+                                                progress=lambda done, total: bar.update(done - bar.n))
+    bar.close()
+    slots = [(e, i) for e, episode in enumerate(listing.episodes) for i in range(len(episode.frames))]
+    failed = set()
+    for k, message in sorted(info.errors.items()):
+        e, i = slots[k]
+        episode = listing.episodes[e]
+        container = listing.containers[episode.container]
+        bad(f"{container.path} at {container.describe_time(int(episode.frames[i]))}", "corrupt",
+            f"cannot decode the image ({message})")
+        failed.add(k)
+    index, steering, episode_ids, conditions = [], [], [], []
+    sizes: Counter[str] = Counter()
+    modes: Counter[str] = Counter()
+    base = 0  # the episode's first frame in the cache
+    for episode in listing.episodes:
+        runs = _runs_without(list(range(base, base + len(episode.frames))), failed)
+        for run in runs:
+            local = np.asarray(run) - base
+            index += run
+            steering.append(episode.steering[local])
+            episode_ids.append(np.full(len(run), len(conditions), dtype=np.int64))
+            conditions.append({**episode.info, "frames": len(run)})
+            for k in run:
+                sizes[f"{info.sizes[k][0]}x{info.sizes[k][1]}"] += 1
+                modes[info.modes[k]] += 1
+        base += len(episode.frames)
+    if not index:
+        raise DataError(f"{source}: every frame was skipped as bad; first: {policy.examples[0]}")
+    index_arr = np.asarray(index, dtype=np.int64)
+    data = frames if np.array_equal(index_arr, np.arange(len(slots))) else np.ascontiguousarray(frames[index_arr])
+    recording = DrivingRecording(frames=data, steering_rad=np.concatenate(steering).astype(np.float32),
+                                 episode=np.concatenate(episode_ids), conditions=conditions,
+                                 name=f"{kind}:{Path(listing.root).name}")
+    report = ReadReport(source=source, root=str(listing.root), frames=recording.n_frames,
+                        episodes=recording.n_episodes, skipped=sum(policy.counts.values()),
+                        skipped_by_reason=dict(policy.counts), examples=policy.examples,
+                        converted={m: n for m, n in modes.items() if m != "RGB"}, source_sizes=dict(sizes),
+                        decoded=info.decoded, cache=str(info.path),
+                        notes=list(listing.notes), streams=[dict(vars(s)) for s in listing.streams],
+                        sync=[r.as_dict() for r in listing.sync])
+    report.stream_lines = [*(s.line() for s in listing.streams), *(r.line() for r in listing.sync)]
+    return recording, report
+
+
+def _runs_without(keys: list[int], failed: set[int]) -> list[list[int]]:
+    """`keys` cut into runs at the failed ones (which are left out)."""
+    runs, current = [], []
+    for k in keys:
+        if k in failed:
+            if current:
+                runs.append(current)
+            current = []
+        else:
+            current.append(k)
+    if current:
+        runs.append(current)
+    return runs
 
 
 def _progress(total: int, enabled: bool) -> Any:

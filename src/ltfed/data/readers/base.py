@@ -67,6 +67,17 @@ class ReaderConfig:
     udacity_cameras: tuple[str, ...] = ("center",)
     side_camera_correction_rad: float = math.radians(5.0)  # + on a left camera's steering, - on a right one's
     sim_steering_scale_rad: float = math.radians(25.0)
+    # streamed recordings (`rosbag:`, `mcap:`): how each camera frame gets its steering (`timesync.py`)
+    sync_method: str = "nearest"  # nearest | linear (between the steering messages around the frame)
+    sync_tolerance_ms: float = 50.0  # a frame without a steering message this close is dropped and counted
+    # the steering topic's unit: rad | deg | steering_wheel_rad | steering_wheel_deg | curvature | yaw_rate,
+    # converted to the front-wheel angle by `timesync.steering_angle_rad` with the two vehicle parameters below
+    steering_unit: str = "rad"
+    steering_ratio: float = 15.0  # steering-wheel angle per front-wheel angle (passenger cars: about 12 to 20)
+    wheelbase_m: float = 2.7  # front to rear axle (a mid-size car; curvature and yaw rate need it)
+    min_speed_mps: float = 0.5  # yaw_rate: below this speed the steering is undefined and the frame dropped
+    episode_gap_s: float = 1.0  # a pause of the camera longer than this starts a new episode
+    max_steering_rad: float = 1.0  # a front-wheel angle beyond this (57 degrees) is out of range: a bad frame
 
     def __post_init__(self) -> None:
         where = "data.reader"
@@ -89,6 +100,18 @@ class ReaderConfig:
         for name in ("steering_scale", "side_camera_correction_rad", "sim_steering_scale_rad"):
             if not math.isfinite(getattr(self, name)):
                 raise ConfigError(f"{where}.{name}: must be a finite number, got {getattr(self, name)!r}")
+        from ltfed.data.readers.timesync import STEERING_UNITS, SYNC_METHODS
+
+        if self.sync_method not in SYNC_METHODS:
+            raise ConfigError(f"{where}.sync_method: unknown {self.sync_method!r}; valid: {list(SYNC_METHODS)}")
+        if self.steering_unit not in STEERING_UNITS:
+            raise ConfigError(f"{where}.steering_unit: unknown {self.steering_unit!r}; valid: {list(STEERING_UNITS)}")
+        for name in ("sync_tolerance_ms", "steering_ratio", "wheelbase_m", "episode_gap_s", "max_steering_rad"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
+                raise ConfigError(f"{where}.{name}: must be a finite number > 0, got {value!r}")
+        if isinstance(self.min_speed_mps, bool) or not 0 <= self.min_speed_mps < math.inf:
+            raise ConfigError(f"{where}.min_speed_mps: must be a finite number >= 0, got {self.min_speed_mps!r}")
         unknown = [c for c in self.udacity_cameras if c not in UDACITY_CAMERAS]
         if unknown or not self.udacity_cameras:
             raise ConfigError(f"{where}.udacity_cameras: must be a non-empty list of {list(UDACITY_CAMERAS)}, "

@@ -54,24 +54,31 @@ def decode_frame(path: str, height: int, width: int,
     decoded at the smallest power-of-two reduction still at least the target size (`draft`).
     Raises OSError/ValueError for an unreadable, truncated or too-small image.
     """
-    top, bottom, left, right = crop
     with Image.open(path) as image:
-        src_w, src_h = image.size
-        mode = image.mode
-        box_w, box_h = src_w - left - right, src_h - top - bottom
-        if box_w < 1 or box_h < 1:
-            raise ValueError(f"crop {crop} leaves nothing of the {src_w}x{src_h} image")
-        if image.format == "JPEG":
-            image.draft("RGB", (-(-width * src_w // box_w), -(-height * src_h // box_h)))
-        scale_x, scale_y = image.size[0] / src_w, image.size[1] / src_h
-        if image.mode != "RGB":
-            image = image.convert("RGB")
-        box = (round(left * scale_x), round(top * scale_y), round((src_w - right) * scale_x),
-               round((src_h - bottom) * scale_y))
-        if box != (0, 0, *image.size):
-            image = image.crop(box)  # before resizing: the filter must not reach into the cut-off part
-        resized = image.resize((width, height), Image.BILINEAR)
-        return np.asarray(resized, dtype=np.uint8), (src_w, src_h), mode
+        return fit_image(image, height, width, crop)
+
+
+def fit_image(image: Image.Image, height: int, width: int,
+              crop: tuple[int, int, int, int]) -> tuple[np.ndarray, tuple[int, int], str]:
+    """An opened image (a file's, or one decoded from a recording's message) cropped and resized as
+    `decode_frame` does: ((height, width, 3) uint8 RGB, source (width, height), source mode)."""
+    top, bottom, left, right = crop
+    src_w, src_h = image.size
+    mode = image.mode
+    box_w, box_h = src_w - left - right, src_h - top - bottom
+    if box_w < 1 or box_h < 1:
+        raise ValueError(f"crop {crop} leaves nothing of the {src_w}x{src_h} image")
+    if image.format == "JPEG":
+        image.draft("RGB", (-(-width * src_w // box_w), -(-height * src_h // box_h)))
+    scale_x, scale_y = image.size[0] / src_w, image.size[1] / src_h
+    if image.mode != "RGB":
+        image = image.convert("RGB")
+    box = (round(left * scale_x), round(top * scale_y), round((src_w - right) * scale_x),
+           round((src_h - bottom) * scale_y))
+    if box != (0, 0, *image.size):
+        image = image.crop(box)  # before resizing: the filter must not reach into the cut-off part
+    resized = image.resize((width, height), Image.BILINEAR)
+    return np.asarray(resized, dtype=np.uint8), (src_w, src_h), mode
 
 
 def file_stats(files: list[str]) -> list[tuple[int, int] | None]:

@@ -1,0 +1,165 @@
+"""Recordings whose frames live inside container files (a ROS bag, an MCAP file): streamed, decoded once.
+
+A stream reader (`rosbag.py`) returns a `StreamListing`: per container its camera frames' timestamps and
+how to iterate their payloads (the raw messages, in recording order), and the episodes: runs of frames,
+each with its synchronised steering (`timesync.py`). Only the frames an episode keeps are decoded, in
+listing order, into the memory-mapped frame cache (`decode_stream_cached`), so the recording's frames are
+that cache itself: a bag much larger than memory streams through with a few chunks in RAM. The cache is
+built as `decode.decode_cached` builds its own (chunked, each chunk recorded atomically, resumable; only a
+folder with `meta.json` is complete) and keyed by every container's size and modification time, the topics,
+the synchronisation settings and the frames kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from itertools import islice
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+from PIL import Image
+
+from ltfed.data.readers import decode
+from ltfed.data.readers.timesync import StreamStats, SyncReport
+from ltfed.io import write_json
+
+
+@dataclass
+class Container:
+    """One recording file (or ROS 2 bag folder) of camera frames.
+
+    times_ns: (n,) int64 the camera frames' timestamps (the clock the steering was synchronised on);
+    payloads(indices): the payloads of the frames at `indices` (ascending), in order, streamed;
+    decode_payload(payload): its image (PIL), or ValueError/OSError for a frame that cannot be decoded."""
+
+    path: Path
+    identity: str  # what besides the file's size and mtime names its frames (the camera topic)
+    times_ns: np.ndarray
+    payloads: Callable[[np.ndarray], Iterator[Any]]
+    decode_payload: Callable[[Any], Image.Image]
+
+    def describe_time(self, index: int) -> str:
+        """"t = 12.345 s" of frame `index`, from the container's first frame."""
+        return f"t = {(int(self.times_ns[index]) - int(self.times_ns[0])) / 1e9:.3f} s"
+
+
+@dataclass
+class StreamEpisode:
+    """A continuous run of one container's frames: their indices (ascending), steering (rad) and conditions."""
+
+    container: int
+    frames: np.ndarray
+    steering: np.ndarray
+    info: dict[str, Any]
+
+
+@dataclass
+class StreamListing:
+    root: Path
+    containers: list[Container]
+    episodes: list[StreamEpisode]
+    streams: list[StreamStats] = field(default_factory=list)
+    sync: list[SyncReport] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)  # what else the frames kept depend on (cache key)
+
+
+def stream_cache_key(listing: StreamListing, height: int, width: int, crop: tuple[int, ...]) -> str:
+    """16 hex digits naming the kept frames: the decode version, size and crop, every container's path, size,
+    mtime and identity, the listing's settings and every episode's frame indices."""
+    digest = hashlib.sha256(json.dumps([decode.DECODE_VERSION, height, width, list(crop), listing.settings],
+                                       sort_keys=True, default=str).encode())
+    for container, stat in zip(listing.containers, decode.file_stats([str(c.path) for c in listing.containers])):
+        digest.update(f"{container.path}\0{stat}\0{container.identity}\n".encode())
+    for episode in listing.episodes:
+        digest.update(f"{episode.container}:".encode() + np.ascontiguousarray(episode.frames, np.int64).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def _fit(args: tuple[Container, Any, int, int, tuple]) -> tuple[np.ndarray | None, tuple[int, int], str, str | None]:
+    container, payload, height, width, crop = args
+    try:
+        image = container.decode_payload(payload)
+        frame, size, mode = decode.fit_image(image, height, width, crop)
+        return frame, size, mode, None
+    except (OSError, ValueError) as exc:  # a frame that cannot be decoded is a bad frame, reported by its time
+        return None, (0, 0), "", f"{type(exc).__name__}: {exc}"
+
+
+def _kept_payloads(listing: StreamListing) -> Iterator[tuple[Container, Any]]:
+    """(container, payload) of every kept frame, in listing order (episodes of one container in frame order)."""
+    for c, container in enumerate(listing.containers):
+        episodes = [e for e in listing.episodes if e.container == c]
+        if not episodes:
+            continue
+        indices = np.concatenate([e.frames for e in episodes])
+        if np.any(np.diff(indices) <= 0):
+            raise ValueError("a container's episodes must list its frames in order, each once")
+        for payload in container.payloads(indices):
+            yield container, payload
+
+
+def decode_stream_cached(listing: StreamListing, height: int, width: int, crop: tuple[int, int, int, int],
+                         cache_dir: str | Path, *, workers: int = 1, stop_at_error: bool = False,
+                         progress: Callable[[int, int], None] | None = None
+                         ) -> tuple[np.ndarray | None, decode.DecodeInfo]:
+    """Frames (n, height, width, 3) uint8 (a read-only memmap) of every kept frame of `listing`, in listing order,
+    decoded at most once (module docstring). stop_at_error and progress as in `decode.decode_cached`."""
+    n = sum(len(e.frames) for e in listing.episodes)
+    key = stream_cache_key(listing, height, width, crop)
+    folder = Path(cache_dir) / f"frames-{key}"
+    if (folder / "meta.json").is_file():
+        return decode._open_complete(folder, n, height, width)
+    folder.mkdir(parents=True, exist_ok=True)
+    chunks_dir = folder / "chunks"
+    chunks_dir.mkdir(exist_ok=True)
+    partial = folder / "frames.npy.partial"
+    frames = decode._open_partial(partial, (n, height, width, 3), chunks_dir)
+    n_chunks = -(-n // decode.CHUNK_FRAMES)
+    decoded, errors = 0, {}
+    stream = _kept_payloads(listing)
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        for c in range(n_chunks):
+            a, b = c * decode.CHUNK_FRAMES, min(n, (c + 1) * decode.CHUNK_FRAMES)
+            chunk = list(islice(stream, b - a))  # payloads only: a recorded chunk is not decoded again
+            record = folder / "chunks" / f"{c}.json"
+            done = decode._chunk_record(record)
+            if done is not None:
+                errors.update({int(k): v for k, v in done["errors"].items()})
+                continue
+            results = list(pool.map(_fit, [(container, payload, height, width, crop) for container, payload in chunk]))
+            chunk_errors = {}
+            for offset, (frame, _, _, error) in enumerate(results):
+                frames[a + offset] = frame if error is None else 0
+                if error is not None:
+                    chunk_errors[a + offset] = error
+            frames.flush()  # the frames are on disk before the record says the chunk is done
+            decoded += b - a
+            write_json(record, {"sizes": [list(r[1]) for r in results], "modes": [r[2] for r in results],
+                                "errors": {str(k): v for k, v in chunk_errors.items()}})
+            errors.update(chunk_errors)
+            if progress:
+                progress(b, n)
+            if stop_at_error and chunk_errors:
+                del frames
+                return None, decode.DecodeInfo(np.zeros((n, 2), np.int32), [""] * n, errors, decoded, folder)
+    sizes, modes = [], []
+    for c in range(n_chunks):
+        done = json.loads((chunks_dir / f"{c}.json").read_text())
+        sizes += done["sizes"]
+        modes += done["modes"]
+    del frames
+    os.replace(partial, folder / "frames.npy")
+    write_json(folder / "meta.json", {"key": key, "decode_version": decode.DECODE_VERSION, "n_frames": n,
+                                      "height": height, "width": width, "crop": list(crop), "sizes": sizes,
+                                      "modes": modes, "errors": {str(k): v for k, v in sorted(errors.items())}})
+    shutil.rmtree(chunks_dir, ignore_errors=True)
+    out, info = decode._open_complete(folder, n, height, width)
+    info.decoded = decoded
+    return out, info
