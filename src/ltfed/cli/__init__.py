@@ -165,7 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=["simulator", "distributed"], help="dfl: simulate every silo in this "
                    "process, or run one torchrun rank per silo (docs/distributed.md)")
     p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world: ltfed-split | "
-                   "udacity | dronet | folder | rosbag | mcap, e.g. folder:my_drives (sets data.source)")
+                   "udacity | dronet | folder | rosbag | mcap | video | lerobot, e.g. folder:my_drives (sets "
+                   "data.source)")
     p.add_argument("--windowing", choices=["sequence", "reference"],
                    help="sequence: samples inside true sequences (default); reference: the paper's code, 100-frame "
                    "chunks, training on every 5th frame, to compare with its numbers (sets data.windowing)")

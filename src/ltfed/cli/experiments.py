@@ -76,7 +76,7 @@ def register(subparsers) -> None:
                    help="override a config value in every cell, e.g. --set federation.topology=nws (repeatable)")
     p.add_argument("--out", help="experiment folder (default runs/experiments/<name>/<budget>)")
     p.add_argument("--data", metavar="KIND:PATH", help="real data instead of the embedded world "
-                   "(ltfed-split | udacity | dronet | folder | rosbag | mcap), for every cell")
+                   "(ltfed-split | udacity | dronet | folder | rosbag | mcap | video | lerobot), for every cell")
     p.add_argument("--jobs", type=int, default=1, help="cells run at once, in worker processes sharing the cores "
                    "(default 1; each worker's output goes to its run directory's log.txt)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

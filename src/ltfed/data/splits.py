@@ -24,7 +24,7 @@ class DataConfig:
     """Where frames come from and how episodes are split (whole episodes: no leakage between splits).
 
     source: "embedded" (the procedural world, `world`) or "KIND:PATH" read with `reader`
-    (`ltfed.data.readers`: ltfed-split, udacity, dronet, folder, rosbag, mcap).
+    (`ltfed.data.readers`: ltfed-split, udacity, dronet, folder, rosbag, mcap, video, lerobot).
     windowing: "sequence" (samples inside true sequences) or "reference" (the paper's reference
     implementation: each split's file lists cut into `reference_windowing.chunk_len`-frame chunks,
     training on every `train_stride`-th frame; `ltfed.data.reference`), to compare with its numbers.

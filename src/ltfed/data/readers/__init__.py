@@ -3,8 +3,9 @@
 Kinds (`READERS`): `ltfed-split` (the official LTTD layout), `udacity` (interpolated.csv or the
 simulator's driving_log.csv), `dronet` (experiment folders), `folder` (your own recordings);
 each module's docstring gives its exact layout. Recordings whose frames live inside container files
-(`STREAM_KINDS`: `rosbag` for ROS 1 and ROS 2 bags, `mcap` for MCAP files; `rosbag.py`) are
-`KIND:PATH?camera=TOPIC&steering=TOPIC.FIELD`: every frame gets the steering at its time
+(`STREAM_KINDS`: `rosbag` for ROS 1 and ROS 2 bags and `mcap` for MCAP files, `rosbag.py`; `video` for a
+video with a steering log, `video.py`; `lerobot` for a LeRobot dataset, `lerobot.py`) are
+`KIND:PATH?key=value&...`: every frame gets the steering at its time
 (`timesync.py`) and only the frames kept are decoded, streamed, into the cache (`streams.py`).
 `read_source(source, config, cache_dir)` lists the frames, applies the bad-frame policy, decodes and
 resizes every image once into a memory-mapped cache (`decode.py`) and returns the `DrivingRecording`
@@ -53,8 +54,9 @@ READERS: dict[str, Callable[[Path, ReaderConfig, str], Listing]] = {
     "dronet": dronet.read,
     "folder": folder.read,
 }
-# readers of recordings whose frames live in container files (`streams.py`): KIND:PATH?key=value&...
-STREAM_KINDS = ("rosbag", "mcap")
+# readers of recordings whose frames live in container files (`streams.py`): KIND:PATH?key=value&...; each
+# module imports its optional library (rosbags, PyAV, pyarrow) only when it reads
+STREAM_KINDS = {"rosbag": "rosbag", "mcap": "rosbag", "video": "video", "lerobot": "lerobot"}
 KINDS = (*READERS, *STREAM_KINDS)  # every KIND of a data source
 
 
@@ -289,9 +291,10 @@ def read_source(source: str, config: ReaderConfig | None = None, cache_dir: str 
 def _read_stream_source(source: str, config: ReaderConfig, cache_dir: str | Path, *,
                         progress: bool) -> tuple[DrivingRecording, ReadReport]:
     """`read_source` of a recording whose frames live in container files (`STREAM_KINDS`, `streams.py`)."""
-    from ltfed.data.readers import rosbag
+    import importlib
 
     kind, path, query = parse_source(source)
+    reader = importlib.import_module(f"ltfed.data.readers.{STREAM_KINDS[kind]}")
     policy = _Bad(config.on_bad_frame)
 
     def bad(where: str, reason: str, message: str) -> None:
@@ -302,7 +305,7 @@ def _read_stream_source(source: str, config: ReaderConfig, cache_dir: str | Path
         if len(policy.examples) < 5:
             policy.examples.append(text)
 
-    listing = rosbag.read(path, config, parse_query(query, source), kind=kind, bad=bad)
+    listing = reader.read(path, config, parse_query(query, source), kind=kind, bad=bad)
     if not listing.episodes:
         raise DataError(f"{source}: no frame kept"
                         + (f"; first problem: {policy.examples[0]}" if policy.examples else

@@ -38,8 +38,8 @@ import numpy as np
 from PIL import Image
 
 from ltfed.data.readers.base import ReaderConfig
-from ltfed.data.readers.streams import Container, StreamEpisode, StreamListing
-from ltfed.data.readers.timesync import steering_angle_rad, stream_stats, synchronise
+from ltfed.data.readers.streams import BadFrame, Container, StreamListing, add_synchronised, listing_settings
+from ltfed.data.readers.timesync import steering_angle_rad
 from ltfed.errors import ConfigError, DataError
 
 QUERY_KEYS = ("camera", "steering", "speed")
@@ -58,8 +58,6 @@ ACKERMANN_MSGS = {
 # bytes per pixel and channel order of raw sensor_msgs/Image encodings
 ENCODINGS = {"rgb8": (3, "RGB"), "bgr8": (3, "BGR"), "rgba8": (4, "RGBA"), "bgra8": (4, "BGRA"), "mono8": (1, "L"),
              "8uc1": (1, "L"), "8uc3": (3, "BGR"), "mono16": (2, "I;16"), "16uc1": (2, "I;16")}
-
-BadFrame = Callable[[str, str, str], None]  # (where: "FILE at t = ...", reason, message) under the policy
 
 
 def require_rosbags() -> Any:
@@ -209,12 +207,7 @@ def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str =
     if kind == "mcap" and path.is_file() and path.suffix != ".mcap":
         raise DataError(f"{path}: an mcap: source is a .mcap file (or a folder of them); use rosbag: for a .bag")
     root = path if path.is_dir() else path.parent
-    listing = StreamListing(root=root, containers=[], episodes=[],
-                            settings={"query": dict(sorted(query.items())), "unit": config.steering_unit,
-                                      "method": config.sync_method, "tolerance_ms": config.sync_tolerance_ms,
-                                      "ratio": config.steering_ratio, "wheelbase_m": config.wheelbase_m,
-                                      "min_speed_mps": config.min_speed_mps, "gap_s": config.episode_gap_s,
-                                      "max_rad": config.max_steering_rad, "policy": config.on_bad_frame})
+    listing = StreamListing(root=root, containers=[], episodes=[], settings=listing_settings(config, query))
     for file in containers_under(path, kind):
         _read_container(file, root, config, query, listing, bad)
     return listing
@@ -254,33 +247,7 @@ def _read_container(file: Path, root: Path, config: ReaderConfig, query: dict[st
     container = Container(path=file, identity=f"{camera.topic}|{steering.topic}.{steer_field}|{by_header}",
                           times_ns=camera_ns, payloads=_payloads(file, camera.topic),
                           decode_payload=lambda message, msgtype=camera.msgtype: image_of(message, msgtype))
-    listing.containers.append(container)
-    index = len(listing.containers) - 1
-    gap_factor = config.gap_factor
-    listing.streams += [stream_stats(f"{name} {camera.topic}", camera_ns, gap_factor),
-                        stream_stats(f"{name} {steering.topic}", steer_ns, gap_factor)]
-    per_frame, kept, report = synchronise(camera_ns, steer_ns, angles, method=config.sync_method,
-                                          tolerance_ns=round(config.sync_tolerance_ms * 1e6))
-    listing.sync.append(report)
-    good = kept.copy()
-    for i in range(len(camera_ns)):
-        where = f"{file} at {container.describe_time(i)}"
-        if i and camera_ns[i] <= camera_ns[i - 1]:
-            bad(where, "timestamp", f"camera timestamp does not increase ({camera.topic})")
-            good[i] = False
-        elif kept[i] and abs(per_frame[i]) > config.max_steering_rad:
-            bad(where, "steering", f"steering {per_frame[i]:+.3f} rad is beyond data.reader.max_steering_rad = "
-                                   f"{config.max_steering_rad:g} (check data.reader.steering_unit)")
-            good[i] = False
-    gap_ns = config.episode_gap_s * 1e9
-    breaks = np.ones(len(camera_ns), dtype=bool)
-    breaks[1:] = (np.diff(camera_ns) > gap_ns) | ~good[:-1]  # a pause, or the frame before was dropped
-    starts = np.flatnonzero(breaks)
-    for a, b in zip(starts, [*starts[1:], len(camera_ns)]):
-        frames = np.arange(a, b)[good[a:b]]
-        if len(frames):
-            listing.episodes.append(StreamEpisode(container=index, frames=frames, steering=per_frame[frames],
-                                                  info={"condition": name, "source": str(file), "group": name}))
+    add_synchronised(listing, container, name, steering.topic, steer_ns, angles, config, bad)
 
 
 def _read_times(reader: Any, file: Path, camera: Any, steering: Any, steer_field: str, speed_field: str | None,

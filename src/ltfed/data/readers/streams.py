@@ -26,7 +26,7 @@ import numpy as np
 from PIL import Image
 
 from ltfed.data.readers import decode
-from ltfed.data.readers.timesync import StreamStats, SyncReport
+from ltfed.data.readers.timesync import StreamStats, SyncReport, stream_stats, synchronise
 from ltfed.io import write_json
 
 
@@ -68,6 +68,53 @@ class StreamListing:
     sync: list[SyncReport] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     settings: dict[str, Any] = field(default_factory=dict)  # what else the frames kept depend on (cache key)
+
+
+BadFrame = Callable[[str, str, str], None]  # (where: "FILE at t = ...", reason, message), under the policy
+
+
+def add_synchronised(listing: StreamListing, container: Container, name: str, steering_name: str,
+                     steer_ns: np.ndarray, angles: np.ndarray, config: Any, bad: BadFrame,
+                     info: dict[str, Any] | None = None) -> None:
+    """`container` and its episodes into `listing`: every frame given the steering at its time (`synchronise`:
+    `config.sync_method` within `config.sync_tolerance_ms`; `angles` (m,) rad at `steer_ns`), a frame whose time
+    does not increase or whose angle is beyond `config.max_steering_rad` reported to `bad`, and the kept frames
+    cut into episodes at camera pauses longer than `config.episode_gap_s` and at every frame left out."""
+    listing.containers.append(container)
+    index = len(listing.containers) - 1
+    frame_ns = container.times_ns
+    listing.streams += [stream_stats(f"{name} {container.identity.split('|')[0]}", frame_ns, config.gap_factor),
+                        stream_stats(f"{name} {steering_name}", steer_ns, config.gap_factor)]
+    per_frame, kept, report = synchronise(frame_ns, steer_ns, angles, method=config.sync_method,
+                                          tolerance_ns=round(config.sync_tolerance_ms * 1e6))
+    listing.sync.append(report)
+    good = kept.copy()
+    for i in range(len(frame_ns)):
+        where = f"{container.path} at {container.describe_time(i)}"
+        if i and frame_ns[i] <= frame_ns[i - 1]:
+            bad(where, "timestamp", f"camera timestamp does not increase ({name})")
+            good[i] = False
+        elif kept[i] and abs(per_frame[i]) > config.max_steering_rad:
+            bad(where, "steering", f"steering {per_frame[i]:+.3f} rad is beyond data.reader.max_steering_rad = "
+                                   f"{config.max_steering_rad:g} (check data.reader.steering_unit)")
+            good[i] = False
+    breaks = np.ones(len(frame_ns), dtype=bool)
+    breaks[1:] = (np.diff(frame_ns) > config.episode_gap_s * 1e9) | ~good[:-1]  # a pause, or a frame left out
+    starts = np.flatnonzero(breaks)
+    for a, b in zip(starts, [*starts[1:], len(frame_ns)]):
+        frames = np.arange(a, b)[good[a:b]]
+        if len(frames):
+            listing.episodes.append(StreamEpisode(container=index, frames=frames, steering=per_frame[frames],
+                                                  info={"condition": name, "source": str(container.path),
+                                                        "group": name, **(info or {})}))
+
+
+def listing_settings(config: Any, query: dict[str, str]) -> dict[str, Any]:
+    """What besides the containers the kept frames and their steering depend on (`StreamListing.settings`)."""
+    return {"query": dict(sorted(query.items())), "unit": config.steering_unit, "method": config.sync_method,
+            "tolerance_ms": config.sync_tolerance_ms, "ratio": config.steering_ratio,
+            "wheelbase_m": config.wheelbase_m, "min_speed_mps": config.min_speed_mps, "gap_s": config.episode_gap_s,
+            "max_rad": config.max_steering_rad, "policy": config.on_bad_frame}
 
 
 def stream_cache_key(listing: StreamListing, height: int, width: int, crop: tuple[int, ...]) -> str:

@@ -1,0 +1,176 @@
+"""`lerobot:PATH?camera=FEATURE&steering=COLUMN`: a LeRobot dataset folder, read without installing lerobot
+(PyAV for the videos, pyarrow for the tables: `pip install 'ltfed[video]'`).
+
+The layout is LeRobot's v2 format (codebase_version v2.0 and v2.1): `meta/info.json` gives the frame rate,
+the features and the path templates `data_path` (one parquet table per episode) and `video_path` (one MP4
+per episode and camera); `meta/episodes.jsonl`, where present, each episode's tasks. Each episode is one
+container whose condition is `episode_<index>` and whose `task` is its first task.
+
+Query keys:
+  camera    the video feature (`observation.images.front`); optional where the dataset has one.
+  steering  the column holding the steering: a scalar column (`steering`), one element of a vector column by
+            index (`action[0]`) or by the name its feature lists (`action.steering`). In
+            `data.reader.steering_unit`.
+  speed     the same for the speed (m/s), where the unit is yaw_rate.
+
+Every frame's time is its presentation time in the episode's video; each table row's is its `timestamp`
+column (seconds from the episode's start, as LeRobot writes them). Frames get the steering of the rows at
+their times (`timesync.synchronise`) as a bag's frames do.
+
+Bad input, one line naming the file: a folder without meta/info.json, another codebase version, a camera or
+column the dataset lacks (the line lists those it has), an index beyond a vector's length, a missing table
+or video, and a video shorter than its table.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ltfed.data.readers.base import ReaderConfig
+from ltfed.data.readers.streams import BadFrame, Container, StreamListing, add_synchronised, listing_settings
+from ltfed.data.readers.timesync import steering_angle_rad
+from ltfed.data.readers.video import frame_times_ns, require_av, video_payloads
+from ltfed.errors import ConfigError, DataError
+
+QUERY_KEYS = ("camera", "steering", "speed")
+VERSIONS = ("v2.0", "v2.1")
+COLUMN = re.compile(r"^(?P<name>[^\[\]]+?)(\[(?P<index>\d+)\])?$")
+
+
+def require_pyarrow() -> Any:
+    try:
+        import pyarrow.parquet as parquet
+    except ImportError:
+        raise ConfigError("lerobot sources need pyarrow: pip install 'ltfed[video]'") from None
+    return parquet
+
+
+def read_info(root: Path) -> dict[str, Any]:
+    path = root / "meta" / "info.json"
+    if not path.is_file():
+        raise DataError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as error:
+        raise DataError(f"{path}: not valid JSON ({error})") from None
+    version = info.get("codebase_version")
+    if version not in VERSIONS:
+        raise DataError(f"{path}: codebase_version {version!r} is not read (this reader reads {list(VERSIONS)}: one "
+                        f"parquet table and one video per episode)")
+    for key in ("fps", "features", "data_path", "video_path", "total_episodes"):
+        if key not in info:
+            raise DataError(f"{path}: lacks {key!r}")
+    return info
+
+
+def read_tasks(root: Path) -> dict[int, str]:
+    """episode index -> its first task, from meta/episodes.jsonl where present."""
+    path = root / "meta" / "episodes.jsonl"
+    tasks: dict[int, str] = {}
+    if path.is_file():
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                entry = json.loads(line)
+                tasks[int(entry["episode_index"])] = str((entry.get("tasks") or [""])[0])
+            except (ValueError, KeyError, TypeError):
+                raise DataError(f"{path}: line {number} is not an episode entry") from None
+    return tasks
+
+
+def column_values(table: Any, spec: str, features: dict[str, Any], where: str) -> np.ndarray:
+    """(n,) float64 of the column `spec` names (module docstring: `name`, `name[i]`, `name.element`)."""
+    columns = list(table.column_names)
+    name, element = spec, None
+    match = COLUMN.match(spec)
+    if spec not in columns and match and match.group("index") is not None:
+        name, element = match.group("name"), int(match.group("index"))
+    elif spec not in columns and "." in spec:
+        head, _, tail = spec.rpartition(".")
+        names = features.get(head, {}).get("names")
+        names = names if isinstance(names, list) else sum((list(v) for v in (names or {}).values()), [])
+        if head in columns and tail in names:
+            name, element = head, names.index(tail)
+    if name not in columns:
+        raise DataError(f"{where}: no column {spec!r}; the table has {columns}")
+    values = table.column(name).to_pylist()
+    try:
+        if element is None:
+            return np.asarray(values, dtype=np.float64)
+        lengths = {len(v) for v in values}
+        if min(lengths) <= element:
+            raise DataError(f"{where}: {name} has {min(lengths)} elements, no [{element}]")
+        return np.asarray([v[element] for v in values], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: column {spec!r} is not numbers") from None
+
+
+def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str = "lerobot",
+         bad: BadFrame) -> StreamListing:
+    """The `StreamListing` of every episode of the LeRobot dataset at `path` (module docstring)."""
+    require_av()
+    parquet = require_pyarrow()
+    unknown = sorted(set(query) - set(QUERY_KEYS))
+    if unknown:
+        raise ConfigError(f"{kind}:{path}: unknown query key(s) {unknown}; valid: {list(QUERY_KEYS)}")
+    if not path.is_dir():
+        raise DataError(f"{path}: not found, or not a folder (a LeRobot dataset is a folder with meta/info.json)")
+    info = read_info(path)
+    features = info["features"]
+    cameras = [k for k, f in features.items() if isinstance(f, dict) and f.get("dtype") == "video"]
+    camera = query.get("camera")
+    if camera is None:
+        if len(cameras) != 1:
+            raise DataError(f"{path}: name the camera (camera=FEATURE): video features {cameras}")
+        camera = cameras[0]
+    if camera not in cameras:
+        raise DataError(f"{path}: no video feature {camera!r}; the dataset has {cameras}")
+    if "steering" not in query:
+        raise DataError(f"{path}: name the steering column (steering=COLUMN, COLUMN[i] or COLUMN.name); features: "
+                        f"{[k for k in features if k not in cameras]}")
+    if config.steering_unit == "yaw_rate" and "speed" not in query:
+        raise DataError(f"{path}: steering_unit = yaw_rate needs the speed column (speed=COLUMN)")
+    chunk = int(info.get("chunks_size", 1000))
+    tasks = read_tasks(path)
+    listing = StreamListing(root=path, containers=[], episodes=[], settings=listing_settings(config, query))
+    for episode in range(int(info["total_episodes"])):
+        keys = {"episode_chunk": episode // chunk, "episode_index": episode, "video_key": camera}
+        table_path = path / info["data_path"].format(**keys)
+        video = path / info["video_path"].format(**keys)
+        for needed in (table_path, video):
+            if not needed.is_file():
+                raise DataError(f"{needed}: not found (episode {episode} of {info['total_episodes']})")
+        try:
+            table = parquet.read_table(table_path)
+        except Exception as error:  # noqa: BLE001 - pyarrow's failure is this file's, in one line
+            raise DataError(f"{table_path}: cannot read this table ({type(error).__name__}: {error})") from None
+        where = str(table_path)
+        times = column_values(table, "timestamp", features, where)
+        values = column_values(table, query["steering"], features, where)
+        speeds = column_values(table, query["speed"], features, where) if "speed" in query else None
+        if len(times) > 1 and np.any(np.diff(times) < 0):
+            raise DataError(f"{table_path}: the timestamps go back at row {int(np.argmax(np.diff(times) < 0)) + 1}")
+        frame_ns = frame_times_ns(video)
+        steer_ns = np.round(times * 1e9).astype(np.int64)
+        if len(steer_ns) and steer_ns[-1] > frame_ns[-1] + config.sync_tolerance_ms * 1e6:
+            raise DataError(f"{video}: the video ends at t = {frame_ns[-1] / 1e9:.3f} s but its table runs to "
+                            f"t = {steer_ns[-1] / 1e9:.3f} s: a video shorter than its table")
+        angles = steering_angle_rad(values, config.steering_unit, steering_ratio=config.steering_ratio,
+                                    wheelbase_m=config.wheelbase_m, speed_mps=speeds,
+                                    min_speed_mps=config.min_speed_mps)
+        stat = table_path.stat()
+        container = Container(path=video, identity=f"{camera}|{table_path}|{stat.st_size}|{stat.st_mtime_ns}",
+                              times_ns=frame_ns, payloads=video_payloads(video, len(frame_ns)),
+                              decode_payload=lambda image: image)
+        extra = {"task": tasks[episode]} if episode in tasks else {}
+        add_synchronised(listing, container, f"episode_{episode:06d}", query["steering"], steer_ns, angles, config,
+                         bad, info=extra)
+    if not listing.containers:
+        raise DataError(f"{path}: meta/info.json lists no episode")
+    return listing
