@@ -56,9 +56,9 @@ class Schedule:
 def typestore(ros1: bool = False):
     from rosbags.typesys import Stores, get_typestore
 
-    from ltfed.data.readers.rosbag import _typestore
+    from ltfed.data.readers.rosbag import typestore as ltfed_typestore
 
-    return get_typestore(Stores.ROS1_NOETIC) if ros1 else _typestore()
+    return get_typestore(Stores.ROS1_NOETIC) if ros1 else ltfed_typestore()
 
 
 def _stamp(store, ns: int):

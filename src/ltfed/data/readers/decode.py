@@ -129,7 +129,7 @@ def decode_cached(files: list[str], height: int, width: int, crop: tuple[int, in
     n = len(files)
     partial = folder / "frames.npy.partial"
     shape = (n, height, width, 3)
-    frames = _open_partial(partial, shape, chunks_dir)
+    frames = PartialFrames(partial, shape, chunks_dir)
     n_chunks = -(-n // CHUNK_FRAMES)
     decoded = 0
     errors: dict[int, str] = {}
@@ -142,13 +142,14 @@ def decode_cached(files: list[str], height: int, width: int, crop: tuple[int, in
                 continue
             a, b = c * CHUNK_FRAMES, min(n, (c + 1) * CHUNK_FRAMES)
             results = list(pool.map(_decode_one, [(files[i], height, width, crop) for i in range(a, b)]))
+            chunk = np.zeros((b - a, height, width, 3), dtype=np.uint8)
             chunk_errors = {}
             for offset, (frame, _, _, error) in enumerate(results):
                 if error is None:
-                    frames[a + offset] = frame
+                    chunk[offset] = frame
                 else:
-                    frames[a + offset] = 0
                     chunk_errors[a + offset] = error
+            frames.write(a, chunk)
             frames.flush()  # the frames are on disk before the record says the chunk is done
             decoded += b - a
             write_json(record, {"sizes": [list(r[1]) for r in results], "modes": [r[2] for r in results],
@@ -157,14 +158,14 @@ def decode_cached(files: list[str], height: int, width: int, crop: tuple[int, in
             if progress:
                 progress(b, n)
             if stop_at_error and chunk_errors:
-                del frames
+                frames.close()
                 return None, DecodeInfo(np.zeros((n, 2), np.int32), [""] * n, errors, decoded, folder)
     sizes, modes = [], []
     for c in range(n_chunks):
         done = json.loads((chunks_dir / f"{c}.json").read_text())
         sizes += done["sizes"]
         modes += done["modes"]
-    del frames
+    frames.close()
     os.replace(partial, folder / "frames.npy")
     write_json(folder / "meta.json", {"key": key, "decode_version": DECODE_VERSION, "n_frames": n,
                                       "height": height, "width": width, "crop": list(crop), "sizes": sizes,
@@ -182,6 +183,31 @@ def _chunk_record(record: Path) -> dict | None:
     except (OSError, ValueError):
         return None
     return done if isinstance(done, dict) and {"sizes", "modes", "errors"} <= done.keys() else None
+
+
+class PartialFrames:
+    """The frames file of a build in progress (`frames.npy.partial`), written chunk by chunk with plain file writes:
+    a memory map would keep every page written in this process's resident memory until the build ends, so a
+    recording larger than memory would look as if it needed its size in RAM."""
+
+    def __init__(self, partial: Path, shape: tuple[int, ...], chunks_dir: Path) -> None:
+        frames = _open_partial(partial, shape, chunks_dir)  # a valid partial file (or a new one), its header
+        self.offset, self.frame_bytes = int(frames.offset), int(np.prod(shape[1:]))
+        del frames
+        self.handle = open(partial, "r+b")
+
+    def write(self, start: int, frames: np.ndarray) -> None:
+        """Frames (k, H, W, 3) uint8 at rows start..start+k."""
+        self.handle.seek(self.offset + start * self.frame_bytes)
+        self.handle.write(np.ascontiguousarray(frames, dtype=np.uint8).tobytes())
+
+    def flush(self) -> None:
+        """On disk before a chunk's record says it is done."""
+        self.handle.flush()
+        os.fsync(self.handle.fileno())
+
+    def close(self) -> None:
+        self.handle.close()
 
 
 def _open_partial(partial: Path, shape: tuple[int, ...], chunks_dir: Path) -> np.ndarray:

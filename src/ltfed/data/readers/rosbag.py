@@ -91,7 +91,7 @@ def containers_under(path: Path, kind: str) -> list[Path]:
     return found
 
 
-def _typestore() -> Any:
+def typestore() -> Any:
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
@@ -106,7 +106,7 @@ def _open(path: Path) -> Any:
     from rosbags.highlevel import AnyReader
 
     try:
-        reader = AnyReader([path], default_typestore=_typestore())
+        reader = AnyReader([path], default_typestore=typestore())
         reader.open()
     except Exception as error:  # noqa: BLE001 - any reader failure is this file's, in one line
         raise DataError(f"{path}: cannot read this recording ({type(error).__name__}: {error})") from None

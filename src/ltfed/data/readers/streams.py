@@ -167,7 +167,7 @@ def decode_stream_cached(listing: StreamListing, height: int, width: int, crop: 
     chunks_dir = folder / "chunks"
     chunks_dir.mkdir(exist_ok=True)
     partial = folder / "frames.npy.partial"
-    frames = decode._open_partial(partial, (n, height, width, 3), chunks_dir)
+    frames = decode.PartialFrames(partial, (n, height, width, 3), chunks_dir)
     n_chunks = -(-n // decode.CHUNK_FRAMES)
     decoded, errors = 0, {}
     stream = _kept_payloads(listing)
@@ -181,11 +181,14 @@ def decode_stream_cached(listing: StreamListing, height: int, width: int, crop: 
                 errors.update({int(k): v for k, v in done["errors"].items()})
                 continue
             results = list(pool.map(_fit, [(container, payload, height, width, crop) for container, payload in chunk]))
+            block = np.zeros((b - a, height, width, 3), dtype=np.uint8)
             chunk_errors = {}
             for offset, (frame, _, _, error) in enumerate(results):
-                frames[a + offset] = frame if error is None else 0
-                if error is not None:
+                if error is None:
+                    block[offset] = frame
+                else:
                     chunk_errors[a + offset] = error
+            frames.write(a, block)
             frames.flush()  # the frames are on disk before the record says the chunk is done
             decoded += b - a
             write_json(record, {"sizes": [list(r[1]) for r in results], "modes": [r[2] for r in results],
@@ -194,14 +197,14 @@ def decode_stream_cached(listing: StreamListing, height: int, width: int, crop: 
             if progress:
                 progress(b, n)
             if stop_at_error and chunk_errors:
-                del frames
+                frames.close()
                 return None, decode.DecodeInfo(np.zeros((n, 2), np.int32), [""] * n, errors, decoded, folder)
     sizes, modes = [], []
     for c in range(n_chunks):
         done = json.loads((chunks_dir / f"{c}.json").read_text())
         sizes += done["sizes"]
         modes += done["modes"]
-    del frames
+    frames.close()
     os.replace(partial, folder / "frames.npy")
     write_json(folder / "meta.json", {"key": key, "decode_version": decode.DECODE_VERSION, "n_frames": n,
                                       "height": height, "width": width, "crop": list(crop), "sizes": sizes,
