@@ -238,3 +238,27 @@ def test_training_on_a_bag_ends_as_training_on_the_same_frames_from_a_folder(tmp
         assert code == 0, out
         results[name] = json.loads((tmp_path / name / "runs" / "real" / "results.json").read_text())[0]
     assert results["bag"]["test_ground_truth"] == results["folder"]["test_ground_truth"]
+
+
+def test_silos_come_from_the_folders_or_from_a_mapping_file(world, tmp_path):
+    import json
+
+    from ltfed.federated.partition import GIVEN, partition_episodes, resolve_scheme
+
+    for car, day, part in (("car_a", "mon", slice(0, 15)), ("car_a", "tue", slice(15, 30)),
+                           ("car_b", "mon", slice(30, 45))):
+        write_bag(tmp_path / "fleet" / car / day, world.frames[part], world.steering_rad[part])
+    recording, _ = read(f"rosbag:{tmp_path / 'fleet'}?silos=folder", tmp_path)
+    assert [(c["condition"], c["silo"]) for c in recording.conditions] == [
+        ("car_a/mon", 0), ("car_a/tue", 0), ("car_b/mon", 1)]
+    assert resolve_scheme(recording, "condition") == GIVEN
+    assert [p.tolist() for p in partition_episodes(recording, 2)] == [[0, 1], [2]]
+    (tmp_path / "fleet" / "silos.json").write_text(json.dumps({"car_a/mon": 1, "car_a/tue": 0, "car_b/mon": 0}))
+    recording, _ = read(f"rosbag:{tmp_path / 'fleet'}?silos=silos.json", tmp_path)
+    assert [c["silo"] for c in recording.conditions] == [1, 0, 0]
+    (tmp_path / "fleet" / "silos.csv").write_text("recording,silo\ncar_a/mon,0\n")
+    with pytest.raises(DataError, match=r"silos\.csv: names no silo for car_a/tue and 1 more recording"):
+        read(f"rosbag:{tmp_path / 'fleet'}?silos=silos.csv", tmp_path)
+    write_bag(tmp_path / "flat" / "one", world.frames, world.steering_rad)
+    with pytest.raises(DataError, match=r"silos=folder needs every recording inside a folder"):
+        read(f"rosbag:{tmp_path / 'flat'}?silos=folder", tmp_path)

@@ -305,7 +305,12 @@ def _read_stream_source(source: str, config: ReaderConfig, cache_dir: str | Path
         if len(policy.examples) < 5:
             policy.examples.append(text)
 
-    listing = reader.read(path, config, parse_query(query, source), kind=kind, bad=bad)
+    query = parse_query(query, source)
+    silos = query.pop("silos", None)  # every stream kind takes it: the federation's silos (`streams.assign_silos`)
+    listing = reader.read(path, config, query, kind=kind, bad=bad)
+    if silos is not None:
+        streams.assign_silos(listing, silos, source)
+        listing.settings["silos"] = silos
     if not listing.episodes:
         raise DataError(f"{source}: no frame kept"
                         + (f"; first problem: {policy.examples[0]}" if policy.examples else

@@ -27,6 +27,7 @@ from PIL import Image
 
 from ltfed.data.readers import decode
 from ltfed.data.readers.timesync import StreamStats, SyncReport, stream_stats, synchronise
+from ltfed.errors import DataError
 from ltfed.io import write_json
 
 
@@ -107,6 +108,45 @@ def add_synchronised(listing: StreamListing, container: Container, name: str, st
             listing.episodes.append(StreamEpisode(container=index, frames=frames, steering=per_frame[frames],
                                                   info={"condition": name, "source": str(container.path),
                                                         "group": name, **(info or {})}))
+
+
+def assign_silos(listing: StreamListing, spec: str, source: str) -> None:
+    """Every episode's "silo" label (the federation's silos, `partition = given`) by `spec` (the `silos=` query key):
+    "folder" (the first folder under the source's root that holds the recording; silos numbered in name order)
+    or a mapping file, relative to the root or absolute: JSON `{"<condition>": silo}` or a CSV with header
+    `recording,silo`, every recording (its condition: its path under the root, or a LeRobot episode's name)
+    named, silos 0..K-1."""
+    names = [e.info["condition"] for e in listing.episodes]
+    if spec == "folder":
+        tops = [Path(name).parts[0] if len(Path(name).parts) > 1 else None for name in names]
+        if None in tops:
+            raise DataError(f"{source}: silos=folder needs every recording inside a folder under {listing.root} (one "
+                            f"folder per silo); {names[tops.index(None)]} is not")
+        order = sorted(set(tops))
+        silos = {name: order.index(top) for name, top in zip(names, tops)}
+    else:
+        path = Path(spec) if Path(spec).is_absolute() else listing.root / spec
+        if not path.is_file():
+            raise DataError(f"{path}: silo mapping not found (silos=folder, or a JSON or CSV file of recording -> "
+                            f"silo)")
+        try:
+            if path.suffix == ".json":
+                mapping = json.loads(path.read_text(encoding="utf-8"))
+            else:
+                import csv
+
+                rows = list(csv.DictReader(path.read_text(encoding="utf-8-sig").splitlines()))
+                mapping = {row["recording"]: row["silo"] for row in rows}
+            silos = {str(k): int(v) for k, v in mapping.items()}
+        except (ValueError, KeyError, TypeError, AttributeError) as error:
+            raise DataError(f"{path}: not a mapping of recording -> silo (JSON object, or CSV with header "
+                            f"recording,silo): {type(error).__name__}: {error}") from None
+        missing = sorted(set(names) - set(silos))
+        if missing:
+            raise DataError(f"{path}: names no silo for {missing[0]}" + (f" and {len(missing) - 1} more recording(s)"
+                                                                           if len(missing) > 1 else ""))
+    for episode in listing.episodes:
+        episode.info["silo"] = silos[episode.info["condition"]]
 
 
 def listing_settings(config: Any, query: dict[str, str]) -> dict[str, Any]:
