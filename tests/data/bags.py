@@ -149,3 +149,50 @@ def write_folder(frames: np.ndarray, angles: np.ndarray, folder: Path) -> None:
         Image.fromarray(frame).save(folder / f"f_{j:04d}.png")
         rows.append(f"f_{j:04d}.png,{float(angles[j])!r}")
     (folder / "steering.csv").write_text("\n".join(rows) + "\n")
+
+
+# the message definitions an MCAP writer registers (ROS 2 .msg text, dependencies after `MSG:` separators)
+_TIME = "int32 sec\nuint32 nanosec\n"
+_HEADER = "builtin_interfaces/Time stamp\nstring frame_id\n"
+_SEPARATOR = "=" * 80 + "\n"
+IMAGE_MSGDEF = ("std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\n"
+                "uint32 step\nuint8[] data\n" + _SEPARATOR + "MSG: std_msgs/Header\n" + _HEADER + _SEPARATOR
+                + "MSG: builtin_interfaces/Time\n" + _TIME)
+DRIVE_MSGDEF = ("std_msgs/Header header\nackermann_msgs/AckermannDrive drive\n" + _SEPARATOR
+                + "MSG: ackermann_msgs/AckermannDrive\nfloat32 steering_angle\nfloat32 steering_angle_velocity\n"
+                "float32 speed\nfloat32 acceleration\nfloat32 jerk\n" + _SEPARATOR + "MSG: std_msgs/Header\n"
+                + _HEADER + _SEPARATOR + "MSG: builtin_interfaces/Time\n" + _TIME)
+
+
+def write_mcap(path: Path, frames: np.ndarray, angles: np.ndarray, schedule: Schedule | None = None) -> Path:
+    """A bare MCAP file as Foxglove's tools write it (`mcap_ros2.writer`, no rosbag2 metadata): an Image topic
+    and an AckermannDriveStamped topic, stamped as `write_bag` stamps them."""
+    from mcap_ros2.writer import Writer
+
+    schedule = schedule or Schedule()
+    camera_ns = schedule.camera_ns(len(frames))
+    steer_ns, steer_values = schedule.steering(camera_ns, angles)
+
+    def stamp(ns: int) -> dict:
+        return {"stamp": {"sec": int(ns // 10**9), "nanosec": int(ns % 10**9)}, "frame_id": "cam"}
+
+    messages = [(int(ns), 0, i) for i, ns in enumerate(camera_ns)] + [(int(ns), 1, i) for i, ns in enumerate(steer_ns)]
+    with open(path, "wb") as handle:
+        writer = Writer(handle)
+        image = writer.register_msgdef("sensor_msgs/msg/Image", IMAGE_MSGDEF)
+        drive = writer.register_msgdef("ackermann_msgs/msg/AckermannDriveStamped", DRIVE_MSGDEF)
+        for ns, topic, i in sorted(messages):
+            logged = ns + schedule.log_delay_ns
+            if topic == 0:
+                height, width = frames.shape[1:3]
+                writer.write_message(topic="/camera/image", schema=image, log_time=logged, publish_time=logged,
+                                     message={"header": stamp(ns), "height": height, "width": width,
+                                              "encoding": "rgb8", "is_bigendian": 0, "step": 3 * width,
+                                              "data": frames[i].tobytes()})
+            else:
+                writer.write_message(topic="/drive", schema=drive, log_time=logged, publish_time=logged,
+                                     message={"header": stamp(ns), "drive": {
+                                         "steering_angle": float(steer_values[i]), "steering_angle_velocity": 0.0,
+                                         "speed": 5.0, "acceleration": 0.0, "jerk": 0.0}})
+        writer.finish()
+    return path

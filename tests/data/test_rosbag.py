@@ -60,6 +60,18 @@ def test_a_bare_mcap_file_is_an_mcap_source(world, tmp_path):
         read(f"mcap:{folder / 'metadata.yaml'}", tmp_path)
 
 
+def test_an_mcap_file_written_by_foxglove_s_mcap_library_reads_back_the_worlds_frames(world, tmp_path):
+    pytest.importorskip("mcap_ros2", reason="the test writes the MCAP with mcap-ros2-support")
+    from bags import write_mcap
+
+    path = write_mcap(tmp_path / "drive.mcap", world.frames, world.steering_rad,
+                      schedule=Schedule(steering_hz=50.0, jitter_ms=3.0))
+    recording, report = read(f"mcap:{path}", tmp_path)
+    assert np.array_equal(recording.frames, world.frames)
+    np.testing.assert_array_equal(recording.steering_rad, world.steering_rad)
+    assert report.sync[0]["dropped"] == 0
+
+
 @pytest.mark.parametrize("encoding, compressed", [("bgr8", ""), ("rgb8", "png")])
 def test_bgr_and_compressed_images_are_read_as_the_frames_they_hold(world, tmp_path, encoding, compressed):
     path = write_bag(tmp_path / "bag", world.frames, world.steering_rad, encoding=encoding, compressed=compressed)
