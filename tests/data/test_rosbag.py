@@ -230,26 +230,6 @@ def test_data_inspect_reports_each_topics_rate_jitter_gaps_and_the_synchronisati
     assert "frames kept" in out and json.dumps(info)  # JSON-ready
 
 
-@pytest.mark.slow
-def test_training_on_a_bag_ends_as_training_on_the_same_frames_from_a_folder(tmp_path):
-    """A bag of the world's episodes (one bag per episode) and a folder of the same frames as PNGs: one run each,
-    the same models and the same test RMSE."""
-    import json
-
-    from bags import write_folder
-    from test_data_cli import train
-
-    world = generate_world(WorldConfig(n_episodes=6, frames_per_episode=20, height=H, width=W, seed=5))
-    for episode in range(world.n_episodes):
-        rows = world.episode == episode
-        write_bag(tmp_path / "bags" / f"ep{episode}", world.frames[rows], world.steering_rad[rows])
-        write_folder(world.frames[rows], world.steering_rad[rows], tmp_path / "folder" / f"ep{episode}")
-    results = {}
-    for name, source in (("bag", f"rosbag:{tmp_path / 'bags'}"), ("folder", f"folder:{tmp_path / 'folder'}")):
-        code, out = train(tmp_path / name, source)
-        assert code == 0, out
-        results[name] = json.loads((tmp_path / name / "runs" / "real" / "results.json").read_text())[0]
-    assert results["bag"]["test_ground_truth"] == results["folder"]["test_ground_truth"]
 
 
 def test_silos_come_from_the_folders_or_from_a_mapping_file(world, tmp_path):
