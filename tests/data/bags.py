@@ -104,7 +104,7 @@ def drive_message(store, angle: float, ns: int, *, kind: str = "ackermann", spee
 def write_bag(path: Path, frames: np.ndarray, angles: np.ndarray, *, storage: str = "sqlite3",
               schedule: Schedule | None = None, camera_topic: str = "/camera/image", steering_topic: str = "/drive",
               drive: str = "ackermann", encoding: str = "rgb8", compressed: str = "",
-              camera_ns: np.ndarray | None = None, speed: float = 5.0) -> Path:
+              camera_ns: np.ndarray | None = None, speed: float = 5.0, custom_data: dict | None = None) -> Path:
     """A recording of `frames` and `angles` (one per frame): storage "sqlite3" or "mcap" (a ROS 2 bag folder at
     `path`), or "ros1" (a .bag file at `path`). Returns the path to read."""
     schedule = schedule or Schedule()
@@ -129,6 +129,8 @@ def write_bag(path: Path, frames: np.ndarray, angles: np.ndarray, *, storage: st
         writer = Writer(path, version=8, storage_plugin=plugin)
         serialise = store.serialize_cdr
     with writer:
+        for key, value in (custom_data or {}).items():
+            writer.set_custom_data(key, value)
         camera = writer.add_connection(camera_topic, image_type, typestore=store)
         steering = writer.add_connection(steering_topic, drive_type, typestore=store)
         for ns, topic, i in messages:

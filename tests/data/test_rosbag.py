@@ -254,3 +254,16 @@ def test_silos_come_from_the_folders_or_from_a_mapping_file(world, tmp_path):
     write_bag(tmp_path / "flat" / "one", world.frames, world.steering_rad)
     with pytest.raises(DataError, match=r"silos=folder needs every recording inside a folder"):
         read(f"rosbag:{tmp_path / 'flat'}?silos=folder", tmp_path)
+
+
+def test_silos_come_from_a_metadata_key_every_bag_carries(world, tmp_path):
+    for name, vehicle, part in (("a", "car_7", slice(0, 15)), ("b", "car_3", slice(15, 30)),
+                                ("c", "car_7", slice(30, 45))):
+        write_bag(tmp_path / "fleet" / name, world.frames[part], world.steering_rad[part],
+                  custom_data={"vehicle": vehicle, "weather": "rain"})
+    recording, _ = read(f"rosbag:{tmp_path / 'fleet'}?silos=vehicle", tmp_path)
+    assert [(c["vehicle"], c["silo"]) for c in recording.conditions] == [("car_7", 1), ("car_3", 0), ("car_7", 1)]
+    with pytest.raises(DataError, match=r"silos=driver: a has no 'driver' \(silos=folder, a \.json or \.csv mapping, "
+                                        r"or a metadata key the recordings carry: \['vehicle', 'weather'\]"):
+        read(f"rosbag:{tmp_path / 'fleet'}?silos=driver", tmp_path)
+

@@ -99,6 +99,8 @@ def test_a_lerobot_dataset_reads_back_every_episode_with_its_task(world, tmp_pat
         np.testing.assert_allclose(recording.steering_rad, world.steering_rad, atol=1e-7)
         assert [c["condition"] for c in recording.conditions] == ["episode_000000", "episode_000001"]
         assert [c["task"] for c in recording.conditions] == ["lap 0", "lap 1"] and len(report.sync) == 2
+    recording, _ = read(f"lerobot:{root}?steering=action[1]&silos=task", tmp_path)
+    assert [c["silo"] for c in recording.conditions] == [0, 1]
 
 
 def test_a_lerobot_dataset_names_what_it_lacks_in_one_line(world, tmp_path):

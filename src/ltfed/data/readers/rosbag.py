@@ -247,7 +247,25 @@ def _read_container(file: Path, root: Path, config: ReaderConfig, query: dict[st
     container = Container(path=file, identity=f"{camera.topic}|{steering.topic}.{steer_field}|{by_header}",
                           times_ns=camera_ns, payloads=_payloads(file, camera.topic),
                           decode_payload=lambda message, msgtype=camera.msgtype: image_of(message, msgtype))
-    add_synchronised(listing, container, name, steering.topic, steer_ns, angles, config, bad)
+    add_synchronised(listing, container, name, steering.topic, steer_ns, angles, config, bad,
+                     info=custom_data(file))
+
+
+def custom_data(file: Path) -> dict[str, str]:
+    """A ROS 2 bag's `custom_data` (its metadata.yaml: the vehicle, the weather, ... where the recorder set them),
+    which `silos=KEY` can name; {} for other recordings."""
+    metadata = file / "metadata.yaml" if file.is_dir() else None
+    if metadata is None or not metadata.is_file():
+        return {}
+    from ruamel.yaml import YAML
+
+    try:
+        values = YAML(typ="safe").load(metadata.read_text(encoding="utf-8"))
+    except Exception as error:  # noqa: BLE001 - the YAML parser's failure is this file's, in one line
+        raise DataError(f"{metadata}: not valid YAML ({type(error).__name__}: {error})") from None
+    data = (values or {}).get("rosbag2_bagfile_information", {}).get("custom_data") or {}
+    reserved = {"condition", "source", "group", "frames", "silo"}
+    return {str(k): str(v) for k, v in data.items() if str(k) not in reserved} if isinstance(data, dict) else {}
 
 
 def _read_times(reader: Any, file: Path, camera: Any, steering: Any, steer_field: str, speed_field: str | None,

@@ -112,11 +112,22 @@ def add_synchronised(listing: StreamListing, container: Container, name: str, st
 
 def assign_silos(listing: StreamListing, spec: str, source: str) -> None:
     """Every episode's "silo" label (the federation's silos, `partition = given`) by `spec` (the `silos=` query key):
-    "folder" (the first folder under the source's root that holds the recording; silos numbered in name order)
-    or a mapping file, relative to the root or absolute: JSON `{"<condition>": silo}` or a CSV with header
-    `recording,silo`, every recording (its condition: its path under the root, or a LeRobot episode's name)
-    named, silos 0..K-1."""
+    "folder" (the first folder under the source's root that holds the recording; silos numbered in name order),
+    a mapping file (a .json or .csv, relative to the root or absolute: JSON `{"<condition>": silo}` or a CSV with
+    header `recording,silo`, every recording (its condition: its path under the root, or a LeRobot episode's
+    name) named, silos 0..K-1), or a metadata key every recording carries (a ROS 2 bag's `custom_data` such as
+    `vehicle`, a LeRobot episode's `task`): one silo per value, numbered in sorted order."""
     names = [e.info["condition"] for e in listing.episodes]
+    if spec not in ("folder",) and not spec.endswith((".json", ".csv")):
+        lacking = [e.info["condition"] for e in listing.episodes if spec not in e.info]
+        if lacking:
+            keys = sorted({k for e in listing.episodes for k in e.info} - {"condition", "source", "group"})
+            raise DataError(f"{source}: {lacking[0]} has no {spec!r} (silos=folder, a .json or .csv "
+                            f"mapping, or a metadata key the recordings carry: {keys or 'none'})")
+        order = sorted({str(e.info[spec]) for e in listing.episodes})
+        for episode in listing.episodes:
+            episode.info["silo"] = order.index(str(episode.info[spec]))
+        return
     if spec == "folder":
         tops = [Path(name).parts[0] if len(Path(name).parts) > 1 else None for name in names]
         if None in tops:
