@@ -267,3 +267,26 @@ def test_silos_come_from_a_metadata_key_every_bag_carries(world, tmp_path):
                                         r"or a metadata key the recordings carry: \['vehicle', 'weather'\]"):
         read(f"rosbag:{tmp_path / 'fleet'}?silos=driver", tmp_path)
 
+
+
+def test_a_read_interrupted_while_caching_resumes_at_its_first_unrecorded_chunk(world, tmp_path, monkeypatch):
+    import ltfed.data.readers.decode as decode
+    import ltfed.data.readers.streams as streams
+
+    path = write_bag(tmp_path / "bag", world.frames, world.steering_rad)
+    monkeypatch.setattr(decode, "CHUNK_FRAMES", 8)
+    real_fit, calls = streams._fit, []
+
+    def dying_fit(args):
+        calls.append(1)
+        if len(calls) == 20:  # during the third chunk: two are recorded
+            raise KeyboardInterrupt
+        return real_fit(args)
+
+    monkeypatch.setattr(streams, "_fit", dying_fit)
+    with pytest.raises(KeyboardInterrupt):
+        read(f"rosbag:{path}", tmp_path, workers=1)
+    monkeypatch.setattr(streams, "_fit", real_fit)
+    recording, report = read(f"rosbag:{path}", tmp_path, workers=1)
+    assert report.decoded == 45 - 16 and np.array_equal(recording.frames, world.frames)
+    assert not list((tmp_path / "cache").glob("*/chunks"))  # a complete cache keeps no chunk records

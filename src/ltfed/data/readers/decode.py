@@ -118,48 +118,62 @@ def decode_cached(files: list[str], height: int, width: int, crop: tuple[int, in
     stop_at_error: return as soon as a chunk holds a failed frame (what is done is kept for the
     next run); the frames array is then None. progress(done, total) is called after each chunk.
     """
-    stats = file_stats(files)
-    key = cache_key(files, stats, height, width, crop)
-    folder = Path(cache_dir) / f"frames-{key}"
+    key = cache_key(files, file_stats(files), height, width, crop)
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        return build_cache(Path(cache_dir) / f"frames-{key}", key, len(files), height, width, crop,
+                           lambda a, b: list(pool.map(_decode_one, [(files[i], height, width, crop)
+                                                                    for i in range(a, b)])),
+                           stop_at_error=stop_at_error, progress=progress)
+
+
+ChunkResults = list[tuple[np.ndarray | None, tuple[int, int], str, str | None]]  # (frame, size, mode, error)
+
+
+def build_cache(folder: Path, key: str, n: int, height: int, width: int, crop: tuple[int, ...],
+                decode_chunk: Callable[[int, int], ChunkResults], *,
+                skip_chunk: Callable[[int, int], None] | None = None, stop_at_error: bool = False,
+                progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray | None, DecodeInfo]:
+    """The frame cache `folder` of n frames (module docstring), built chunk by chunk where it is not complete:
+    decode_chunk(a, b) gives frames a..b-1 as (frame, source size, mode, error) each; skip_chunk(a, b) is called
+    instead for a chunk an interrupted build already recorded (a stream reader consumes its frames there)."""
     if (folder / "meta.json").is_file():
-        return _open_complete(folder, len(files), height, width)
+        return _open_complete(folder, n, height, width)
     folder.mkdir(parents=True, exist_ok=True)
     chunks_dir = folder / "chunks"
     chunks_dir.mkdir(exist_ok=True)
-    n = len(files)
     partial = folder / "frames.npy.partial"
-    shape = (n, height, width, 3)
-    frames = PartialFrames(partial, shape, chunks_dir)
+    frames = PartialFrames(partial, (n, height, width, 3), chunks_dir)
     n_chunks = -(-n // CHUNK_FRAMES)
     decoded = 0
     errors: dict[int, str] = {}
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        for c in range(n_chunks):
-            record = chunks_dir / f"{c}.json"
-            done = _chunk_record(record)
-            if done is not None:
-                errors.update({int(k): v for k, v in done["errors"].items()})
-                continue
-            a, b = c * CHUNK_FRAMES, min(n, (c + 1) * CHUNK_FRAMES)
-            results = list(pool.map(_decode_one, [(files[i], height, width, crop) for i in range(a, b)]))
-            chunk = np.zeros((b - a, height, width, 3), dtype=np.uint8)
-            chunk_errors = {}
-            for offset, (frame, _, _, error) in enumerate(results):
-                if error is None:
-                    chunk[offset] = frame
-                else:
-                    chunk_errors[a + offset] = error
-            frames.write(a, chunk)
-            frames.flush()  # the frames are on disk before the record says the chunk is done
-            decoded += b - a
-            write_json(record, {"sizes": [list(r[1]) for r in results], "modes": [r[2] for r in results],
-                                "errors": {str(k): v for k, v in chunk_errors.items()}})
-            errors.update(chunk_errors)
-            if progress:
-                progress(b, n)
-            if stop_at_error and chunk_errors:
-                frames.close()
-                return None, DecodeInfo(np.zeros((n, 2), np.int32), [""] * n, errors, decoded, folder)
+    for c in range(n_chunks):
+        a, b = c * CHUNK_FRAMES, min(n, (c + 1) * CHUNK_FRAMES)
+        record = chunks_dir / f"{c}.json"
+        done = _chunk_record(record)
+        if done is not None:
+            errors.update({int(k): v for k, v in done["errors"].items()})
+            if skip_chunk is not None:
+                skip_chunk(a, b)
+            continue
+        results = decode_chunk(a, b)
+        chunk = np.zeros((b - a, height, width, 3), dtype=np.uint8)
+        chunk_errors = {}
+        for offset, (frame, _, _, error) in enumerate(results):
+            if error is None:
+                chunk[offset] = frame
+            else:
+                chunk_errors[a + offset] = error
+        frames.write(a, chunk)
+        frames.flush()  # the frames are on disk before the record says the chunk is done
+        decoded += b - a
+        write_json(record, {"sizes": [list(r[1]) for r in results], "modes": [r[2] for r in results],
+                            "errors": {str(k): v for k, v in chunk_errors.items()}})
+        errors.update(chunk_errors)
+        if progress:
+            progress(b, n)
+        if stop_at_error and chunk_errors:
+            frames.close()
+            return None, DecodeInfo(np.zeros((n, 2), np.int32), [""] * n, errors, decoded, folder)
     sizes, modes = [], []
     for c in range(n_chunks):
         done = json.loads((chunks_dir / f"{c}.json").read_text())

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from itertools import islice
@@ -28,7 +26,6 @@ from PIL import Image
 from ltfed.data.readers import decode
 from ltfed.data.readers.timesync import StreamStats, SyncReport, stream_stats, synchronise
 from ltfed.errors import DataError
-from ltfed.io import write_json
 
 
 @dataclass
@@ -211,56 +208,12 @@ def decode_stream_cached(listing: StreamListing, height: int, width: int, crop: 
     decoded at most once (module docstring). stop_at_error and progress as in `decode.decode_cached`."""
     n = sum(len(e.frames) for e in listing.episodes)
     key = stream_cache_key(listing, height, width, crop)
-    folder = Path(cache_dir) / f"frames-{key}"
-    if (folder / "meta.json").is_file():
-        return decode._open_complete(folder, n, height, width)
-    folder.mkdir(parents=True, exist_ok=True)
-    chunks_dir = folder / "chunks"
-    chunks_dir.mkdir(exist_ok=True)
-    partial = folder / "frames.npy.partial"
-    frames = decode.PartialFrames(partial, (n, height, width, 3), chunks_dir)
-    n_chunks = -(-n // decode.CHUNK_FRAMES)
-    decoded, errors = 0, {}
     stream = _kept_payloads(listing)
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        for c in range(n_chunks):
-            a, b = c * decode.CHUNK_FRAMES, min(n, (c + 1) * decode.CHUNK_FRAMES)
-            chunk = list(islice(stream, b - a))  # payloads only: a recorded chunk is not decoded again
-            record = folder / "chunks" / f"{c}.json"
-            done = decode._chunk_record(record)
-            if done is not None:
-                errors.update({int(k): v for k, v in done["errors"].items()})
-                continue
-            results = list(pool.map(_fit, [(container, payload, height, width, crop) for container, payload in chunk]))
-            block = np.zeros((b - a, height, width, 3), dtype=np.uint8)
-            chunk_errors = {}
-            for offset, (frame, _, _, error) in enumerate(results):
-                if error is None:
-                    block[offset] = frame
-                else:
-                    chunk_errors[a + offset] = error
-            frames.write(a, block)
-            frames.flush()  # the frames are on disk before the record says the chunk is done
-            decoded += b - a
-            write_json(record, {"sizes": [list(r[1]) for r in results], "modes": [r[2] for r in results],
-                                "errors": {str(k): v for k, v in chunk_errors.items()}})
-            errors.update(chunk_errors)
-            if progress:
-                progress(b, n)
-            if stop_at_error and chunk_errors:
-                frames.close()
-                return None, decode.DecodeInfo(np.zeros((n, 2), np.int32), [""] * n, errors, decoded, folder)
-    sizes, modes = [], []
-    for c in range(n_chunks):
-        done = json.loads((chunks_dir / f"{c}.json").read_text())
-        sizes += done["sizes"]
-        modes += done["modes"]
-    frames.close()
-    os.replace(partial, folder / "frames.npy")
-    write_json(folder / "meta.json", {"key": key, "decode_version": decode.DECODE_VERSION, "n_frames": n,
-                                      "height": height, "width": width, "crop": list(crop), "sizes": sizes,
-                                      "modes": modes, "errors": {str(k): v for k, v in sorted(errors.items())}})
-    shutil.rmtree(chunks_dir, ignore_errors=True)
-    out, info = decode._open_complete(folder, n, height, width)
-    info.decoded = decoded
-    return out, info
+        def decode_chunk(a: int, b: int) -> decode.ChunkResults:
+            return list(pool.map(_fit, [(container, payload, height, width, crop)
+                                        for container, payload in islice(stream, b - a)]))
+
+        return decode.build_cache(Path(cache_dir) / f"frames-{key}", key, n, height, width, crop, decode_chunk,
+                                  skip_chunk=lambda a, b: list(islice(stream, b - a)),  # payloads only: no decoding
+                                  stop_at_error=stop_at_error, progress=progress)
