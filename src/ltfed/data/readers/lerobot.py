@@ -12,6 +12,7 @@ Query keys:
             index (`action[0]`) or by the name its feature lists (`action.steering`). In
             `data.reader.steering_unit`.
   speed     the same for the speed (m/s), where the unit is yaw_rate.
+  silos     the federation's silos: a mapping file, or `task` (one silo per task; `streams.assign_silos`).
 
 Every frame's time is its presentation time in the episode's video; each table row's is its `timestamp`
 column (seconds from the episode's start, as LeRobot writes them). Frames get the steering of the rows at
@@ -37,7 +38,7 @@ from ltfed.data.readers.timesync import steering_angle_rad
 from ltfed.data.readers.video import frame_times_ns, require_av, video_payloads
 from ltfed.errors import ConfigError, DataError
 
-QUERY_KEYS = ("camera", "steering", "speed")
+QUERY_KEYS = ("camera", "steering", "speed", "silos")  # silos: every stream kind's (`streams.assign_silos`)
 VERSIONS = ("v2.0", "v2.1")
 COLUMN = re.compile(r"^(?P<name>[^\[\]]+?)(\[(?P<index>\d+)\])?$")
 

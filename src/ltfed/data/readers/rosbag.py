@@ -15,6 +15,8 @@ Query keys:
             is a yaw rate: set steering_unit = yaw_rate).
   speed     FIELD of the steering message that holds the speed (m/s), for steering_unit = yaw_rate (default:
             linear.x of a Twist or TwistStamped, drive.speed / speed of an Ackermann message).
+  silos     the federation's silos: folder, a mapping file, or a `custom_data` key of the bags' metadata
+            (`streams.assign_silos`).
 
 Clock: the messages' header stamps where both topics' messages have a header, else the times the recorder
 logged for both. Every frame gets the steering at its time (`timesync.synchronise`: nearest or linear,
@@ -42,7 +44,7 @@ from ltfed.data.readers.streams import BadFrame, Container, StreamListing, add_s
 from ltfed.data.readers.timesync import steering_angle_rad
 from ltfed.errors import ConfigError, DataError
 
-QUERY_KEYS = ("camera", "steering", "speed")
+QUERY_KEYS = ("camera", "steering", "speed", "silos")  # silos: every stream kind's (`streams.assign_silos`)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 # (message type, steering field, speed field) found without a `steering=` key
 DRIVE_TYPES = (("ackermann_msgs/msg/AckermannDriveStamped", "drive.steering_angle", "drive.speed"),

@@ -6,7 +6,8 @@ one container whose condition is its path under PATH. Its log is `log=` (a path 
 folder; default `<video name>.csv` beside it): a CSV with a header row holding `timestamp` (seconds on the
 video's clock: 0 at its first frame) and `steering` (in `data.reader.steering_unit`; a `speed` column, m/s,
 where the unit is yaw_rate), one row per steering sample, rows in time order. `offset_s=` shifts the log's
-clock onto the video's (a log that starts 0.2 s after the video: offset_s=0.2).
+clock onto the video's (a log that starts 0.2 s after the video: offset_s=0.2). `silos=` gives the
+federation's silos (folder or a mapping file: `streams.assign_silos`).
 
 Every frame's time is its presentation timestamp; the frames get their steering as a bag's do
 (`timesync.synchronise`), and are split into episodes at pauses longer than `data.reader.episode_gap_s`.
@@ -31,7 +32,7 @@ from ltfed.data.readers.streams import BadFrame, Container, StreamListing, add_s
 from ltfed.data.readers.timesync import steering_angle_rad
 from ltfed.errors import ConfigError, DataError
 
-QUERY_KEYS = ("log", "offset_s")
+QUERY_KEYS = ("log", "offset_s", "silos")  # silos: every stream kind's (`streams.assign_silos`)
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".avi", ".webm")
 
 
