@@ -183,7 +183,7 @@ def write_flower_silos(root: Path, seed: int) -> list[str]:
 def sfl_run(args: argparse.Namespace, cache: Path):
     """ltfed's RunConfig of the SFL rows: FedAvg over FLOWER_SILOS silos, timed rounds + warm-up + the last."""
     from ltfed.data.splits import DataConfig
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     rounds = args.flower_rounds + 2  # + one warm-up round, + the last round (it evaluates: not timed)
     fed = FederationConfig(scenario="sfl", rounds=rounds, local_steps=args.local_steps, engine="loop", seed=args.seed,

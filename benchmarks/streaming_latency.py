@@ -14,7 +14,7 @@ and are timed interleaved, frame by frame, so machine noise hits both alike. The
 history_len + warm-up frames are not timed. Both modes must predict the same steering for the
 same frames; the largest difference is printed as a correctness check (it is not asserted).
 The whole loop runs in eval mode under `torch.inference_mode()`, at `--threads` torch threads: the
-way `ltfed.pipeline.measure_latency_ms` measures the latency a run's results.json records.
+way `ltfed.run.pipeline.measure_latency_ms` measures the latency a run's results.json records.
 
 Hygiene: the load average, torch's threads and the cores are printed at the start and the end (with a
 warning when the machine is oversubscribed); the FLOPs of one step of each mode (counted once by

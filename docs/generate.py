@@ -172,14 +172,14 @@ def config_rows(cls: type, prefix: str = "") -> list[tuple[str, str, str, str, s
 
 
 def config_page() -> str:
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     rows = config_rows(RunConfig)
     sections: dict[str, list] = {}
     for row in rows:
         sections.setdefault(row[0].split(".")[0] if "." in row[0] else "run", []).append(row)
     out = ["# Configuration reference", "",
-           "Every key of a run's configuration (`ltfed.runs.RunConfig`): a TOML file (`--config`), or `--set "
+           "Every key of a run's configuration (`ltfed.run.config.RunConfig`): a TOML file (`--config`), or `--set "
            "KEY=VALUE` on the command line. Generated from the config dataclasses by `python docs/generate.py`: "
            "the meaning is the field's comment, the valid values are what the config checks when it is built "
            "(a value outside them is refused in one line naming the key).", "",

@@ -14,7 +14,7 @@ import torch
 from ltfed.models import ModelConfig, build
 from ltfed.models.backbones import BackboneConfig
 from ltfed.models.lttd import LTTDConfig
-from ltfed.pipeline import measure_latency_ms
+from ltfed.run.pipeline import measure_latency_ms
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import _common  # noqa: E402

@@ -50,7 +50,7 @@ def test_between_includes_or_excludes_each_end_as_asked():
 ])
 def test_out_of_range_training_values_are_refused_naming_the_field(override, field):
     from ltfed.config import load_config
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         load_config(RunConfig, overrides=[override])

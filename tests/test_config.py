@@ -9,7 +9,7 @@ import pytest
 from ltfed.config import apply_overrides, differences, from_dict, load_config, to_dict
 from ltfed.devices import RuntimeConfig
 from ltfed.errors import ConfigError
-from ltfed.runs import RunConfig
+from ltfed.run.config import RunConfig
 from ltfed.train.loop import TrainConfig
 
 
@@ -227,7 +227,7 @@ def test_the_runtime_keys_left_the_train_section_and_name_their_new_place():
 
 
 def test_a_retired_key_is_refused_saying_why_and_dropped_from_a_stored_config(tmp_path):
-    from ltfed.runs import read_run_config
+    from ltfed.run.config import read_run_config
 
     with pytest.raises(ConfigError, match=r"^model.fusion.contraction is no longer a key: the fusion always "
                                           r"contracts the modalities fewest tokens first"):
@@ -239,7 +239,7 @@ def test_a_retired_key_is_refused_saying_why_and_dropped_from_a_stored_config(tm
 
 
 def test_a_run_directory_written_with_the_runtime_in_train_is_read_with_it_in_runtime(tmp_path):
-    from ltfed.runs import read_run_config
+    from ltfed.run.config import read_run_config
 
     old = to_dict(RunConfig())
     del old["runtime"]
@@ -253,7 +253,7 @@ def test_a_run_directory_written_with_the_runtime_in_train_is_read_with_it_in_ru
 
 
 def test_a_resume_may_change_the_whole_runtime_and_nothing_of_the_recipe():
-    from ltfed.runs import resume_changes
+    from ltfed.run.config import resume_changes
 
     stored = RunConfig()
     moved = load_config(RunConfig, overrides=["runtime.device=cpu", "runtime.precision=bf16", "runtime.compile=on",
@@ -263,7 +263,7 @@ def test_a_resume_may_change_the_whole_runtime_and_nothing_of_the_recipe():
 
 
 def test_a_run_directory_written_before_the_sections_is_read_with_its_keys_moved(tmp_path):
-    from ltfed.runs import read_run_config
+    from ltfed.run.config import read_run_config
 
     old = to_dict(RunConfig())
     federation = old["federation"]
@@ -344,7 +344,7 @@ def test_differences_name_every_changed_leaf_and_nothing_else():
 
 def test_a_stored_config_that_predates_a_key_reads_it_with_the_default_it_was_written_with(tmp_path):
     from ltfed.models.lttd import LTTDConfig
-    from ltfed.runs import read_run_config
+    from ltfed.run.config import read_run_config
 
     assert LTTDConfig().lag_embedding == "after_activation"  # today's default, for new configs
     assert load_config(RunConfig).model.fusion.lag_embedding == "after_activation"

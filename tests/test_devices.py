@@ -16,7 +16,7 @@ from ltfed.data.windows import RunBatch
 from ltfed.devices import RuntimeConfig, check_device_name, model_device, resolve_device, to_device
 from ltfed.errors import ConfigError
 from ltfed.federated.config import FederationConfig
-from ltfed.runs import RunConfig
+from ltfed.run.config import RunConfig
 from ltfed.train.loop import TrainConfig
 
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")

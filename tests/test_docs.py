@@ -30,7 +30,7 @@ def test_the_generated_reference_pages_are_what_the_code_says():
 
 
 def test_the_configuration_reference_names_every_key_with_its_default_and_checks():
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     rows = {row[0]: row for row in generator().config_rows(RunConfig)}
     assert rows["train.dagger.label"][2] == "'command'" and "actuator" in rows["train.dagger.label"][4]

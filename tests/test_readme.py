@@ -5,7 +5,7 @@ from pathlib import Path
 
 from ltfed.cli import build_parser
 from ltfed.config import load_config
-from ltfed.runs import RunConfig
+from ltfed.run.config import RunConfig
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 DOCS = README.parent / "docs"

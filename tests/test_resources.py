@@ -10,8 +10,8 @@ from tiny import TINY_MODEL, TINY_WORLD, run_cli
 from ltfed.config import load_config
 from ltfed.errors import ConfigError
 from ltfed.models import ModelConfig, build
-from ltfed.resources import BYTES_PER_FROZEN_PARAMETER, BYTES_PER_TRAINED_PARAMETER, check_fits, model_bytes
-from ltfed.runs import RunConfig
+from ltfed.run.resources import BYTES_PER_FROZEN_PARAMETER, BYTES_PER_TRAINED_PARAMETER, check_fits, model_bytes
+from ltfed.run.config import RunConfig
 
 
 def run_config(*overrides: str) -> RunConfig:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from tiny import TINY_MODEL, TINY_WORLD, run_cli
 
-from ltfed.runfolder import LOCK_FILE, RunFolder, read_status
+from ltfed.run.folder import LOCK_FILE, RunFolder, read_status
 
 TINY_TRAIN = [*TINY_WORLD, *TINY_MODEL, "--set", "train.epochs=1", "--set", "train.runs_per_batch=4",
               "--set", "train.targets_per_run=8", "--no-progress"]
@@ -127,7 +127,7 @@ def test_resume_refuses_name_out_and_overwrite(run_dir, capsys):
 
 
 def test_a_run_that_fails_leaves_a_failure_marker_and_the_models_it_finished(tmp_path, monkeypatch):
-    import ltfed.pipeline as pipeline
+    import ltfed.run.pipeline as pipeline
 
     real = pipeline.train_and_evaluate
 
@@ -159,7 +159,7 @@ def test_a_diverging_loss_stops_the_run_with_one_line_and_saves_no_model(tmp_pat
 def test_a_loss_diverging_after_an_epoch_keeps_that_epochs_weights_apart_and_marked(tmp_path, capsys, monkeypatch):
     import ltfed.train.loop as loop
     from ltfed.checkpoint import checkpoint_stems, load_model
-    from ltfed.runfolder import foreign_entries
+    from ltfed.run.folder import foreign_entries
 
     real = loop.check_finite_loss
 

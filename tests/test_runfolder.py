@@ -13,7 +13,7 @@ import textwrap
 import pytest
 
 from ltfed.errors import RunFolderError
-from ltfed.runfolder import LOCK_FILE, RunFolder, describe, read_status
+from ltfed.run.folder import LOCK_FILE, RunFolder, describe, read_status
 
 
 def test_a_second_writer_is_refused_naming_the_holder_until_the_first_lets_go(tmp_path):
@@ -130,7 +130,7 @@ def test_kill_9_frees_the_lock_and_the_next_run_learns_the_last_one_was_killed(t
     folder = tmp_path / "run"
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import time
-        from ltfed.runfolder import RunFolder
+        from ltfed.run.folder import RunFolder
         folder = RunFolder.open({str(folder)!r}, command="ltfed train --name run")
         folder.start({{"name": "run"}})
         print("ready", flush=True)

@@ -27,7 +27,7 @@ from ltfed.federated.silo import BatchStream
 from ltfed.federated.simulator import run_federation
 from ltfed.models import build
 from ltfed.data.splits import DataConfig, split_episodes
-from ltfed.runs import RunConfig
+from ltfed.run.config import RunConfig
 from ltfed.train.evaluate import evaluate
 from ltfed.train.loop import TrainConfig, epoch_runs, masked_mse, sample_batches
 

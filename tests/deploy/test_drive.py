@@ -173,8 +173,8 @@ def test_driving_on_onnxruntime_matches_driving_on_torch(run_dir, tmp_path):
 
 def test_drive_refuses_a_run_on_recorded_data_and_a_bad_episode_count(tmp_path, capsys):
     from ltfed.config import to_dict
-    from ltfed.pipeline import drive_run
-    from ltfed.runs import RunConfig
+    from ltfed.run.pipeline import drive_run
+    from ltfed.run.config import RunConfig
 
     run = tmp_path / "real"
     run.mkdir()
@@ -204,6 +204,6 @@ def test_the_departure_threshold_can_be_set_and_is_checked(run_dir, tmp_path):
             >= lane["drivers"]["constant"]["summary"]["interventions"])
     assert tight["drivers"]["constant"]["summary"]["max_abs_offset_m"] <= 0.5 + 1e-9
     with pytest.raises(ConfigError, match="--departure-offset"):
-        from ltfed.pipeline import drive_run
+        from ltfed.run.pipeline import drive_run
 
         drive_run(run_dir, departure_offset_m=-1.0)

@@ -219,7 +219,7 @@ def test_int8_export_quantises_the_image_path_only_and_is_scored_like_fp32(run_d
 
 
 def test_each_backend_refuses_a_precision_it_does_not_run(tmp_path):
-    from ltfed.pipeline import evaluate_run
+    from ltfed.run.pipeline import evaluate_run
 
     with pytest.raises(ConfigError, match="the torch backend runs"):
         evaluate_run(tmp_path, precision="int8")

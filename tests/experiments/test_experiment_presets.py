@@ -185,7 +185,7 @@ def test_the_driving_table_drives_each_model_after_behaviour_cloning_and_after_d
 def test_a_dagger_cell_reads_its_models_row_not_the_behaviour_cloned_one_kept_before_it():
     from ltfed.config import load_config
     from ltfed.experiments.runner import cell_row
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     run = load_config(RunConfig, None, ['model.name="lttd"'])
     rows = [{"model": "lttd-bc", "test_drive": 14.0}, {"model": "lttd", "test_drive": 0.5}]

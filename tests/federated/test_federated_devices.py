@@ -27,7 +27,7 @@ from ltfed.federated.rounds import Mixing
 from ltfed.federated.simulator import run_federation
 from ltfed.federated.state import read_federation_state
 from ltfed.models import build
-from ltfed.runs import RunConfig
+from ltfed.run.config import RunConfig
 from ltfed.train.loop import TrainConfig
 
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")

@@ -34,7 +34,7 @@ from ltfed.federated.silo import silo_train_config
 from ltfed.federated.simulator import run_federation
 from ltfed.models import build
 from ltfed.data.splits import DataConfig
-from ltfed.runs import RunConfig
+from ltfed.run.config import RunConfig
 
 flwr = pytest.importorskip("flwr", reason="Flower is not installed: pip install 'ltfed[flower]'")
 from flwr.app import ArrayRecord, ConfigRecord, Context, Error, Message, RecordDict  # noqa: E402

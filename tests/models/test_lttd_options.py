@@ -58,7 +58,7 @@ def test_lttd_with_the_highway_starts_exactly_at_the_steering_autoregression(tin
 
 def test_provenance_needs_training_on_the_models_own_predictions():
     from ltfed.config import load_config
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     with pytest.raises(ConfigError, match="train.history_rollout_fraction"):
         load_config(RunConfig, None, ["model.fusion.history_provenance=true"])

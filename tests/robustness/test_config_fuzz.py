@@ -13,9 +13,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ltfed.errors import LtfedError
-from ltfed.pipeline import check_closed_loop_training
-from ltfed.resources import check_fits
-from ltfed.runs import RunConfig
+from ltfed.run.pipeline import check_closed_loop_training
+from ltfed.run.resources import check_fits
+from ltfed.run.config import RunConfig
 
 
 def leaf_keys(cls: type, prefix: str = "") -> list[str]:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from tiny import TINY_MODEL, TINY_WORLD, run_cli
 
-from ltfed.runfolder import LOCK_FILE
+from ltfed.run.folder import LOCK_FILE
 
 TRAIN = ["train", *TINY_WORLD, *TINY_MODEL, "--set", "train.epochs=1", "--set", "train.runs_per_batch=4",
          "--set", "train.targets_per_run=8", "--no-progress", "--models", "lttd", "--out", "{tmp}/runs",

@@ -209,8 +209,8 @@ def test_training_that_drives_is_refused_where_it_cannot_before_any_folder_is_ma
 
 def test_federated_closed_loop_training_is_refused_over_torch_distributed():
     from ltfed.config import load_config
-    from ltfed.pipeline import check_closed_loop_training
-    from ltfed.runs import RunConfig
+    from ltfed.run.pipeline import check_closed_loop_training
+    from ltfed.run.config import RunConfig
 
     run = load_config(RunConfig, None, ['federation.scenario="dfl"', 'federation.transport.kind="distributed"',
                                         "train.dagger.iterations=1"])
@@ -244,7 +244,7 @@ def test_dagger_trains_the_models_it_names_and_keeps_the_behaviour_cloned_one_be
 
 def test_dagger_models_must_be_known_and_lttd_provenance_needs_lttd_in_them():
     from ltfed.config import load_config
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     with pytest.raises(ConfigError, match="train.dagger.models"):
         load_config(RunConfig, None, ["train.dagger.models=['lttdd']"])
@@ -318,9 +318,9 @@ def test_a_model_without_a_measured_readout_is_not_refitted():
 def test_a_longer_test_drive_goes_on_along_the_same_held_out_road():
     from types import SimpleNamespace
 
-    from ltfed import pipeline
+    from ltfed.run import pipeline
     from ltfed.config import from_dict
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
     from ltfed.train.dagger import drive_alone
 
     world = {"seed": 2, "n_episodes": 4, "frames_per_episode": 30, "height": 16, "width": 32, "fps": 5.0}

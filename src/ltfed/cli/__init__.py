@@ -1,4 +1,4 @@
-"""The `ltfed` command line: demo, train, eval, export, params, topology: argument parsing over `ltfed.pipeline`."""
+"""The `ltfed` command line: demo, train, eval, export, params, topology: argument parsing over `ltfed.run.pipeline`."""
 
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ DEMO_DRIVE_EPISODES = 1
 
 
 def cmd_demo(args) -> int:
-    from ltfed.pipeline import run_models
+    from ltfed.run.pipeline import run_models
 
     run = run_config_from_args(args, base={"name": "demo", "models": list(DEMO_MODELS), **DEMO_CONFIG})
     run_models(run, command="ltfed demo", progress=not args.no_progress, existing=existing(args))
@@ -44,7 +44,7 @@ def cmd_demo(args) -> int:
         from ltfed.cli.common import writing_beside
         from ltfed.deploy.drive import drive_table
         from ltfed.io import write_text
-        from ltfed.pipeline import drive_caption, drive_run
+        from ltfed.run.pipeline import drive_caption, drive_run
 
         run_dir = Path(run.out_dir) / run.name
         with writing_beside(str(run_dir), args):
@@ -68,21 +68,21 @@ def cmd_train(args) -> int:
     base = None
     if args.resume:  # read_run_config: one CheckpointError for a folder without (valid) config.json
         from ltfed.config import to_dict
-        from ltfed.launch import read_resumed_config
+        from ltfed.run.ranks import read_resumed_config
 
         if args.name or args.out or args.overwrite:
             raise ConfigError("--resume RUN_DIR continues RUN_DIR in place: drop --name, --out and --overwrite")
         base = to_dict(read_resumed_config(args.resume))
     run = run_config_from_args(args, base=base)
     if args.resume:
-        from ltfed.runs import in_folder
+        from ltfed.run.config import in_folder
 
         run = in_folder(run, args.resume)
-    from ltfed.pipeline import run_models
+    from ltfed.run.pipeline import run_models
 
     command = "ltfed " + " ".join(args.argv)
     if run.federation.transport.kind == "distributed":  # one torchrun rank per silo; rank 0 writes the run directory
-        from ltfed.launch import run_ranked
+        from ltfed.run.ranks import run_ranked
 
         return run_ranked(run, command=command, progress=not args.no_progress, existing=existing(args))
     run_models(run, command=command, progress=not args.no_progress, existing=existing(args))
@@ -90,7 +90,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from ltfed.pipeline import evaluate_run
+    from ltfed.run.pipeline import evaluate_run
 
     mode = args.history.replace("-", "_")
     models = args.model.split(",") if args.model else None
@@ -106,7 +106,7 @@ def cmd_params(args) -> int:
     from ltfed.config import to_dict
     from ltfed.models import build
 
-    from ltfed.resources import model_bytes, physical_memory_bytes
+    from ltfed.run.resources import model_bytes, physical_memory_bytes
 
     run = run_config_from_args(args)
     needed, largest = model_bytes(run.model)  # counted without allocating: a huge config is one line

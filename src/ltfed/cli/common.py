@@ -7,7 +7,7 @@ import json
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
 # `ltfed train --<flag>` is a shortcut for --set federation.<key>=...
 FEDERATION_FLAGS = {"scenario": "scenario", "topology": "topology", "overlay": "dfl.overlay", "rounds": "rounds",
@@ -17,7 +17,7 @@ FEDERATION_FLAGS = {"scenario": "scenario", "topology": "topology", "overlay": "
 def writing_beside(run_dir: str, args: argparse.Namespace):
     """The lock on a finished run's folder while a command adds its outputs there (export, drive): a run
     still writing it, or a second such command, is refused naming the holder."""
-    from ltfed.runfolder import RunFolder
+    from ltfed.run.folder import RunFolder
 
     return RunFolder.open(run_dir, command="ltfed " + " ".join(args.argv), mode="add")
 
@@ -25,7 +25,7 @@ def writing_beside(run_dir: str, args: argparse.Namespace):
 def run_config_from_args(args: argparse.Namespace, base: dict | None = None) -> RunConfig:
     """The run's config from defaults, `base`, --config, --set and the shortcut flags (--scenario, --data, ...)."""
     from ltfed.config import load_config
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
     overrides = list(args.set or [])
     for flag, key in FEDERATION_FLAGS.items():

@@ -13,7 +13,7 @@ def cmd_export(args) -> int:
     with writing_beside(args.run_dir, args):
         if args.int8:
             from ltfed.deploy.export import select_checkpoints
-            from ltfed.runs import run_splits
+            from ltfed.run.config import run_splits
 
             select_checkpoints(args.run_dir, models)  # a wrong folder or name fails before the data are loaded
             calibration = run_splits(args.run_dir, progress=not args.no_progress, windowed=False)[1].train
@@ -43,7 +43,7 @@ def register(subparsers) -> None:
 
 def cmd_drive(args) -> int:
     from ltfed.cli.common import writing_beside
-    from ltfed.pipeline import drive_run
+    from ltfed.run.pipeline import drive_run
 
     models = args.model.split(",") if args.model else None
     with writing_beside(args.run_dir, args):

@@ -19,7 +19,7 @@ from ltfed.experiments.presets import (BUDGETS, CLOSED_LOOP_METRICS, DECOMPOSITI
 from ltfed.experiments.runner import ExperimentResult, aggregate
 from ltfed.io import write_json, write_text
 from ltfed.plots import save_png, subplots
-from ltfed.pipeline import hardware
+from ltfed.run.pipeline import hardware
 
 
 def format_stat(stat: dict[str, Any], digits: int) -> str:

@@ -29,9 +29,9 @@ from ltfed.experiments.presets import (BUDGETS, DECOMPOSITION_SWEEP, METHODS, ME
                                        Table, budget_overrides)
 from ltfed.io import write_json
 from ltfed.data.splits import DataConfig, load_recording
-from ltfed.pipeline import run_models
-from ltfed.resources import check_fits
-from ltfed.runs import RunConfig
+from ltfed.run.pipeline import run_models
+from ltfed.run.resources import check_fits
+from ltfed.run.config import RunConfig
 
 CELL_FILE = "cell.json"
 # LTTD's token layout as the paper describes it (the library defaults read one global image token and the
@@ -118,7 +118,7 @@ def plan(table: Table, *, budget: str, seeds: int, out: Path, overrides: Sequenc
 
 def check_feasible(run: RunConfig, cell: Cell) -> None:
     """Fail before training anything: the topology must load (Exodus needs $LTFED_TOPOLOGY_DIR) and the
-    run must fit the machine (`ltfed.resources.check_fits`: on the embedded world, one train episode per
+    run must fit the machine (`ltfed.run.resources.check_fits`: on the embedded world, one train episode per
     silo at least)."""
     try:
         check_fits(run)

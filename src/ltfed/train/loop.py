@@ -97,7 +97,7 @@ class TrainConfig:
     seed: int = 0  # fixes initialisation, batches, augmentation and DAgger's rollouts
     # which epoch's weights training keeps: "val_score" (the lowest validation score: `validation_scores`) or
     # "best_drive" (the fewest interventions per km driving the validation episodes in closed loop, ties broken
-    # by the validation score; needs a world to drive in: the embedded world, `ltfed.pipeline`). Early stopping
+    # by the validation score; needs a world to drive in: the embedded world, `ltfed.run.pipeline`). Early stopping
     # counts epochs without improvement of the same key
     model_selection: str = "val_score"
     # DAgger after behaviour cloning, where the data come from a world with an expert (`ltfed.train.dagger`)

@@ -95,7 +95,7 @@ STATE_VERSION = 1
 
 @dataclass(frozen=True)
 class FlowerRun:
-    """The sections of ltfed's run config (`ltfed.runs.RunConfig`) a Flower node uses; the run's
+    """The sections of ltfed's run config (`ltfed.run.config.RunConfig`) a Flower node uses; the run's
     other keys (name, out_dir, models) mean nothing on a node and are ignored."""
 
     data: DataConfig = field(default_factory=DataConfig)

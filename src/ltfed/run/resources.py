@@ -29,7 +29,7 @@ from ltfed.errors import ConfigError
 if TYPE_CHECKING:
     from ltfed.data.splits import Splits
     from ltfed.models import ModelConfig
-    from ltfed.runs import RunConfig
+    from ltfed.run.config import RunConfig
 
 BYTES_PER_TRAINED_PARAMETER = 16  # fp32 weight + gradient + Adam's first and second moments
 BYTES_PER_FROZEN_PARAMETER = 4

@@ -18,9 +18,9 @@ from ltfed.federated.rounds import initial_model
 from ltfed.federated.run import RANK_STATES_FOLDER, train_federated
 from ltfed.federated.topology import topology_size
 from ltfed.io import write_json
-from ltfed.pipeline import federation_state_path, joins_ranks, run_models
-from ltfed.resources import check_fits
-from ltfed.runs import RunConfig, load_splits, read_run_config
+from ltfed.run.pipeline import federation_state_path, joins_ranks, run_models
+from ltfed.run.resources import check_fits
+from ltfed.run.config import RunConfig, load_splits, read_run_config
 
 
 def run_ranked(run: RunConfig, *, command: str, progress: bool = True, existing: str = "new") -> int:

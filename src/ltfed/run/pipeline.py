@@ -31,9 +31,9 @@ from ltfed.federated.rounds import initial_model
 from ltfed.federated.state import read_federation_state
 from ltfed.io import append_jsonl, read_jsonl, write_json, write_text
 from ltfed.models import SteeringModel
-from ltfed.resources import check_fits
-from ltfed.runfolder import RunFolder, describe
-from ltfed.runs import RunConfig, load_splits, read_run_config, resume_changes, run_splits
+from ltfed.run.resources import check_fits
+from ltfed.run.folder import RunFolder, describe
+from ltfed.run.config import RunConfig, load_splits, read_run_config, resume_changes, run_splits
 from ltfed.tensorboard import ScalarWriter
 from ltfed.train.evaluate import HISTORY_MODES, EvalResult, evaluate, pooled_errors
 from ltfed.train.loop import train_model
@@ -533,8 +533,8 @@ def run_models(run: RunConfig, *, command: str, progress: bool = True, existing:
 
     existing: what to do with a run already in that folder: "new" refuses it, "overwrite" replaces it,
     "resume" continues it (finished models are kept, federated ones go on from their saved round; the
-    config may differ only in `ltfed.runs.RESUMABLE_KEYS`). The folder is locked for the whole job
-    (`ltfed.runfolder`) and nothing in it is written before the data has loaded."""
+    config may differ only in `ltfed.run.config.RESUMABLE_KEYS`). The folder is locked for the whole job
+    (`ltfed.run.folder`) and nothing in it is written before the data has loaded."""
     started = time.perf_counter()
     run_dir = Path(run.out_dir) / run.name
     check_closed_loop_training(run)  # before the folder is locked: a run that cannot work touches nothing
