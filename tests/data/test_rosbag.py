@@ -290,3 +290,13 @@ def test_a_read_interrupted_while_caching_resumes_at_its_first_unrecorded_chunk(
     recording, report = read(f"rosbag:{path}", tmp_path, workers=1)
     assert report.decoded == 45 - 16 and np.array_equal(recording.frames, world.frames)
     assert not list((tmp_path / "cache").glob("*/chunks"))  # a complete cache keeps no chunk records
+
+
+def test_data_split_refuses_a_bag_in_one_line_pointing_at_training_on_it(world, tmp_path, capsys):
+    from test_data_cli import run
+
+    path = write_bag(tmp_path / "bag", world.frames, world.steering_rad)
+    code, _ = run(["data", "split", f"rosbag:{path}", "--silos", "2", "--set", "image_height=16",
+                   "--set", "image_width=32"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and f"train on it directly: --data rosbag:{path}" in err

@@ -277,9 +277,11 @@ def _read_times(reader: Any, file: Path, camera: Any, steering: Any, steer_field
     ros2 = bool(getattr(reader, "is2", True))
     last = 0
     try:
-        for connection, logged, raw in reader.messages(connections=[camera, steering]):
+        # every connection of the two topics (a ROS 1 topic with several publishers has one each), as `_payloads`
+        wanted = [c for c in reader.connections if c.topic in (camera.topic, steering.topic)]
+        for connection, logged, raw in reader.messages(connections=wanted):
             last = logged
-            if connection.id == camera.id and connection.topic == camera.topic:
+            if connection.topic == camera.topic:
                 stamp = _raw_header_stamp_ns(raw, ros2) if by_header else None
                 camera_ns.append(stamp if stamp is not None else logged)
             else:
