@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from bags import write_bag, write_folder, write_mcap
 from test_data_cli import train
-from videos import write_lerobot, write_log, write_video
+from videos import write_lerobot, write_lerobot_v3, write_log, write_video
 
 from ltfed.data.readers import ReaderConfig, read_source
 from ltfed.data.world import WorldConfig, generate_world
@@ -23,6 +23,8 @@ def write_source(kind: str, world, root) -> str:
                 for e in range(world.n_episodes)]
     if kind == "lerobot":
         return f"lerobot:{write_lerobot(root, episodes)}?steering=action[1]"
+    if kind == "lerobot-v3":
+        return f"lerobot:{write_lerobot_v3(root, episodes)}?steering=action[1]"
     for e, (frames, angles) in enumerate(episodes):
         if kind == "rosbag":
             write_bag(root / f"ep{e}", frames, angles)
@@ -36,9 +38,9 @@ def write_source(kind: str, world, root) -> str:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["rosbag", "mcap", "video", "lerobot"])
+@pytest.mark.parametrize("kind", ["rosbag", "mcap", "video", "lerobot", "lerobot-v3"])
 def test_training_on_a_streamed_source_ends_as_training_on_the_same_frames_from_a_folder(tmp_path, kind):
-    pytest.importorskip({"rosbag": "rosbags", "mcap": "mcap_ros2", "video": "av", "lerobot": "pyarrow"}[kind])
+    pytest.importorskip({"rosbag": "rosbags", "mcap": "mcap_ros2", "video": "av"}.get(kind, "pyarrow"))
     world = generate_world(WorldConfig(n_episodes=6, frames_per_episode=20, height=H, width=W, seed=5))
     source = write_source(kind, world, tmp_path / "stream")
     recording, _ = read_source(source, ReaderConfig(image_height=H, image_width=W), tmp_path / "cache")

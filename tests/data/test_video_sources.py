@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from videos import write_lerobot, write_log, write_video
+from videos import write_lerobot, write_lerobot_v3, write_log, write_video
 
 from ltfed.data.readers import ReaderConfig, read_source
 from ltfed.data.world import WorldConfig, generate_world
@@ -103,6 +103,16 @@ def test_a_lerobot_dataset_reads_back_every_episode_with_its_task(world, tmp_pat
     assert [c["silo"] for c in recording.conditions] == [0, 1]
 
 
+def test_a_lerobot_v3_dataset_finds_each_episode_inside_the_shared_video_and_table(world, tmp_path):
+    root = write_lerobot_v3(tmp_path / "ds", [first(world, 0), first(world, 1)])
+    recording, report = read(f"lerobot:{root}?steering=action.steering&silos=task", tmp_path)
+    assert recording.n_episodes == 2 and np.array_equal(recording.frames, world.frames)
+    np.testing.assert_allclose(recording.steering_rad, world.steering_rad, atol=1e-7)
+    assert [(c["condition"], c["task"], c["frames"]) for c in recording.conditions] == [
+        ("episode_000000", "lap 0", 30), ("episode_000001", "lap 1", 30)]
+    assert [s["kept"] for s in report.sync] == [30, 30]
+
+
 def test_a_lerobot_dataset_names_what_it_lacks_in_one_line(world, tmp_path):
     root = write_lerobot(tmp_path / "ds", [first(world, 0)])
     with pytest.raises(DataError, match=r"name the steering column \(steering=COLUMN, COLUMN\[i\] or COLUMN\.name\); "
@@ -116,8 +126,8 @@ def test_a_lerobot_dataset_names_what_it_lacks_in_one_line(world, tmp_path):
                                         r"\['observation.images.front'\]"):
         read(f"lerobot:{root}?steering=action[1]&camera=observation.images.rear", tmp_path)
     info = json.loads((root / "meta" / "info.json").read_text())
-    (root / "meta" / "info.json").write_text(json.dumps({**info, "codebase_version": "v3.0"}))
-    with pytest.raises(DataError, match=r"codebase_version 'v3.0' is not read"):
+    (root / "meta" / "info.json").write_text(json.dumps({**info, "codebase_version": "v1.6"}))
+    with pytest.raises(DataError, match=r"codebase_version 'v1.6' is not read"):
         read(f"lerobot:{root}?steering=action[1]", tmp_path)
     with pytest.raises(DataError, match=r"not a LeRobot dataset \(no meta/info.json\)"):
         read(f"lerobot:{tmp_path}?steering=action[1]", tmp_path)

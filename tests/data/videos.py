@@ -69,3 +69,48 @@ def write_lerobot(root: Path, episodes: list[tuple[np.ndarray, np.ndarray]], fps
         lines.append(json.dumps({"episode_index": index, "tasks": [f"lap {index}"], "length": n}))
     (root / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
     return root
+
+
+def write_lerobot_v3(root: Path, episodes: list[tuple[np.ndarray, np.ndarray]], fps: int = 15,
+                     camera: str = "observation.images.front") -> Path:
+    """A LeRobot v3.0 dataset of `episodes`: one table and one MP4 holding them all one after the other, and
+    meta/episodes/chunk-000/file-000.parquet saying where each lies (the steering as action[1])."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    height, width = episodes[0][0].shape[1:3]
+    info = {"codebase_version": "v3.0", "robot_type": "car", "fps": fps, "total_episodes": len(episodes),
+            "total_frames": sum(len(f) for f, _ in episodes), "chunks_size": 1000,
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            "features": {camera: {"dtype": "video", "shape": [height, width, 3],
+                                  "names": ["height", "width", "channel"]},
+                         "action": {"dtype": "float32", "shape": [2], "names": ["throttle", "steering"]},
+                         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+                         "episode_index": {"dtype": "int64", "shape": [1], "names": None}}}
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    rows = {"action": [], "timestamp": [], "episode_index": [], "index": []}
+    meta = {k: [] for k in ("episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
+                            f"videos/{camera}/chunk_index", f"videos/{camera}/file_index",
+                            f"videos/{camera}/from_timestamp", f"videos/{camera}/to_timestamp")}
+    start = 0
+    for index, (frames, steering) in enumerate(episodes):
+        n = len(frames)
+        rows["action"] += [[0.3, float(s)] for s in steering]
+        rows["timestamp"] += (np.arange(n) / fps).tolist()
+        rows["episode_index"] += [index] * n
+        rows["index"] += list(range(start, start + n))
+        for key, value in (("episode_index", index), ("tasks", [f"lap {index}"]), ("length", n),
+                           ("data/chunk_index", 0), ("data/file_index", 0), (f"videos/{camera}/chunk_index", 0),
+                           (f"videos/{camera}/file_index", 0), (f"videos/{camera}/from_timestamp", start / fps),
+                           (f"videos/{camera}/to_timestamp", (start + n) / fps)):
+            meta[key].append(value)
+        start += n
+    table = pa.table({**rows, "timestamp": pa.array(rows["timestamp"], type=pa.float32())})
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet")
+    pq.write_table(pa.table(meta), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    write_video(root / "videos" / camera / "chunk-000" / "file-000.mp4", np.concatenate([f for f, _ in episodes]),
+                fps)
+    return root

@@ -1,10 +1,13 @@
 """`lerobot:PATH?camera=FEATURE&steering=COLUMN`: a LeRobot dataset folder, read without installing lerobot
 (PyAV for the videos, pyarrow for the tables: `pip install 'ltfed[video]'`).
 
-The layout is LeRobot's v2 format (codebase_version v2.0 and v2.1): `meta/info.json` gives the frame rate,
-the features and the path templates `data_path` (one parquet table per episode) and `video_path` (one MP4
-per episode and camera); `meta/episodes.jsonl`, where present, each episode's tasks. Each episode is one
-container whose condition is `episode_<index>` and whose `task` is its first task.
+`meta/info.json` gives the frame rate, the features and the path templates `data_path` and `video_path`:
+  v2.0, v2.1  one parquet table per episode and one MP4 per episode and camera; `meta/episodes.jsonl`, where
+              present, each episode's tasks;
+  v3.0        tables and MP4s that each hold several episodes one after the other; `meta/episodes/*/*.parquet`
+              gives each episode's table and video file and where it lies in the video
+              (`videos/<camera>/from_timestamp`, `to_timestamp`).
+Each episode is one sequence whose condition is `episode_<index>` and whose `task` is its first task.
 
 Query keys:
   camera    the video feature (`observation.images.front`); optional where the dataset has one.
@@ -39,7 +42,7 @@ from ltfed.data.readers.video import frame_times_ns, require_av, video_payloads
 from ltfed.errors import ConfigError, DataError
 
 QUERY_KEYS = ("camera", "steering", "speed", "silos")  # silos: every stream kind's (`streams.assign_silos`)
-VERSIONS = ("v2.0", "v2.1")
+VERSIONS = ("v2.0", "v2.1", "v3.0")
 COLUMN = re.compile(r"^(?P<name>[^\[\]]+?)(\[(?P<index>\d+)\])?$")
 
 
@@ -61,8 +64,7 @@ def read_info(root: Path) -> dict[str, Any]:
         raise DataError(f"{path}: not valid JSON ({error})") from None
     version = info.get("codebase_version")
     if version not in VERSIONS:
-        raise DataError(f"{path}: codebase_version {version!r} is not read (this reader reads {list(VERSIONS)}: one "
-                        f"parquet table and one video per episode)")
+        raise DataError(f"{path}: codebase_version {version!r} is not read (this reader reads {list(VERSIONS)})")
     for key in ("fps", "features", "data_path", "video_path", "total_episodes"):
         if key not in info:
             raise DataError(f"{path}: lacks {key!r}")
@@ -137,9 +139,27 @@ def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str =
                         f"{[k for k in features if k not in cameras]}")
     if config.steering_unit == "yaw_rate" and "speed" not in query:
         raise DataError(f"{path}: steering_unit = yaw_rate needs the speed column (speed=COLUMN)")
+    listing = StreamListing(root=path, containers=[], episodes=[], settings=listing_settings(config, query))
+    if info["codebase_version"] == "v3.0":
+        _read_files(path, info, camera, query, config, bad, listing, parquet)
+    else:
+        _read_episodes(path, info, camera, query, config, bad, listing, parquet)
+    if not listing.containers:
+        raise DataError(f"{path}: meta/info.json lists no episode")
+    return listing
+
+
+def _angles(values: np.ndarray, speeds: np.ndarray | None, config: ReaderConfig) -> np.ndarray:
+    return steering_angle_rad(values, config.steering_unit, steering_ratio=config.steering_ratio,
+                              wheelbase_m=config.wheelbase_m, speed_mps=speeds, min_speed_mps=config.min_speed_mps)
+
+
+def _read_episodes(path: Path, info: dict[str, Any], camera: str, query: dict[str, str], config: ReaderConfig,
+                   bad: BadFrame, listing: StreamListing, parquet: Any) -> None:
+    """v2: one table and one video per episode, each video its own container."""
+    features = info["features"]
     chunk = int(info.get("chunks_size", 1000))
     tasks = read_tasks(path)
-    listing = StreamListing(root=path, containers=[], episodes=[], settings=listing_settings(config, query))
     for episode in range(int(info["total_episodes"])):
         keys = {"episode_chunk": episode // chunk, "episode_index": episode, "video_key": camera}
         table_path = path / info["data_path"].format(**keys)
@@ -162,9 +182,7 @@ def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str =
         if len(steer_ns) and steer_ns[-1] > frame_ns[-1] + config.sync_tolerance_ms * 1e6:
             raise DataError(f"{video}: the video ends at t = {frame_ns[-1] / 1e9:.3f} s but its table runs to "
                             f"t = {steer_ns[-1] / 1e9:.3f} s: a video shorter than its table")
-        angles = steering_angle_rad(values, config.steering_unit, steering_ratio=config.steering_ratio,
-                                    wheelbase_m=config.wheelbase_m, speed_mps=speeds,
-                                    min_speed_mps=config.min_speed_mps)
+        angles = _angles(values, speeds, config)
         stat = table_path.stat()
         container = Container(path=video, identity=f"{camera}|{table_path}|{stat.st_size}|{stat.st_mtime_ns}",
                               times_ns=frame_ns, payloads=video_payloads(video, len(frame_ns)),
@@ -172,6 +190,72 @@ def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str =
         extra = {"task": tasks[episode]} if episode in tasks else {}
         add_synchronised(listing, container, f"episode_{episode:06d}", query["steering"], steer_ns, angles, config,
                          bad, info=extra)
-    if not listing.containers:
-        raise DataError(f"{path}: meta/info.json lists no episode")
-    return listing
+
+
+def _read_files(path: Path, info: dict[str, Any], camera: str, query: dict[str, str], config: ReaderConfig,
+                bad: BadFrame, listing: StreamListing, parquet: Any) -> None:
+    """v3: tables and videos holding several episodes; each video file one container, each episode the frames
+    between its from_timestamp and to_timestamp there."""
+    import pyarrow as pa
+
+    features = info["features"]
+    metas = sorted((path / "meta" / "episodes").rglob("*.parquet"))
+    if not metas:
+        raise DataError(f"{path}: a v3.0 dataset without meta/episodes/*/*.parquet")
+    try:
+        episodes = pa.concat_tables([parquet.read_table(m) for m in metas]).to_pylist()
+    except Exception as error:  # noqa: BLE001 - pyarrow's failure is these files', in one line
+        raise DataError(f"{path / 'meta' / 'episodes'}: cannot read the episode tables ({type(error).__name__}: "
+                        f"{error})") from None
+    key = f"videos/{camera}"
+    needed = ["episode_index", "data/chunk_index", "data/file_index", f"{key}/chunk_index", f"{key}/file_index",
+              f"{key}/from_timestamp", f"{key}/to_timestamp"]
+    missing = [c for c in needed if episodes and c not in episodes[0]]
+    if missing:
+        raise DataError(f"{metas[0]}: lacks {missing}")
+    half_frame_ns = 0.5e9 / float(info["fps"])
+    containers: dict[Path, Container] = {}
+    tables: dict[Path, tuple[Any, np.ndarray]] = {}
+    episodes.sort(key=lambda e: (e[f"{key}/chunk_index"], e[f"{key}/file_index"], e[f"{key}/from_timestamp"]))
+    for entry in episodes:
+        episode = int(entry["episode_index"])
+        video = path / info["video_path"].format(video_key=camera, chunk_index=entry[f"{key}/chunk_index"],
+                                                 file_index=entry[f"{key}/file_index"])
+        table_path = path / info["data_path"].format(chunk_index=entry["data/chunk_index"],
+                                                     file_index=entry["data/file_index"])
+        for file in (video, table_path):
+            if not file.is_file():
+                raise DataError(f"{file}: not found (episode {episode})")
+        if table_path not in tables:
+            try:
+                table = parquet.read_table(table_path)
+            except Exception as error:  # noqa: BLE001 - pyarrow's failure is this file's, in one line
+                raise DataError(f"{table_path}: cannot read this table ({type(error).__name__}: {error})") from None
+            tables[table_path] = (table, np.asarray(column_values(table, "episode_index", features, str(table_path))))
+        table, owner = tables[table_path]
+        rows = table.filter(pa.array(owner == episode))
+        where = f"{table_path} (episode {episode})"
+        times = column_values(rows, "timestamp", features, where)
+        values = column_values(rows, query["steering"], features, where)
+        speeds = column_values(rows, query["speed"], features, where) if "speed" in query else None
+        if len(times) > 1 and np.any(np.diff(times) < 0):
+            raise DataError(f"{where}: the timestamps go back at row {int(np.argmax(np.diff(times) < 0)) + 1}")
+        if video not in containers:
+            frame_ns = frame_times_ns(video)
+            stat = table_path.stat()
+            containers[video] = Container(path=video, identity=f"{camera}|{table_path}|{stat.st_size}|"
+                                                               f"{stat.st_mtime_ns}", times_ns=frame_ns,
+                                          payloads=video_payloads(video, len(frame_ns)),
+                                          decode_payload=lambda image: image)
+        container = containers[video]
+        start_ns, end_ns = (float(entry[f"{key}/{k}"]) * 1e9 for k in ("from_timestamp", "to_timestamp"))
+        inside = np.flatnonzero((container.times_ns >= start_ns - half_frame_ns)
+                                & (container.times_ns < end_ns - half_frame_ns))
+        if not len(inside):
+            raise DataError(f"{video}: no frame between {start_ns / 1e9:.3f} s and {end_ns / 1e9:.3f} s "
+                            f"(episode {episode}): a video shorter than its episodes")
+        steer_ns = np.round(start_ns + times * 1e9).astype(np.int64)
+        tasks = entry.get("tasks") or []
+        extra = {"task": str(tasks[0])} if tasks else {}
+        add_synchronised(listing, container, f"episode_{episode:06d}", query["steering"], steer_ns,
+                         _angles(values, speeds, config), config, bad, info=extra, frames=inside)

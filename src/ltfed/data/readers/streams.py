@@ -73,14 +73,18 @@ BadFrame = Callable[[str, str, str], None]  # (where: "FILE at t = ...", reason,
 
 def add_synchronised(listing: StreamListing, container: Container, name: str, steering_name: str,
                      steer_ns: np.ndarray, angles: np.ndarray, config: Any, bad: BadFrame,
-                     info: dict[str, Any] | None = None) -> None:
-    """`container` and its episodes into `listing`: every frame given the steering at its time (`synchronise`:
-    `config.sync_method` within `config.sync_tolerance_ms`; `angles` (m,) rad at `steer_ns`), a frame whose time
-    does not increase or whose angle is beyond `config.max_steering_rad` reported to `bad`, and the kept frames
-    cut into episodes at camera pauses longer than `config.episode_gap_s` and at every frame left out."""
-    listing.containers.append(container)
-    index = len(listing.containers) - 1
-    frame_ns = container.times_ns
+                     info: dict[str, Any] | None = None, frames: np.ndarray | None = None) -> None:
+    """`container` (where `listing` does not hold it yet) and the episodes of its `frames` (ascending indices; None:
+    all) into `listing`: every frame given the steering at its time (`synchronise`: `config.sync_method` within
+    `config.sync_tolerance_ms`; `angles` (m,) rad at `steer_ns`, on the container's clock), a frame whose time does
+    not increase or whose angle is beyond `config.max_steering_rad` reported to `bad`, and the kept frames cut into
+    episodes at camera pauses longer than `config.episode_gap_s` and at every frame left out."""
+    held = [i for i, c in enumerate(listing.containers) if c is container]
+    if not held:
+        listing.containers.append(container)
+    index = held[0] if held else len(listing.containers) - 1
+    subset = np.arange(len(container.times_ns)) if frames is None else np.asarray(frames, dtype=np.int64)
+    frame_ns = container.times_ns[subset]
     listing.streams += [stream_stats(f"{name} {container.identity.split('|')[0]}", frame_ns, config.gap_factor),
                         stream_stats(f"{name} {steering_name}", steer_ns, config.gap_factor)]
     per_frame, kept, report = synchronise(frame_ns, steer_ns, angles, method=config.sync_method,
@@ -88,7 +92,7 @@ def add_synchronised(listing: StreamListing, container: Container, name: str, st
     listing.sync.append(report)
     good = kept.copy()
     for i in range(len(frame_ns)):
-        where = f"{container.path} at {container.describe_time(i)}"
+        where = f"{container.path} at {container.describe_time(int(subset[i]))}"
         if i and frame_ns[i] <= frame_ns[i - 1]:
             bad(where, "timestamp", f"camera timestamp does not increase ({name})")
             good[i] = False
@@ -100,9 +104,10 @@ def add_synchronised(listing: StreamListing, container: Container, name: str, st
     breaks[1:] = (np.diff(frame_ns) > config.episode_gap_s * 1e9) | ~good[:-1]  # a pause, or a frame left out
     starts = np.flatnonzero(breaks)
     for a, b in zip(starts, [*starts[1:], len(frame_ns)]):
-        frames = np.arange(a, b)[good[a:b]]
-        if len(frames):
-            listing.episodes.append(StreamEpisode(container=index, frames=frames, steering=per_frame[frames],
+        positions = np.arange(a, b)[good[a:b]]
+        if len(positions):
+            listing.episodes.append(StreamEpisode(container=index, frames=subset[positions],
+                                                  steering=per_frame[positions],
                                                   info={"condition": name, "source": str(container.path),
                                                         "group": name, **(info or {})}))
 
