@@ -300,3 +300,18 @@ def test_data_split_refuses_a_bag_in_one_line_pointing_at_training_on_it(world, 
                    "--set", "image_width=32"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and f"train on it directly: --data rosbag:{path}" in err
+
+
+def test_a_bag_folder_rewritten_in_place_is_decoded_again(world, tmp_path):
+    import os
+
+    path = write_bag(tmp_path / "bag", world.frames, world.steering_rad)
+    read(f"rosbag:{path}", tmp_path)
+    storage = next(path.glob("*.db3"))
+    folder_stat = os.stat(path)
+    data = bytearray(storage.read_bytes())
+    storage.write_bytes(bytes(data))  # the same bytes, a new mtime: the folder's own stat does not change
+    os.utime(storage, ns=(folder_stat.st_atime_ns, folder_stat.st_mtime_ns + 10**9))
+    assert os.stat(path).st_mtime_ns == folder_stat.st_mtime_ns
+    _, report = read(f"rosbag:{path}", tmp_path)
+    assert report.decoded == 45

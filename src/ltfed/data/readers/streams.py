@@ -175,8 +175,12 @@ def stream_cache_key(listing: StreamListing, height: int, width: int, crop: tupl
     mtime and identity, the listing's settings and every episode's frame indices."""
     digest = hashlib.sha256(json.dumps([decode.DECODE_VERSION, height, width, list(crop), listing.settings],
                                        sort_keys=True, default=str).encode())
-    for container, stat in zip(listing.containers, decode.file_stats([str(c.path) for c in listing.containers])):
-        digest.update(f"{container.path}\0{stat}\0{container.identity}\n".encode())
+    for container in listing.containers:
+        # a ROS 2 bag is a folder: the files in it (its storage files, metadata.yaml), not the folder's own stat
+        files = sorted(p for p in container.path.iterdir() if p.is_file()) if container.path.is_dir() else [
+            container.path]
+        stats = decode.file_stats([str(f) for f in files])
+        digest.update(f"{container.path}\0{list(zip(map(str, files), stats))}\0{container.identity}\n".encode())
     for episode in listing.episodes:
         digest.update(f"{episode.container}:".encode() + np.ascontiguousarray(episode.frames, np.int64).tobytes())
     return digest.hexdigest()[:16]
