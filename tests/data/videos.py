@@ -35,6 +35,21 @@ def write_log(path: Path, times_s: np.ndarray, angles: np.ndarray, speeds: np.nd
     return path
 
 
+def lerobot_info(version: str, episodes: list[tuple[np.ndarray, np.ndarray]], fps: int, camera: str, *,
+                 data_path: str, video_path: str) -> dict:
+    """meta/info.json of a dataset of `episodes`: a camera, a 2-vector action (throttle, steering), timestamps."""
+    height, width = episodes[0][0].shape[1:3]
+    return {"codebase_version": version, "robot_type": "car", "fps": fps, "total_episodes": len(episodes),
+            "total_frames": sum(len(f) for f, _ in episodes), "chunks_size": 1000, "data_path": data_path,
+            "video_path": video_path,
+            "features": {camera: {"dtype": "video", "shape": [height, width, 3],
+                                  "names": ["height", "width", "channel"]},
+                         "action": {"dtype": "float32", "shape": [2], "names": ["throttle", "steering"]},
+                         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+                         "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+                         "episode_index": {"dtype": "int64", "shape": [1], "names": None}}}
+
+
 def write_lerobot(root: Path, episodes: list[tuple[np.ndarray, np.ndarray]], fps: int = 15,
                   camera: str = "observation.images.front", version: str = "v2.1") -> Path:
     """A LeRobot dataset of `episodes` [(frames, steering)], the steering as action[1] ("steering") beside a
@@ -42,17 +57,9 @@ def write_lerobot(root: Path, episodes: list[tuple[np.ndarray, np.ndarray]], fps
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    height, width = episodes[0][0].shape[1:3]
-    info = {"codebase_version": version, "robot_type": "car", "fps": fps, "total_episodes": len(episodes),
-            "total_frames": sum(len(f) for f, _ in episodes), "chunks_size": 1000,
-            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-            "features": {camera: {"dtype": "video", "shape": [height, width, 3],
-                                  "names": ["height", "width", "channel"]},
-                         "action": {"dtype": "float32", "shape": [2], "names": ["throttle", "steering"]},
-                         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-                         "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-                         "episode_index": {"dtype": "int64", "shape": [1], "names": None}}}
+    info = lerobot_info(version, episodes, fps, camera,
+                        data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+                        video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
     (root / "meta").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     lines = []
@@ -78,16 +85,9 @@ def write_lerobot_v3(root: Path, episodes: list[tuple[np.ndarray, np.ndarray]], 
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    height, width = episodes[0][0].shape[1:3]
-    info = {"codebase_version": "v3.0", "robot_type": "car", "fps": fps, "total_episodes": len(episodes),
-            "total_frames": sum(len(f) for f, _ in episodes), "chunks_size": 1000,
-            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-            "features": {camera: {"dtype": "video", "shape": [height, width, 3],
-                                  "names": ["height", "width", "channel"]},
-                         "action": {"dtype": "float32", "shape": [2], "names": ["throttle", "steering"]},
-                         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-                         "episode_index": {"dtype": "int64", "shape": [1], "names": None}}}
+    info = lerobot_info("v3.0", episodes, fps, camera,
+                        data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+                        video_path="videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     rows = {"action": [], "timestamp": [], "episode_index": [], "index": []}
