@@ -130,10 +130,13 @@ class _Bad:
         self.examples: list[str] = []
 
     def __call__(self, spec: EpisodeSpec, index: int, reason: str, message: str) -> None:
-        text = f"{spec.files[index]}: {message}"
-        if self.policy == "error":
-            raise DataError(f"{text}; fix or remove it, or set data.reader.on_bad_frame=skip to drop bad frames")
+        self.report(f"{spec.files[index]}: {message}", reason, "fix or remove it")
         spec.bad[index] = message
+
+    def report(self, text: str, reason: str, fix: str = "fix the recording") -> None:
+        """One bad frame (`text` names it): DataError under "error", else counted (and the first few kept)."""
+        if self.policy == "error":
+            raise DataError(f"{text}; {fix}, or set data.reader.on_bad_frame=skip to drop bad frames")
         self.counts[reason] += 1
         if len(self.examples) < 5:
             self.examples.append(text)
@@ -298,14 +301,12 @@ def _read_stream_source(source: str, config: ReaderConfig, cache_dir: str | Path
     policy = _Bad(config.on_bad_frame)
 
     def bad(where: str, reason: str, message: str) -> None:
-        text = f"{where}: {message}"
-        if policy.policy == "error":
-            raise DataError(f"{text}; fix the recording, or set data.reader.on_bad_frame=skip to drop bad frames")
-        policy.counts[reason] += 1
-        if len(policy.examples) < 5:
-            policy.examples.append(text)
+        policy.report(f"{where}: {message}", reason)
 
     query = parse_query(query, source)
+    unknown = sorted(set(query) - set(reader.QUERY_KEYS))  # every stream reader lists its keys
+    if unknown:
+        raise ConfigError(f"{kind}:{path}: unknown query key(s) {unknown}; valid: {list(reader.QUERY_KEYS)}")
     silos = query.pop("silos", None)  # every stream kind takes it: the federation's silos (`streams.assign_silos`)
     listing = reader.read(path, config, query, kind=kind, bad=bad)
     if silos is not None:
@@ -321,35 +322,33 @@ def _read_stream_source(source: str, config: ReaderConfig, cache_dir: str | Path
                                                 stop_at_error=config.on_bad_frame == "error",
                                                 progress=lambda done, total: bar.update(done - bar.n))
     bar.close()
-    slots = [(e, i) for e, episode in enumerate(listing.episodes) for i in range(len(episode.frames))]
-    failed = set()
-    for k, message in sorted(info.errors.items()):
-        e, i = slots[k]
+    starts = np.cumsum([0, *(len(e.frames) for e in listing.episodes)])  # each episode's first frame in the cache
+    n_cached = int(starts[-1])
+    ok = np.ones(n_cached, dtype=bool)
+    for k, message in sorted(info.errors.items()):  # frames that failed to decode only
+        e = int(np.searchsorted(starts, k, side="right")) - 1
         episode = listing.episodes[e]
         container = listing.containers[episode.container]
-        bad(f"{container.path} at {container.describe_time(int(episode.frames[i]))}", "corrupt",
+        bad(f"{container.path} at {container.describe_time(int(episode.frames[k - starts[e]]))}", "corrupt",
             f"cannot decode the image ({message})")
-        failed.add(k)
+        ok[k] = False
     index, steering, episode_ids, conditions = [], [], [], []
-    sizes: Counter[str] = Counter()
-    modes: Counter[str] = Counter()
-    base = 0  # the episode's first frame in the cache
-    for episode in listing.episodes:
-        runs = _runs_without(list(range(base, base + len(episode.frames))), failed)
-        for run in runs:
-            local = np.asarray(run) - base
-            index += run
-            steering.append(episode.steering[local])
+    for e, episode in enumerate(listing.episodes):
+        keys = np.arange(starts[e], starts[e + 1])
+        for run in np.split(keys, np.flatnonzero(~ok[keys]) + 1):  # runs between the failed frames
+            run = run[ok[run]]
+            if not len(run):
+                continue
+            index.append(run)
+            steering.append(episode.steering[run - starts[e]])
             episode_ids.append(np.full(len(run), len(conditions), dtype=np.int64))
             conditions.append({**episode.info, "frames": len(run)})
-            for k in run:
-                sizes[f"{info.sizes[k][0]}x{info.sizes[k][1]}"] += 1
-                modes[info.modes[k]] += 1
-        base += len(episode.frames)
     if not index:
         raise DataError(f"{source}: every frame was skipped as bad; first: {policy.examples[0]}")
-    index_arr = np.asarray(index, dtype=np.int64)
-    data = frames if np.array_equal(index_arr, np.arange(len(slots))) else np.ascontiguousarray(frames[index_arr])
+    index_arr = np.concatenate(index)
+    data = frames if len(index_arr) == n_cached else np.ascontiguousarray(frames[index_arr])
+    sizes = Counter(f"{w}x{h}" for w, h in info.sizes[index_arr].tolist())
+    modes = Counter(info.modes[k] for k in index_arr.tolist())
     recording = DrivingRecording(frames=data, steering_rad=np.concatenate(steering).astype(np.float32),
                                  episode=np.concatenate(episode_ids), conditions=conditions,
                                  name=f"{kind}:{Path(listing.root).name}")
@@ -362,21 +361,6 @@ def _read_stream_source(source: str, config: ReaderConfig, cache_dir: str | Path
                         sync=[r.as_dict() for r in listing.sync])
     report.stream_lines = [*(s.line() for s in listing.streams), *(r.line() for r in listing.sync)]
     return recording, report
-
-
-def _runs_without(keys: list[int], failed: set[int]) -> list[list[int]]:
-    """`keys` cut into runs at the failed ones (which are left out)."""
-    runs, current = [], []
-    for k in keys:
-        if k in failed:
-            if current:
-                runs.append(current)
-            current = []
-        else:
-            current.append(k)
-    if current:
-        runs.append(current)
-    return runs
 
 
 def _progress(total: int, enabled: bool) -> Any:

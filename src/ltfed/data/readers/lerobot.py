@@ -38,7 +38,7 @@ import numpy as np
 from ltfed.data.readers.base import ReaderConfig
 from ltfed.data.readers.streams import BadFrame, Container, StreamListing, add_synchronised, listing_settings
 from ltfed.data.readers.timesync import steering_angle_rad
-from ltfed.data.readers.video import frame_times_ns, require_av, video_payloads
+from ltfed.data.readers.video import check_covers, frame_times_ns, require_av, video_payloads
 from ltfed.errors import ConfigError, DataError
 
 QUERY_KEYS = ("camera", "steering", "speed", "silos")  # silos: every stream kind's (`streams.assign_silos`)
@@ -119,9 +119,6 @@ def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str =
     """The `StreamListing` of every episode of the LeRobot dataset at `path` (module docstring)."""
     require_av()
     parquet = require_pyarrow()
-    unknown = sorted(set(query) - set(QUERY_KEYS))
-    if unknown:
-        raise ConfigError(f"{kind}:{path}: unknown query key(s) {unknown}; valid: {list(QUERY_KEYS)}")
     if not path.is_dir():
         raise DataError(f"{path}: not found, or not a folder (a LeRobot dataset is a folder with meta/info.json)")
     info = read_info(path)
@@ -179,9 +176,7 @@ def _read_episodes(path: Path, info: dict[str, Any], camera: str, query: dict[st
             raise DataError(f"{table_path}: the timestamps go back at row {int(np.argmax(np.diff(times) < 0)) + 1}")
         frame_ns = frame_times_ns(video)
         steer_ns = np.round(times * 1e9).astype(np.int64)
-        if len(steer_ns) and steer_ns[-1] > frame_ns[-1] + config.sync_tolerance_ms * 1e6:
-            raise DataError(f"{video}: the video ends at t = {frame_ns[-1] / 1e9:.3f} s but its table runs to "
-                            f"t = {steer_ns[-1] / 1e9:.3f} s: a video shorter than its table")
+        check_covers(video, frame_ns, steer_ns, config.sync_tolerance_ms, "table")
         angles = _angles(values, speeds, config)
         stat = table_path.stat()
         container = Container(path=video, identity=f"{camera}|{table_path}|{stat.st_size}|{stat.st_mtime_ns}",

@@ -72,13 +72,6 @@ def require_rosbags() -> Any:
     return rosbags
 
 
-def parse_query(query: dict[str, str], source: str) -> dict[str, str]:
-    unknown = sorted(set(query) - set(QUERY_KEYS))
-    if unknown:
-        raise ConfigError(f"{source}: unknown query key(s) {unknown}; valid: {list(QUERY_KEYS)}")
-    return query
-
-
 def containers_under(path: Path, kind: str) -> list[Path]:
     """The recordings at `path`: itself, or every one found under a folder, in name order."""
     if not path.exists():
@@ -204,8 +197,6 @@ def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str =
          bad: BadFrame) -> StreamListing:
     """The `StreamListing` of every recording at `path` (module docstring)."""
     require_rosbags()
-    source = f"{kind}:{path}"
-    query = parse_query(query, source)
     if kind == "mcap" and path.is_file() and path.suffix != ".mcap":
         raise DataError(f"{path}: an mcap: source is a .mcap file (or a folder of them); use rosbag: for a .bag")
     root = path if path.is_dir() else path.parent

@@ -90,16 +90,17 @@ def add_synchronised(listing: StreamListing, container: Container, name: str, st
     per_frame, kept, report = synchronise(frame_ns, steer_ns, angles, method=config.sync_method,
                                           tolerance_ns=round(config.sync_tolerance_ms * 1e6))
     listing.sync.append(report)
-    good = kept.copy()
-    for i in range(len(frame_ns)):
+    stalled = np.zeros(len(frame_ns), dtype=bool)
+    stalled[1:] = np.diff(frame_ns) <= 0
+    beyond = ~stalled & kept & (np.abs(np.nan_to_num(per_frame)) > config.max_steering_rad)
+    for i in np.flatnonzero(stalled | beyond):  # the frames at fault only, in time order
         where = f"{container.path} at {container.describe_time(int(subset[i]))}"
-        if i and frame_ns[i] <= frame_ns[i - 1]:
+        if stalled[i]:
             bad(where, "timestamp", f"camera timestamp does not increase ({name})")
-            good[i] = False
-        elif kept[i] and abs(per_frame[i]) > config.max_steering_rad:
+        else:
             bad(where, "steering", f"steering {per_frame[i]:+.3f} rad is beyond data.reader.max_steering_rad = "
                                    f"{config.max_steering_rad:g} (check data.reader.steering_unit)")
-            good[i] = False
+    good = kept & ~stalled & ~beyond
     breaks = np.ones(len(frame_ns), dtype=bool)
     breaks[1:] = (np.diff(frame_ns) > config.episode_gap_s * 1e9) | ~good[:-1]  # a pause, or a frame left out
     starts = np.flatnonzero(breaks)

@@ -137,13 +137,18 @@ def read_log(path: Path, unit: str) -> tuple[np.ndarray, np.ndarray, np.ndarray 
     return table[:, 0], table[:, 1], table[:, 2] if unit == "yaw_rate" else None
 
 
+def check_covers(video: Path, frame_ns: np.ndarray, steer_ns: np.ndarray, tolerance_ms: float, what: str) -> None:
+    """DataError unless the video's frames reach the last steering sample (within the tolerance): a video shorter
+    than its `what` (a cut video, or the wrong log or table)."""
+    if len(steer_ns) and steer_ns[-1] > frame_ns[-1] + tolerance_ms * 1e6:
+        raise DataError(f"{video}: the video ends at t = {frame_ns[-1] / 1e9:.3f} s but its {what} runs to "
+                        f"t = {steer_ns[-1] / 1e9:.3f} s: a video shorter than its log or table")
+
+
 def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str = "video",
          bad: BadFrame) -> StreamListing:
     """The `StreamListing` of every video at `path` with its steering log (module docstring)."""
     require_av()
-    unknown = sorted(set(query) - set(QUERY_KEYS))
-    if unknown:
-        raise ConfigError(f"{kind}:{path}: unknown query key(s) {unknown}; valid: {list(QUERY_KEYS)}")
     try:
         offset_s = float(query.get("offset_s", "0"))
     except ValueError:
@@ -162,10 +167,7 @@ def read(path: Path, config: ReaderConfig, query: dict[str, str], *, kind: str =
         times_s, values, speeds = read_log(log, config.steering_unit)
         frame_ns = frame_times_ns(file)
         steer_ns = np.round((times_s + offset_s) * 1e9).astype(np.int64)
-        if steer_ns[-1] > frame_ns[-1] + config.sync_tolerance_ms * 1e6:
-            raise DataError(f"{file}: the video ends at t = {frame_ns[-1] / 1e9:.3f} s but its log {log.name} runs to "
-                            f"t = {steer_ns[-1] / 1e9:.3f} s: a video shorter than its log (a cut video, or the "
-                            f"wrong log; offset_s shifts the log)")
+        check_covers(file, frame_ns, steer_ns, config.sync_tolerance_ms, f"log {log.name}")
         name = str(file.relative_to(root)) if file != root else file.name
         stat = log.stat()
         angles = steering_angle_rad(values, config.steering_unit, steering_ratio=config.steering_ratio,
